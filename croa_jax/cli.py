@@ -1,0 +1,55 @@
+"""Command-line interface ``croa-jax``: a thin dispatcher to the package's modules.
+
+Each subcommand lives in its own module and exposes ``add_arguments(parser)``
+and ``run(args) -> int``; this file only wires them up, so ``croa-jax --help``
+stays fast (heavy imports happen inside ``run``). Errors in user input exit with
+code 2 and a one-line message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# subcommand name -> (module implementing add_arguments/run, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``croa-jax`` argument parser with every registered subcommand."""
+    from croa_jax import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="croa-jax",
+        description=(
+            "CROA (clutter-resilient occlusion avoidance, ICASSP 2025) in JAX: plan an ego car's "
+            "path so that its lidar sees an occluded target sooner, against PF, RDA and OMPC."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"croa_jax {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in SUBCOMMANDS.items():
+        module = importlib.import_module(module_name)
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        module.add_arguments(p)
+        p.set_defaults(_module=module)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``croa-jax`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(args._module.run(args) or 0)
+    except ValueError as err:  # bad user input: one clear line, exit code 2
+        print(f"croa-jax {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
