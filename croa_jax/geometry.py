@@ -98,8 +98,8 @@ def footprint_vertices(center: jax.Array, yaw: jax.Array, half_extents: jax.Arra
         box frame (l, w the half extents).
     """
     signs = jnp.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]], dtype=center.dtype)
-    local = signs * half_extents
-    return center + local @ rotation(yaw).T
+    local = signs * half_extents[None, :]
+    return center[None, :] + local @ rotation(yaw).T
 
 
 def box_vertices(box: Box) -> jax.Array:
