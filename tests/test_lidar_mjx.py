@@ -1,0 +1,226 @@
+"""Tests of croa_jax.lidar_mjx against C MuJoCo's mj_ray (SPEC §8, issue 5)."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from croa_jax import lidar_mjx as L
+from croa_jax import types
+
+K = 6
+SMALL = L.LidarConfig(channels=16, points_per_ring=256)  # 4,096 rays
+ROAD = types.Road(lane_centers=jnp.array([-3.5, 0.0, 3.5]), y_min=jnp.array(-5.25), y_max=jnp.array(5.25))
+
+
+def make_scenario(ego, target_xy, target_yaw, obs_xy, obs_yaw, obs_size=(5.1, 2.0, 1.9)):
+    obs_xy = np.asarray(obs_xy, dtype=float)
+    k = obs_xy.shape[0]
+    sizes = np.broadcast_to(np.asarray(obs_size, dtype=float), (k, 3))
+    return types.Scenario(
+        ego=jnp.asarray(ego, dtype=jnp.float32),
+        target=types.make_box(target_xy, [3.8, 1.7, 1.5], target_yaw),
+        obstacles=types.make_box(obs_xy, sizes, np.asarray(obs_yaw, dtype=float)),
+        target_mean=jnp.asarray(target_xy, dtype=jnp.float32),
+        target_cov=jnp.eye(2),
+        road=ROAD,
+    )
+
+
+def random_scenario(rng, k=K):
+    """Ego near the origin, target ahead, K obstacles in between, random sizes and yaws."""
+    ego = [rng.uniform(-2, 2), rng.uniform(-3, 3), rng.uniform(-0.5, 0.5)]
+    sizes = np.stack([rng.uniform(3.5, 5.5, k), rng.uniform(1.6, 2.2, k), rng.uniform(1.3, 2.5, k)], -1)
+    return make_scenario(
+        ego,
+        [rng.uniform(30, 50), rng.uniform(-5, 5)],
+        rng.uniform(-np.pi, np.pi),
+        np.stack([rng.uniform(8, 45, k), rng.uniform(-7, 7, k)], -1),
+        rng.uniform(-np.pi, np.pi, k),
+        sizes,
+    )
+
+
+def outside_points(rng, scenario, n):
+    """(n, 3) random points in the road volume outside every box (5 cm margin)."""
+    boxes = [scenario.target] + [scenario.obstacles[k] for k in range(scenario.num_obstacles)]
+    pts = rng.uniform([-10, -10, 0.05], [60, 10, 4.0], size=(4 * n, 3))
+    inside = np.zeros(len(pts), dtype=bool)
+    for b in boxes:
+        c, sz, yaw = (np.asarray(a, dtype=np.float64) for a in (b.center, b.size, b.yaw))
+        rel = pts - c
+        q = np.stack([np.cos(yaw) * rel[:, 0] + np.sin(yaw) * rel[:, 1],
+                      -np.sin(yaw) * rel[:, 0] + np.cos(yaw) * rel[:, 1], rel[:, 2]], -1)
+        inside |= np.all(np.abs(q) <= 0.5 * sz + 0.05, axis=-1)
+    return pts[~inside][:n]
+
+
+def reference_rays(scene, scenario, ego_pose, origins, directions):
+    """C MuJoCo mj_ray per ray (ego body excluded): (R,) dist (inf miss), (R,) geom id."""
+    m, d = L.to_mujoco(scene, scenario, np.asarray(ego_pose))
+    ego_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "ego")
+    gid = np.zeros(1, dtype=np.int32)
+    dist = np.empty(len(origins))
+    ids = np.empty(len(origins), dtype=np.int32)
+    for r, (o, v) in enumerate(zip(np.asarray(origins, np.float64), np.asarray(directions, np.float64))):
+        x = mujoco.mj_ray(m, d, o, v, None, 1, ego_body, gid)
+        dist[r], ids[r] = (np.inf, -1) if x < 0 else (x, gid[0])
+    return dist, ids
+
+
+def assert_rays_match(dist, gid, ref_dist, ref_gid, tol=1e-4, far=150.0):
+    """Same geom id everywhere; distance within ``tol`` metres up to ``far``
+    metres (1.5 × the lidar range) and within float32 relative precision beyond
+    (grazing ground hits of random rays reach kilometres)."""
+    dist, gid = np.asarray(dist), np.asarray(gid)
+    np.testing.assert_array_equal(gid, ref_gid)
+    hit = ref_gid >= 0
+    assert np.all(np.isinf(dist[~hit]))
+    near = hit & (ref_dist <= far)
+    np.testing.assert_allclose(dist[near], ref_dist[near], rtol=0, atol=tol)
+    np.testing.assert_allclose(dist[hit & ~near], ref_dist[hit & ~near], rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    rng = np.random.default_rng(0)
+    scenarios = [random_scenario(rng) for _ in range(4)]
+    scene = L.build_scene(scenarios[0])
+    return scene, scenarios
+
+
+@pytest.fixture(scope="module")
+def scan_small(scenes):
+    """One jitted (vmappable) small scan per backend, shared by the tests."""
+    scene, _ = scenes
+    fns = {
+        b: jax.jit(lambda sc, pose, key, b=b: L.scan(scene, sc, pose, SMALL, key, backend=b))
+        for b in L.BACKENDS
+    }
+    return fns
+
+
+# --------------------------------------------------------------------------------------
+# Scene / model
+# --------------------------------------------------------------------------------------
+
+
+def test_scene_model_matches_c_mujoco(scenes):
+    scene, scenarios = scenes
+    sc = scenarios[1]  # a different scenario than the one the scene was built from
+    pose = jnp.array([1.0, -2.0, 0.3])
+    m_c, d_c = L.to_mujoco(scene, sc, pose)
+    assert mujoco.mj_name2id(m_c, mujoco.mjtObj.mjOBJ_BODY, "ego") == scene.ego_body_id
+    assert mujoco.mj_name2id(m_c, mujoco.mjtObj.mjOBJ_BODY, "target") == scene.target_body_id
+    assert m_c.nmat >= 1 and m_c.ngeom == K + 3 and m_c.geom_type[0] == mujoco.mjtGeom.mjGEOM_PLANE
+    assert scene.target_geom_ids == (2,) and scene.obstacle_geom_ids == tuple(range(3, 3 + K))
+    m, d = jax.jit(lambda s, p: L.make_mjx_data(scene, s, p))(sc, pose)
+    chex.assert_shape(d.geom_xpos, (K + 3, 3))
+    chex.assert_shape(d.geom_xmat, (K + 3, 3, 3))
+    np.testing.assert_allclose(np.asarray(d.geom_xpos), d_c.geom_xpos, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(d.geom_xmat).reshape(-1, 9), d_c.geom_xmat, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(d.mocap_pos), d_c.mocap_pos, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(m.geom_size), m_c.geom_size, atol=1e-6)
+
+
+def test_build_scene_rejects_batched_scenario(scenes):
+    _, scenarios = scenes
+    batched = types.stack(scenarios[:2])
+    with pytest.raises(ValueError, match="shape"):
+        L.build_scene(batched)
+
+
+# --------------------------------------------------------------------------------------
+# Agreement with mj_ray
+# --------------------------------------------------------------------------------------
+
+
+def test_cast_rays_both_backends_match_mj_ray(scenes):
+    """2,000 random rays (random origins, directions) per scene, 4 scenes."""
+    scene, scenarios = scenes
+    rng = np.random.default_rng(1)
+    nray = 2000
+    batch = types.stack(scenarios)
+    poses = jnp.stack([sc.ego for sc in scenarios])
+    # origins outside every box (a lidar never starts inside a car: from inside, the exit
+    # through the bottom face ties with the ground plane it lies on)
+    origins = np.stack([outside_points(rng, sc, nray) for sc in scenarios]).astype(np.float32)
+    dirs = rng.normal(size=(len(scenarios), nray, 3))
+    dirs[..., 2] = np.abs(dirs[..., 2]) * np.sign(dirs[..., 2]) * 0.5  # mostly shallow rays
+    dirs = (dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)).astype(np.float32)
+    out = {}
+    for b in L.BACKENDS:
+        fn = jax.jit(jax.vmap(lambda sc, p, o, v, b=b: L.cast_rays(scene, sc, p, o, v, backend=b)))
+        dist, gid = fn(batch, poses, jnp.asarray(origins), jnp.asarray(dirs))
+        chex.assert_shape([dist, gid], (len(scenarios), nray))
+        out[b] = (np.asarray(dist), np.asarray(gid))
+    n_box_hits = 0
+    for s, sc in enumerate(scenarios):
+        ref_dist, ref_gid = reference_rays(scene, sc, poses[s], origins[s], dirs[s])
+        n_box_hits += int(np.sum(ref_gid > 0))
+        for b in L.BACKENDS:
+            assert_rays_match(out[b][0][s], out[b][1][s], ref_dist, ref_gid)
+    assert n_box_hits > 500  # the rays do exercise the boxes, not just the ground
+
+
+def test_scan_both_backends_match_mj_ray(scenes, scan_small):
+    """Every ray of a 4,096-ray scan, 3 scenes, random ego poses."""
+    scene, scenarios = scenes
+    rng = np.random.default_rng(2)
+    key = jax.random.PRNGKey(0)
+    for sc in scenarios[:3]:
+        pose = jnp.asarray(
+            np.asarray(sc.ego) + rng.uniform([-1, -1, -0.5], [1, 1, 0.5]), dtype=jnp.float32
+        )
+        ref = None
+        for b in L.BACKENDS:
+            s = scan_small[b](sc, pose, key)
+            chex.assert_shape([s.origins, s.directions, s.points], (SMALL.num_rays, 3))
+            chex.assert_shape([s.distance, s.geom_id, s.hit, s.intensity], (SMALL.num_rays,))
+            if ref is None:
+                ref = reference_rays(scene, sc, pose, s.origins, s.directions)
+                ref_dist = np.where(ref[0] <= SMALL.range, ref[0], np.inf)
+                ref_gid = np.where(ref[0] <= SMALL.range, ref[1], -1)
+                assert np.sum(ref_gid >= 2) > 20  # boxes are hit, not just the ground
+            assert_rays_match(s.distance, s.geom_id, ref_dist, ref_gid)
+
+
+def test_scan_geometry_and_point_cloud(scenes, scan_small):
+    scene, scenarios = scenes
+    sc = scenarios[0]
+    pose = jnp.array([0.5, 1.0, 0.4])
+    s = scan_small["boxes"](sc, pose, jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(s.directions), axis=-1), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(s.origins), np.tile([0.5, 1.0, SMALL.mount_height], (SMALL.num_rays, 1)))
+    # elevations and azimuths of the CARLA pattern (ray r = i P + j)
+    d = np.asarray(s.directions).reshape(SMALL.channels, SMALL.points_per_ring, 3)
+    el = np.degrees(np.arcsin(d[:, 0, 2]))
+    np.testing.assert_allclose(el, np.linspace(SMALL.lower_fov, SMALL.upper_fov, SMALL.channels), atol=1e-4)
+    az = np.arctan2(d[0, :, 1], d[0, :, 0])
+    np.testing.assert_allclose(np.unwrap(az - 0.4), 2 * np.pi * np.arange(SMALL.points_per_ring) / SMALL.points_per_ring, atol=1e-5)
+    # ego-frame points map back to the world hit points
+    hit = np.asarray(s.hit)
+    world = np.asarray(s.origins) + np.where(hit, np.asarray(s.distance), 0)[:, None] * np.asarray(s.directions)
+    c, sn = np.cos(0.4), np.sin(0.4)
+    p = np.asarray(s.points)
+    back = np.stack([0.5 + c * p[:, 0] - sn * p[:, 1], 1.0 + sn * p[:, 0] + c * p[:, 1], p[:, 2]], -1)
+    np.testing.assert_allclose(back[hit], world[hit], atol=2e-4)
+    ground = np.asarray(s.geom_id) == scene.ground_geom_id
+    np.testing.assert_allclose(p[ground, 2], 0.0, atol=2e-4)
+    # point cloud: fixed shape, misses masked
+    pc, valid = L.to_point_cloud(s)
+    chex.assert_shape(pc, (SMALL.num_rays, 4))
+    chex.assert_shape(valid, (SMALL.num_rays,))
+    np.testing.assert_array_equal(np.asarray(valid), hit)
+    assert np.all(np.asarray(pc)[~hit] == 0) and (~hit).sum() > 0
+    np.testing.assert_allclose(np.asarray(pc)[hit, :3], p[hit])
+    np.testing.assert_allclose(np.asarray(pc)[hit, 3], np.exp(-0.004 * np.asarray(s.distance)[hit]), rtol=1e-5)
+    pc2, valid2 = L.scan_points(s, L.LidarConfig(atmosphere_attenuation_rate=0.01))
+    np.testing.assert_allclose(np.asarray(pc2)[hit, 3], np.exp(-0.01 * np.asarray(s.distance)[hit]), rtol=1e-5)
+    cls = np.asarray(L.geom_class(scene, s.geom_id))
+    chex.assert_shape(cls, (SMALL.num_rays,))
+    assert set(np.unique(cls)) <= {L.CLASS_MISS, L.CLASS_GROUND, L.CLASS_TARGET, L.CLASS_OBSTACLE}
+    np.testing.assert_array_equal(cls == L.CLASS_TARGET, np.isin(np.asarray(s.geom_id), scene.target_geom_ids))
+    np.testing.assert_array_equal(cls == L.CLASS_MISS, ~hit)
