@@ -224,3 +224,180 @@ def test_scan_geometry_and_point_cloud(scenes, scan_small):
     assert set(np.unique(cls)) <= {L.CLASS_MISS, L.CLASS_GROUND, L.CLASS_TARGET, L.CLASS_OBSTACLE}
     np.testing.assert_array_equal(cls == L.CLASS_TARGET, np.isin(np.asarray(s.geom_id), scene.target_geom_ids))
     np.testing.assert_array_equal(cls == L.CLASS_MISS, ~hit)
+
+
+# --------------------------------------------------------------------------------------
+# Target points, occlusion, default config
+# --------------------------------------------------------------------------------------
+
+
+def test_target_behind_obstacle_gets_no_points_and_backends_agree(scenes, scan_small):
+    """A tall wall-like obstacle between ego and target hides it completely;
+    without it (moved away) the same target is seen. Counts agree per backend."""
+    scene, _ = scenes
+    far = [[80.0 + 10 * k, 40.0] for k in range(K - 1)]
+    hidden = make_scenario([0, 0, 0], [20, 0], 0.0, [[10, 0]] + far, np.zeros(K), [[1.0, 6.0, 4.0]] + [[5.1, 2.0, 1.9]] * (K - 1))
+    open_ = make_scenario([0, 0, 0], [20, 0], 0.0, [[10, 30]] + far, np.zeros(K), [[1.0, 6.0, 4.0]] + [[5.1, 2.0, 1.9]] * (K - 1))
+    key = jax.random.PRNGKey(0)
+    for b in L.BACKENDS:
+        s_hidden = scan_small[b](hidden, hidden.ego, key)
+        s_open = scan_small[b](open_, open_.ego, key)
+        n_hidden = L.target_point_count(scene, s_hidden)
+        chex.assert_shape(n_hidden, ())
+        assert int(n_hidden) == 0
+        assert int(np.sum(np.asarray(s_hidden.geom_id) == scene.obstacle_geom_ids[0])) > 10
+        assert int(L.target_point_count(scene, s_open)) > 0
+
+
+@pytest.mark.timeout(300)
+def test_default_config_target_in_open_at_20m(scenes):
+    """The one test with the default 131,072-ray config, both backends."""
+    scene, _ = scenes
+    cfg = L.LidarConfig()
+    assert cfg.num_rays == 131072 and cfg.channels == 64 and cfg.points_per_ring == 2048
+    assert (cfg.upper_fov, cfg.lower_fov, cfg.range, cfg.rotation_frequency, cfg.mount_height) == (
+        13.45, -13.45, 100.0, 10.0, 1.9
+    )
+    far = [[80.0 + 10 * k, 40.0] for k in range(K)]
+    sc = make_scenario([0, 0, 0], [20, 0], 0.0, far, np.zeros(K))
+    key = jax.random.PRNGKey(0)
+    counts = {}
+    for b in L.BACKENDS:
+        s = L.scan(scene, sc, sc.ego, cfg, key, backend=b)
+        chex.assert_shape(s.distance, (cfg.num_rays,))
+        counts[b] = int(L.target_point_count(scene, s))
+    assert counts["boxes"] == counts["mjx"]
+    # 1.7 m wide, 1.5 m tall at ~18 m: ~30 azimuths × ~10 rings hit the rear face
+    assert counts["boxes"] >= 10 * L.DETECTABLE_POINTS
+
+
+def test_target_point_count_on_batch_and_geom_sets(scenes, scan_small):
+    scene, scenarios = scenes
+    batch = types.stack(scenarios)
+    poses = batch.ego
+    keys = jax.random.split(jax.random.PRNGKey(0), len(scenarios))
+    s = jax.vmap(scan_small["boxes"])(batch, poses, keys)
+    counts = L.target_point_count(scene, s)
+    chex.assert_shape(counts, (len(scenarios),))
+    expected = np.sum(np.asarray(s.geom_id) == scene.target_geom_ids[0], axis=-1)
+    np.testing.assert_array_equal(np.asarray(counts), expected)
+
+
+# --------------------------------------------------------------------------------------
+# Batching, retracing, noise
+# --------------------------------------------------------------------------------------
+
+
+def test_vmap_over_scenes_equals_single_calls(scenes, scan_small):
+    scene, scenarios = scenes
+    batch = types.stack(scenarios)
+    rng = np.random.default_rng(3)
+    poses = jnp.asarray(np.asarray(batch.ego) + rng.uniform(-1, 1, size=(len(scenarios), 3)), dtype=jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(1), len(scenarios))
+    for b in L.BACKENDS:
+        batched = jax.jit(jax.vmap(lambda sc, p, k, b=b: L.scan(scene, sc, p, SMALL, k, backend=b)))(batch, poses, keys)
+        chex.assert_shape(batched.points, (len(scenarios), SMALL.num_rays, 3))
+        for i, sc in enumerate(scenarios):
+            single = scan_small[b](sc, poses[i], keys[i])
+            np.testing.assert_array_equal(np.asarray(batched.geom_id[i]), np.asarray(single.geom_id))
+            np.testing.assert_allclose(np.asarray(batched.distance[i]), np.asarray(single.distance), rtol=1e-6)
+            np.testing.assert_allclose(np.asarray(batched.points[i]), np.asarray(single.points), atol=1e-5)
+
+
+def test_moving_ego_changes_scan_without_retracing(scenes):
+    scene, scenarios = scenes
+    sc = scenarios[0]
+    for b in L.BACKENDS:
+        chex.clear_trace_counter()  # f below is a new function per backend
+
+        @jax.jit
+        @chex.assert_max_traces(n=1)
+        def f(scenario, pose, key, b=b):
+            return L.scan(scene, scenario, pose, SMALL, key, backend=b)
+
+        key = jax.random.PRNGKey(0)
+        first = f(sc, jnp.array([0.0, 0.0, 0.0]), key)
+        moved = f(sc, jnp.array([3.0, 1.0, 0.2]), key)
+        jittered = f(scenarios[1], jnp.array([3.0, 1.0, 0.2]), key)  # same layout, new poses
+        assert np.mean(np.asarray(first.geom_id) != np.asarray(moved.geom_id)) > 0.01
+        assert np.mean(np.asarray(moved.geom_id) != np.asarray(jittered.geom_id)) > 0.01
+        np.testing.assert_allclose(np.asarray(moved.origins[0]), [3.0, 1.0, SMALL.mount_height])
+    # the public entry point re-uses its compiled scan for new poses too
+    before = L._scan_boxes_jit._cache_size()
+    for x in (0.0, 1.0, 2.0):
+        L.scan(scene, sc, jnp.array([x, 0.0, 0.1]), SMALL, jax.random.PRNGKey(0))
+    assert L._scan_boxes_jit._cache_size() - before <= 1
+
+
+def test_noise_and_dropoff_follow_the_key(scenes):
+    scene, scenarios = scenes
+    sc = scenarios[0]
+    clean_cfg = SMALL
+    noisy_cfg = L.LidarConfig(channels=16, points_per_ring=256, noise_stddev=0.05, dropoff_general_rate=0.3)
+    k1, k2 = jax.random.PRNGKey(1), jax.random.PRNGKey(2)
+    clean = L.scan(scene, sc, sc.ego, clean_cfg, k1)
+    a = L.scan(scene, sc, sc.ego, noisy_cfg, k1)
+    a2 = L.scan(scene, sc, sc.ego, noisy_cfg, k1)
+    b = L.scan(scene, sc, sc.ego, noisy_cfg, k2)
+    np.testing.assert_array_equal(np.asarray(a.distance), np.asarray(a2.distance))  # same key, same scan
+    assert np.any(np.asarray(a.hit) != np.asarray(b.hit))
+    hit0, hit = np.asarray(clean.hit), np.asarray(a.hit)
+    assert not np.any(hit & ~hit0)  # drop-off only removes returns
+    kept = hit.sum() / hit0.sum()
+    assert abs(kept - 0.7) < 0.05
+    np.testing.assert_array_equal(np.asarray(a.geom_id)[hit], np.asarray(clean.geom_id)[hit])
+    err = np.asarray(a.distance)[hit] - np.asarray(clean.distance)[hit]
+    assert abs(err.std() - 0.05) < 0.005 and abs(err.mean()) < 0.005
+    assert np.all(np.asarray(a.geom_id)[~hit] == -1) and np.all(np.isinf(np.asarray(a.distance)[~hit]))
+
+
+# --------------------------------------------------------------------------------------
+# Bad input
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(channels=0), "channels"),
+        (dict(channels=2.5), "channels"),
+        (dict(points_per_ring=0), "points_per_ring"),
+        (dict(upper_fov=-20.0, lower_fov=10.0), "upper_fov"),
+        (dict(upper_fov=95.0), "FOV"),
+        (dict(range=0.0), "range"),
+        (dict(range=-5.0), "range"),
+        (dict(range=float("nan")), "range"),
+        (dict(mount_height=0.0), "mount_height"),
+        (dict(rotation_frequency=0.0), "rotation_frequency"),
+        (dict(noise_stddev=-0.1), "noise_stddev"),
+        (dict(dropoff_general_rate=1.0), "dropoff"),
+    ],
+)
+def test_bad_config_raises(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        L.LidarConfig(**kwargs)
+
+
+def test_bad_scan_input_raises_before_tracing(scenes):
+    scene, scenarios = scenes
+    sc = scenarios[0]
+    key = jax.random.PRNGKey(0)
+    before = L._scan_boxes_jit._cache_size()
+    with pytest.raises(ValueError, match="backend"):
+        L.scan(scene, sc, sc.ego, SMALL, key, backend="optix")
+    with pytest.raises(ValueError, match="ego_pose"):
+        L.scan(scene, sc, jnp.zeros(2), SMALL, key)
+    with pytest.raises(ValueError, match="ego_pose"):
+        L.scan(scene, sc, jnp.array([0.0, jnp.nan, 0.0]), SMALL, key)
+    with pytest.raises(ValueError, match="LidarConfig"):
+        L.scan(scene, sc, sc.ego, {"channels": 64}, key)
+    with pytest.raises(ValueError, match="K = "):
+        L.scan(scene, make_scenario([0, 0, 0], [20, 0], 0.0, [[10, 0]], [0.0]), sc.ego, SMALL, key)
+    with pytest.raises(ValueError, match="one scenario"):
+        L.scan(scene, types.stack(scenarios[:2]), sc.ego, SMALL, key)
+    bad = sc.replace(obstacles=sc.obstacles.replace(size=sc.obstacles.size.at[0, 0].set(-1.0)))
+    with pytest.raises(ValueError, match="positive"):
+        L.scan(scene, bad, sc.ego, SMALL, key)
+    with pytest.raises(ValueError, match="origins"):
+        L.cast_rays(scene, sc, sc.ego, jnp.zeros((4, 2)), jnp.zeros((4, 2)))
+    assert L._scan_boxes_jit._cache_size() == before  # nothing was traced
