@@ -1,0 +1,358 @@
+"""Perception for the tightly-coupled loop: detections → target Gaussian + obstacle boxes.
+
+SPEC §1, §8–9 and issue 7. Every tick (0.1 s) the lidar scans and the detector
+returns a fixed-size list of scored car boxes in the ego frame. This module
+turns that list into what the planner needs (paper Sec. II: the detector output
+``B_t = {T_t} ∪ {O_1,t … O_K,t}`` is split into the target and the obstacles):
+
+* **Target track** (:class:`TargetTrack`): the planner's Gaussian
+  ``N(μ, Σ)`` of the target point. Before the first target detection it is the
+  scenario prior ``(μ_0, Σ_0)``. A detection is associated with the target when
+  its centre ``c`` passes a gate around the current estimate: the squared
+  Mahalanobis distance ``(c − μ)ᵀ (Σ + R)⁻¹ (c − μ) ≤ gate_chi2`` *and*
+  ``‖c − μ‖ ≤ gate_radius`` (the Euclidean cap keeps a wide prior from
+  grabbing an obstacle); the closest gated detection wins. On association
+  ``μ ← c`` (the mean is the latest target detection; the target is parked)
+  and ``Σ ← R = meas_std² I``. While the target is unseen after having been
+  seen, ``Σ = R + min(q τ, max_var) I`` grows linearly with the unseen time
+  ``τ`` at rate ``q = growth_rate`` (m²/s), capped at ``max_var``.
+* **Obstacle memory** (:class:`ObstacleMemory`): a fixed number of slots (the
+  planner needs a fixed-size obstacle set). Each non-target detection with
+  score ≥ ``score_threshold`` (taken in descending score order) updates the
+  nearest occupied slot whose centre is within ``match_radius`` (the slot's box
+  becomes the detection's box and its hit count grows); otherwise it takes the
+  first free slot; if none is free it evicts the unconfirmed slot with the
+  fewest hits (ties: the one seen least recently); if every slot is confirmed
+  the detection is dropped. Slots are never cleared, so an obstacle hidden
+  behind another one is not forgotten (obstacles are parked). A slot is
+  *confirmed* — handed to the planner — once it has ``min_hits`` hits, which
+  filters one-frame false positives. Unconfirmed slots are handed to the
+  planner as a small placeholder box far behind the ego
+  (:func:`planner_obstacles`), which no planner term reacts to.
+
+Frames: detections arrive in the ego frame (origin at the ego body centre on
+the ground, x forward, yaw relative to the ego heading) and are moved to the
+world frame by :func:`boxes_to_world`.
+
+Every function is written for one run (one scenario) and batched with
+``jax.vmap``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from croa_jax.geometry import rotation
+from croa_jax.types import Box
+
+# Placeholder for an empty / unconfirmed obstacle slot: a 0.1 m cube this far
+# behind the ego (in its own frame), so it is never between the ego and the
+# target and never near the ego's path.
+PLACEHOLDER_OFFSET = 500.0
+PLACEHOLDER_SIZE = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerConfig:
+    """Association and tracking settings (static, hashable).
+
+    Attributes:
+        meas_std: std (m) of a detected target centre; R = meas_std² I.
+        growth_rate: q, variance growth (m²/s) per axis while the target is unseen.
+        max_var: cap of the grown variance (m²) per axis.
+        gate_chi2: Mahalanobis gate for target association (2 dof; 9.21 = 99 %).
+        gate_radius: Euclidean cap (m) of the target gate.
+        score_threshold: detections below this score are ignored.
+        match_radius: centre distance (m) under which a detection updates a slot.
+        min_hits: hits after which an obstacle slot is handed to the planner.
+    """
+
+    meas_std: float = 0.3
+    growth_rate: float = 0.5
+    max_var: float = 4.0
+    gate_chi2: float = 9.21
+    gate_radius: float = 3.0
+    score_threshold: float = 0.3
+    match_radius: float = 2.5
+    min_hits: int = 2
+
+    def __post_init__(self):
+        for name in ("meas_std", "max_var", "gate_chi2", "gate_radius", "match_radius"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"TrackerConfig.{name} must be a finite positive number, got {value}")
+        if not (np.isfinite(self.growth_rate) and self.growth_rate >= 0):
+            raise ValueError(f"TrackerConfig.growth_rate must be finite and >= 0, got {self.growth_rate}")
+        if not 0.0 <= self.score_threshold <= 1.0:
+            raise ValueError(f"TrackerConfig.score_threshold must lie in [0, 1], got {self.score_threshold}")
+        if int(self.min_hits) != self.min_hits or self.min_hits < 1:
+            raise ValueError(f"TrackerConfig.min_hits must be an integer >= 1, got {self.min_hits}")
+
+
+@struct.dataclass
+class TargetTrack:
+    """The planner's belief about the target point (one run).
+
+    Attributes:
+        mean: (2,) μ, world frame.
+        cov: (2, 2) Σ.
+        seen: () bool, a target detection has been associated at least once.
+        unseen_time: () seconds since the last associated detection (0 before the first).
+        detected: () bool, associated in the latest update.
+    """
+
+    mean: jax.Array
+    cov: jax.Array
+    seen: jax.Array
+    unseen_time: jax.Array
+    detected: jax.Array
+
+
+@struct.dataclass
+class ObstacleMemory:
+    """Persistent obstacle slots (one run).
+
+    Attributes:
+        boxes: Box with leading S (slots), world frame.
+        hits: (S,) int32 number of detections merged into each slot (0 = free).
+        last_seen: (S,) time (s) of each slot's latest detection (−inf when free).
+    """
+
+    boxes: Box
+    hits: jax.Array
+    last_seen: jax.Array
+
+
+def init_track(prior_mean: jax.Array, prior_cov: jax.Array) -> TargetTrack:
+    """Track before any detection: the scenario prior.
+
+    Args:
+        prior_mean: (2,) μ_0.
+        prior_cov: (2, 2) Σ_0.
+
+    Returns:
+        A :class:`TargetTrack` with ``seen = False``.
+    """
+    prior_mean = jnp.asarray(prior_mean)
+    return TargetTrack(
+        mean=prior_mean,
+        cov=jnp.asarray(prior_cov, dtype=prior_mean.dtype),
+        seen=jnp.zeros((), bool),
+        unseen_time=jnp.zeros((), prior_mean.dtype),
+        detected=jnp.zeros((), bool),
+    )
+
+
+def _meas_cov(config: TrackerConfig, dtype) -> jax.Array:
+    return (config.meas_std**2) * jnp.eye(2, dtype=dtype)
+
+
+def predict_track(track: TargetTrack, dt, config: TrackerConfig) -> TargetTrack:
+    """Advance the track by ``dt`` seconds without a measurement.
+
+    Before the first detection the prior is kept unchanged; afterwards
+    ``Σ = R + min(q τ, max_var) I`` with τ the time since the last detection.
+
+    Args:
+        track: current track.
+        dt: () elapsed time in seconds.
+        config: tracker settings.
+
+    Returns:
+        The predicted track (``detected = False``).
+    """
+    dtype = track.mean.dtype
+    tau = track.unseen_time + jnp.where(track.seen, jnp.asarray(dt, dtype), 0.0)
+    grown = _meas_cov(config, dtype) + jnp.minimum(config.growth_rate * tau, config.max_var) * jnp.eye(2, dtype=dtype)
+    cov = jnp.where(track.seen, grown, track.cov)
+    return track.replace(cov=cov, unseen_time=tau, detected=jnp.zeros((), bool))
+
+
+def associate_target(track: TargetTrack, centers: jax.Array, valid: jax.Array, config: TrackerConfig):
+    """Gate detections around the target estimate and pick the closest one.
+
+    Args:
+        track: current (predicted) track.
+        centers: (D, 2) detection centres, world frame.
+        valid: (D,) bool, usable detections (valid and above the score threshold).
+        config: tracker settings.
+
+    Returns:
+        index: () int32 index of the associated detection, −1 if none.
+        d2: (D,) squared Mahalanobis distances (inf where not gated).
+    """
+    S = track.cov + _meas_cov(config, track.mean.dtype)
+    diff = centers - track.mean[None, :]
+    sol = jnp.linalg.solve(S, diff.T).T  # (D, 2)
+    d2 = jnp.sum(diff * sol, axis=-1)
+    dist = jnp.linalg.norm(diff, axis=-1)
+    ok = valid & (d2 <= config.gate_chi2) & (dist <= config.gate_radius)
+    d2 = jnp.where(ok, d2, jnp.inf)
+    index = jnp.where(jnp.any(ok), jnp.argmin(d2), -1).astype(jnp.int32)
+    return index, d2
+
+
+def update_track(track: TargetTrack, centers: jax.Array, valid: jax.Array, config: TrackerConfig):
+    """Measurement update with the gated detection, if any.
+
+    Args:
+        track: current (predicted) track.
+        centers: (D, 2) detection centres, world frame.
+        valid: (D,) bool usable detections.
+        config: tracker settings.
+
+    Returns:
+        (track, index): the updated track and the associated detection index (−1 if none).
+    """
+    index, _ = associate_target(track, centers, valid, config)
+    hit = index >= 0
+    c = centers[jnp.maximum(index, 0)]
+    dtype = track.mean.dtype
+    return (
+        TargetTrack(
+            mean=jnp.where(hit, c, track.mean),
+            cov=jnp.where(hit, _meas_cov(config, dtype), track.cov),
+            seen=track.seen | hit,
+            unseen_time=jnp.where(hit, jnp.zeros((), dtype), track.unseen_time),
+            detected=hit,
+        ),
+        index,
+    )
+
+
+def init_memory(num_slots: int, dtype=jnp.float32) -> ObstacleMemory:
+    """Empty obstacle memory with ``num_slots`` slots (static)."""
+    if int(num_slots) != num_slots or num_slots < 1:
+        raise ValueError(f"num_slots must be a positive integer, got {num_slots}")
+    return ObstacleMemory(
+        boxes=Box(
+            center=jnp.zeros((num_slots, 3), dtype),
+            size=jnp.full((num_slots, 3), PLACEHOLDER_SIZE, dtype),
+            yaw=jnp.zeros((num_slots,), dtype),
+        ),
+        hits=jnp.zeros((num_slots,), jnp.int32),
+        last_seen=jnp.full((num_slots,), -jnp.inf, dtype),
+    )
+
+
+def update_memory(memory: ObstacleMemory, boxes: Box, usable: jax.Array, scores: jax.Array, time,
+                  config: TrackerConfig) -> ObstacleMemory:
+    """Merge one frame's obstacle detections into the slots (see module docstring).
+
+    Args:
+        memory: current memory with S slots.
+        boxes: Box with leading D, detections in the world frame.
+        usable: (D,) bool, detections to merge (valid, above threshold, not the target).
+        scores: (D,) detection scores (merge order: descending).
+        time: () current time in seconds.
+        config: tracker settings.
+
+    Returns:
+        The updated memory.
+    """
+    order = jnp.argsort(-jnp.where(usable, scores, -jnp.inf))
+    dtype = memory.boxes.center.dtype
+    time = jnp.asarray(time, dtype)
+
+    def merge(mem: ObstacleMemory, d):
+        ok = usable[d]
+        c = boxes.center[d, :2]
+        occupied = mem.hits > 0
+        dist = jnp.where(occupied, jnp.linalg.norm(mem.boxes.center[:, :2] - c[None, :], axis=-1), jnp.inf)
+        nearest = jnp.argmin(dist)
+        matched = dist[nearest] <= config.match_radius
+        free = ~occupied
+        first_free = jnp.argmax(free)
+        # eviction candidate: unconfirmed slot with the fewest hits, then the oldest
+        unconfirmed = mem.hits < config.min_hits
+        evict_key = jnp.where(unconfirmed, mem.hits.astype(dtype) * 1e6 + mem.last_seen, jnp.inf)
+        evict = jnp.argmin(evict_key)
+        slot = jnp.where(matched, nearest, jnp.where(jnp.any(free), first_free, evict))
+        writable = ok & (matched | jnp.any(free) | jnp.any(unconfirmed))
+        new_hits = jnp.where(matched, mem.hits[slot] + 1, 1)
+        onehot = (jnp.arange(mem.hits.shape[0]) == slot) & writable
+        sel = lambda new, old: jnp.where(onehot.reshape(onehot.shape + (1,) * (old.ndim - 1)), new, old)
+        return ObstacleMemory(
+            boxes=Box(
+                center=sel(boxes.center[d][None, :], mem.boxes.center),
+                size=sel(boxes.size[d][None, :], mem.boxes.size),
+                yaw=sel(boxes.yaw[d], mem.boxes.yaw),
+            ),
+            hits=sel(new_hits, mem.hits),
+            last_seen=sel(time, mem.last_seen),
+        ), None
+
+    memory, _ = jax.lax.scan(merge, memory, order)
+    return memory
+
+
+def planner_obstacles(memory: ObstacleMemory, ego_pose: jax.Array, config: TrackerConfig):
+    """Fixed-size obstacle set for the planner from the memory.
+
+    Confirmed slots keep their box; the others become a small placeholder box
+    ``PLACEHOLDER_OFFSET`` metres behind the ego.
+
+    Args:
+        memory: memory with S slots.
+        ego_pose: (3,) current ego pose (x, y, θ).
+        config: tracker settings.
+
+    Returns:
+        boxes: Box with leading S; confirmed: (S,) bool.
+    """
+    confirmed = memory.hits >= config.min_hits
+    dtype = memory.boxes.center.dtype
+    behind = ego_pose[:2] - PLACEHOLDER_OFFSET * jnp.stack([jnp.cos(ego_pose[2]), jnp.sin(ego_pose[2])])
+    ph_center = jnp.concatenate([behind, jnp.full((1,), 0.5 * PLACEHOLDER_SIZE, dtype)])
+    c = confirmed[:, None]
+    boxes = Box(
+        center=jnp.where(c, memory.boxes.center, ph_center[None, :]),
+        size=jnp.where(c, memory.boxes.size, jnp.full((1, 3), PLACEHOLDER_SIZE, dtype)),
+        yaw=jnp.where(confirmed, memory.boxes.yaw, ego_pose[2]),
+    )
+    return boxes, confirmed
+
+
+def boxes_to_world(boxes: Box, ego_pose: jax.Array) -> Box:
+    """Move boxes from the ego frame to the world frame.
+
+    Args:
+        boxes: Box with leading D in the ego frame (origin at the ego centre on the ground).
+        ego_pose: (3,) ego pose x, y, θ.
+
+    Returns:
+        Box with leading D in the world frame (z unchanged, yaw + θ).
+    """
+    R = rotation(ego_pose[2]).astype(boxes.center.dtype)
+    origin = ego_pose[:2].astype(boxes.center.dtype).reshape((1,) * (boxes.center.ndim - 1) + (2,))
+    xy = boxes.center[..., :2] @ R.T + origin
+    return Box(
+        center=jnp.concatenate([xy, boxes.center[..., 2:]], axis=-1),
+        size=boxes.size,
+        yaw=boxes.yaw + ego_pose[2],
+    )
+
+
+def boxes_to_ego(boxes: Box, ego_pose: jax.Array) -> Box:
+    """Inverse of :func:`boxes_to_world`.
+
+    Args:
+        boxes: Box with leading D, world frame.
+        ego_pose: (3,) ego pose.
+
+    Returns:
+        Box with leading D in the ego frame.
+    """
+    R = rotation(ego_pose[2]).astype(boxes.center.dtype)
+    origin = ego_pose[:2].astype(boxes.center.dtype).reshape((1,) * (boxes.center.ndim - 1) + (2,))
+    xy = (boxes.center[..., :2] - origin) @ R
+    return Box(
+        center=jnp.concatenate([xy, boxes.center[..., 2:]], axis=-1),
+        size=boxes.size,
+        yaw=boxes.yaw - ego_pose[2],
+    )
