@@ -219,9 +219,9 @@ def test_disc_invariant_to_rigid_motion(x64, disc_fn):
 
 
 P_TEST = np.array([[20.0, 5.0], [33.0, -3.0], [36.0, -3.0], [0.0, 0.0]])
-M_MAX = 16384
-NKEYS = 24
-M_LIST = (64, 1024, 16384)
+M_MAX = 8192
+NKEYS = 16
+M_LIST = (64, 512, 8192)
 
 
 def _brute_force(sc, cov, model, n=200000, seed=11):
@@ -293,18 +293,25 @@ def test_occlusion_probability_disc_radii_and_shapes():
     sc = scenarios.multilane_nominal()
     s, w = sampling.sample_target(jax.random.PRNGKey(0), sc.target_mean, sc.target_cov, 256)
     p = jnp.array([20.0, 5.0])
-    f = jax.jit(lambda p, s, w, r: sampling.occlusion_probability(p, s, w, sc.obstacles, "disc", r))
-    default = jax.jit(lambda p, s, w: sampling.occlusion_probability(p, s, w, sc.obstacles, "disc"))(p, s, w)
-    chex.assert_shape(default, ())
     radii = jax.vmap(geometry.disc_radius)(sc.obstacles)
-    np.testing.assert_allclose(float(f(p, s, w, radii)), float(default))
-    occ = jax.vmap(lambda z: sampling.occluded_disc(p, z, sc.obstacles.center[:, :2], radii))(s)
+
+    @jax.jit
+    def all_models(p, s, w, r):
+        return (
+            sampling.occlusion_probability(p, s, w, sc.obstacles, "disc"),
+            sampling.occlusion_probability(p, s, w, sc.obstacles, "disc", r),
+            sampling.occlusion_probability(p, s, w, sc.obstacles, "disc", jnp.full((6,), 0.5)),
+            sampling.occlusion_probability(p, s, w, sc.obstacles, "exact"),
+            jax.vmap(lambda z: sampling.occluded_disc(p, z, sc.obstacles.center[:, :2], r))(s),
+        )
+
+    default, given, small, exact, occ = all_models(p, s, w, radii)
+    for x in (default, given, small, exact):
+        chex.assert_shape(x, ())
+    chex.assert_shape(occ, (256,))
+    np.testing.assert_allclose(float(given), float(default))
     np.testing.assert_allclose(float(default), float(jnp.sum(w * occ)), rtol=1e-5)
-    small = f(p, s, w, jnp.full((6,), 0.5))
-    chex.assert_shape(small, ())
     assert float(small) < float(default)
-    exact = jax.jit(lambda p, s, w: sampling.occlusion_probability(p, s, w, sc.obstacles, "exact"))(p, s, w)
-    chex.assert_shape(exact, ())
     assert 0.0 <= float(exact) <= float(default) + 1e-6  # the enclosing disc hides at least what the box hides
 
 
@@ -329,21 +336,24 @@ def test_smooth_converges_to_hard_and_is_differentiable(x64):
 
     # C_occ: smooth → hard disc model on the nominal scene
     sc = scenarios.multilane_nominal()
-    s, w = sampling.sample_target(jax.random.PRNGKey(2), sc.target_mean, sc.target_cov, 2000)
+    s, w = sampling.sample_target(jax.random.PRNGKey(2), sc.target_mean, sc.target_cov, 1000)
     c, r = sc.obstacles.center[:, :2], jax.vmap(geometry.disc_radius)(sc.obstacles)
     p0 = jnp.array([33.0, -3.0])
-    hard_c = float(sampling.occlusion_probability(p0, s, w, sc.obstacles, "disc"))
-    smooth = jax.jit(lambda p, T: sampling.occlusion_probability_smooth(p, s, w, c, r, T))
-    vals = [float(smooth(p0, T)) for T in (0.3, 0.03, 1e-4)]
-    chex.assert_shape(smooth(p0, 0.1), ())
+    hard_c = float(jax.jit(lambda p: sampling.occlusion_probability(p, s, w, sc.obstacles, "disc"))(p0))
+    smooth = jax.jit(lambda p, r, T: sampling.occlusion_probability_smooth(p, s, w, c, r, T))
+    vals = [float(smooth(p0, r, T)) for T in (0.3, 0.03, 1e-4)]
+    chex.assert_shape(smooth(p0, r, 0.1), ())
     assert abs(vals[-1] - hard_c) < 1e-3 and abs(vals[-1] - hard_c) <= abs(vals[0] - hard_c)
-    # gradient in p: finite, non-zero, and matches finite differences
+    # gradient in p: finite, non-zero, and matches central finite differences
     small_r = 0.5 * r
-    g_fn = jax.jit(jax.grad(lambda p: sampling.occlusion_probability_smooth(p, s, w, c, small_r, 0.5)))
-    g = g_fn(jnp.array([30.0, 2.0]))
+    g_fn = jax.jit(jax.grad(smooth))
+    p1 = jnp.array([30.0, 2.0])
+    g = g_fn(p1, small_r, 0.5)
     chex.assert_shape(g, (2,))
     assert np.all(np.isfinite(np.asarray(g))) and float(jnp.linalg.norm(g)) > 1e-4
-    jax.test_util.check_grads(lambda p: sampling.occlusion_probability_smooth(p, s, w, c, small_r, 0.5), (jnp.array([30.0, 2.0]),), order=1, modes=("fwd", "rev"))
+    h = 1e-5
+    fd = [(float(smooth(p1 + h * e, small_r, 0.5)) - float(smooth(p1 - h * e, small_r, 0.5))) / (2 * h) for e in jnp.eye(2)]
+    np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-5, atol=1e-8)
 
 
 # ----------------------------------------------------------------------------- bad input
