@@ -1,0 +1,161 @@
+"""Lidar ray-casting speed (issue 5): rays per second of the "boxes" and "mjx" backends.
+
+Run: ``python benchmarks/bench_lidar.py [--quick] [--scenes 1 8] [--boxes 16 64]
+[--mjx-channels 16]``.
+
+Prints one JSON line per measurement:
+``{name, machine, value, unit, reference, reference_value, ratio, goal, met}``.
+
+Measurements:
+
+* ``lidar_multilane_scan_ms``: one default scan (64 × 2,048 = 131,072 rays)
+  of the nominal multilane scene (K = 6: 8 boxes + ground) with the "boxes"
+  backend, full :class:`~croa_jax.lidar_mjx.Scan` returned, jitted; goal
+  ≤ 5 ms on the 2-core CI CPU. Reference: the same scan with "mjx".
+* ``lidar_multilane_speedup_vs_mjx``: mjx time / boxes time; goal ≥ 10.
+* ``lidar_rays_per_s/<backend>/scenes=<B>/boxes=<N>``: throughput of a
+  jitted ``vmap`` of :func:`~croa_jax.lidar_mjx.scan` over B random scenes
+  with N box geoms (ego + target + N − 2 obstacles), returning distance and
+  geom id. The "mjx" backend uses ``--mjx-channels`` rings (default 16, i.e.
+  32,768 rays a scene) to bound its memory and run time; rays/s are per ray
+  either way. On a GPU, ``--scenes 1 64 512 4096`` gives the issue's sweep
+  (goal there: ≥ 1e10 rays/s summed over the batch on an H100).
+
+Timing: the minimum over ``--repeats`` calls after a warm-up (compile)
+call, with ``block_until_ready``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from croa_jax import lidar_mjx as L
+from croa_jax import scenarios, types
+
+
+def machine() -> str:
+    dev = jax.devices()[0]
+    kind = dev.device_kind if dev.platform != "cpu" else (platform.processor() or platform.machine())
+    return f"{dev.platform}:{kind} x{jax.device_count()}, {os.cpu_count()} CPU cores, jax {jax.__version__}"
+
+
+def emit(name, value, unit, reference=None, reference_value=None, goal=None, met=None):
+    ratio = None
+    if reference_value is not None and value:
+        ratio = reference_value / value if unit in ("ms", "s") else value / reference_value
+    print(
+        json.dumps(
+            dict(
+                name=name,
+                machine=machine(),
+                value=value,
+                unit=unit,
+                reference=reference,
+                reference_value=reference_value,
+                ratio=ratio,
+                goal=goal,
+                met=met,
+            )
+        ),
+        flush=True,
+    )
+
+
+def timed(fn, *args, repeats: int) -> float:
+    """Seconds per call: the minimum over ``repeats`` calls after one warm-up."""
+    jax.block_until_ready(fn(*args))
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def random_scenarios(num_boxes: int, batch: int, seed: int = 0) -> types.Scenario:
+    """B random scenes with ``num_boxes`` box geoms (ego + target + obstacles)."""
+    k = num_boxes - 2
+    rng = np.random.default_rng(seed)
+    items = []
+    for _ in range(batch):
+        xy = np.stack([rng.uniform(5, 95, k), rng.uniform(-10, 10, k)], -1)
+        items.append(
+            types.Scenario(
+                ego=jnp.asarray([0.0, 0.0, rng.uniform(-0.2, 0.2)], dtype=jnp.float32),
+                target=types.make_box([rng.uniform(30, 60), rng.uniform(-4, 4)], [3.8, 1.7, 1.5], rng.uniform(-3, 3)),
+                obstacles=types.make_box(xy, np.tile([5.1, 2.0, 1.9], (k, 1)), rng.uniform(-np.pi, np.pi, k)),
+                target_mean=jnp.zeros(2),
+                target_cov=jnp.eye(2),
+                road=types.Road(lane_centers=jnp.array([0.0]), y_min=jnp.array(-10.0), y_max=jnp.array(10.0)),
+            )
+        )
+    return types.stack(items)
+
+
+def bench_multilane(repeats: int) -> None:
+    sc = scenarios.multilane_nominal()
+    scene = L.build_scene(sc)
+    cfg = L.LidarConfig()
+    key = jax.random.PRNGKey(0)
+    times = {}
+    for backend in L.BACKENDS:
+        fn = jax.jit(lambda s, p, k, b=backend: L.scan(scene, s, p, cfg, k, backend=b))
+        times[backend] = timed(fn, sc, sc.ego, key, repeats=repeats if backend == "boxes" else max(2, repeats // 5))
+    # the public (eager) entry point: validation + dispatch to the cached jit
+    public = timed(lambda s, p, k: L.scan(scene, s, p, cfg, k), sc, sc.ego, key, repeats=repeats)
+    boxes_ms, mjx_ms = 1e3 * times["boxes"], 1e3 * times["mjx"]
+    emit("lidar_multilane_scan_ms", boxes_ms, "ms", "mjx backend, same scan", mjx_ms, "<= 5 ms", boxes_ms <= 5.0)
+    emit("lidar_multilane_scan_public_call_ms", 1e3 * public, "ms", "jitted boxes scan", boxes_ms, None, None)
+    emit(
+        "lidar_multilane_rays_per_s/boxes", cfg.num_rays / times["boxes"], "rays/s",
+        "mjx backend", cfg.num_rays / times["mjx"], ">= 2.5e7 rays/s", cfg.num_rays / times["boxes"] >= 2.5e7,
+    )
+    speedup = times["mjx"] / times["boxes"]
+    emit("lidar_multilane_speedup_vs_mjx", speedup, "x", None, None, ">= 10", speedup >= 10)
+
+
+def bench_throughput(scene_counts, box_counts, mjx_channels: int, repeats: int, backends) -> None:
+    key = jax.random.PRNGKey(0)
+    for nb in box_counts:
+        batch_all = random_scenarios(nb, max(scene_counts))
+        scene = L.build_scene(batch_all[0])
+        for backend in backends:
+            cfg = L.LidarConfig() if backend == "boxes" else L.LidarConfig(channels=mjx_channels)
+            for b in scene_counts:
+                batch = batch_all[:b]
+                keys = jax.random.split(key, b)
+
+                def one(s, p, k, backend=backend, cfg=cfg):
+                    out = L.scan(scene, s, p, cfg, k, backend=backend)
+                    return out.distance, out.geom_id
+
+                fn = jax.jit(jax.vmap(one))
+                rep = repeats if backend == "boxes" else max(2, repeats // 5)
+                t = timed(fn, batch, batch.ego, keys, repeats=rep)
+                emit(f"lidar_rays_per_s/{backend}/scenes={b}/boxes={nb}", b * cfg.num_rays / t, "rays/s")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="multilane scan only")
+    p.add_argument("--scenes", type=int, nargs="+", default=[1, 8])
+    p.add_argument("--boxes", type=int, nargs="+", default=[16, 64])
+    p.add_argument("--backends", nargs="+", default=list(L.BACKENDS), choices=list(L.BACKENDS))
+    p.add_argument("--mjx-channels", type=int, default=16)
+    p.add_argument("--repeats", type=int, default=20)
+    args = p.parse_args(argv)
+    bench_multilane(args.repeats)
+    if not args.quick:
+        bench_throughput(args.scenes, args.boxes, args.mjx_channels, args.repeats, args.backends)
+
+
+if __name__ == "__main__":
+    main()
