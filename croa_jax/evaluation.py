@@ -1,0 +1,1387 @@
+"""The paper's experiment end to end: lidar + detector + planner in the loop (SPEC §8–9, issue 7).
+
+Protocol (paper Sec. IV, SPEC §9). For each method (CROA, OMPC, RDA, PF) and
+each of ``B`` jittered multi-lane scenarios (the same ``B`` scenarios for every
+method, so comparisons are paired), a closed loop runs in ticks of
+``tick_dt = 0.1`` s (the lidar's 10 Hz). At tick ``t`` (time ``t·tick_dt``):
+
+1. **sense** — the lidar scans from the ego pose ``s_t`` ("boxes" backend of
+   :mod:`croa_jax.lidar_mjx`); the ground-truth number of points on the target
+   comes from the per-ray geom ids; the frame is *detectable* when it is
+   ``≥ 10`` and *occluded* otherwise;
+2. **detect** — the shipped SECOND detector (:mod:`croa_jax.second`) turns the
+   (R, 4) point cloud into scored boxes (ego frame);
+3. **perceive** — :mod:`croa_jax.perception` associates the detections:
+   the target Gaussian (gated association, mean = latest target detection,
+   covariance growing while unseen, scenario prior before the first
+   detection) and the persistent obstacle memory (fixed ``K`` slots, see that
+   module's docstring for how detections become the planner's obstacles);
+   in ``oracle`` mode the planner instead gets the ground-truth obstacle boxes
+   and the scenario prior of the target (ablation), while the lidar and the
+   detector still run so that the frame metrics are the same;
+4. **plan** — every ``plan_every = 3`` ticks (the planner's Δt = 0.3 s) the
+   planner's ``step`` returns a control, which is held until the next plan;
+5. **act** — the ego moves by forward Euler over ``tick_dt``
+   (:func:`croa_jax.kinematics.step`).
+
+A run ends when the ego reaches the stand-off distance from the target (the
+planner's own criterion) or at ``time_limit``; frames after the end are
+*inactive* and excluded from every metric. The collision metric always uses
+ground truth: the ego box overlapping any obstacle or the target box.
+
+Per-frame record (:class:`FrameRecord`): ego pose, control, target points
+(ground truth from geom ids) and the same count with every other object
+removed (for KITTI's occlusion level), detectable / occluded flags, the
+detections (ego frame) and their KITTI levels, their greedy matches to the
+ground truth cars (BEV and 3D IoU), the ground-truth target box (ego frame)
+and its KITTI level, the planner's target Gaussian, the number of confirmed
+obstacle slots, collision and clearance.
+
+AP_R40 (Table 1) is computed over the *detectable* active frames at IoU 0.7 in
+**BEV** (3D reported too). Each frame's ground truth is every car of the
+scene: the target with its KITTI level (virtual-camera height, lidar
+occlusion level, truncation: :mod:`croa_jax.metrics`) and the obstacles with
+level 3 — KITTI's "don't care": a detection of an obstacle counts neither as a
+true nor as a false positive, since Table 1 scores the *target's* detection.
+Detections carry their own level (image height), as KITTI ignores
+unmatched detections that are too small for the evaluated difficulty.
+Matching happens inside the jitted loop (:func:`croa_jax.metrics.match_frame`);
+the precision/recall aggregation is :func:`croa_jax.metrics.precision_recall_points`,
+which reproduces :func:`croa_jax.metrics.ap_r40` exactly (tested).
+
+Batching and devices. The loop is written for one run and batched with
+``jax.vmap``; the batch is sharded over all devices on a 1-D mesh with axis
+``"batch"`` (``jax.sharding.NamedSharding``; the per-device programme is a
+``shard_map`` of the vmapped loop, so it is the same code on 1 CPU, on 8 fake
+CPU devices and on several GPUs). The time loop is one ``jax.jit``-compiled
+function of ``segment_periods`` planning periods (``lax.scan``), called
+repeatedly from the host: between calls the progress bar advances and the
+loop stops early once every run has ended. Host round trips happen only
+between these calls.
+
+Confidence intervals: 95 % cluster bootstrap over runs (see
+:func:`summarize_runs`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import functools
+import json
+import math
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from croa_jax import geometry, kinematics, perception
+from croa_jax.perception import TrackerConfig
+from croa_jax.types import Box, Scenario, VehicleParams
+
+METHODS = ("croa", "ompc", "rda", "pf")
+PERCEPTION_MODES = ("detector", "oracle")
+DETECTABLE_MIN_POINTS = 10
+BATCH_AXIS = "batch"
+
+#: Paper Table 1 (CARLA, SECOND, 20 runs); ratios as fractions, AP in percent.
+PAPER_TABLE1 = {
+    "croa": {"detectable_frames": 764, "occlusion_ratio": 0.467, "ap_r40_moderate": 82.5, "ap_r40_hard": 75.0},
+    "ompc": {"detectable_frames": 542, "occlusion_ratio": 0.613, "ap_r40_moderate": 77.5, "ap_r40_hard": 75.0},
+    "rda": {"detectable_frames": 352, "occlusion_ratio": 0.680, "ap_r40_moderate": 80.0, "ap_r40_hard": 70.0},
+    "pf": {"detectable_frames": 45, "occlusion_ratio": 0.971, "ap_r40_moderate": 0.0, "ap_r40_hard": 0.0},
+}
+
+
+# =============================================================================== statistics
+
+
+def bootstrap_weights(num_runs: int, n_boot: int, seed: int) -> np.ndarray:
+    """Multinomial resampling counts: row r says how often each run is drawn.
+
+    Args:
+        num_runs: B (> 0).
+        n_boot: number of bootstrap resamples (> 0).
+        seed: NumPy seed (explicit, so CIs are reproducible).
+
+    Returns:
+        (n_boot, B) float array, every row sums to B.
+    """
+    if num_runs <= 0 or n_boot <= 0:
+        raise ValueError(f"num_runs and n_boot must be positive, got {num_runs}, {n_boot}")
+    rng = np.random.default_rng(seed)
+    return rng.multinomial(num_runs, np.full(num_runs, 1.0 / num_runs), size=n_boot).astype(float)
+
+
+def percentile_ci(samples, level: float = 0.95) -> list:
+    """Percentile interval of bootstrap replicates (non-finite replicates dropped).
+
+    Args:
+        samples: (n,) replicates.
+        level: coverage, e.g. 0.95.
+
+    Returns:
+        [lo, hi] as floats, or [None, None] when no replicate is finite.
+    """
+    samples = np.asarray(samples, float).reshape(-1)
+    samples = samples[np.isfinite(samples)]
+    if samples.size == 0:
+        return [None, None]
+    lo, hi = np.percentile(samples, [50 * (1 - level), 50 * (1 + level)])
+    return [float(lo), float(hi)]
+
+
+def _safe_div(a, b):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(b > 0, a / np.where(b > 0, b, 1.0), np.nan)
+
+
+def hist_quantile(hist: np.ndarray, q: float) -> np.ndarray:
+    """Quantile of integer counts given as histograms (``np.quantile(..., method="inverted_cdf")``).
+
+    Args:
+        hist: (..., P) number of frames with 0 … P−1 target points.
+        q: quantile in [0, 1].
+
+    Returns:
+        (...) the smallest value v whose cumulative fraction is ≥ q (NaN for an empty histogram).
+    """
+    cum = np.cumsum(hist, axis=-1)
+    total = cum[..., -1:]
+    frac = _safe_div(cum, total)
+    idx = np.argmax(frac >= q - 1e-12, axis=-1).astype(float)
+    return np.where(total[..., 0] > 0, idx, np.nan)
+
+
+class RunStats:
+    """Per-run sufficient statistics of one method, for the estimates and the bootstrap.
+
+    Notation: ``B`` runs, ``T`` frames. Metrics (over active frames):
+    ``frames``, ``detectable_frames`` (target points ≥ 10), ``occlusion_ratio``
+    = 1 − detectable/frames (pooled over runs, as Table 1),
+    ``target_points_{mean,median,top15}`` (top15 = 85th percentile: the count
+    exceeded only by the best 15 % of frames), ``time_to_target_mean`` (over
+    runs that reached the target), ``collisions`` (runs with a ground-truth
+    overlap), ``collision_frames``, ``stuck_runs`` (runs that did not reach the
+    target before the time limit), ``reached_runs``.
+    """
+
+    def __init__(self, active, target_points, reached, time_to_target, collision):
+        """Args:
+            active: (B, T) bool, frames inside each run.
+            target_points: (B, T) int lidar points on the target.
+            reached: (B,) bool, run reached the target.
+            time_to_target: (B,) seconds (ignored where not reached).
+            collision: (B, T) bool, ego overlaps a ground-truth box.
+        """
+        active = np.asarray(active, bool)
+        pts = np.asarray(target_points).astype(np.int64)
+        if active.ndim != 2 or pts.shape != active.shape:
+            raise ValueError(f"active and target_points must be (B, T) alike, got {active.shape}, {pts.shape}")
+        self.num_runs = active.shape[0]
+        self.frames = active.sum(1).astype(float)
+        detectable = active & (pts >= DETECTABLE_MIN_POINTS)
+        self.detectable = detectable.sum(1).astype(float)
+        self.points_sum = np.where(active, pts, 0).sum(1).astype(float)
+        pmax = int(np.max(np.where(active, pts, 0), initial=0)) + 1
+        self.hist = np.stack(
+            [np.bincount(np.clip(pts[b][active[b]], 0, None), minlength=pmax)[:pmax] for b in range(self.num_runs)]
+        ).astype(float)
+        self.reached = np.asarray(reached, bool).astype(float)
+        self.ttt = np.where(self.reached > 0, np.nan_to_num(np.asarray(time_to_target, float)), 0.0)
+        coll = np.asarray(collision, bool) & active
+        self.collided = coll.any(1).astype(float)
+        self.collision_frames = coll.sum(1).astype(float)
+
+    def statistics(self, w: np.ndarray) -> dict:
+        """Every metric for run weights ``w``: (B,) ones for the estimate, (n, B) counts for the bootstrap."""
+        frames = w @ self.frames
+        det = w @ self.detectable
+        hist = w @ self.hist
+        return {
+            "frames": frames,
+            "detectable_frames": det,
+            "occlusion_ratio": 1.0 - _safe_div(det, frames),
+            "target_points_mean": _safe_div(w @ self.points_sum, frames),
+            "target_points_median": hist_quantile(hist, 0.5),
+            "target_points_top15": hist_quantile(hist, 0.85),
+            "time_to_target_mean": _safe_div(w @ (self.ttt * self.reached), w @ self.reached),
+            "collisions": w @ self.collided,
+            "collision_frames": w @ self.collision_frames,
+            "stuck_runs": w @ (1.0 - self.reached),
+            "reached_runs": w @ self.reached,
+        }
+
+
+_INT_METRICS = ("frames", "detectable_frames", "collisions", "collision_frames", "stuck_runs", "reached_runs")
+
+
+def _num(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def summarize_runs(stats: RunStats, weights: np.ndarray, level: float = 0.95) -> dict:
+    """Point estimates and cluster-bootstrap CIs of every metric of one method.
+
+    Args:
+        stats: the method's :class:`RunStats`.
+        weights: (n_boot, B) resampling counts from :func:`bootstrap_weights`.
+        level: CI level.
+
+    Returns:
+        ``{"runs": B, metric: value, ..., "ci95": {metric: [lo, hi]}}``.
+    """
+    est = stats.statistics(np.ones(stats.num_runs))
+    boot = stats.statistics(weights)
+    out: dict = {"runs": int(stats.num_runs)}
+    for k, v in est.items():
+        out[k] = int(round(float(v))) if k in _INT_METRICS else _num(v)
+    out["ci95"] = {k: percentile_ci(boot[k], level) for k in est if k != "frames"}
+    return out
+
+
+def paired_differences(stats: RunStats, reference: RunStats, weights: np.ndarray, level: float = 0.95,
+                       keys=("occlusion_ratio", "detectable_frames", "target_points_mean",
+                             "time_to_target_mean")) -> dict:
+    """Method minus reference over the same scenarios, with paired bootstrap CIs.
+
+    Args:
+        stats, reference: :class:`RunStats` of two methods over the same B scenarios.
+        weights: (n_boot, B) resampling counts (shared, hence paired).
+        level: CI level.
+        keys: metrics to compare.
+
+    Returns:
+        ``{metric: {"difference": d, "ci95": [lo, hi], "excludes_zero": bool}}``.
+    """
+    if stats.num_runs != reference.num_runs:
+        raise ValueError("paired differences need the same runs for both methods")
+    ones = np.ones(stats.num_runs)
+    e_m, e_r = stats.statistics(ones), reference.statistics(ones)
+    b_m, b_r = stats.statistics(weights), reference.statistics(weights)
+    out = {}
+    for k in keys:
+        ci = percentile_ci(b_m[k] - b_r[k], level)
+        out[k] = {
+            "difference": _num(e_m[k] - e_r[k]),
+            "ci95": ci,
+            "excludes_zero": bool(ci[0] is not None and (ci[0] > 0 or ci[1] < 0)),
+        }
+    return out
+
+
+def detection_flags(matched: np.ndarray, det_valid: np.ndarray, det_level: np.ndarray, target_level: np.ndarray,
+                    difficulty: int):
+    """KITTI true/false-positive flags of every detection for one difficulty.
+
+    Ground truth index 0 is the target (evaluated at its level); indices ≥ 1
+    are obstacles (level 3, "don't care").
+
+    Args:
+        matched: (..., D) int greedy match per detection: −1 none, 0 target, k ≥ 1 obstacle k − 1.
+        det_valid: (..., D) bool.
+        det_level: (..., D) int detection levels.
+        target_level: (...) int target level per frame.
+        difficulty: 0 easy, 1 moderate, 2 hard.
+
+    Returns:
+        is_tp: (..., D) bool; is_fp: (..., D) bool; gt_counts: (...) bool (the
+        target counts as ground truth at this difficulty).
+    """
+    gt_counts = np.asarray(target_level) <= difficulty
+    is_tp = det_valid & (matched == 0) & gt_counts[..., None]
+    is_fp = det_valid & (matched < 0) & ~(det_level > difficulty)
+    return is_tp, is_fp, gt_counts
+
+
+def ap_from_flags(scores, is_tp, is_fp, num_gt: int) -> float:
+    """AP_R40 in percent from flattened detection flags (:func:`croa_jax.metrics.precision_recall_points`)."""
+    from croa_jax import metrics
+
+    keep = is_tp | is_fp
+    curve = metrics.precision_recall_points(scores[keep], is_tp[keep], is_fp[keep], int(num_gt))
+    return float(100.0 * curve[1:].mean())
+
+
+def ap_with_ci(rec: dict, frame_mask: np.ndarray, difficulty: int, mode: str, weights: np.ndarray,
+               level: float = 0.95):
+    """AP_R40 (percent) over the masked frames, with a cluster-bootstrap CI over runs.
+
+    Args:
+        rec: records of one method (``det_score``, ``det_valid``, ``det_level``,
+            ``det_match_{mode}``, ``target_level``), arrays with leading (B, T).
+        frame_mask: (B, T) bool, frames to score (active and detectable).
+        difficulty: 0, 1, 2.
+        mode: "bev" or "3d".
+        weights: (n, B) integer resampling counts (n may be 0).
+        level: CI level.
+
+    Returns:
+        (ap, [lo, hi], num_gt): ``ap`` is None when no frame has a counted target.
+    """
+    tp, fp, gtc = detection_flags(np.asarray(rec[f"det_match_{mode}"]), np.asarray(rec["det_valid"], bool),
+                                  np.asarray(rec["det_level"]), np.asarray(rec["target_level"]), difficulty)
+    fm = np.asarray(frame_mask, bool)
+    scores = np.asarray(rec["det_scores"], float)
+    B = fm.shape[0]
+    per_run = []
+    for b in range(B):
+        f = fm[b]
+        per_run.append((scores[b][f].reshape(-1), tp[b][f].reshape(-1), fp[b][f].reshape(-1), int(gtc[b][f].sum())))
+
+    def ap_of(counts):
+        idx = np.repeat(np.arange(B), counts.astype(int))
+        if idx.size == 0:
+            return None
+        n_gt = int(sum(per_run[i][3] for i in idx))
+        if n_gt == 0:
+            return None
+        s = np.concatenate([per_run[i][0] for i in idx])
+        t = np.concatenate([per_run[i][1] for i in idx])
+        p = np.concatenate([per_run[i][2] for i in idx])
+        return ap_from_flags(s, t, p, n_gt)
+
+    est = ap_of(np.ones(B))
+    n_gt = int(sum(r[3] for r in per_run))
+    if est is None or weights.shape[0] == 0:
+        return est, [None, None], n_gt
+    boots = [ap_of(w) for w in weights]
+    return est, percentile_ci([np.nan if v is None else v for v in boots], level), n_gt
+
+
+# =============================================================================== configuration
+
+
+def _default_lidar():
+    from croa_jax.lidar_mjx import LidarConfig
+
+    # 64 channels, ±13.45°, 10 Hz, 100 m as the paper / SPEC §8; 1,024 points a
+    # ring (65,536 rays) instead of the sensor default 2,048 so that the default
+    # command (4 methods × 20 runs, detector in the loop) fits the 5-minute
+    # budget on a 2-core CPU (see README / benchmarks/bench_evaluation.py).
+    return LidarConfig(points_per_ring=1024)
+
+
+def _default_planner():
+    from croa_jax.planner import PlannerConfig
+
+    return PlannerConfig()
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluationConfig:
+    """Settings of the closed-loop evaluation (static, hashable; validated).
+
+    Attributes:
+        scenario: registered scenario name (``croa_jax.scenarios``).
+        perception: "detector" (lidar + SECOND + tracker feed the planner) or
+            "oracle" (ground-truth obstacles and the scenario's target prior).
+        tick_dt: perception period in seconds (lidar scan + detector every tick; 0.1 = 10 Hz).
+        plan_every: planning period in ticks; the planner's Δt must equal
+            ``plan_every · tick_dt`` (0.3 s).
+        time_limit: a run ends at this time (s) if the target is not reached.
+        reach_distance: a run ends when the ego centre is within this distance (m)
+            of the true target centre (as ``rollout.SimConfig.reach_distance``).
+        lidar: the evaluation lidar (``lidar_mjx.LidarConfig``).
+        tracker: association / tracking settings (``perception.TrackerConfig``).
+        planner: the planners' shared ``planner.PlannerConfig``.
+        run_detector: run the detector (always in "detector" mode; in "oracle"
+            mode it only feeds the AP metrics, False skips it and AP is null).
+        ap_mode: "bev" (Table 1's AP_R40 here) or "3d" for the headline AP; both are reported.
+        iou_threshold: IoU a detection must exceed to match (0.7, cars).
+        segment_periods: planning periods per jitted call (progress granularity).
+        max_batch: most runs in one batched call; more runs are split into equal chunks.
+        n_boot: bootstrap resamples for the CIs of the frame metrics.
+        n_boot_ap: bootstrap resamples for the CIs of AP_R40 (0: no AP CI).
+        ci_level: confidence level of every interval.
+    """
+
+    scenario: str = "multilane"
+    perception: str = "detector"
+    tick_dt: float = 0.1
+    plan_every: int = 3
+    time_limit: float = 20.0
+    reach_distance: float = 10.0
+    lidar: Any = dataclasses.field(default_factory=_default_lidar)
+    tracker: TrackerConfig = TrackerConfig()
+    planner: Any = dataclasses.field(default_factory=_default_planner)
+    run_detector: bool = True
+    ap_mode: str = "bev"
+    iou_threshold: float = 0.7
+    segment_periods: int = 10
+    max_batch: int = 100
+    n_boot: int = 1000
+    n_boot_ap: int = 200
+    ci_level: float = 0.95
+
+    def __post_init__(self):
+        from croa_jax import scenarios
+        from croa_jax.lidar_mjx import LidarConfig
+        from croa_jax.planner import PlannerConfig
+
+        scenarios.get_scenario(self.scenario)  # raises for an unknown name
+        if self.perception not in PERCEPTION_MODES:
+            raise ValueError(f"perception must be one of {', '.join(PERCEPTION_MODES)}, got {self.perception!r}")
+        for name in ("tick_dt", "time_limit"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite positive number, got {v!r}")
+        if not (isinstance(self.reach_distance, (int, float)) and math.isfinite(self.reach_distance)
+                and self.reach_distance > 0):
+            raise ValueError(f"reach_distance must be a finite positive number, got {self.reach_distance!r}")
+        for name in ("plan_every", "segment_periods", "max_batch"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        for name in ("n_boot", "n_boot_ap"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise ValueError(f"{name} must be a non-negative integer, got {v!r}")
+        if self.n_boot < 1:
+            raise ValueError("n_boot must be >= 1")
+        if not 0.0 < self.ci_level < 1.0:
+            raise ValueError(f"ci_level must lie in (0, 1), got {self.ci_level}")
+        if self.ap_mode not in ("bev", "3d"):
+            raise ValueError(f"ap_mode must be 'bev' or '3d', got {self.ap_mode!r}")
+        if not 0.0 <= self.iou_threshold < 1.0:
+            raise ValueError(f"iou_threshold must lie in [0, 1), got {self.iou_threshold}")
+        if not isinstance(self.lidar, LidarConfig):
+            raise ValueError(f"lidar must be a LidarConfig, got {type(self.lidar).__name__}")
+        if not isinstance(self.tracker, TrackerConfig):
+            raise ValueError(f"tracker must be a TrackerConfig, got {type(self.tracker).__name__}")
+        if not isinstance(self.planner, PlannerConfig):
+            raise ValueError(f"planner must be a PlannerConfig, got {type(self.planner).__name__}")
+        if abs(self.planner.dt - self.plan_every * self.tick_dt) > 1e-9:
+            raise ValueError(
+                f"planner.dt ({self.planner.dt} s) must equal plan_every × tick_dt "
+                f"({self.plan_every} × {self.tick_dt} s)"
+            )
+        if self.perception == "detector" and not self.run_detector:
+            raise ValueError("run_detector=False is only allowed with oracle perception")
+
+    @property
+    def num_ticks(self) -> int:
+        """Ticks within the time limit."""
+        return int(math.ceil(self.time_limit / self.tick_dt - 1e-9))
+
+    @property
+    def periods_per_segment(self) -> int:
+        """Planning periods per jitted call (``segment_periods``, fewer if the whole run is shorter)."""
+        return min(self.segment_periods, int(math.ceil(self.num_ticks / self.plan_every)))
+
+    @property
+    def ticks_per_segment(self) -> int:
+        return self.periods_per_segment * self.plan_every
+
+    @property
+    def num_segments(self) -> int:
+        return int(math.ceil(self.num_ticks / self.ticks_per_segment))
+
+    def to_dict(self) -> dict:
+        """JSON-friendly description (nested configs as dicts)."""
+        def conv(x):
+            if dataclasses.is_dataclass(x) and not isinstance(x, type):
+                return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
+            if isinstance(x, (list, tuple)):
+                return [conv(v) for v in x]
+            if isinstance(x, (np.floating, np.integer)):
+                return x.item()
+            return x
+
+        return conv(self)
+
+
+# =============================================================================== closed loop
+
+
+@struct.dataclass
+class FrameRecord:
+    """What is recorded at one tick of one run (batched: leading (B, T)).
+
+    Attributes:
+        time: () seconds.
+        active: () bool, the run had not ended before this tick.
+        pose: (3,) ego pose at the scan.
+        control: (2,) control applied after the scan.
+        target_points: () int32 lidar points on the target (ground truth, geom ids).
+        target_points_alone: () int32 points the target gets with every other object removed.
+        detectable: () bool, ``target_points ≥ 10``; occluded: () its negation.
+        det_boxes: Box (D,) detections, ego frame; det_scores: (D,); det_valid: (D,) bool.
+        det_level: (D,) int32 KITTI level of each detection (image height).
+        det_match_bev / det_match_3d: (D,) int32 greedy match to the ground-truth cars
+            (−1 none, 0 target, k ≥ 1 obstacle k − 1) at IoU > threshold.
+        target_box: Box () ground-truth target, ego frame.
+        target_level: () int32 KITTI level of the target (3 = ignored).
+        target_det_index: () int32 detection associated with the target by the tracker (−1 none).
+        track_mean: (2,) planner's target mean; track_cov: (2, 2) its covariance.
+        confirmed_obstacles: () int32 obstacle slots handed to the planner.
+        collision: () bool, ego box overlaps a ground-truth box (obstacles or target).
+        clearance: () exact min distance between the ego box and the ground-truth boxes.
+        collision_risk: () bool, the planner's safety check fired at the latest plan.
+    """
+
+    time: jax.Array
+    active: jax.Array
+    pose: jax.Array
+    control: jax.Array
+    target_points: jax.Array
+    target_points_alone: jax.Array
+    detectable: jax.Array
+    occluded: jax.Array
+    det_boxes: Box
+    det_scores: jax.Array
+    det_valid: jax.Array
+    det_level: jax.Array
+    det_match_bev: jax.Array
+    det_match_3d: jax.Array
+    target_box: Box
+    target_level: jax.Array
+    target_det_index: jax.Array
+    track_mean: jax.Array
+    track_cov: jax.Array
+    confirmed_obstacles: jax.Array
+    collision: jax.Array
+    clearance: jax.Array
+    collision_risk: jax.Array
+
+
+@struct.dataclass
+class LoopCarry:
+    """State of one run between ticks.
+
+    Attributes:
+        tick: () int32 next tick index.
+        pose: (3,) ego pose.
+        control: (2,) control held since the last plan.
+        planner: the planner's state.
+        track: the target track; memory: the obstacle memory.
+        done: () bool run ended; reached: () bool target reached; reach_time: () seconds.
+        risk: () bool safety flag of the latest plan.
+        key: PRNG key of the run's sensing noise.
+    """
+
+    tick: jax.Array
+    pose: jax.Array
+    control: jax.Array
+    planner: Any
+    track: perception.TargetTrack
+    memory: perception.ObstacleMemory
+    done: jax.Array
+    reached: jax.Array
+    reach_time: jax.Array
+    risk: jax.Array
+    key: jax.Array
+
+
+class Detector(NamedTuple):
+    """The detector in the loop: ``fn(params, points (R, 4), valid (R,)) -> (boxes Box (D,), scores (D,), valid (D,))``."""
+
+    fn: Callable
+    params: Any
+    max_detections: int
+
+
+@functools.lru_cache(maxsize=1)
+def load_detector() -> Detector:
+    """The shipped SECOND detector (:func:`croa_jax.second.load_pretrained`), loaded once."""
+    from croa_jax import second
+
+    model_config, params = second.load_pretrained()
+
+    def fn(p, points, valid):
+        det = second.detect(p, points, model_config, valid=valid)
+        return det.boxes, det.scores, det.valid
+
+    probe = jax.eval_shape(fn, params, jax.ShapeDtypeStruct((8, 4), jnp.float32), jax.ShapeDtypeStruct((8,), bool))
+    return Detector(fn=fn, params=params, max_detections=int(probe[1].shape[0]))
+
+
+def _no_detections(max_det: int, dtype):
+    boxes = Box(center=jnp.zeros((max_det, 3), dtype), size=jnp.ones((max_det, 3), dtype),
+                yaw=jnp.zeros((max_det,), dtype))
+    return boxes, jnp.zeros((max_det,), dtype), jnp.zeros((max_det,), bool)
+
+
+def _target_alone_points(scene, scenario: Scenario, scan, lidar_cfg) -> jax.Array:
+    """Points the target would get with every other object removed (ground kept): KITTI occlusion level."""
+    from croa_jax import lidar_mjx
+
+    tgt = scenario.target
+    dtype = scan.origins.dtype
+    center = tgt.center[None].astype(dtype)
+    half = 0.5 * tgt.size[None].astype(dtype)
+    yaw_cs = jnp.stack([jnp.cos(tgt.yaw), jnp.sin(tgt.yaw)])[None].astype(dtype)
+    gid_t = scene.meta.target_geom_ids[0]
+    fn = lambda o, d: lidar_mjx.ray_boxes(o, d, center, half, yaw_cs, (gid_t,), scene.meta.ground_geom_id)  # noqa: E731
+    dist, gid = jax.vmap(fn)(scan.origins, scan.directions)
+    return jnp.sum((gid == gid_t) & (dist <= lidar_cfg.range), dtype=jnp.int32)
+
+
+def _ego_clearance(pose, boxes: Box, vehicle: VehicleParams):
+    from croa_jax import mpc
+
+    ego = geometry.ego_box(pose, vehicle)
+    overlap = jax.vmap(lambda b: geometry.boxes_overlap(ego, b))(boxes)
+    clear = mpc.ego_clearances(pose, boxes, vehicle)
+    return jnp.any(overlap), jnp.min(clear)
+
+
+def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Detector | None):
+    """Per-run ``init(scenario, key)`` and ``segment(carry, scenario, det_params)`` of one method."""
+    from croa_jax import lidar_mjx, metrics
+    from croa_jax.planner import Observation, get_planner
+
+    planner = get_planner(method)
+    pcfg = cfg.planner
+    veh = pcfg.vehicle
+    tcfg = cfg.tracker
+    oracle = cfg.perception == "oracle"
+    use_det = detector is not None
+    max_det = detector.max_detections if use_det else 1
+    num_ticks = cfg.num_ticks
+    reach_dist = cfg.reach_distance
+
+    def init(scenario: Scenario, key):
+        k_plan, k_sense = jax.random.split(key)
+        pstate = planner.init(scenario, pcfg, key=k_plan)
+        dtype = scenario.ego.dtype
+        return LoopCarry(
+            tick=jnp.zeros((), jnp.int32),
+            pose=scenario.ego,
+            control=jnp.zeros((2,), dtype),
+            planner=pstate,
+            track=perception.init_track(scenario.target_mean, scenario.target_cov),
+            memory=perception.init_memory(scenario.obstacles.yaw.shape[-1], dtype),
+            done=jnp.zeros((), bool),
+            reached=jnp.zeros((), bool),
+            reach_time=jnp.full((), jnp.nan, dtype),
+            risk=jnp.zeros((), bool),
+            key=k_sense,
+        )
+
+    def sense(carry: LoopCarry, scenario: Scenario, det_params):
+        """Scan, detect, associate; returns (carry, record, observation)."""
+        pose = carry.pose
+        dtype = pose.dtype
+        t = carry.tick.astype(dtype) * cfg.tick_dt
+        key = jax.random.fold_in(carry.key, carry.tick)
+        scan = lidar_mjx.scan(scene, scenario, pose, cfg.lidar, key, backend="boxes")
+        n_target = lidar_mjx.target_point_count(scene, scan)
+        n_alone = _target_alone_points(scene, scenario, scan, cfg.lidar)
+        if use_det:
+            points, pvalid = lidar_mjx.to_point_cloud(scan)
+            d_boxes, d_scores, d_valid = detector.fn(det_params, points.astype(jnp.float32), pvalid)
+            d_boxes = jax.tree_util.tree_map(lambda a: a.astype(dtype), d_boxes)
+            d_scores = d_scores.astype(dtype)
+        else:
+            d_boxes, d_scores, d_valid = _no_detections(max_det, dtype)
+        # ground truth in the ego frame, KITTI levels, greedy matches (target first, then obstacles)
+        tgt_ego = perception.boxes_to_ego(jax.tree_util.tree_map(lambda a: a[None], scenario.target), pose)
+        obs_ego = perception.boxes_to_ego(scenario.obstacles, pose)
+        visible = n_target.astype(dtype) / jnp.maximum(n_alone, 1).astype(dtype)
+        t_level = metrics.box_levels(tgt_ego, visible[None])[0]
+        d_level = metrics.box_levels(d_boxes, jnp.ones(d_scores.shape, dtype))
+        gt_all = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), tgt_ego, obs_ego)
+        gt_valid = jnp.ones(gt_all.yaw.shape, bool)
+        m_bev, _ = metrics.match_frame(d_boxes, d_scores, d_valid, gt_all, gt_valid, cfg.iou_threshold, "bev")
+        m_3d, _ = metrics.match_frame(d_boxes, d_scores, d_valid, gt_all, gt_valid, cfg.iou_threshold, "3d")
+        # perception -> planner input
+        if oracle:
+            track = carry.track
+            memory = carry.memory
+            obstacles = scenario.obstacles
+            confirmed = jnp.asarray(scenario.obstacles.yaw.shape[-1], jnp.int32)
+            t_index = jnp.asarray(-1, jnp.int32)
+        else:
+            world = perception.boxes_to_world(d_boxes, pose)
+            usable = d_valid & (d_scores >= tcfg.score_threshold)
+            track = perception.predict_track(carry.track, jnp.where(carry.tick > 0, cfg.tick_dt, 0.0), tcfg)
+            track, t_index = perception.update_track(track, world.center[:, :2], usable, tcfg)
+            not_target = jnp.arange(d_scores.shape[0]) != t_index
+            memory = perception.update_memory(carry.memory, world, usable & not_target, d_scores, t, tcfg)
+            obstacles, conf_mask = perception.planner_obstacles(memory, pose, tcfg)
+            confirmed = jnp.sum(conf_mask, dtype=jnp.int32)
+        obs = Observation(ego=pose, obstacles=obstacles, target_mean=track.mean, target_cov=track.cov,
+                          road=scenario.road)
+        gt_boxes = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), scenario.target,
+                                          scenario.obstacles)
+        collision, clearance = _ego_clearance(pose, gt_boxes, veh)
+        active = ~carry.done & (carry.tick < num_ticks)
+        rec = FrameRecord(
+            time=t,
+            active=active,
+            pose=pose,
+            control=carry.control,  # replaced by the applied control in `act`
+            target_points=n_target,
+            target_points_alone=n_alone,
+            detectable=n_target >= DETECTABLE_MIN_POINTS,
+            occluded=n_target < DETECTABLE_MIN_POINTS,
+            det_boxes=d_boxes,
+            det_scores=d_scores,
+            det_valid=d_valid,
+            det_level=d_level.astype(jnp.int32),
+            det_match_bev=m_bev,
+            det_match_3d=m_3d,
+            target_box=jax.tree_util.tree_map(lambda a: a[0], tgt_ego),
+            target_level=t_level.astype(jnp.int32),
+            target_det_index=t_index,
+            track_mean=obs.target_mean,
+            track_cov=obs.target_cov,
+            confirmed_obstacles=confirmed,
+            collision=collision,
+            clearance=clearance,
+            collision_risk=carry.risk,
+        )
+        return carry.replace(track=track, memory=memory), rec, obs
+
+    def act(carry: LoopCarry, rec: FrameRecord, scenario: Scenario):
+        """Apply the held control over one tick and check the end of the run."""
+        control = jnp.where(carry.done, jnp.zeros_like(carry.control), carry.control)
+        new_pose = kinematics.step(carry.pose, control, cfg.tick_dt, veh)
+        new_pose = jnp.where(carry.done, carry.pose, new_pose)
+        tick = carry.tick + 1
+        dist = jnp.linalg.norm(new_pose[:2] - scenario.target.center[:2])
+        reached_now = ~carry.done & (dist <= reach_dist)
+        reach_time = jnp.where(reached_now, tick.astype(new_pose.dtype) * cfg.tick_dt, carry.reach_time)
+        done = carry.done | reached_now | (tick >= num_ticks)
+        carry = carry.replace(tick=tick, pose=new_pose, done=done, reached=carry.reached | reached_now,
+                              reach_time=reach_time)
+        return carry, rec.replace(control=control)
+
+    def period(carry: LoopCarry, scenario: Scenario, det_params):
+        carry, rec0, obs = sense(carry, scenario, det_params)
+        control, pstate, info = planner.step(carry.planner, obs)
+        control = control.astype(carry.pose.dtype)
+        carry = carry.replace(planner=pstate, control=control, risk=info.collision_risk)
+        rec0 = rec0.replace(collision_risk=info.collision_risk)
+        carry, rec0 = act(carry, rec0, scenario)
+        if cfg.plan_every == 1:
+            return carry, jax.tree_util.tree_map(lambda a: a[None], rec0)
+
+        def inner(c, _):
+            c, rec, _ = sense(c, scenario, det_params)
+            return act(c, rec, scenario)
+
+        carry, recs = jax.lax.scan(inner, carry, None, length=cfg.plan_every - 1)
+        return carry, jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), rec0, recs)
+
+    def segment(carry: LoopCarry, scenario: Scenario, det_params):
+        carry, recs = jax.lax.scan(lambda c, _: period(c, scenario, det_params), carry, None,
+                                   length=cfg.periods_per_segment)
+        # (S, P, ...) -> (S·P, ...)
+        return carry, jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), recs)
+
+    return init, segment
+
+
+# =============================================================================== batching / sharding
+
+
+def batch_mesh(devices=None):
+    """1-D device mesh with axis ``"batch"`` over ``devices`` (default: all of ``jax.devices()``)."""
+    from jax.sharding import Mesh
+
+    devices = list(jax.devices() if devices is None else devices)
+    return Mesh(np.array(devices), (BATCH_AXIS,))
+
+
+def shard_batch(tree, mesh):
+    """Place every leaf (leading batch axis) on ``mesh``, split along ``"batch"``."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    sharding = NamedSharding(mesh, PartitionSpec(BATCH_AXIS))
+    return jax.device_put(tree, sharding)
+
+
+def replicate(tree, mesh):
+    """Place every leaf on every device of ``mesh``."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+def pad_batch(tree, size: int):
+    """Pad the leading axis of every leaf to ``size`` by repeating the last element."""
+    def pad(a):
+        a = jnp.asarray(a)
+        n = a.shape[0]
+        if n == size:
+            return a
+        return jnp.concatenate([a, jnp.repeat(a[-1:], size - n, axis=0)], axis=0)
+
+    return jax.tree_util.tree_map(pad, tree)
+
+
+def chunk_sizes(num_runs: int, max_batch: int, num_devices: int) -> tuple[int, int]:
+    """(number of chunks, padded chunk size): equal chunks ≤ max_batch (rounded up to the device count)."""
+    chunks = int(math.ceil(num_runs / max_batch))
+    size = int(math.ceil(num_runs / chunks))
+    size = int(math.ceil(size / num_devices)) * num_devices
+    return chunks, size
+
+
+class MethodRunner:
+    """The compiled, sharded closed loop of one method (built once, reused for every chunk)."""
+
+    def __init__(self, method: str, cfg: EvaluationConfig, scene, detector: Detector | None, mesh):
+        from jax.sharding import PartitionSpec as P
+
+        self.method, self.cfg, self.mesh, self.detector = method, cfg, mesh, detector
+        init, segment = _make_run_functions(method, cfg, scene, detector)
+        b_init = jax.vmap(init)
+        b_segment = jax.vmap(segment, in_axes=(0, 0, None))
+        spec = P(BATCH_AXIS)
+        self.init = jax.jit(jax.shard_map(b_init, mesh=mesh, in_specs=(spec, spec), out_specs=spec,
+                                          check_vma=False))
+        self.segment = jax.jit(jax.shard_map(b_segment, mesh=mesh, in_specs=(spec, spec, P()), out_specs=spec,
+                                             check_vma=False), donate_argnums=(0,))
+        self.det_params = replicate(detector.params, mesh) if detector is not None else replicate(jnp.zeros(()), mesh)
+
+    def run(self, scenario: Scenario, keys, progress=None) -> tuple[dict, dict]:
+        """Roll out one (padded, sharded) batch.
+
+        Args:
+            scenario: batched Scenario (leading B, a multiple of the device count).
+            keys: (B, 2) PRNG keys.
+            progress: optional callback ``(frames_done_increment, runs_done)``.
+
+        Returns:
+            (frames, runs): NumPy dicts of the per-frame records (B, T, ...) and
+            per-run results (B,).
+        """
+        cfg = self.cfg
+        scenario = shard_batch(scenario, self.mesh)
+        keys = shard_batch(keys, self.mesh)
+        carry = self.init(scenario, keys)
+        chunks = []
+        B = int(np.shape(keys)[0])
+        for _ in range(cfg.num_segments):
+            carry, rec = self.segment(carry, scenario, self.det_params)
+            rec = jax.device_get(rec)
+            chunks.append(rec)
+            done = np.asarray(jax.device_get(carry.done))
+            if progress is not None:
+                progress(B * cfg.ticks_per_segment, int(done.sum()))
+            if done.all():
+                break
+        frames = _records_to_numpy(chunks)
+        runs = {
+            "reached": np.asarray(jax.device_get(carry.reached)),
+            "time_to_target": np.asarray(jax.device_get(carry.reach_time)),
+        }
+        return frames, runs
+
+
+_RUNNERS: dict = {}
+
+
+def get_runner(method: str, cfg: EvaluationConfig, scene, detector: Detector | None, mesh) -> MethodRunner:
+    """A cached :class:`MethodRunner`, so repeated evaluations with the same settings reuse its compilation.
+
+    The key is (method, config, scene layout, detector object, mesh devices); the
+    "boxes" lidar backend reads only the scene's static layout, so scenes of the
+    same layout share a runner.
+    """
+    key = (method, cfg, scene.meta, id(detector) if detector is not None else None,
+           tuple(d.id for d in mesh.devices.reshape(-1)))
+    runner = _RUNNERS.get(key)
+    if runner is None or runner.detector is not detector:
+        runner = MethodRunner(method, cfg, scene, detector, mesh)
+        _RUNNERS[key] = runner
+    return runner
+
+
+def _records_to_numpy(chunks: list) -> dict:
+    """Concatenate segment records along time into a flat dict of NumPy arrays (B, T, ...)."""
+    def cat(*xs):
+        return np.concatenate([np.asarray(x) for x in xs], axis=1)
+
+    rec = jax.tree_util.tree_map(cat, *chunks)
+    out = {}
+    for f in dataclasses.fields(FrameRecord):
+        v = getattr(rec, f.name)
+        if isinstance(v, Box):
+            for part in ("center", "size", "yaw"):
+                out[f"{f.name}_{part}"] = np.asarray(getattr(v, part))
+        else:
+            out[f.name] = np.asarray(v)
+    out["time"] = out["time"][0]
+    return out
+
+
+# =============================================================================== evaluation
+
+
+def _scenario_arrays(scenario: Scenario) -> dict:
+    """Per-run scenario arrays for plots and the CSV (NumPy, leading B)."""
+    g = lambda a: np.asarray(jax.device_get(a))  # noqa: E731
+    return {
+        "ego_start": g(scenario.ego),
+        "target_center": g(scenario.target.center),
+        "target_size": g(scenario.target.size),
+        "target_yaw": g(scenario.target.yaw),
+        "obstacle_center": g(scenario.obstacles.center),
+        "obstacle_size": g(scenario.obstacles.size),
+        "obstacle_yaw": g(scenario.obstacles.yaw),
+        "road": (float(np.asarray(scenario.road.y_min).reshape(-1)[0]),
+                 float(np.asarray(scenario.road.y_max).reshape(-1)[0]),
+                 np.asarray(scenario.road.lane_centers)[0].tolist()),
+    }
+
+
+def parse_methods(text) -> tuple[str, ...]:
+    """Parse a comma-separated method list (case-insensitive, duplicates dropped, order kept).
+
+    Raises:
+        ValueError: empty list or unknown names (the message lists the known ones).
+    """
+    if isinstance(text, str):
+        names = [t.strip().lower() for t in text.split(",")]
+    else:
+        names = [str(t).strip().lower() for t in text]
+    names = [n for n in names if n]
+    if not names:
+        raise ValueError(f"no method given; choose from {','.join(METHODS)}")
+    unknown = [n for n in names if n not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {','.join(unknown)}; choose from {','.join(METHODS)}")
+    return tuple(dict.fromkeys(names))
+
+
+def evaluate(key, methods, num_runs: int, config: EvaluationConfig | None = None, *,
+             detector: Detector | None = None, devices=None, progress: bool = False) -> dict:
+    """Run the closed loop for every method on the same ``num_runs`` jittered scenarios.
+
+    Args:
+        key: PRNG key; split into the scenario key and the per-run sensing/planning keys.
+        methods: method names (subset of :data:`METHODS`), in output order.
+        num_runs: B > 0.
+        config: the evaluation settings (default ``EvaluationConfig()``).
+        detector: the detector in the loop (default: :func:`load_detector` when
+            ``config.run_detector``).
+        devices: devices to shard the batch over (default ``jax.devices()``).
+        progress: show a tqdm bar per method (frames; runs done in the postfix).
+
+    Returns:
+        ``{"methods": {m: {"frames": {...(B, T, ...)}, "runs": {...(B,)}, "wall_time_s": s}},
+        "scenario": per-run arrays, "num_runs": B, "devices": [...]}``.
+
+    Raises:
+        ValueError: unknown methods, ``num_runs ≤ 0``, or scenarios the planners cannot start from.
+    """
+    from croa_jax import scenarios
+    from croa_jax.lidar_mjx import build_scene
+    from croa_jax.planner import validate_scenario
+
+    methods = parse_methods(methods)
+    config = EvaluationConfig() if config is None else config
+    if isinstance(num_runs, bool) or not isinstance(num_runs, (int, np.integer)) or num_runs <= 0:
+        raise ValueError(f"the number of runs must be a positive integer, got {num_runs!r}")
+    if not isinstance(config, EvaluationConfig):
+        raise ValueError(f"config must be an EvaluationConfig, got {type(config).__name__}")
+    if detector is None and config.run_detector:
+        detector = load_detector()
+    if not config.run_detector:
+        detector = None
+    k_scen, k_runs = jax.random.split(key)
+    scenario = scenarios.get_scenario(config.scenario)(k_scen, int(num_runs))
+    validate_scenario(scenario, config.planner.vehicle)
+    run_keys = jax.random.split(k_runs, int(num_runs))
+    scene = build_scene(scenario[0], config.planner.vehicle)
+    mesh = batch_mesh(devices)
+    n_dev = mesh.devices.size
+    n_chunks, chunk = chunk_sizes(int(num_runs), config.max_batch, n_dev)
+    per = int(math.ceil(num_runs / n_chunks))
+    out = {"methods": {}, "scenario": _scenario_arrays(scenario), "num_runs": int(num_runs),
+           "devices": [str(d) for d in mesh.devices.reshape(-1)], "chunks": n_chunks, "chunk_size": chunk}
+    for m in methods:
+        t0 = time.perf_counter()
+        runner = get_runner(m, config, scene, detector, mesh)
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=int(num_runs) * config.num_ticks, desc=f"{m:>4}", unit="frame", file=sys.stderr,
+                       dynamic_ncols=True, leave=True)
+        frame_parts, run_parts = [], []
+        runs_done = 0
+        for c in range(n_chunks):
+            lo, hi = c * per, min((c + 1) * per, int(num_runs))
+            n = hi - lo
+            sc = pad_batch(jax.tree_util.tree_map(lambda a: a[lo:hi], scenario), chunk)
+            ks = pad_batch(run_keys[lo:hi], chunk)
+
+            def cb(_frames, done, n=n, base=runs_done):
+                if bar is not None:
+                    bar.update(min(n * config.ticks_per_segment, bar.total - bar.n))
+                    bar.set_postfix_str(f"runs done {base + min(done, n)}/{num_runs}")
+
+            frames, runs = runner.run(sc, ks, progress=cb)
+            frame_parts.append({k: (v if k == "time" else v[:n]) for k, v in frames.items()})
+            run_parts.append({k: v[:n] for k, v in runs.items()})
+            runs_done += n
+        if bar is not None:
+            bar.update(bar.total - bar.n)
+            bar.close()
+        T = max(p["time"].shape[0] for p in frame_parts)
+        frames = {}
+        for k in frame_parts[0]:
+            if k == "time":
+                frames[k] = np.arange(T) * config.tick_dt
+                continue
+            parts = []
+            for p in frame_parts:
+                v = p[k]
+                if v.shape[1] < T:  # a chunk that stopped early: pad with inactive frames
+                    pad = np.repeat(v[:, -1:], T - v.shape[1], axis=1)
+                    if k == "active":
+                        pad = np.zeros_like(pad)
+                    v = np.concatenate([v, pad], axis=1)
+                parts.append(v)
+            frames[k] = np.concatenate(parts, axis=0)
+        runs = {k: np.concatenate([p[k] for p in run_parts]) for k in run_parts[0]}
+        out["methods"][m] = {"frames": frames, "runs": runs, "wall_time_s": time.perf_counter() - t0}
+    return out
+
+
+def summarize(result: dict, config: EvaluationConfig, seed: int = 0) -> dict:
+    """Table 1 / Fig. 5 metrics with 95 % CIs for every method of :func:`evaluate`'s result.
+
+    Returns:
+        ``{"methods": {m: metrics}, "comparisons": {m: paired differences vs CROA}}``.
+    """
+    B = result["num_runs"]
+    W = bootstrap_weights(B, config.n_boot, seed)
+    W_ap = W[: config.n_boot_ap]
+    level = config.ci_level
+    stats, summary = {}, {}
+    for m, r in result["methods"].items():
+        fr, ru = r["frames"], r["runs"]
+        st = RunStats(fr["active"], fr["target_points"], ru["reached"], ru["time_to_target"], fr["collision"])
+        stats[m] = st
+        s = summarize_runs(st, W, level)
+        ci = s.pop("ci95")
+        res = {
+            "runs": s["runs"],
+            "frames": s["frames"],
+            "detectable_frames": s["detectable_frames"],
+            "occlusion_ratio": s["occlusion_ratio"],
+        }
+        mask = np.asarray(fr["active"], bool) & np.asarray(fr["detectable"], bool)
+        have_det = bool(config.run_detector)
+        for mode in ("bev", "3d"):
+            for d_idx, d_name in ((1, "moderate"), (2, "hard")):
+                key = f"ap_r40_{d_name}" if mode == config.ap_mode else f"ap_r40_{mode}_{d_name}"
+                if have_det:
+                    ap, ap_ci, n_gt = ap_with_ci(fr, mask, d_idx, mode, W_ap, level)
+                else:
+                    ap, ap_ci, n_gt = None, [None, None], 0
+                res[key] = ap
+                ci[key] = ap_ci
+                if mode == config.ap_mode:
+                    res[f"ap_ground_truth_{d_name}"] = n_gt
+        res["ap_mode"] = config.ap_mode
+        res["target_points"] = {
+            "mean": s["target_points_mean"],
+            "median": s["target_points_median"],
+            "top15": s["target_points_top15"],
+        }
+        res["time_to_target"] = {"mean": s["time_to_target_mean"], "reached_runs": s["reached_runs"]}
+        res["collisions"] = s["collisions"]
+        res["collision_frames"] = s["collision_frames"]
+        res["stuck_runs"] = s["stuck_runs"]
+        act = np.asarray(fr["active"], bool)
+        res["min_clearance"] = _num(np.min(np.where(act, fr["clearance"], np.inf))) if act.any() else None
+        res["safety_stops"] = int((np.asarray(fr["collision_risk"], bool) & act).sum())
+        res["target_detected_frames"] = int(((np.asarray(fr["target_det_index"]) >= 0) & act).sum())
+        res["ci95"] = ci
+        res["wall_time_s"] = float(r["wall_time_s"])
+        summary[m] = res
+    comparisons = {}
+    ref = "croa" if "croa" in stats else None
+    if ref is not None:
+        for m in stats:
+            if m != ref:
+                comparisons[f"{m}_minus_{ref}"] = paired_differences(stats[m], stats[ref], W, level)
+    return {"methods": summary, "comparisons": comparisons}
+
+
+# =============================================================================== reporting
+
+
+def _fmt_pct(x, digits=1):
+    return "—" if x is None else f"{100 * x:.{digits}f}%"
+
+
+def _fmt_ci(ci, scale=1.0, digits=1, pct=False):
+    if ci is None or ci[0] is None:
+        return ""
+    suffix = "%" if pct else ""
+    return f"[{scale * ci[0]:.{digits}f}, {scale * ci[1]:.{digits}f}]{suffix}"
+
+
+def format_table(summary: dict, num_runs: int, perception_mode: str, ap_mode: str = "bev") -> str:
+    """Table 1 in the paper's format, ours (with 95 % CIs) beside the paper's numbers."""
+    rows = []
+    head = (f"Table 1 — ours: {num_runs} runs, {perception_mode} perception, AP_R40 @ IoU 0.7 ({ap_mode.upper()}) "
+            f"on detectable frames; paper: CARLA, 20 runs. 95 % CIs over runs in brackets.")
+    cols = ["method", "detectable frames", "(paper)", "occlusion ratio", "(paper)", "AP_R40 mod.", "(paper)",
+            "AP_R40 hard", "(paper)", "collisions", "stuck", "time to target [s]"]
+    for m, s in summary["methods"].items():
+        p = PAPER_TABLE1.get(m, {})
+        ci = s["ci95"]
+        ap_m, ap_h = s.get("ap_r40_moderate"), s.get("ap_r40_hard")
+        ttt = s["time_to_target"]["mean"]
+        rows.append([
+            m.upper(),
+            f"{s['detectable_frames']} {_fmt_ci(ci.get('detectable_frames'), digits=0)}",
+            f"{p.get('detectable_frames', '—')}",
+            f"{_fmt_pct(s['occlusion_ratio'])} {_fmt_ci(ci.get('occlusion_ratio'), 100, pct=True)}",
+            _fmt_pct(p.get("occlusion_ratio")),
+            "—" if ap_m is None else f"{ap_m:.1f}% {_fmt_ci(ci.get('ap_r40_moderate'), pct=True)}",
+            "—" if "ap_r40_moderate" not in p else f"{p['ap_r40_moderate']:.1f}%",
+            "—" if ap_h is None else f"{ap_h:.1f}% {_fmt_ci(ci.get('ap_r40_hard'), pct=True)}",
+            "—" if "ap_r40_hard" not in p else f"{p['ap_r40_hard']:.1f}%",
+            f"{s['collisions']}",
+            f"{s['stuck_runs']}",
+            "—" if ttt is None else f"{ttt:.1f} {_fmt_ci(ci.get('time_to_target_mean'))}",
+        ])
+    widths = [max(len(c), *(len(r[i]) for r in rows)) if rows else len(c) for i, c in enumerate(cols)]
+    line = lambda r: " | ".join(x.ljust(w) for x, w in zip(r, widths))  # noqa: E731
+    out = [head, line(cols), "-+-".join("-" * w for w in widths)]
+    out += [line(r) for r in rows]
+    comps = summary.get("comparisons", {})
+    if comps:
+        out.append("Paired differences vs CROA (same scenarios), 95 % CI:")
+        for name, d in comps.items():
+            o, f = d["occlusion_ratio"], d["detectable_frames"]
+            out.append(f"  {name}: occlusion ratio {100 * o['difference']:+.1f} pp "
+                       f"{_fmt_ci(o['ci95'], 100)}; detectable frames {f['difference']:+.0f} "
+                       f"{_fmt_ci(f['ci95'], digits=0)}")
+    return "\n".join(out)
+
+
+def machine_info() -> dict:
+    """Platform, CPU and JAX device description for results.json."""
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "python": sys.version.split()[0],
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+    }
+
+
+CSV_COLUMNS = (
+    "method", "run", "tick", "time", "x", "y", "theta", "v", "steer", "target_points", "target_points_alone",
+    "detectable", "occluded", "num_detections", "target_det_index", "target_det_x", "target_det_y",
+    "target_det_score", "target_level", "gt_target_x", "gt_target_y", "gt_target_yaw", "track_mean_x",
+    "track_mean_y", "track_std", "confirmed_obstacles", "clearance", "collision", "collision_risk",
+)
+
+
+def write_frames_csv(path, result: dict) -> int:
+    """Per-frame records of every method (active frames only) as CSV; returns the row count."""
+    n = 0
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(CSV_COLUMNS)
+        for m, r in result["methods"].items():
+            fr = r["frames"]
+            act = np.asarray(fr["active"], bool)
+            B, T = act.shape
+            valid = np.asarray(fr["det_valid"], bool)
+            tdi = np.asarray(fr["target_det_index"])
+            sc = result["scenario"]
+            for b in range(B):
+                for t in np.nonzero(act[b])[0]:
+                    pose, ctrl = fr["pose"][b, t], fr["control"][b, t]
+                    j = int(tdi[b, t])
+                    if j >= 0:  # associated detection, ego frame -> world
+                        c = fr["det_boxes_center"][b, t, j]
+                        th = pose[2]
+                        tx = pose[0] + np.cos(th) * c[0] - np.sin(th) * c[1]
+                        ty = pose[1] + np.sin(th) * c[0] + np.cos(th) * c[1]
+                        tsc = float(fr["det_scores"][b, t, j])
+                    else:
+                        tx = ty = tsc = ""
+                    cov = fr["track_cov"][b, t]
+                    w.writerow([
+                        m, b, int(t), f"{fr['time'][t]:.2f}", f"{pose[0]:.3f}", f"{pose[1]:.3f}", f"{pose[2]:.4f}",
+                        f"{ctrl[0]:.3f}", f"{ctrl[1]:.4f}", int(fr["target_points"][b, t]),
+                        int(fr["target_points_alone"][b, t]), int(bool(fr["detectable"][b, t])),
+                        int(bool(fr["occluded"][b, t])), int(valid[b, t].sum()), j,
+                        tx if tx == "" else f"{tx:.3f}", ty if ty == "" else f"{ty:.3f}",
+                        tsc if tsc == "" else f"{tsc:.3f}", int(fr["target_level"][b, t]),
+                        f"{sc['target_center'][b, 0]:.3f}", f"{sc['target_center'][b, 1]:.3f}",
+                        f"{sc['target_yaw'][b]:.4f}", f"{fr['track_mean'][b, t, 0]:.3f}",
+                        f"{fr['track_mean'][b, t, 1]:.3f}", f"{np.sqrt(max(np.trace(cov) / 2, 0)):.3f}",
+                        int(fr["confirmed_obstacles"][b, t]), f"{fr['clearance'][b, t]:.3f}",
+                        int(bool(fr["collision"][b, t])), int(bool(fr["collision_risk"][b, t])),
+                    ])
+                    n += 1
+    return n
+
+
+def check_output_dir(out) -> Path:
+    """Validate ``--out`` before any computation.
+
+    The folder may exist (it must be a writable directory) or not (its nearest
+    existing ancestor must be a writable directory). A probe file is created
+    and removed to catch read-only file systems.
+
+    Raises:
+        ValueError: with a one-line reason.
+    """
+    out = Path(out).expanduser()
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"output folder {str(out)!r} exists and is not a directory")
+    probe = out
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ValueError(f"output folder {str(out)!r} cannot be created: {str(probe)!r} is not a directory")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ValueError(f"output folder {str(out)!r} is not writable ({str(probe)!r} denies writing)")
+    try:
+        fd, name = tempfile.mkstemp(prefix=".croa-probe-", dir=probe)
+        os.close(fd)
+        os.unlink(name)
+    except OSError as err:
+        raise ValueError(f"output folder {str(out)!r} is not writable: {err.strerror}") from None
+    return out
+
+
+def _staging_parent(out: Path) -> Path:
+    p = out
+    while not p.exists():
+        p = p.parent
+    return p
+
+
+def write_outputs(out, payload: dict, result: dict, summary: dict, plots: bool = True) -> list[str]:
+    """Write results.json, frames.csv and the PNGs atomically into ``out``.
+
+    Everything is written into a temporary folder beside ``out`` first; only
+    when every file is complete are they moved into ``out`` (``os.replace``
+    per file), so a failure leaves ``out`` untouched.
+
+    Returns:
+        The names of the files written.
+    """
+    out = Path(out).expanduser()
+    stage = Path(tempfile.mkdtemp(prefix=".croa-eval-", dir=_staging_parent(out)))
+    try:
+        with open(stage / "results.json", "w") as fh:
+            json.dump(payload, fh, indent=2, allow_nan=False)
+        write_frames_csv(stage / "frames.csv", result)
+        if plots:
+            from croa_jax import plots as plotlib
+
+            recs = {m: r["frames"] for m, r in result["methods"].items()}
+            sc = result["scenario"]
+            plotlib.plot_trajectories(stage / "trajectories.png", recs, sc, run=0, road=sc["road"])
+            plotlib.plot_occlusion_states(stage / "occlusion_states.png", recs, run=0)
+            plotlib.plot_points_cdf(stage / "target_points_cdf.png", recs, DETECTABLE_MIN_POINTS)
+            plotlib.plot_points_bars(stage / "target_points_bars.png", summary["methods"])
+        out.mkdir(parents=True, exist_ok=True)
+        names = sorted(p.name for p in stage.iterdir())
+        for name in names:
+            os.replace(stage / name, out / name)
+        return names
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+# =============================================================================== CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``croa-jax evaluate`` (validated in :func:`run`, before any computation)."""
+    parser.add_argument("--methods", default=",".join(METHODS),
+                        help=f"comma-separated methods (default: {','.join(METHODS)})")
+    parser.add_argument("--runs", type=int, default=20, help="jittered scenarios per method (default: 20)")
+    parser.add_argument("--seed", type=int, default=0, help="PRNG seed of scenarios and sensing (default: 0)")
+    parser.add_argument("--perception", default="detector",
+                        help="detector (lidar + SECOND + tracker feed the planner) or oracle "
+                             "(ground-truth boxes, scenario prior); default: detector")
+    parser.add_argument("--out", default="results", help="output folder (default: results/)")
+    parser.add_argument("--time-limit", type=float, default=20.0, help="seconds per run (default: 20)")
+    parser.add_argument("--points-per-ring", type=int, default=None,
+                        help="lidar azimuth resolution (default: 1024; the sensor default is 2048)")
+    parser.add_argument("--max-batch", type=int, default=100, help="most runs in one batched call (default: 100)")
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def config_from_args(args) -> EvaluationConfig:
+    """The :class:`EvaluationConfig` of parsed CLI arguments (raises ``ValueError`` on bad values)."""
+    lidar = _default_lidar()
+    if args.points_per_ring is not None:
+        if args.points_per_ring <= 0:
+            raise ValueError(f"--points-per-ring must be positive, got {args.points_per_ring}")
+        lidar = dataclasses.replace(lidar, points_per_ring=int(args.points_per_ring))
+    if args.perception not in PERCEPTION_MODES:
+        raise ValueError(f"--perception must be one of {', '.join(PERCEPTION_MODES)}, got {args.perception!r}")
+    if not (math.isfinite(args.time_limit) and args.time_limit > 0):
+        raise ValueError(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
+    if args.max_batch <= 0:
+        raise ValueError(f"--max-batch must be positive, got {args.max_batch}")
+    return EvaluationConfig(perception=args.perception, time_limit=float(args.time_limit), lidar=lidar,
+                            max_batch=int(args.max_batch))
+
+
+def run(args) -> int:
+    """``croa-jax evaluate``: validate, run every method, print Table 1, write ``--out``."""
+    methods = parse_methods(args.methods)
+    if args.runs <= 0:
+        raise ValueError(f"--runs must be a positive integer, got {args.runs}")
+    out = check_output_dir(args.out)
+    cfg = config_from_args(args)
+    t0 = time.perf_counter()
+    result = evaluate(jax.random.PRNGKey(args.seed), methods, args.runs, cfg, progress=not args.no_progress)
+    summary = summarize(result, cfg, seed=args.seed)
+    wall = time.perf_counter() - t0
+    payload = {
+        "command": "croa-jax evaluate " + " ".join(sys.argv[2:]) if len(sys.argv) > 1 else "evaluate",
+        "runs": int(args.runs),
+        "seed": int(args.seed),
+        "perception": cfg.perception,
+        "methods": summary["methods"],
+        "comparisons": summary["comparisons"],
+        "paper_table1": PAPER_TABLE1,
+        "definitions": {
+            "occlusion_ratio": "occluded frames / frames over all runs (fraction); occluded = < 10 target points",
+            "ap_r40": f"KITTI AP_R40 in percent, IoU > {cfg.iou_threshold}, {cfg.ap_mode.upper()} "
+                      "(ap_r40_3d_*: 3D), detectable frames only; ground truth = target (KITTI level) "
+                      "+ obstacles as don't-care",
+            "target_points_top15": "85th percentile of target points per frame",
+            "ci95": "95 % percentile cluster bootstrap over runs",
+            "collisions": "runs whose ego box overlapped a ground-truth box in some frame",
+            "stuck_runs": "runs that did not reach the target within the time limit",
+        },
+        "config": cfg.to_dict(),
+        "machine": machine_info(),
+        "devices_used": result["devices"],
+        "wall_time_s": wall,
+    }
+    print(format_table(summary, int(args.runs), cfg.perception, cfg.ap_mode))
+    names = write_outputs(out, payload, result, summary, plots=not args.no_plots)
+    print(f"wrote {', '.join(names)} to {out} in {wall:.1f} s")
+    return 0

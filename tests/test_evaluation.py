@@ -1,0 +1,200 @@
+"""Tests for croa_jax.evaluation: metrics aggregation, AP on detectable frames, CLI, closed loop (issue 7)."""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from croa_jax import evaluation, metrics
+from croa_jax.types import Box
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ----------------------------------------------------------------------------- statistics
+
+
+def test_run_stats_match_direct_numpy():
+    rng = np.random.default_rng(0)
+    B, T = 7, 40
+    lengths = rng.integers(5, T, size=B)
+    active = np.arange(T)[None, :] < lengths[:, None]
+    pts = rng.integers(0, 60, size=(B, T)) * (rng.uniform(size=(B, T)) < 0.6)
+    reached = rng.uniform(size=B) < 0.7
+    ttt = lengths * 0.1
+    coll = np.zeros((B, T), bool)
+    coll[2, 3] = True
+    coll[4, T - 1] = True  # inactive frame: must not count
+    st = evaluation.RunStats(active, pts, reached, ttt, coll)
+    est = st.statistics(np.ones(B))
+    a = pts[active]
+    assert est["frames"] == active.sum()
+    assert est["detectable_frames"] == (a >= 10).sum()
+    np.testing.assert_allclose(est["occlusion_ratio"], np.mean(a < 10))
+    np.testing.assert_allclose(est["target_points_mean"], a.mean())
+    assert est["target_points_median"] == np.quantile(a, 0.5, method="inverted_cdf")
+    assert est["target_points_top15"] == np.quantile(a, 0.85, method="inverted_cdf")
+    np.testing.assert_allclose(est["time_to_target_mean"], ttt[reached].mean())
+    assert est["stuck_runs"] == (~reached).sum()
+    assert est["collisions"] == (coll & active).any(1).sum()
+    assert est["collision_frames"] == (coll & active).sum()
+    # bootstrap: rows are resamples of the runs; one resample equals the direct computation on it
+    W = evaluation.bootstrap_weights(B, 50, seed=1)
+    chex.assert_shape(W, (50, B))
+    np.testing.assert_allclose(W.sum(1), B)
+    idx = np.repeat(np.arange(B), W[3].astype(int))
+    boot = st.statistics(W)
+    a3 = np.concatenate([pts[i][active[i]] for i in idx])
+    np.testing.assert_allclose(boot["occlusion_ratio"][3], np.mean(a3 < 10))
+    assert boot["target_points_median"][3] == np.quantile(a3, 0.5, method="inverted_cdf")
+    s = evaluation.summarize_runs(st, W)
+    lo, hi = s["ci95"]["occlusion_ratio"]
+    assert lo <= hi and isinstance(s["detectable_frames"], int)
+
+
+def test_identical_runs_give_degenerate_ci_and_paired_difference():
+    B, T = 5, 10
+    active = np.ones((B, T), bool)
+    pts_a = np.tile(np.arange(T) * 3, (B, 1))
+    pts_b = np.tile(np.arange(T), (B, 1))
+    reached = np.ones(B, bool)
+    st_a = evaluation.RunStats(active, pts_a, reached, np.full(B, 5.0), np.zeros((B, T), bool))
+    st_b = evaluation.RunStats(active, pts_b, reached, np.full(B, 6.0), np.zeros((B, T), bool))
+    W = evaluation.bootstrap_weights(B, 200, seed=0)
+    s = evaluation.summarize_runs(st_a, W)
+    assert s["ci95"]["occlusion_ratio"][0] == pytest.approx(s["occlusion_ratio"])
+    assert s["ci95"]["occlusion_ratio"][1] == pytest.approx(s["occlusion_ratio"])
+    d = evaluation.paired_differences(st_b, st_a, W)
+    assert d["occlusion_ratio"]["difference"] == pytest.approx(np.mean(pts_b < 10) - np.mean(pts_a < 10))
+    assert d["occlusion_ratio"]["excludes_zero"]
+    assert d["time_to_target_mean"]["difference"] == pytest.approx(1.0)
+
+
+# ----------------------------------------------------------------------------- AP on detectable frames
+
+
+def _synthetic_frames(rng, B, T, D, K):
+    """Random ego-frame ground truth (target + K obstacles) and noisy detections, NumPy records."""
+    gt_c = np.zeros((B, T, 1 + K, 3))
+    gt_c[..., 0] = rng.uniform(8, 30, size=(B, T, 1 + K))
+    gt_c[..., 1] = rng.uniform(-8, 8, size=(B, T, 1 + K))
+    gt_c[..., 1] += np.arange(1 + K) * 17.0  # far apart: cars never overlap
+    gt_c[..., 2] = 0.8
+    gt_s = np.broadcast_to(np.array([4.0, 1.8, 1.6]), (B, T, 1 + K, 3)).copy()
+    gt_y = rng.uniform(-0.3, 0.3, size=(B, T, 1 + K))
+    src = rng.integers(-1, 1 + K, size=(B, T, D))  # which car a detection is near (-1: nowhere)
+    srcc = np.clip(src, 0, None)
+    take = lambda a: np.take_along_axis(a, srcc.reshape(B, T, D, *([1] * (a.ndim - 3))), axis=2)  # noqa: E731
+    det_c = take(gt_c) + rng.normal(0, 0.25, size=(B, T, D, 3)) * np.array([1, 1, 0.2])
+    det_c[src < 0] = np.array([60.0, -10.0, 0.8]) + rng.normal(0, 3, size=((src < 0).sum(), 3))
+    det_s = take(gt_s) * rng.uniform(0.9, 1.1, size=(B, T, D, 3))
+    det_y = take(gt_y[..., None])[..., 0] + rng.normal(0, 0.05, size=(B, T, D))
+    scores = rng.uniform(0.05, 1.0, size=(B, T, D))
+    valid = rng.uniform(size=(B, T, D)) < 0.85
+    t_level = rng.integers(0, 4, size=(B, T))
+    d_level = rng.integers(0, 4, size=(B, T, D))
+    return gt_c, gt_s, gt_y, det_c, det_s, det_y, scores, valid, t_level, d_level
+
+
+def test_ap_on_detectable_frames_equals_metrics_ap_r40():
+    rng = np.random.default_rng(3)
+    B, T, D, K = 4, 6, 5, 2
+    gt_c, gt_s, gt_y, det_c, det_s, det_y, scores, valid, t_level, d_level = _synthetic_frames(rng, B, T, D, K)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    match = jax.jit(jax.vmap(jax.vmap(lambda dc, ds, dy, sc, v, gc, gs, gy: metrics.match_frame(
+        Box(dc, ds, dy), sc, v, Box(gc, gs, gy), jnp.ones(gy.shape, bool), 0.7, "bev")[0])))
+    m = np.asarray(match(f32(det_c), f32(det_s), f32(det_y), f32(scores), jnp.asarray(valid), f32(gt_c), f32(gt_s),
+                         f32(gt_y)))
+    chex.assert_shape(m, (B, T, D))
+    detectable = rng.uniform(size=(B, T)) < 0.6
+    # non-detectable frames get confident false positives: they must not change the AP
+    far = ~detectable
+    scores_mod = scores.copy()
+    scores_mod[far] = 0.99
+    m_mod = m.copy()
+    m_mod[far] = -1
+    valid_mod = valid.copy()
+    valid_mod[far] = True
+    rec = {"det_match_bev": m_mod, "det_valid": valid_mod, "det_level": d_level, "target_level": t_level,
+           "det_scores": scores_mod}
+    for diff, name in ((1, "moderate"), (2, "hard")):
+        ap, ci, n_gt = evaluation.ap_with_ci(rec, detectable, diff, "bev", np.zeros((0, B)))
+        det_frames, gt_frames = [], []
+        for b in range(B):
+            for t in range(T):
+                if not detectable[b, t]:
+                    continue
+                det_frames.append({"boxes": Box(det_c[b, t], det_s[b, t], det_y[b, t]), "scores": scores[b, t],
+                                   "valid": valid[b, t], "levels": d_level[b, t]})
+                gt_frames.append({"boxes": Box(gt_c[b, t], gt_s[b, t], gt_y[b, t]),
+                                  "levels": np.array([t_level[b, t]] + [3] * K)})
+        ref = metrics.ap_r40(det_frames, gt_frames, difficulty=name, iou_threshold=0.7, mode="bev")
+        assert n_gt == int((t_level[detectable] <= diff).sum())
+        assert ap == pytest.approx(ref, abs=1e-9), name
+        assert ap > 0
+        # with every frame scored, the planted false positives lower the AP
+        ap_all, _, _ = evaluation.ap_with_ci(rec, np.ones((B, T), bool), diff, "bev", np.zeros((0, B)))
+        assert ap_all < ap
+    # bootstrap CI brackets are ordered and contain values in [0, 100]
+    W = evaluation.bootstrap_weights(B, 30, seed=0)
+    ap, ci, _ = evaluation.ap_with_ci(rec, detectable, 2, "bev", W)
+    assert 0 <= ci[0] <= ci[1] <= 100
+
+
+# ----------------------------------------------------------------------------- input validation
+
+
+def test_parse_methods_and_config_validation():
+    assert evaluation.parse_methods("CROA, pf,croa") == ("croa", "pf")
+    with pytest.raises(ValueError, match="unknown method"):
+        evaluation.parse_methods("croa,astar")
+    with pytest.raises(ValueError, match="no method"):
+        evaluation.parse_methods(" , ")
+    assert evaluation.chunk_sizes(20, 100, 1) == (1, 20)
+    assert evaluation.chunk_sizes(250, 100, 8) == (3, 88)
+    assert evaluation.chunk_sizes(3, 100, 8) == (1, 8)
+
+
+def _cli_main(argv, monkeypatch):
+    from croa_jax import cli
+
+    if "evaluate" not in cli.SUBCOMMANDS:  # the lead registers it; keep the test independent of that
+        monkeypatch.setitem(cli.SUBCOMMANDS, "evaluate", ("croa_jax.evaluation", "run the paper's evaluation"))
+    return cli.main(argv)
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--methods", "croa,astar"], "unknown method"),
+        (["--methods", ","], "no method"),
+        (["--runs", "0"], "--runs"),
+        (["--runs", "-3"], "--runs"),
+        (["--perception", "lidar"], "--perception"),
+        (["--time-limit", "0"], "--time-limit"),
+        (["--out", "FILE/sub"], "not a directory"),
+        (["--out", "FILE"], "not a directory"),
+        (["--out", "/proc/croa-jax-test/out"], "not writable"),
+    ],
+)
+def test_cli_bad_input_exit_code_2_nothing_written(extra, message, tmp_path, monkeypatch, capsys):
+    blocker = tmp_path / "blocker.txt"
+    blocker.write_text("a file, not a folder")
+    out = tmp_path / "results"
+    argv = ["evaluate", "--out", str(out), "--no-progress"]
+    argv += [str(blocker) + a[4:] if a.startswith("FILE") else a for a in extra]
+    before = sorted(p.name for p in tmp_path.iterdir())
+    rc = _cli_main(argv, monkeypatch)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert len(err.splitlines()) == 1 and "error" in err and message in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing written, no staging folder left
+    assert blocker.read_text() == "a file, not a folder"
