@@ -401,3 +401,31 @@ def test_bad_scan_input_raises_before_tracing(scenes):
     with pytest.raises(ValueError, match="origins"):
         L.cast_rays(scene, sc, sc.ego, jnp.zeros((4, 2)), jnp.zeros((4, 2)))
     assert L._scan_boxes_jit._cache_size() == before  # nothing was traced
+
+
+# --------------------------------------------------------------------------------------
+# The multilane layout (croa_jax.scenarios)
+# --------------------------------------------------------------------------------------
+
+
+def test_multilane_scene_reused_for_jittered_batch(scenes, scan_small):
+    """One scene from the nominal layout serves jittered draws; backends agree;
+    the start pose sees no target behind O0, the gap view pose does."""
+    from croa_jax import scenarios
+
+    nominal = scenarios.multilane_nominal()
+    scene = L.build_scene(nominal)
+    assert scene.meta == scenes[0].meta  # same K: the same static layout, same compiled scans
+    batch = scenarios.get_scenario("multilane")(jax.random.PRNGKey(4), 4)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    geoms = {}
+    for b in L.BACKENDS:
+        s = jax.vmap(scan_small[b])(batch, batch.ego, keys)
+        geoms[b] = np.asarray(s.geom_id)
+    np.testing.assert_array_equal(geoms["boxes"], geoms["mjx"])
+    cfg = L.LidarConfig()
+    key = jax.random.PRNGKey(0)
+    start = L.scan(scene, nominal, nominal.ego, cfg, key)
+    assert int(L.target_point_count(scene, start)) == 0
+    gap = L.scan(scene, nominal, jnp.array([25.0, 5.0, 0.0]), cfg, key)
+    assert int(L.target_point_count(scene, gap)) > L.DETECTABLE_POINTS
