@@ -261,6 +261,13 @@ class Scene:
     data: mjx.Data
     meta: SceneMeta = struct.field(pytree_node=False)
 
+    @classmethod
+    def from_meta(cls, meta: SceneMeta) -> "Scene":
+        """A boxes-only scene (no MJX arrays): enough for ``backend="boxes"``,
+        which reads only the static layout; e.g. to scan inside a jitted data
+        generator without carrying the model."""
+        return cls(model=None, data=None, meta=meta)
+
     @property
     def ego_body_id(self) -> int:
         return self.meta.ego_body_id
@@ -663,6 +670,8 @@ def cast_rays(
     _check_scenario(scenario, scene.meta.num_obstacles)
     _check_pose(ego_pose)
     origins, directions = jnp.asarray(origins), jnp.asarray(directions)
+    if backend == "mjx" and scene.model is None:
+        raise ValueError("backend='mjx' needs a scene from build_scene (this one has no MJX model)")
     if backend == "boxes":
         center, half, yaw_cs, ids = _hit_boxes_arrays(scene, scenario, ego_pose, exclude_ego=True)
         origins, directions = origins.astype(center.dtype), directions.astype(center.dtype)
@@ -867,7 +876,7 @@ def _scan_impl(scene: Scene, scenario: Scenario, ego_pose, key, config: LidarCon
 
 _scan_boxes_jit = jax.jit(
     lambda meta, scenario, ego_pose, key, config: _scan_impl(
-        Scene(model=None, data=None, meta=meta), scenario, ego_pose, key, config, "boxes"
+        Scene.from_meta(meta), scenario, ego_pose, key, config, "boxes"
     ),
     static_argnums=(0, 4),
 )
@@ -910,6 +919,8 @@ def scan(
         raise ValueError(f"scene must be a Scene from build_scene, got {type(scene).__name__}")
     _check_scenario(scenario, scene.meta.num_obstacles)
     _check_pose(ego_pose)
+    if backend == "mjx" and scene.model is None:
+        raise ValueError("backend='mjx' needs a scene from build_scene (this one has no MJX model)")
     if backend == "boxes":
         # the boxes kernel needs no MJX arrays: keep the large model pytree out of the call
         return _scan_boxes_jit(scene.meta, scenario, ego_pose, key, config)

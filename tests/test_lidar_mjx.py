@@ -429,3 +429,16 @@ def test_multilane_scene_reused_for_jittered_batch(scenes, scan_small):
     assert int(L.target_point_count(scene, start)) == 0
     gap = L.scan(scene, nominal, jnp.array([25.0, 5.0, 0.0]), cfg, key)
     assert int(L.target_point_count(scene, gap)) > L.DETECTABLE_POINTS
+
+
+def test_boxes_only_scene_from_meta(scenes, scan_small):
+    """Scene.from_meta (no MJX arrays) scans like the full scene with "boxes", refuses "mjx"."""
+    scene, scenarios = scenes
+    light = L.Scene.from_meta(scene.meta)
+    sc = scenarios[2]
+    key = jax.random.PRNGKey(0)
+    a = jax.jit(lambda s, p, k: L.scan(light, s, p, SMALL, k))(sc, sc.ego, key)
+    b = scan_small["boxes"](sc, sc.ego, key)
+    np.testing.assert_array_equal(np.asarray(a.geom_id), np.asarray(b.geom_id))
+    with pytest.raises(ValueError, match="mjx"):
+        L.scan(light, sc, sc.ego, SMALL, key, backend="mjx")
