@@ -196,6 +196,39 @@ def occluded_disc(p: jax.Array, z: jax.Array, centers: jax.Array, radii: jax.Arr
     return jnp.any(hits)
 
 
+_RADII = ("enclosing", "area", "inscribed")
+
+
+def obstacle_radii(boxes: Box, kind: str = "enclosing") -> jax.Array:
+    """Disc radii R_k that stand for box footprints in the disc model (eq. 4).
+
+    ``"enclosing"`` (the default of :func:`occlusion_probability`) is
+    ``geometry.disc_radius``, half the footprint diagonal: conservative, it
+    hides at least what the box hides, but for 5.1 × 2.0 m cars side by side
+    in adjacent lanes the discs (R ≈ 2.74 m, centres 3.5 m apart) overlap and
+    close the narrow gap of the multilane scenario. ``"area"`` is the disc of
+    equal area, ``sqrt(l w / π)``; ``"inscribed"`` is half the width (the
+    largest disc inside the box: optimistic, never hides what the box does not
+    hide within its width).
+
+    Args:
+        boxes: boxes with leading K.
+        kind: one of ``"enclosing"``, ``"area"``, ``"inscribed"``.
+
+    Returns:
+        (K,) radii.
+    """
+    if kind not in _RADII:
+        raise ValueError(f"kind must be one of {_RADII}, got {kind!r}")
+    _check_boxes(boxes)
+    lw = boxes.size[:, :2]
+    if kind == "enclosing":
+        return jax.vmap(geometry.disc_radius)(boxes)
+    if kind == "area":
+        return jnp.sqrt(lw[:, 0] * lw[:, 1] / jnp.pi)
+    return 0.5 * jnp.min(lw, axis=-1)
+
+
 def _check_boxes(boxes: Box) -> None:
     if np.ndim(boxes.yaw) != 1:
         raise ValueError(f"boxes must have exactly one leading dimension K, got yaw shape {np.shape(boxes.yaw)}")

@@ -52,20 +52,25 @@ def main(argv=None) -> None:
 
     @jax.jit
     def probabilities(points, samples, weights):
+        inscribed = sampling.obstacle_radii(sc.obstacles, "inscribed")
+
         def at(p):
             return (
                 sampling.occlusion_probability(p, samples, weights, sc.obstacles, model="disc"),
+                sampling.occlusion_probability(p, samples, weights, sc.obstacles, model="disc", radii=inscribed),
                 sampling.occlusion_probability(p, samples, weights, sc.obstacles, model="exact"),
             )
 
         return jax.vmap(at)(points)
 
-    disc, exact = probabilities(points, samples, weights)
+    disc, disc_small, exact = probabilities(points, samples, weights)
     print(f"multilane nominal: ego {np.asarray(sc.ego).tolist()}, target at {np.asarray(sc.target_mean).tolist()}, "
           f"K = {sc.num_obstacles}, M = {args.num_samples} samples (eq. 6 weights)")
-    print(f"{'candidate end point':<22} {'(x, y)':>14} {'C_occ disc':>11} {'C_occ exact':>12}")
-    for (name, xy), d, e in zip(CANDIDATES.items(), np.asarray(disc), np.asarray(exact)):
-        print(f"{name:<22} {str(xy):>14} {d:11.3f} {e:12.3f}")
+    print("C_occ with the disc model (eq. 4; enclosing discs R = half diagonal, and inscribed discs R = half width)")
+    print("and with the exact box model (segment sample -> ego vs obstacle boxes):")
+    print(f"{'candidate end point':<22} {'(x, y)':>14} {'disc':>8} {'disc R=w/2':>11} {'exact':>8}")
+    for (name, xy), d, ds, e in zip(CANDIDATES.items(), np.asarray(disc), np.asarray(disc_small), np.asarray(exact)):
+        print(f"{name:<22} {str(xy):>14} {d:8.3f} {ds:11.3f} {e:8.3f}")
 
     # a jittered batch: occlusion seen from each scenario's own start pose
     batch = scenarios.get_scenario("multilane")(key_batch, args.batch)

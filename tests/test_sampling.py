@@ -315,6 +315,23 @@ def test_occlusion_probability_disc_radii_and_shapes():
     assert 0.0 <= float(exact) <= float(default) + 1e-6  # the enclosing disc hides at least what the box hides
 
 
+def test_obstacle_radii():
+    sc = scenarios.multilane_nominal()
+    f = jax.jit(sampling.obstacle_radii, static_argnums=1)
+    enc, area, ins = (np.asarray(f(sc.obstacles, k)) for k in ("enclosing", "area", "inscribed"))
+    for r in (enc, area, ins):
+        chex.assert_shape(r, (6,))
+    np.testing.assert_allclose(enc, 0.5 * np.hypot(5.1, 2.0), rtol=1e-6)
+    np.testing.assert_allclose(np.pi * area**2, 5.1 * 2.0, rtol=1e-6)
+    np.testing.assert_allclose(ins, 1.0, rtol=1e-6)
+    with pytest.raises(ValueError):
+        sampling.obstacle_radii(sc.obstacles, "huge")
+    # the enclosing discs of the two close obstacles overlap (the disc model closes the gap),
+    # the inscribed ones leave it open
+    gap = float(jnp.linalg.norm(sc.obstacles.center[0, :2] - sc.obstacles.center[1, :2]))
+    assert enc[0] + enc[1] > gap > ins[0] + ins[1]
+
+
 # ----------------------------------------------------------------------------- smooth relaxation
 
 

@@ -179,6 +179,11 @@ def test_bad_batch_size(bad):
         scenarios.one_obstacle(jax.random.PRNGKey(0), bad)
 
 
+def test_typed_key():
+    sc = scenarios.multilane(jax.random.key(0), 8)
+    chex.assert_shape(sc.ego, (8, 3))
+
+
 def test_bad_key_and_candidates():
     with pytest.raises(ValueError):
         scenarios.multilane(jax.random.split(jax.random.PRNGKey(0), 3), 4)
