@@ -122,7 +122,7 @@ def bench_multilane(repeats: int) -> None:
     emit("lidar_multilane_speedup_vs_mjx", speedup, "x", None, None, ">= 10", speedup >= 10)
 
 
-def bench_throughput(scene_counts, box_counts, mjx_channels: int, repeats: int, backends) -> None:
+def bench_throughput(scene_counts, box_counts, mjx_channels: int, repeats: int, backends, mjx_max_scenes: int) -> None:
     key = jax.random.PRNGKey(0)
     for nb in box_counts:
         batch_all = random_scenarios(nb, max(scene_counts))
@@ -130,6 +130,8 @@ def bench_throughput(scene_counts, box_counts, mjx_channels: int, repeats: int, 
         for backend in backends:
             cfg = L.LidarConfig() if backend == "boxes" else L.LidarConfig(channels=mjx_channels)
             for b in scene_counts:
+                if backend == "mjx" and b > mjx_max_scenes:
+                    continue  # mjx.ray's per-geom temporaries grow as scenes × rays × geoms
                 batch = batch_all[:b]
                 keys = jax.random.split(key, b)
 
@@ -150,11 +152,14 @@ def main(argv=None) -> None:
     p.add_argument("--boxes", type=int, nargs="+", default=[16, 64])
     p.add_argument("--backends", nargs="+", default=list(L.BACKENDS), choices=list(L.BACKENDS))
     p.add_argument("--mjx-channels", type=int, default=16)
+    p.add_argument("--mjx-max-scenes", type=int, default=8)
     p.add_argument("--repeats", type=int, default=20)
     args = p.parse_args(argv)
     bench_multilane(args.repeats)
     if not args.quick:
-        bench_throughput(args.scenes, args.boxes, args.mjx_channels, args.repeats, args.backends)
+        bench_throughput(
+            args.scenes, args.boxes, args.mjx_channels, args.repeats, args.backends, args.mjx_max_scenes
+        )
 
 
 if __name__ == "__main__":

@@ -42,10 +42,17 @@ Backends of :func:`scan`:
 - ``"mjx"``: ``jax.vmap`` of ``mjx.ray`` with ``bodyexclude`` = the ego body.
 - ``"boxes"``: a kernel specialised to yaw-rotated boxes plus the ground
   plane. One ray against one box is a slab test in the box frame (the ray is
-  rotated by −yaw; the z slab stays axis-aligned); the kernel is vmapped over
-  rays with a static loop over the boxes that keeps a running minimum. It
-  reads the same geom frames and sizes as the ``"mjx"`` backend and skips the
-  ego's geoms. It is much faster (see ``benchmarks/bench_lidar.py``).
+  rotated by −yaw; the z slab stays axis-aligned): :func:`ray_box_distance`,
+  used by :func:`cast_rays` for arbitrary rays. For the lidar pattern the
+  test factorises: in the horizontal range ``s = t cos e`` the ray point is
+  ``o + s (cos φ, sin φ, tan e)``, so a box's x / y slab interval depends on
+  the azimuth φ alone and its z slab interval on the elevation e alone. They
+  are tabulated per box ((K + 1) × (P + C) work), and the per-ray kernel
+  (vmapped over the P azimuths of a ring, ``lax.map`` over the C rings)
+  intersects the intervals with a static loop over the boxes that keeps a
+  running minimum. The ego's geoms are skipped. Both forms read the same
+  geom frames and sizes as the ``"mjx"`` backend and are much faster (see
+  ``benchmarks/bench_lidar.py``).
 
 Both return, per ray, the distance (``inf`` for a miss or beyond ``range``),
 the geom id in the model's own numbering (−1 for a miss) and the hit point in
@@ -326,7 +333,7 @@ def _check_pose(ego_pose) -> None:
 
 
 def _fmt(v) -> str:
-    return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
+    return " ".join(repr(float(x)) for x in np.ravel(v))  # round-trip exact
 
 
 def _yaw_quat(yaw) -> np.ndarray:

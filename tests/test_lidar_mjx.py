@@ -165,6 +165,21 @@ def test_cast_rays_both_backends_match_mj_ray(scenes):
     assert n_box_hits > 500  # the rays do exercise the boxes, not just the ground
 
 
+def test_boxes_kernel_float64_matches_mj_ray_tightly(x64, scenes):
+    """In float64 the boxes kernel equals mj_ray to 1e-9 m at every range."""
+    scene, _ = scenes
+    rng = np.random.default_rng(5)
+    sc = random_scenario(rng)
+    assert sc.obstacles.center.dtype == jnp.float64
+    origins = outside_points(rng, sc, 2000)
+    dirs = rng.normal(size=(2000, 3))
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    dist, gid = jax.jit(lambda s, p, o, v: L.cast_rays(scene, s, p, o, v))(sc, sc.ego, jnp.asarray(origins), jnp.asarray(dirs))
+    assert dist.dtype == jnp.float64
+    ref_dist, ref_gid = reference_rays(scene, sc, sc.ego, origins, dirs)
+    assert_rays_match(dist, gid, ref_dist, ref_gid, tol=1e-9, far=np.inf)
+
+
 def test_scan_both_backends_match_mj_ray(scenes, scan_small):
     """Every ray of a 4,096-ray scan, 3 scenes, random ego poses."""
     scene, scenarios = scenes
