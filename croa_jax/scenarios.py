@@ -191,6 +191,8 @@ def _check_key(key) -> None:
 
 
 def _target_cov(target_var, dtype) -> jax.Array:
+    if isinstance(target_var, jax.core.Tracer):  # traced: no value checks
+        return jnp.diag(jnp.broadcast_to(jnp.asarray(target_var, dtype=dtype), (2,)))
     var = np.asarray(target_var, dtype=float)
     if var.shape == ():
         var = np.full((2,), float(var))

@@ -179,9 +179,12 @@ def test_bad_batch_size(bad):
         scenarios.one_obstacle(jax.random.PRNGKey(0), bad)
 
 
-def test_typed_key():
+def test_typed_key_and_traced_variance():
     sc = scenarios.multilane(jax.random.key(0), 8)
     chex.assert_shape(sc.ego, (8, 3))
+    cov = jax.jit(lambda v: scenarios.multilane(jax.random.PRNGKey(0), 8, target_var=v).target_cov)(jnp.float32(0.5))
+    chex.assert_shape(cov, (8, 2, 2))
+    np.testing.assert_allclose(np.asarray(cov[0]), 0.5 * np.eye(2))
 
 
 def test_bad_key_and_candidates():
