@@ -38,7 +38,10 @@ end to end in one lane: a sight line through a 1.5 m end-to-end gap between
 two 2 m wide cars must cross the lane at more than 53° (|dx/dy| ≤ 0.75), so
 it would only ever reach ego positions within a few metres of the target's
 x. The side-by-side gap is a 5.1 m long, 1.5 m wide corridor along the road,
-which gives the long, narrow view band described above.
+which gives the long, narrow view band described above. The band exists for
+the exact (box) occlusion model and for discs up to R ≈ 1.5 m; the enclosing
+discs of ``geometry.disc_radius`` (R ≈ 2.74 m) overlap and close it (see
+``sampling.obstacle_radii``).
 
 Randomisation: each vehicle's x and y (ego, target, obstacles) get an
 independent uniform offset in [−j, j] (j = 2 m for "multilane"). The y offset
