@@ -24,9 +24,15 @@ method, so comparisons are paired), a closed loop runs in ticks of
 5. **act** — the ego moves by forward Euler over ``tick_dt``
    (:func:`croa_jax.kinematics.step`).
 
-A run ends when the ego reaches the stand-off distance from the target (the
-planner's own criterion) or at ``time_limit``; frames after the end are
-*inactive* and excluded from every metric. The collision metric always uses
+A run ends when the ego centre comes within ``reach_distance`` (10 m, as
+:class:`croa_jax.rollout.SimConfig`) of the target centre, when it has stood
+still for ``stuck_time`` (3 s: a standing ego in a static scene only repeats
+its last frame, so the time limit would merely multiply that frame), or at
+``time_limit`` (20 s); frames after the end are *inactive* and excluded from
+every metric. Runs that do not reach the target are ``stuck_runs``.
+(The loop is this module's own rather than :func:`croa_jax.rollout.simulate`
+because perception here is stateful — tracker and obstacle memory — and runs
+at every tick, not only at planning instants.) The collision metric always uses
 ground truth: the ego box overlapping any obstacle or the target box.
 
 Per-frame record (:class:`FrameRecord`): ego pose, control, target points
@@ -394,6 +400,11 @@ class EvaluationConfig:
         time_limit: a run ends at this time (s) if the target is not reached.
         reach_distance: a run ends when the ego centre is within this distance (m)
             of the true target centre (as ``rollout.SimConfig.reach_distance``).
+        stuck_time: a run also ends, as *stuck*, once the applied speed has stayed
+            below ``stuck_speed`` for this many seconds (the scene is static, so a
+            standing ego only repeats the same frame); 0 disables it, so runs
+            that never reach the target last until ``time_limit``.
+        stuck_speed: speed (m/s) under which the ego counts as standing.
         lidar: the evaluation lidar (``lidar_mjx.LidarConfig``).
         tracker: association / tracking settings (``perception.TrackerConfig``).
         planner: the planners' shared ``planner.PlannerConfig``.
@@ -414,6 +425,8 @@ class EvaluationConfig:
     plan_every: int = 3
     time_limit: float = 20.0
     reach_distance: float = 10.0
+    stuck_time: float = 3.0
+    stuck_speed: float = 0.1
     lidar: Any = dataclasses.field(default_factory=_default_lidar)
     tracker: TrackerConfig = TrackerConfig()
     planner: Any = dataclasses.field(default_factory=_default_planner)
@@ -441,6 +454,10 @@ class EvaluationConfig:
         if not (isinstance(self.reach_distance, (int, float)) and math.isfinite(self.reach_distance)
                 and self.reach_distance > 0):
             raise ValueError(f"reach_distance must be a finite positive number, got {self.reach_distance!r}")
+        for name in ("stuck_time", "stuck_speed"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
         for name in ("plan_every", "segment_periods", "max_batch"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
@@ -568,6 +585,7 @@ class LoopCarry:
         planner: the planner's state.
         track: the target track; memory: the obstacle memory.
         done: () bool run ended; reached: () bool target reached; reach_time: () seconds.
+        still_time: () seconds the ego has been standing; stuck: () bool run ended as stuck.
         risk: () bool safety flag of the latest plan.
         key: PRNG key of the run's sensing noise.
     """
@@ -581,6 +599,8 @@ class LoopCarry:
     done: jax.Array
     reached: jax.Array
     reach_time: jax.Array
+    still_time: jax.Array
+    stuck: jax.Array
     risk: jax.Array
     key: jax.Array
 
@@ -652,6 +672,8 @@ def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Det
     max_det = detector.max_detections if use_det else 1
     num_ticks = cfg.num_ticks
     reach_dist = cfg.reach_distance
+    # KITTI's virtual camera for the difficulty levels, at the lidar, looking along ego +x
+    camera = metrics.VirtualCamera(position=(0.0, 0.0, float(cfg.lidar.mount_height)))
 
     def init(scenario: Scenario, key):
         k_plan, k_sense = jax.random.split(key)
@@ -667,6 +689,8 @@ def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Det
             done=jnp.zeros((), bool),
             reached=jnp.zeros((), bool),
             reach_time=jnp.full((), jnp.nan, dtype),
+            still_time=jnp.zeros((), dtype),
+            stuck=jnp.zeros((), bool),
             risk=jnp.zeros((), bool),
             key=k_sense,
         )
@@ -691,8 +715,8 @@ def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Det
         tgt_ego = perception.boxes_to_ego(jax.tree_util.tree_map(lambda a: a[None], scenario.target), pose)
         obs_ego = perception.boxes_to_ego(scenario.obstacles, pose)
         visible = n_target.astype(dtype) / jnp.maximum(n_alone, 1).astype(dtype)
-        t_level = metrics.box_levels(tgt_ego, visible[None])[0]
-        d_level = metrics.box_levels(d_boxes, jnp.ones(d_scores.shape, dtype))
+        t_level = metrics.box_levels(tgt_ego, visible[None], camera)[0]
+        d_level = metrics.box_levels(d_boxes, jnp.ones(d_scores.shape, dtype), camera)
         gt_all = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), tgt_ego, obs_ego)
         gt_valid = jnp.ones(gt_all.yaw.shape, bool)
         m_bev, _ = metrics.match_frame(d_boxes, d_scores, d_valid, gt_all, gt_valid, cfg.iou_threshold, "bev")
@@ -755,9 +779,12 @@ def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Det
         dist = jnp.linalg.norm(new_pose[:2] - scenario.target.center[:2])
         reached_now = ~carry.done & (dist <= reach_dist)
         reach_time = jnp.where(reached_now, tick.astype(new_pose.dtype) * cfg.tick_dt, carry.reach_time)
-        done = carry.done | reached_now | (tick >= num_ticks)
+        standing = jnp.abs(control[0]) < cfg.stuck_speed
+        still = jnp.where(standing, carry.still_time + cfg.tick_dt, 0.0)
+        stuck_now = ~carry.done & ~reached_now & (cfg.stuck_time > 0) & (still >= cfg.stuck_time - 1e-6)
+        done = carry.done | reached_now | stuck_now | (tick >= num_ticks)
         carry = carry.replace(tick=tick, pose=new_pose, done=done, reached=carry.reached | reached_now,
-                              reach_time=reach_time)
+                              reach_time=reach_time, still_time=still, stuck=carry.stuck | stuck_now)
         return carry, rec.replace(control=control)
 
     def period(carry: LoopCarry, scenario: Scenario, det_params):
@@ -880,6 +907,7 @@ class MethodRunner:
         runs = {
             "reached": np.asarray(jax.device_get(carry.reached)),
             "time_to_target": np.asarray(jax.device_get(carry.reach_time)),
+            "stuck_stop": np.asarray(jax.device_get(carry.stuck)),
         }
         return frames, runs
 
@@ -894,7 +922,8 @@ def get_runner(method: str, cfg: EvaluationConfig, scene, detector: Detector | N
     "boxes" lidar backend reads only the scene's static layout, so scenes of the
     same layout share a runner.
     """
-    key = (method, cfg, scene.meta, id(detector) if detector is not None else None,
+    loop_cfg = dataclasses.replace(cfg, n_boot=1, n_boot_ap=0, ci_level=0.95, max_batch=1)  # host-only fields
+    key = (method, loop_cfg, scene.meta, id(detector) if detector is not None else None,
            tuple(d.id for d in mesh.devices.reshape(-1)))
     runner = _RUNNERS.get(key)
     if runner is None or runner.detector is not detector:
@@ -1102,6 +1131,7 @@ def summarize(result: dict, config: EvaluationConfig, seed: int = 0) -> dict:
         res["collisions"] = s["collisions"]
         res["collision_frames"] = s["collision_frames"]
         res["stuck_runs"] = s["stuck_runs"]
+        res["stuck_stops"] = int(np.asarray(ru["stuck_stop"], bool).sum())
         act = np.asarray(fr["active"], bool)
         res["min_clearance"] = _num(np.min(np.where(act, fr["clearance"], np.inf))) if act.any() else None
         res["safety_stops"] = int((np.asarray(fr["collision_risk"], bool) & act).sum())
@@ -1374,7 +1404,8 @@ def run(args) -> int:
             "target_points_top15": "85th percentile of target points per frame",
             "ci95": "95 % percentile cluster bootstrap over runs",
             "collisions": "runs whose ego box overlapped a ground-truth box in some frame",
-            "stuck_runs": "runs that did not reach the target within the time limit",
+            "stuck_runs": "runs that did not reach the target (stood still for stuck_time s, or hit the time limit)",
+            "stuck_stops": "runs ended by the standing rule (subset of stuck_runs)",
         },
         "config": cfg.to_dict(),
         "machine": machine_info(),
