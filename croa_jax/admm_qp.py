@@ -1,0 +1,808 @@
+"""Dense ADMM quadratic-programme solver in pure JAX (OSQP, Stellato et al. 2020).
+
+Problem (SPEC §5, the MPC QP and the box-distance QP)::
+
+    minimise    ½ xᵀ P x + qᵀ x
+    subject to  l ≤ A x ≤ u
+
+Notation: ``x`` is ``(n,)``, ``P`` is ``(n, n)`` symmetric positive
+semi-definite (it is symmetrised as ``(P + Pᵀ)/2``), ``A`` is ``(m, n)``,
+``l, u`` are ``(m,)`` with ``l ≤ u`` (``l = u`` for equality rows, ``±inf``
+for missing bounds). ``z = A x`` is the constraint value and ``y`` is the
+``(m,)`` multiplier of ``l ≤ z ≤ u`` (``y > 0`` at an active upper bound,
+``y < 0`` at an active lower bound), so the KKT conditions read
+``P x + q + Aᵀ y = 0``, ``z = A x``, ``z ∈ [l, u]``, ``y ∈ N_[l,u](z)``.
+
+Algorithm: the ADMM of Stellato et al., "OSQP: an operator splitting solver
+for quadratic programs", Math. Prog. Comp. 2020, Algorithm 1, with
+
+* Ruiz equilibration of the KKT matrix and cost scaling (paper §5.1);
+* a per-row step ``ρ_i`` (larger on equality rows, tiny on free rows);
+* over-relaxation ``α``;
+* the reduced linear system ``(P + σI + Aᵀ diag(ρ) A) x̃ = σx − q + Aᵀ(ρz − y)``,
+  factorised densely by Cholesky (right for n ≤ ~200);
+* termination on the unscaled residuals (paper §3.4, eq. 24) and primal / dual
+  infeasibility certificates (paper §3.4, eqs. 25–26);
+* adaptive ρ (paper §5.2) applied between fixed-length *segments* of
+  ``check_every`` iterations. A segment factorises once and then iterates, so
+  the loop stays a plain ``lax.while_loop`` that is cheap under ``vmap``
+  (refactorising inside ``lax.cond`` per iteration would run both branches
+  every iteration once batched);
+* solution polishing (paper §4): a regularised KKT solve on the active set
+  guessed from ``y`` with iterative refinement, accepted only if it does not
+  worsen the residuals and has multipliers of the right sign.
+
+Under ``vmap`` the ``while_loop`` runs until the slowest problem of the batch
+has finished (finished problems are frozen); ``iterations`` reports each
+problem's own count (a multiple of ``check_every``). Warm starts (the MPC's
+normal case) are where iterations are saved.
+
+Differentiation (``settings.differentiation``):
+
+* ``"implicit"`` (default): reverse-mode gradients of ``x`` and ``y`` (and
+  ``z``, ``objective``) with respect to ``P, q, A, l, u`` by implicit
+  differentiation of the KKT system restricted to the active set read from
+  ``y`` (fixed shape, masked, so it vmaps), via ``jax.custom_vjp``. Active
+  set: row ``i`` is lower-active if ``z_i − l_i < −y_i``, upper-active if
+  ``u_i − z_i < y_i`` (OSQP's polishing rule, in the scaled problem), and
+  equality rows are always active. When the active set is degenerate (an
+  active row with ``y_i = 0``, or linearly dependent active rows with
+  singular ``P``) the solution map is not differentiable; the gradient
+  returned is then the one of the KKT system with the chosen active set
+  (a one-sided / generalised gradient), computed with a tiny regularisation.
+  Only reverse mode is defined (``jax.grad``, ``jax.vjp``, ``jax.jacrev``).
+* ``"unroll"``: automatic differentiation through exactly ``max_iter``
+  iterations (``lax.scan`` over segments, no early exit, no polishing).
+  Accurate gradients need a few hundred iterations; kept for comparison.
+
+Status codes are module constants: ``SOLVED``, ``MAX_ITER``,
+``PRIMAL_INFEASIBLE``, ``DUAL_INFEASIBLE``, ``NON_CONVEX``. A concrete non-PSD
+``P`` raises ``ValueError`` eagerly; a traced one is reported with status
+``NON_CONVEX`` (detected by a Cholesky factorisation of ``P + εI``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+# ----------------------------------------------------------------------------
+# Status codes
+# ----------------------------------------------------------------------------
+RUNNING = 0
+SOLVED = 1
+MAX_ITER = 2
+PRIMAL_INFEASIBLE = 3
+DUAL_INFEASIBLE = 4
+NON_CONVEX = 5
+
+STATUS_NAMES = {
+    RUNNING: "running",
+    SOLVED: "solved",
+    MAX_ITER: "max_iter",
+    PRIMAL_INFEASIBLE: "primal_infeasible",
+    DUAL_INFEASIBLE: "dual_infeasible",
+    NON_CONVEX: "non_convex",
+}
+
+_INF_BOUND = 1e20  # |bound| ≥ this counts as infinite
+_MIN_SCALING = 1e-4
+_MAX_SCALING = 1e4
+_RHO_TOL_EQ = 1e-6  # u − l below this (relative) marks an equality row
+
+
+@dataclasses.dataclass(frozen=True)
+class ADMMSettings:
+    """Solver settings (static; hashable, so they may be closed over by ``jit``).
+
+    Attributes:
+        eps_abs: absolute tolerance of the primal and dual residuals.
+        eps_rel: relative tolerance of the primal and dual residuals.
+        eps_prim_inf: tolerance of the primal infeasibility certificate.
+        eps_dual_inf: tolerance of the dual infeasibility certificate.
+        max_iter: maximum ADMM iterations (rounded up to a multiple of
+            ``check_every``).
+        rho: initial step ``ρ`` of inequality rows (of the scaled problem).
+        sigma: proximal term ``σ`` on x; ``None`` → 1e-6 in float64, 1e-4 in
+            float32 (the float32 value keeps the Cholesky solve stable).
+        alpha: over-relaxation ``α ∈ (0, 2)``.
+        rho_eq_scale: ``ρ`` multiplier on equality rows; ``None`` → 1e3 in
+            float64, 1e2 in float32.
+        rho_min, rho_max: clip range of the adaptive ``ρ``.
+        adaptive_rho: adapt ``ρ`` between segments (paper §5.2).
+        adaptive_rho_tolerance: change ``ρ`` only if the estimate differs by
+            more than this factor.
+        check_every: segment length: iterations between termination checks,
+            ρ updates and refactorisations.
+        scaling: number of Ruiz equilibration passes (0 disables scaling).
+        polish: polish the solution on the guessed active set.
+        polish_delta: regularisation of the polishing / gradient KKT solves;
+            ``None`` → 1e-7 in float64, 1e-4 in float32.
+        polish_refine_iter: iterative-refinement steps of those solves.
+        differentiation: ``"implicit"`` or ``"unroll"`` (see module doc).
+    """
+
+    eps_abs: float = 1e-5
+    eps_rel: float = 1e-5
+    eps_prim_inf: float = 1e-5
+    eps_dual_inf: float = 1e-5
+    max_iter: int = 4000
+    rho: float = 0.1
+    sigma: Optional[float] = None
+    alpha: float = 1.6
+    rho_eq_scale: Optional[float] = None
+    rho_min: float = 1e-6
+    rho_max: float = 1e6
+    adaptive_rho: bool = True
+    adaptive_rho_tolerance: float = 5.0
+    check_every: int = 25
+    scaling: int = 10
+    polish: bool = True
+    polish_delta: Optional[float] = None
+    polish_refine_iter: int = 3
+    differentiation: str = "implicit"
+
+    def __post_init__(self):
+        for name in ("eps_abs", "eps_rel"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be a finite number ≥ 0, got {getattr(self, name)}")
+        if self.eps_abs == 0 and self.eps_rel == 0:
+            raise ValueError("eps_abs and eps_rel cannot both be 0")
+        for name in ("eps_prim_inf", "eps_dual_inf", "rho", "rho_min", "rho_max"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)}")
+        for name in ("sigma", "rho_eq_scale", "polish_delta"):
+            v = getattr(self, name)
+            if v is not None and not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be None or a finite number > 0, got {v}")
+        if not self.rho_min <= self.rho <= self.rho_max:
+            raise ValueError(f"need rho_min ≤ rho ≤ rho_max, got {self.rho_min}, {self.rho}, {self.rho_max}")
+        if not 0 < self.alpha < 2:
+            raise ValueError(f"alpha must lie in (0, 2), got {self.alpha}")
+        if int(self.max_iter) != self.max_iter or self.max_iter < 1:
+            raise ValueError(f"max_iter must be a positive integer, got {self.max_iter}")
+        if int(self.check_every) != self.check_every or self.check_every < 1:
+            raise ValueError(f"check_every must be a positive integer, got {self.check_every}")
+        if int(self.scaling) != self.scaling or self.scaling < 0:
+            raise ValueError(f"scaling must be an integer ≥ 0, got {self.scaling}")
+        if int(self.polish_refine_iter) != self.polish_refine_iter or self.polish_refine_iter < 0:
+            raise ValueError(f"polish_refine_iter must be an integer ≥ 0, got {self.polish_refine_iter}")
+        if not self.adaptive_rho_tolerance >= 1:
+            raise ValueError(f"adaptive_rho_tolerance must be ≥ 1, got {self.adaptive_rho_tolerance}")
+        if self.differentiation not in ("implicit", "unroll"):
+            raise ValueError(f"differentiation must be 'implicit' or 'unroll', got {self.differentiation!r}")
+
+    @property
+    def num_segments(self) -> int:
+        """Number of segments of ``check_every`` iterations covering ``max_iter``."""
+        return -(-int(self.max_iter) // int(self.check_every))
+
+    def sigma_for(self, dtype) -> float:
+        if self.sigma is not None:
+            return self.sigma
+        return 1e-6 if jnp.dtype(dtype) == jnp.float64 else 1e-4
+
+    def rho_eq_scale_for(self, dtype) -> float:
+        if self.rho_eq_scale is not None:
+            return self.rho_eq_scale
+        return 1e3 if jnp.dtype(dtype) == jnp.float64 else 1e2
+
+    def polish_delta_for(self, dtype) -> float:
+        if self.polish_delta is not None:
+            return self.polish_delta
+        return 1e-7 if jnp.dtype(dtype) == jnp.float64 else 1e-4
+
+
+class QPInit(NamedTuple):
+    """Warm start (unscaled). ``rho`` optionally restarts the adaptive ρ.
+
+    Attributes:
+        x: (n,) primal guess.
+        z: (m,) constraint-value guess (≈ A x).
+        y: (m,) multiplier guess.
+        rho: () or None, initial ρ of inequality rows (e.g. a previous
+            solution's ``rho``).
+    """
+
+    x: jax.Array
+    z: jax.Array
+    y: jax.Array
+    rho: Optional[jax.Array] = None
+
+
+class QPSolution(NamedTuple):
+    """Result of :func:`solve_qp`.
+
+    Attributes:
+        x: (n,) primal solution.
+        y: (m,) multipliers of ``l ≤ A x ≤ u``.
+        z: (m,) constraint values (``≈ A x``, inside ``[l, u]``).
+        status: () int32 status code (``SOLVED``, ``MAX_ITER``, ...).
+        iterations: () int32 ADMM iterations run.
+        primal_residual: () ``‖A x − z‖∞`` (unscaled).
+        dual_residual: () ``‖P x + q + Aᵀ y‖∞`` (unscaled).
+        objective: () ``½ xᵀ P x + qᵀ x``.
+        rho: () final ρ of inequality rows (scaled problem; reuse in warm starts).
+        polished: () bool, whether the polished solution was accepted.
+        certificate: (m,) primal infeasibility certificate ``δy`` when
+            ``status == PRIMAL_INFEASIBLE``; otherwise the last ``δy``.
+    """
+
+    x: jax.Array
+    y: jax.Array
+    z: jax.Array
+    status: jax.Array
+    iterations: jax.Array
+    primal_residual: jax.Array
+    dual_residual: jax.Array
+    objective: jax.Array
+    rho: jax.Array
+    polished: jax.Array
+    certificate: jax.Array
+
+
+class _Scaled(NamedTuple):
+    """Scaled problem: P̂ = c D P D, q̂ = c D q, Â = E A D, l̂ = E l, û = E u."""
+
+    P: jax.Array  # (n, n)
+    q: jax.Array  # (n,)
+    A: jax.Array  # (m, n)
+    l: jax.Array  # (m,)
+    u: jax.Array  # (m,)
+    D: jax.Array  # (n,) variable scaling
+    E: jax.Array  # (m,) constraint scaling
+    c: jax.Array  # () cost scaling
+    rho_w: jax.Array  # (m,) per-row ρ weight (1 ineq, eq_scale eq, tiny free)
+    M: jax.Array  # (n, n) Âᵀ diag(rho_w) Â
+
+
+class _State(NamedTuple):
+    """ADMM state of one problem (scaled variables)."""
+
+    x: jax.Array  # (n,)
+    z: jax.Array  # (m,)
+    y: jax.Array  # (m,)
+    rho: jax.Array  # () ρ of inequality rows
+    it: jax.Array  # () int32 iterations done
+    status: jax.Array  # () int32
+    dy: jax.Array  # (m,) last δy (unscaled)
+    prim_res: jax.Array  # () unscaled primal residual
+    dual_res: jax.Array  # () unscaled dual residual
+
+
+# ----------------------------------------------------------------------------
+# Validation
+# ----------------------------------------------------------------------------
+def _is_traced(*arrays) -> bool:
+    return any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(arrays))
+
+
+def validate_qp(P, q, A, l, u, *, psd_tol: float = 1e-9) -> None:
+    """Raise ``ValueError`` on malformed concrete QP data (batched data allowed).
+
+    Checks shapes (``P`` square ``(..., n, n)``, ``q (..., n)``, ``A (..., m, n)``,
+    ``l, u (..., m)``), NaN / inf in ``P, q, A``, NaN in ``l, u``, ``l ≤ u``,
+    and positive semi-definiteness of ``P`` (smallest eigenvalue of the
+    symmetrised ``P`` ≥ ``−psd_tol · max(1, ‖P‖)``). Traced arguments are
+    skipped (their values are unknown at trace time).
+    """
+    if _is_traced(P, q, A, l, u):
+        return
+    P, q, A, l, u = (np.asarray(a) for a in (P, q, A, l, u))
+    if P.ndim < 2 or P.shape[-1] != P.shape[-2]:
+        raise ValueError(f"P must be square (..., n, n), got shape {P.shape}")
+    n = P.shape[-1]
+    batch = P.shape[:-2]
+    if q.shape != batch + (n,):
+        raise ValueError(f"q must have shape {batch + (n,)} to match P {P.shape}, got {q.shape}")
+    if A.ndim != P.ndim or A.shape[:-2] != batch or A.shape[-1] != n:
+        raise ValueError(f"A must have shape {batch} + (m, {n}), got {A.shape}")
+    m = A.shape[-2]
+    if l.shape != batch + (m,) or u.shape != batch + (m,):
+        raise ValueError(f"l and u must have shape {batch + (m,)}, got {l.shape} and {u.shape}")
+    for name, a in (("P", P), ("q", q), ("A", A)):
+        if not np.issubdtype(a.dtype, np.number):
+            raise ValueError(f"{name} must be numeric, got dtype {a.dtype}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} contains NaN or inf")
+    for name, a in (("l", l), ("u", u)):
+        if np.any(np.isnan(a)):
+            raise ValueError(f"{name} contains NaN")
+    if np.any(l > u):
+        i = np.argwhere(l > u)[0]
+        raise ValueError(f"infeasible bounds: l > u at index {tuple(i)} ({l[tuple(i)]} > {u[tuple(i)]})")
+    if n > 0:
+        Ps = 0.5 * (P + np.swapaxes(P, -1, -2)).astype(np.float64)
+        lam_min = np.linalg.eigvalsh(Ps)[..., 0]
+        scale = np.maximum(1.0, np.abs(Ps).max(axis=(-1, -2)))
+        if np.any(lam_min < -psd_tol * scale):
+            raise ValueError(
+                f"P is not positive semi-definite (smallest eigenvalue {lam_min.min():.3e}); "
+                "the QP is non-convex"
+            )
+
+
+# ----------------------------------------------------------------------------
+# Scaling
+# ----------------------------------------------------------------------------
+def _scale(P, q, A, l, u, settings: ADMMSettings) -> _Scaled:
+    """Ruiz equilibration of [[P, Aᵀ], [A, 0]] and cost scaling (OSQP §5.1)."""
+    n, m = q.shape[0], l.shape[0]
+    dtype = q.dtype
+    D = jnp.ones((n,), dtype)
+    E = jnp.ones((m,), dtype)
+    c = jnp.ones((), dtype)
+    Ps, qs, As = P, q, A
+
+    def safe_inv_sqrt(v):
+        v = jnp.where(v < _MIN_SCALING, 1.0, v)
+        v = jnp.clip(v, _MIN_SCALING, _MAX_SCALING)
+        return 1.0 / jnp.sqrt(v)
+
+    for _ in range(int(settings.scaling)):
+        # column norms of the KKT matrix
+        col_x = jnp.maximum(jnp.max(jnp.abs(Ps), axis=0, initial=0.0), jnp.max(jnp.abs(As), axis=0, initial=0.0))
+        col_z = jnp.max(jnp.abs(As), axis=1, initial=0.0)
+        dD = safe_inv_sqrt(col_x)
+        dE = safe_inv_sqrt(col_z)
+        Ps = dD[:, None] * Ps * dD[None, :]
+        As = dE[:, None] * As * dD[None, :]
+        qs = dD * qs
+        D = D * dD
+        E = E * dE
+        # cost scaling
+        pnorm = jnp.mean(jnp.max(jnp.abs(Ps), axis=0, initial=0.0)) if n > 0 else jnp.zeros((), dtype)
+        qnorm = jnp.max(jnp.abs(qs), initial=0.0)
+        g = jnp.maximum(pnorm, qnorm)
+        g = jnp.where(g < _MIN_SCALING, 1.0, g)
+        g = 1.0 / jnp.clip(g, _MIN_SCALING, _MAX_SCALING)
+        Ps = g * Ps
+        qs = g * qs
+        c = c * g
+
+    ls = jnp.where(l <= -_INF_BOUND, -jnp.inf, E * l)
+    us = jnp.where(u >= _INF_BOUND, jnp.inf, E * u)
+    free = (l <= -_INF_BOUND) & (u >= _INF_BOUND)
+    eq = jnp.isfinite(l) & jnp.isfinite(u) & ((u - l) <= _RHO_TOL_EQ * jnp.maximum(1.0, jnp.abs(l)))
+    eq_scale = settings.rho_eq_scale_for(dtype)
+    rho_w = jnp.where(free, settings.rho_min / settings.rho, jnp.where(eq, eq_scale, 1.0)).astype(dtype)
+    M = As.T @ (rho_w[:, None] * As)
+    return _Scaled(P=Ps, q=qs, A=As, l=ls, u=us, D=D, E=E, c=c, rho_w=rho_w, M=M)
+
+
+# ----------------------------------------------------------------------------
+# ADMM core
+# ----------------------------------------------------------------------------
+def _factor(sc: _Scaled, rho, sigma):
+    n = sc.q.shape[0]
+    K = sc.P + sigma * jnp.eye(n, dtype=sc.q.dtype) + rho * sc.M
+    return jnp.linalg.cholesky(K)
+
+
+def _cho_solve(L, b):
+    w = jax.scipy.linalg.solve_triangular(L, b, lower=True)
+    return jax.scipy.linalg.solve_triangular(L, w, lower=True, trans=1)
+
+
+def _admm_step(sc: _Scaled, L, rho_vec, sigma, alpha, x, z, y):
+    """One iteration of OSQP Algorithm 1 (lines numbered as in the paper)."""
+    # line 3: (x̃, ν) from the KKT system, here in its reduced (quasi-definite
+    #         eliminated) form  (P + σI + Aᵀ diag(ρ) A) x̃ = σx − q + Aᵀ(ρz − y)
+    rhs = sigma * x - sc.q + sc.A.T @ (rho_vec * z - y)
+    x_t = _cho_solve(L, rhs)
+    # line 4: z̃ = z + ρ⁻¹(ν − y)  ==  A x̃ in the reduced form
+    z_t = sc.A @ x_t
+    # line 5: x ← α x̃ + (1 − α) x
+    x_new = alpha * x_t + (1.0 - alpha) * x
+    # line 6: z ← Π(α z̃ + (1 − α) z + ρ⁻¹ y)
+    z_relax = alpha * z_t + (1.0 - alpha) * z
+    z_new = jnp.clip(z_relax + y / rho_vec, sc.l, sc.u)
+    # line 7: y ← y + ρ(α z̃ + (1 − α) z − z)
+    y_new = y + rho_vec * (z_relax - z_new)
+    return x_new, z_new, y_new
+
+
+def _unscale(sc: _Scaled, x, z, y):
+    return sc.D * x, z / sc.E, sc.E * y / sc.c
+
+
+def _residuals(sc: _Scaled, settings: ADMMSettings, x, z, y):
+    """Unscaled residuals and the termination test (OSQP eq. 24)."""
+    Ax = sc.A @ x
+    Px = sc.P @ x
+    Aty = sc.A.T @ y
+    inv_E = 1.0 / sc.E
+    inv_cD = 1.0 / (sc.c * sc.D)
+    r_prim_vec = inv_E * (Ax - z)
+    r_dual_vec = inv_cD * (Px + sc.q + Aty)
+    prim = jnp.max(jnp.abs(r_prim_vec), initial=0.0)
+    dual = jnp.max(jnp.abs(r_dual_vec), initial=0.0)
+    prim_scale = jnp.maximum(jnp.max(jnp.abs(inv_E * Ax), initial=0.0), jnp.max(jnp.abs(inv_E * z), initial=0.0))
+    dual_scale = jnp.maximum(
+        jnp.maximum(jnp.max(jnp.abs(inv_cD * Px), initial=0.0), jnp.max(jnp.abs(inv_cD * Aty), initial=0.0)),
+        jnp.max(jnp.abs(inv_cD * sc.q), initial=0.0),
+    )
+    eps_prim = settings.eps_abs + settings.eps_rel * prim_scale
+    eps_dual = settings.eps_abs + settings.eps_rel * dual_scale
+    converged = (prim <= eps_prim) & (dual <= eps_dual)
+    # ρ estimate (OSQP §5.2), in the scaled problem
+    tiny = jnp.finfo(x.dtype).tiny ** 0.5
+    sp = jnp.max(jnp.abs(Ax - z), initial=0.0) / (
+        jnp.maximum(jnp.max(jnp.abs(Ax), initial=0.0), jnp.max(jnp.abs(z), initial=0.0)) + tiny
+    )
+    sd = jnp.max(jnp.abs(Px + sc.q + Aty), initial=0.0) / (
+        jnp.maximum(
+            jnp.maximum(jnp.max(jnp.abs(Px), initial=0.0), jnp.max(jnp.abs(Aty), initial=0.0)),
+            jnp.max(jnp.abs(sc.q), initial=0.0),
+        )
+        + tiny
+    )
+    ratio = jnp.sqrt(sp / (sd + tiny))
+    return prim, dual, converged, ratio
+
+
+def _infeasibility(sc: _Scaled, settings: ADMMSettings, l, u, dx_s, dy_s):
+    """Primal / dual infeasibility certificates (OSQP eqs. 25–26), unscaled.
+
+    Args:
+        l, u: (m,) unscaled bounds; dx_s (n,), dy_s (m,) scaled last steps.
+    """
+    eps_p = settings.eps_prim_inf
+    eps_d = settings.eps_dual_inf
+    u_inf = u >= _INF_BOUND
+    l_inf = l <= -_INF_BOUND
+    # primal: δy projected onto the polar of the recession cone of [l, u]
+    dy = sc.E * dy_s / sc.c
+    dy = jnp.where(u_inf & l_inf, 0.0, jnp.where(u_inf, jnp.minimum(dy, 0.0), jnp.where(l_inf, jnp.maximum(dy, 0.0), dy)))
+    ndy = jnp.max(jnp.abs(dy), initial=0.0)
+    Atdy = (sc.A.T @ (dy / sc.E)) / sc.D  # = Aᵀ δy unscaled
+    u_fin = jnp.where(u_inf, 0.0, u)
+    l_fin = jnp.where(l_inf, 0.0, l)
+    support = jnp.sum(u_fin * jnp.maximum(dy, 0.0)) + jnp.sum(l_fin * jnp.minimum(dy, 0.0))
+    tiny = jnp.finfo(dy.dtype).tiny ** 0.5
+    prim_inf = (
+        (ndy > tiny)
+        & (jnp.max(jnp.abs(Atdy), initial=0.0) <= eps_p * ndy)
+        & (support < -eps_p * ndy)
+    )
+    # dual: δx a recession direction with negative cost
+    dx = sc.D * dx_s
+    ndx = jnp.max(jnp.abs(dx), initial=0.0)
+    Pdx = (sc.P @ dx_s) / (sc.c * sc.D)
+    Adx = (sc.A @ dx_s) / sc.E
+    qdx = jnp.sum(sc.q * dx_s) / sc.c
+    ok_u = jnp.where(u_inf, True, Adx <= eps_d * ndx)
+    ok_l = jnp.where(l_inf, True, Adx >= -eps_d * ndx)
+    dual_inf = (
+        (ndx > tiny)
+        & (jnp.max(jnp.abs(Pdx), initial=0.0) <= eps_d * ndx)
+        & (qdx < -eps_d * ndx)
+        & jnp.all(ok_u)
+        & jnp.all(ok_l)
+    )
+    return prim_inf, dual_inf, dy
+
+
+def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, early_exit: bool) -> _State:
+    """``check_every`` ADMM iterations with one factorisation, then the checks."""
+    alpha = settings.alpha
+    L = _factor(sc, state.rho, sigma)
+    rho_vec = state.rho * sc.rho_w
+
+    def body(_, c):
+        return _admm_step(sc, L, rho_vec, sigma, alpha, *c)
+
+    x, z, y = lax.fori_loop(0, int(settings.check_every) - 1, body, (state.x, state.z, state.y))
+    x1, z1, y1 = _admm_step(sc, L, rho_vec, sigma, alpha, x, z, y)
+    prim, dual, converged, ratio = _residuals(sc, settings, x1, z1, y1)
+    prim_inf, dual_inf, dy = _infeasibility(sc, settings, l, u, x1 - x, y1 - y)
+    it = state.it + int(settings.check_every)
+    finite = jnp.all(jnp.isfinite(x1)) & jnp.all(jnp.isfinite(y1))
+    status = jnp.where(
+        ~finite,
+        NON_CONVEX,
+        jnp.where(converged, SOLVED, jnp.where(prim_inf, PRIMAL_INFEASIBLE, jnp.where(dual_inf, DUAL_INFEASIBLE, RUNNING))),
+    ).astype(jnp.int32)
+    if not early_exit:
+        status = jnp.where(status == NON_CONVEX, NON_CONVEX, RUNNING).astype(jnp.int32)
+    # adaptive ρ between segments
+    rho = state.rho
+    if settings.adaptive_rho:
+        rho_new = jnp.clip(rho * ratio, settings.rho_min, settings.rho_max)
+        change = (rho_new > settings.adaptive_rho_tolerance * rho) | (rho_new < rho / settings.adaptive_rho_tolerance)
+        rho = jnp.where(change & jnp.isfinite(rho_new), rho_new, rho)
+    return _State(x=x1, z=z1, y=y1, rho=rho, it=it, status=status, dy=dy, prim_res=prim, dual_res=dual)
+
+
+# ----------------------------------------------------------------------------
+# Active-set KKT solves (polishing and implicit gradients)
+# ----------------------------------------------------------------------------
+def active_set(z, y, l, u):
+    """OSQP's polishing rule for the active set.
+
+    Args:
+        z: (m,) constraint values, y: (m,) multipliers, l, u: (m,) bounds.
+
+    Returns:
+        lower: (m,) bool, row active at ``l``; upper: (m,) bool, active at
+        ``u``. Equality rows (``l == u``) are always active (as upper if
+        ``y ≥ 0``, else as lower).
+    """
+    lower = (z - l) < -y
+    upper = (u - z) < y
+    eq = (l == u) & jnp.isfinite(l)
+    upper = upper | (eq & ~lower & (y >= 0))
+    lower = lower | (eq & ~upper)
+    return lower, upper
+
+
+def _kkt_solve(P, A, mask, r1, r2, delta, refine):
+    """Solve ``[[P, A_Sᵀ], [A_S, 0]] [w; v_S] = [r1; r2_S]`` on active rows S.
+
+    Uses the regularised quasi-definite matrix ``[[P + δI, A_Sᵀ], [A_S, −δI]]``
+    reduced to ``(P + δI + A_Sᵀ A_S / δ)`` (one n×n Cholesky) and ``refine``
+    steps of iterative refinement against the unregularised system. Rows
+    outside S get ``v = 0``.
+
+    Args:
+        P: (n, n), A: (m, n), mask: (m,) float 0/1, r1: (n,), r2: (m,).
+
+    Returns:
+        w: (n,), v: (m,).
+    """
+    n = P.shape[0]
+    Am = mask[:, None] * A
+    K = P + delta * jnp.eye(n, dtype=P.dtype) + (Am.T @ Am) / delta
+    L = jnp.linalg.cholesky(K)
+    r2 = mask * r2
+
+    def reg_solve(s1, s2):
+        # [[P+δI, A_Sᵀ], [A_S, −δI]] [a; b] = [s1; s2]  ⇒  b = (A_S a − s2)/δ
+        a = _cho_solve(L, s1 + Am.T @ s2 / delta)
+        b = mask * (Am @ a - s2) / delta
+        return a, b
+
+    w, v = reg_solve(r1, r2)
+    for _ in range(int(refine)):
+        e1 = r1 - (P @ w + Am.T @ v)
+        e2 = r2 - Am @ w
+        dw, dv = reg_solve(e1, e2)
+        w, v = w + dw, v + dv
+    return w, v
+
+
+def _polish(P, q, A, l, u, x, z, y, delta, refine):
+    """Polished candidate on the active set guessed from (z, y) (OSQP §4)."""
+    lower, upper = active_set(z, y, l, u)
+    mask = (lower | upper).astype(q.dtype)
+    b = jnp.where(upper, u, jnp.where(lower, l, 0.0))
+    b = jnp.where(mask > 0, b, 0.0)
+    xp, yp = _kkt_solve(P, A, mask, -q, b, delta, refine)
+    zp = jnp.clip(A @ xp, l, u)
+    return xp, zp, yp, lower, upper
+
+
+# ----------------------------------------------------------------------------
+# Solver
+# ----------------------------------------------------------------------------
+def _prepare(P, q, A, l, u, init):
+    dtype = jnp.result_type(*(jnp.asarray(a) for a in (P, q, A, l, u)))
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    P, q, A, l, u = (jnp.asarray(a, dtype) for a in (P, q, A, l, u))
+    P = 0.5 * (P + P.T)
+    l = jnp.where(l <= -_INF_BOUND, -jnp.inf, l)
+    u = jnp.where(u >= _INF_BOUND, jnp.inf, u)
+    return P, q, A, l, u, dtype
+
+
+def _init_state(sc: _Scaled, settings: ADMMSettings, init: Optional[QPInit], dtype) -> _State:
+    n, m = sc.q.shape[0], sc.l.shape[0]
+    if init is None:
+        x0 = jnp.zeros((n,), dtype)
+        z0 = jnp.zeros((m,), dtype)
+        y0 = jnp.zeros((m,), dtype)
+        rho = jnp.asarray(settings.rho, dtype)
+    else:
+        x0 = jnp.asarray(init.x, dtype) / sc.D
+        z0 = jnp.clip(jnp.asarray(init.z, dtype) * sc.E, sc.l, sc.u)
+        y0 = jnp.asarray(init.y, dtype) * sc.c / sc.E
+        rho = jnp.asarray(settings.rho if init.rho is None else init.rho, dtype)
+        rho = jnp.clip(rho, settings.rho_min, settings.rho_max)
+    return _State(
+        x=x0, z=z0, y=y0, rho=rho, it=jnp.zeros((), jnp.int32), status=jnp.asarray(RUNNING, jnp.int32),
+        dy=jnp.zeros((m,), dtype), prim_res=jnp.asarray(jnp.inf, dtype), dual_res=jnp.asarray(jnp.inf, dtype),
+    )
+
+
+def _convexity_ok(P, dtype):
+    """() bool: P + εI admits a Cholesky factorisation (λ_min(P) > −ε)."""
+    n = P.shape[0]
+    if n == 0:
+        return jnp.asarray(True)
+    scale = jnp.maximum(1.0, jnp.max(jnp.abs(P)))
+    eps = (1e-9 if jnp.dtype(dtype) == jnp.float64 else 1e-5) * scale * n
+    Lp = jnp.linalg.cholesky(P + eps * jnp.eye(n, dtype=dtype))
+    return jnp.all(jnp.isfinite(Lp))
+
+
+def _run(P, q, A, l, u, init, settings: ADMMSettings, unroll: bool):
+    """Scale, iterate, polish; returns unscaled (x, z, y), the state and masks."""
+    dtype = q.dtype
+    sigma = settings.sigma_for(dtype)
+    sc = _scale(P, q, A, l, u, settings)
+    state = _init_state(sc, settings, init, dtype)
+    convex = _convexity_ok(P, dtype)
+
+    if unroll:
+        def seg(s, _):
+            return _segment(sc, settings, sigma, l, u, s, early_exit=False), None
+
+        state, _ = lax.scan(seg, state, None, length=settings.num_segments)
+        # final classification without early exit
+        prim, dual, converged, _ = _residuals(sc, settings, state.x, state.z, state.y)
+        status = jnp.where(state.status == NON_CONVEX, NON_CONVEX, jnp.where(converged, SOLVED, MAX_ITER))
+        state = state._replace(status=status.astype(jnp.int32))
+    else:
+        max_it = int(settings.num_segments) * int(settings.check_every)
+
+        def cond(s):
+            return (s.status == RUNNING) & (s.it < max_it)
+
+        def body(s):
+            return _segment(sc, settings, sigma, l, u, s, early_exit=True)
+
+        state = lax.while_loop(cond, body, state)
+        state = state._replace(status=jnp.where(state.status == RUNNING, MAX_ITER, state.status).astype(jnp.int32))
+
+    status = jnp.where(convex, state.status, NON_CONVEX).astype(jnp.int32)
+    x, z, y = _unscale(sc, state.x, state.z, state.y)
+    prim, dual = state.prim_res, state.dual_res
+
+    # polishing (in the scaled problem), accepted only if it is no worse
+    lower_s, upper_s = active_set(state.z, state.y, sc.l, sc.u)
+    polished = jnp.asarray(False)
+    if settings.polish and not unroll:
+        delta = settings.polish_delta_for(dtype)
+        xp, zp, yp, lower_s, upper_s = _polish(
+            sc.P, sc.q, sc.A, sc.l, sc.u, state.x, state.z, state.y, delta, settings.polish_refine_iter
+        )
+        pp, dp, _, _ = _residuals(sc, settings, xp, zp, yp)
+        # sign check: multipliers must lie in the normal cone of [l, u] at z
+        tol = settings.eps_abs + settings.eps_rel * jnp.max(jnp.abs(yp), initial=0.0)
+        yp_u = sc.E * yp / sc.c
+        sign_ok = jnp.all(jnp.where(upper_s & ~lower_s & (sc.l != sc.u), yp_u >= -tol, True)) & jnp.all(
+            jnp.where(lower_s & (sc.l != sc.u), yp_u <= tol, True)
+        )
+        small = 10 * jnp.finfo(dtype).eps
+        accept = (
+            (status == SOLVED)
+            & sign_ok
+            & jnp.all(jnp.isfinite(xp))
+            & ((pp <= prim) | (pp <= small))
+            & ((dp <= dual) | (dp <= small))
+        )
+        xpu, zpu, ypu = _unscale(sc, xp, zp, yp)
+        x = jnp.where(accept, xpu, x)
+        z = jnp.where(accept, zpu, z)
+        y = jnp.where(accept, ypu, y)
+        prim = jnp.where(accept, pp, prim)
+        dual = jnp.where(accept, dp, dual)
+        polished = accept
+        # active set of the returned solution
+        lower_s = jnp.where(accept, lower_s, active_set(state.z, state.y, sc.l, sc.u)[0])
+        upper_s = jnp.where(accept, upper_s, active_set(state.z, state.y, sc.l, sc.u)[1])
+    return x, z, y, status, state, prim, dual, polished, lower_s, upper_s
+
+
+@jax.custom_vjp
+def _attach(x, y, P, q, A, l, u, lower, upper, delta):
+    """Identity on (x, y) whose VJP is the implicit KKT gradient (see module doc)."""
+    return x, y
+
+
+def _attach_fwd(x, y, P, q, A, l, u, lower, upper, delta):
+    return (x, y), (x, y, P, A, l, u, lower, upper, delta)
+
+
+def _attach_bwd(res, cts):
+    x, y, P, A, l, u, lower, upper, delta = res
+    xb, yb = cts
+    mask = jnp.maximum(lower, upper)
+    # J_s w = [x̄; ȳ] with J_s = [[P, Aᵀ D], [D A, −(I − D)]] (symmetric)
+    wx, wy = _kkt_solve(P, A, mask, xb, yb, delta, 3)
+    wy = mask * wy
+    Pb = -0.5 * (jnp.outer(wx, x) + jnp.outer(x, wx))
+    qb = -wx
+    Ab = -(jnp.outer(y, wx) + jnp.outer(wy, x))
+    bb = wy  # ∂F2/∂b = −D  ⇒  b̄ = D w_y
+    ub = upper * bb
+    lb = (1.0 - upper) * lower * bb
+    zeros = lambda a: jnp.zeros_like(a)
+    return (zeros(x), zeros(y), Pb, qb, Ab, lb, ub, zeros(lower), zeros(upper), zeros(delta))
+
+
+_attach.defvjp(_attach_fwd, _attach_bwd)
+
+
+def solve_qp(P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optional[QPInit] = None) -> QPSolution:
+    """Solve ``min ½ xᵀPx + qᵀx  s.t.  l ≤ Ax ≤ u`` by ADMM (OSQP Algorithm 1).
+
+    Written for one QP: batch with ``jax.vmap`` (``settings`` closed over).
+    The dtype of the computation follows the inputs (float32 or float64).
+
+    Args:
+        P: (n, n) symmetric PSD cost matrix (symmetrised as (P + Pᵀ)/2).
+        q: (n,) linear cost.
+        A: (m, n) constraint matrix (m may be 0).
+        l: (m,) lower bounds (``-inf`` allowed).
+        u: (m,) upper bounds (``+inf`` allowed), ``l ≤ u``.
+        settings: :class:`ADMMSettings` (default settings if ``None``).
+        init: optional :class:`QPInit` warm start ``(x (n,), z (m,), y (m,))``.
+
+    Returns:
+        :class:`QPSolution` with x (n,), y (m,), z (m,), status (), iterations
+        (), primal_residual (), dual_residual (), objective (), rho (),
+        polished (), certificate (m,).
+
+    Raises:
+        ValueError: eagerly (concrete inputs only) on mismatched shapes,
+            non-square P, NaN/inf in P, q, A, NaN in l, u, l > u, or non-PSD P.
+    """
+    settings = ADMMSettings() if settings is None else settings
+    if not isinstance(settings, ADMMSettings):
+        raise ValueError(f"settings must be an ADMMSettings, got {type(settings).__name__}")
+    validate_qp(P, q, A, l, u)
+    P, q, A, l, u, dtype = _prepare(P, q, A, l, u, init)
+    if init is not None and not _is_traced(init.x, init.z, init.y):
+        n, m = q.shape[0], l.shape[0]
+        if np.shape(init.x) != (n,) or np.shape(init.z) != (m,) or np.shape(init.y) != (m,):
+            raise ValueError(
+                f"init shapes must be x ({n},), z ({m},), y ({m},), got "
+                f"{np.shape(init.x)}, {np.shape(init.z)}, {np.shape(init.y)}"
+            )
+    unroll = settings.differentiation == "unroll"
+    if unroll:
+        x, z, y, status, state, prim, dual, polished, lower, upper = _run(P, q, A, l, u, init, settings, True)
+    else:
+        sg = jax.lax.stop_gradient
+        x, z, y, status, state, prim, dual, polished, lower, upper = _run(
+            sg(P), sg(q), sg(A), sg(l), sg(u), None if init is None else jax.tree_util.tree_map(sg, init), settings, False
+        )
+        delta = jnp.asarray(settings.polish_delta_for(dtype), dtype)
+        x, y = _attach(x, y, P, q, A, l, u, lower.astype(dtype), upper.astype(dtype), delta)
+        Ax = A @ x
+        z = z + (Ax - jax.lax.stop_gradient(Ax))
+    objective = 0.5 * x @ (P @ x) + q @ x
+    return QPSolution(
+        x=x,
+        y=y,
+        z=z,
+        status=status,
+        iterations=state.it,
+        primal_residual=prim,
+        dual_residual=dual,
+        objective=objective,
+        rho=state.rho,
+        polished=polished,
+        certificate=state.dy,
+    )
+
+
+def make_solver(settings: Optional[ADMMSettings] = None):
+    """A jitted ``solve(P, q, A, l, u, init=None)`` with ``settings`` fixed.
+
+    Convenience for batch use: ``jax.vmap(make_solver(s))`` or
+    ``jax.jit(jax.vmap(partial(solve_qp, settings=s)))``.
+    """
+    settings = ADMMSettings() if settings is None else settings
+
+    def solve(P, q, A, l, u, init=None):
+        return solve_qp(P, q, A, l, u, settings=settings, init=init)
+
+    return jax.jit(solve)
