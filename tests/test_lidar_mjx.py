@@ -165,6 +165,29 @@ def test_cast_rays_both_backends_match_mj_ray(scenes):
     assert n_box_hits > 500  # the rays do exercise the boxes, not just the ground
 
 
+def test_ego_body_is_excluded(scenes):
+    """Rays from inside the ego box pass through it (both backends, as mj_ray with
+    bodyexclude), while mj_ray without the exclusion hits the ego on every ray."""
+    scene, scenarios = scenes
+    sc = scenarios[0]
+    rng = np.random.default_rng(6)
+    origins = np.tile(np.asarray(sc.ego)[None, :2], (500, 1))
+    origins = np.concatenate([origins, np.full((500, 1), 0.7)], -1).astype(np.float32)
+    dirs = rng.normal(size=(500, 3)).astype(np.float32)
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    ref_dist, ref_gid = reference_rays(scene, sc, sc.ego, origins, dirs)
+    for b in L.BACKENDS:
+        dist, gid = jax.jit(lambda s, p, o, v, b=b: L.cast_rays(scene, s, p, o, v, backend=b))(sc, sc.ego, origins, dirs)
+        assert not np.any(np.isin(np.asarray(gid), scene.ego_geom_ids))
+        assert_rays_match(dist, gid, ref_dist, ref_gid)
+    m, d = L.to_mujoco(scene, sc, np.asarray(sc.ego))
+    g = np.zeros(1, np.int32)
+    up = dirs[:, 2] > 0  # (downward rays exit through the bottom face, on the ground plane)
+    hits = [mujoco.mj_ray(m, d, o.astype(float), v.astype(float), None, 1, -1, g) >= 0 and g[0]
+            for o, v in zip(origins[up][:50], dirs[up][:50])]
+    assert set(hits) == set(scene.ego_geom_ids)
+
+
 def test_boxes_kernel_float64_matches_mj_ray_tightly(x64, scenes):
     """In float64 the boxes kernel equals mj_ray to 1e-9 m at every range."""
     scene, _ = scenes
