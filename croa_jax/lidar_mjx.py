@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from typing import Tuple
 
 import jax
@@ -816,6 +817,17 @@ def _pattern_ray(near_xy, far_xy, near_z, far_z, s_ground, geom_ids, ground_geom
     return best, gid
 
 
+def _ring_loop() -> bool:
+    """Loop over the rings (CPU) or vmap them (GPU/TPU); env CROA_LIDAR_RING_LOOP=0/1 overrides.
+
+    Read at trace time; both forms compute the same values.
+    """
+    flag = os.environ.get("CROA_LIDAR_RING_LOOP", "")
+    if flag in ("0", "1"):
+        return flag == "1"
+    return jax.default_backend() == "cpu"
+
+
 def _scan_boxes_kernel(center, half, yaw_cs, geom_ids, ground_geom_id, origin, ego_yaw, config):
     """(R,) distance and geom id of the lidar pattern against boxes + ground."""
     dtype = origin.dtype
@@ -834,9 +846,13 @@ def _scan_boxes_kernel(center, half, yaw_cs, geom_ids, ground_geom_id, origin, e
         ray = lambda a, b: _pattern_ray(a, b, nz_i, fz_i, sg_i, geom_ids, ground_geom_id)  # noqa: E731
         return jax.vmap(ray, in_axes=(1, 1))(near_xy, far_xy)
 
-    # a loop over the C rings (rather than one (C, P) vmap) keeps each ring's
-    # z slabs scalar and its working set in cache: ~5x faster on CPU
-    s, gid = jax.lax.map(channel_row, (near_z.T, far_z.T, s_ground))  # (C, P)
+    rings = (near_z.T, far_z.T, s_ground)
+    if _ring_loop():
+        # a loop over the C rings (rather than one (C, P) vmap) keeps each ring's
+        # z slabs scalar and its working set in cache: ~5x faster on CPU
+        s, gid = jax.lax.map(channel_row, rings)  # (C, P)
+    else:
+        s, gid = jax.vmap(channel_row)(rings)  # (C, P): one wide kernel (accelerators)
     return (s / ce[:, None]).reshape(-1), gid.reshape(-1)
 
 

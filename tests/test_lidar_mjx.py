@@ -480,3 +480,17 @@ def test_boxes_only_scene_from_meta(scenes, scan_small):
     np.testing.assert_array_equal(np.asarray(a.geom_id), np.asarray(b.geom_id))
     with pytest.raises(ValueError, match="mjx"):
         L.scan(light, sc, sc.ego, SMALL, key, backend="mjx")
+
+
+def test_ring_loop_and_ring_vmap_forms_agree(scenes, monkeypatch):
+    """The CPU (lax.map over rings) and accelerator (vmap) forms of the kernel agree."""
+    scene, scenarios = scenes
+    sc = scenarios[3]
+    key = jax.random.PRNGKey(0)
+    out = {}
+    for flag in ("0", "1"):
+        monkeypatch.setenv("CROA_LIDAR_RING_LOOP", flag)
+        fn = jax.jit(lambda s, p, k: L._scan_impl(L.Scene.from_meta(scene.meta), s, p, k, SMALL, "boxes"))
+        out[flag] = fn(sc, sc.ego, key)
+    np.testing.assert_array_equal(np.asarray(out["0"].geom_id), np.asarray(out["1"].geom_id))
+    np.testing.assert_array_equal(np.asarray(out["0"].distance), np.asarray(out["1"].distance))
