@@ -1,0 +1,578 @@
+"""Training of the SECOND-style detector on simulated scans (SPEC §8).
+
+Notation: ``A`` anchors per scan (``nx · ny · 2``), ``G = NUM_CARS`` ground-
+truth slots, boxes ``(x, y, z, l, w, h, θ)`` in the ego frame
+(:mod:`croa_jax.detector_data`).
+
+Target assignment (OpenPCDet ``AxisAlignedTargetAssigner`` for SECOND's car
+class): the IoU between anchors and ground truth is the axis-aligned BEV IoU
+of the boxes rotated to their nearest axis (|θ| closer to π/2 swaps l and
+w); an anchor is positive if its best IoU with a labelled car is ≥ 0.6,
+negative if < 0.45, ignored in between, and for every labelled car the
+anchor(s) of highest IoU are positive too. Anchors overlapping an *ignored*
+car (too few points, outside the range) with IoU ≥ 0.45 are ignored.
+
+Loss (SECOND; OpenPCDet weights): sigmoid focal loss (α = 0.25, γ = 2) over
+positive and negative anchors, smooth-L1 (β = 1/9) on the 7 residuals of the
+positives with the sine-error heading term ``sin(θ_p − θ_t)`` (written as
+``sin θ_p cos θ_t`` vs ``cos θ_p sin θ_t``), and cross-entropy on the 2-bin
+direction of the positives; ``L = L_cls + 2 L_loc + 0.2 L_dir``, each summed
+over the batch and divided by the number of positives. Adam-W with a
+one-cycle cosine schedule (OpenPCDet's ``adam_onecycle``), gradient clipping
+at norm 10.
+
+Data are generated on the fly from keys (``detector_data``): sample i of
+the training split uses ``fold_in(key_train, i)``, the validation split uses
+another key, so the two never share a layout. A checkpoint
+(``checkpoint.msgpack``: parameters, optimiser state, step, loss history;
+flax serialization) is written every epoch and a run resumes from it.
+:func:`evaluate` scores a parameter set with :func:`croa_jax.metrics.ap_r40`
+on validation scans; :func:`main` is the CLI ``croa-jax train-detector``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import math
+import os
+import platform
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import serialization
+
+from croa_jax import detector_data as data
+from croa_jax import lidar_mjx, metrics, second
+from croa_jax.types import Box
+
+POS_IOU = 0.6
+NEG_IOU = 0.45
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Training settings.
+
+    Attributes:
+        model: "small" or "large" (:data:`second.SMALL` / :data:`second.LARGE`).
+        num_train: training scans (layouts); num_val: validation scans.
+        epochs: passes over the training split.
+        batch_size: scans per step.
+        lr: peak learning rate of the one-cycle schedule.
+        weight_decay: Adam-W decay.
+        seed: PRNG seed of the data and the initialisation.
+        lidar_channels / lidar_points_per_ring: lidar pattern (defaults:
+            the evaluation's ``LidarConfig()``).
+        model_override: a custom :class:`second.SecondConfig` instead of ``model``.
+    """
+
+    model: str = "small"
+    num_train: int = 2000
+    num_val: int = 200
+    epochs: int = 20
+    batch_size: int = 8
+    lr: float = 3e-3
+    weight_decay: float = 0.01
+    seed: int = 0
+    lidar_channels: int = 64
+    lidar_points_per_ring: int = 2048
+    model_override: second.SecondConfig | None = None
+
+    def __post_init__(self):
+        if self.model not in ("small", "large"):
+            raise ValueError(f"model must be 'small' or 'large', got {self.model!r}")
+        for name in ("num_train", "epochs", "batch_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"TrainConfig.{name} must be ≥ 1")
+        if self.num_val < 0 or self.lr <= 0:
+            raise ValueError("num_val must be ≥ 0 and lr > 0")
+
+    @property
+    def model_config(self) -> second.SecondConfig:
+        if self.model_override is not None:
+            return self.model_override
+        return second.SMALL if self.model == "small" else second.LARGE
+
+    @property
+    def lidar(self) -> lidar_mjx.LidarConfig:
+        return lidar_mjx.LidarConfig(channels=self.lidar_channels, points_per_ring=self.lidar_points_per_ring)
+
+    @property
+    def steps_per_epoch(self) -> int:
+        return max(self.num_train // self.batch_size, 1)
+
+
+# ----------------------------------------------------------------- targets
+
+
+def _nearest_bev(b: jax.Array) -> jax.Array:
+    """(..., 4) axis-aligned x1, y1, x2, y2 of boxes rotated to the nearest axis."""
+    rot = jnp.abs(second.limit_period(b[..., 6], 0.5, math.pi))
+    swap = rot > math.pi / 4
+    l = jnp.where(swap, b[..., 4], b[..., 3])
+    w = jnp.where(swap, b[..., 3], b[..., 4])
+    return jnp.stack([b[..., 0] - l / 2, b[..., 1] - w / 2, b[..., 0] + l / 2, b[..., 1] + w / 2], axis=-1)
+
+
+def _aa_iou(a: jax.Array, b: jax.Array) -> jax.Array:
+    """(N, M) IoU of axis-aligned boxes a (N, 4) and b (M, 4)."""
+    lt = jnp.maximum(a[:, None, :2], b[None, :, :2])
+    rb = jnp.minimum(a[:, None, 2:], b[None, :, 2:])
+    wh = jnp.maximum(rb - lt, 0.0)
+    inter = wh[..., 0] * wh[..., 1]
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    return inter / jnp.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-6)
+
+
+def assign_targets(gt: jax.Array, labelled: jax.Array, ignored: jax.Array, config: second.SecondConfig):
+    """Anchor targets of one scan (module docstring).
+
+    Args:
+        gt: (G, 7) boxes; labelled: (G,) bool; ignored: (G,) bool.
+        config: detector configuration (static).
+
+    Returns:
+        labels: (A,) int32, 1 positive, 0 negative, −1 ignored;
+        reg: (A, 7) residual targets (meaningful for positives);
+        dir: (A,) int32 direction bin.
+    """
+    anc = second.anchors(config).reshape(-1, 7)
+    iou = _aa_iou(_nearest_bev(anc), _nearest_bev(gt))  # (A, G)
+    iou_lab = jnp.where(labelled[None, :], iou, -1.0)
+    best_gt = jnp.argmax(iou_lab, axis=1)
+    best = jnp.max(iou_lab, axis=1)
+    gt_best = jnp.max(iou_lab, axis=0)  # (G,)
+    forced = jnp.any((iou_lab == gt_best[None, :]) & labelled[None, :] & (gt_best[None, :] > 0), axis=1)
+    forced_gt = jnp.argmax(jnp.where((iou_lab == gt_best[None, :]) & labelled[None, :], 1.0, 0.0), axis=1)
+    pos = (best >= POS_IOU) | forced
+    match = jnp.where(best >= POS_IOU, best_gt, forced_gt)
+    near_ignored = jnp.any(jnp.where(ignored[None, :], iou, 0.0) >= NEG_IOU, axis=1)
+    neg = (best < NEG_IOU) & ~pos & ~near_ignored
+    labels = jnp.where(pos, 1, jnp.where(neg, 0, -1)).astype(jnp.int32)
+    g = gt[match]
+    reg = second.encode_boxes(g, anc)
+    off = second.limit_period(g[:, 6] - config.dir_offset, 0.0, 2 * math.pi)
+    dir_t = jnp.clip(jnp.floor(off / math.pi), 0, 1).astype(jnp.int32)
+    return labels, reg, dir_t
+
+
+# ------------------------------------------------------------------- losses
+
+
+def _smooth_l1(x: jax.Array, beta: float = 1.0 / 9.0) -> jax.Array:
+    ax = jnp.abs(x)
+    return jnp.where(ax < beta, 0.5 * ax * ax / beta, ax - 0.5 * beta)
+
+
+def detection_loss(outputs, targets):
+    """SECOND loss of a batch (module docstring).
+
+    Args:
+        outputs: (cls (B, nx, ny, A), box (B, nx, ny, A, 7), dir (B, nx, ny, A, 2)).
+        targets: (labels (B, N), reg (B, N, 7), dir (B, N)), N = nx · ny · A.
+
+    Returns:
+        (total, dict of the three terms) scalars.
+    """
+    cls, box, dirs = outputs
+    labels, reg_t, dir_t = targets
+    b = cls.shape[0]
+    logit = cls.reshape(b, -1)
+    box = box.reshape(b, -1, 7)
+    dirs = dirs.reshape(b, -1, 2)
+    pos = (labels == 1).astype(logit.dtype)
+    care = (labels >= 0).astype(logit.dtype)
+    num_pos = jnp.maximum(jnp.sum(pos), 1.0)
+    p = jax.nn.sigmoid(logit)
+    alpha, gamma = 0.25, 2.0
+    ce = optax.sigmoid_binary_cross_entropy(logit, pos)
+    p_t = pos * p + (1 - pos) * (1 - p)
+    a_t = pos * alpha + (1 - pos) * (1 - alpha)
+    focal = a_t * (1 - p_t) ** gamma * ce
+    l_cls = jnp.sum(focal * care) / num_pos
+    # sine-error heading
+    s_p = jnp.sin(box[..., 6]) * jnp.cos(reg_t[..., 6])
+    s_t = jnp.cos(box[..., 6]) * jnp.sin(reg_t[..., 6])
+    pred = jnp.concatenate([box[..., :6], s_p[..., None]], axis=-1)
+    tgt = jnp.concatenate([reg_t[..., :6], s_t[..., None]], axis=-1)
+    l_loc = jnp.sum(_smooth_l1(pred - tgt) * pos[..., None]) / num_pos
+    dir_ce = optax.softmax_cross_entropy_with_integer_labels(dirs, dir_t)
+    l_dir = jnp.sum(dir_ce * pos) / num_pos
+    total = l_cls + 2.0 * l_loc + 0.2 * l_dir
+    return total, {"cls": l_cls, "loc": l_loc, "dir": l_dir}
+
+
+# --------------------------------------------------------------- train step
+
+
+def _batch(keys, lidar, model_config):
+    """Generate scans + targets of a batch of keys (inside jit)."""
+    pts, valid, gt, lab, ign, _ = jax.vmap(lambda k: data.make_sample(k, lidar, model_config))(keys)
+    bev = jax.vmap(lambda p, v: second.voxelize(p, v, model_config))(pts, valid)
+    targets = jax.vmap(lambda g, l, i: assign_targets(g, l, i, model_config))(gt, lab, ign)
+    return bev, targets
+
+
+def onecycle_lr(progress: float, peak: float) -> float:
+    """One-cycle learning rate at training progress ∈ [0, 1] (OpenPCDet's adam_onecycle shape).
+
+    Cosine warm-up from peak / 10 to peak over the first 30 %, then cosine
+    annealing to peak / 1000.
+    """
+    p = min(max(float(progress), 0.0), 1.0)
+    if p < 0.3:
+        lo, hi, t = peak / 10.0, peak, p / 0.3
+        return lo + (hi - lo) * 0.5 * (1 - math.cos(math.pi * t))
+    lo, hi, t = peak / 1000.0, peak, (p - 0.3) / 0.7
+    return lo + (hi - lo) * 0.5 * (1 + math.cos(math.pi * t))
+
+
+def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
+    """Adam-W with gradient clipping; the learning rate is an injected
+    hyper-parameter set before every step from :func:`onecycle_lr` (so a
+    time-budgeted run can anneal by elapsed time)."""
+
+    def chain(learning_rate):
+        return optax.chain(optax.clip_by_global_norm(10.0),
+                           optax.adamw(learning_rate, b1=0.95, b2=0.99, weight_decay=cfg.weight_decay))
+
+    return optax.inject_hyperparams(chain)(learning_rate=cfg.lr / 10.0)
+
+
+def _set_lr(opt_state, lr: float):
+    hp = dict(opt_state.hyperparams)
+    hp["learning_rate"] = jnp.asarray(lr, jnp.float32)
+    return opt_state._replace(hyperparams=hp)
+
+
+def _step_key(cfg: TrainConfig):
+    """What a compiled step depends on (not epochs / sizes: the schedule is injected)."""
+    return (cfg.model_config, cfg.lidar, cfg.weight_decay, cfg.lr)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_steps(key):
+    model_config, lidar, weight_decay, lr = key
+    cfg = TrainConfig(model_override=model_config, lidar_channels=lidar.channels,
+                      lidar_points_per_ring=lidar.points_per_ring, weight_decay=weight_decay, lr=lr)
+    optimizer = make_optimizer(cfg)
+    net = second.SecondNet(model_config)
+
+    @jax.jit
+    def step(params, opt_state, keys):
+        bev, targets = _batch(keys, lidar, model_config)
+
+        def loss_fn(p):
+            return detection_loss(net.apply(p, bev), targets)
+
+        (loss, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss, parts
+
+    @jax.jit
+    def eval_loss(params, keys):
+        bev, targets = _batch(keys, lidar, model_config)
+        return detection_loss(net.apply(params, bev), targets)[0]
+
+    return optimizer, step, eval_loss
+
+
+def make_train_step(cfg: TrainConfig):
+    """(optimizer, jitted step(params, opt_state, keys (B, 2)) -> (params, opt_state, loss, parts)).
+
+    Cached per model / lidar / optimiser settings, so repeated or resumed runs
+    reuse one compilation.
+    """
+    optimizer, step, _ = _cached_steps(_step_key(cfg))
+    return optimizer, step
+
+
+def make_eval_loss(cfg: TrainConfig):
+    """Jitted validation loss(params, keys (B, 2)) -> ()."""
+    return _cached_steps(_step_key(cfg))[2]
+
+
+def split_keys(cfg: TrainConfig):
+    """(train_keys (num_train, 2), val_keys (num_val, 2)) of the dataset."""
+    base = jax.random.PRNGKey(cfg.seed)
+    k_tr, k_val = jax.random.split(jax.random.fold_in(base, 1))
+    tr = jax.vmap(lambda i: jax.random.fold_in(k_tr, i))(jnp.arange(cfg.num_train))
+    va = jax.vmap(lambda i: jax.random.fold_in(k_val, i))(jnp.arange(max(cfg.num_val, 1)))
+    return tr, va[: cfg.num_val]
+
+
+# ---------------------------------------------------------------- checkpoint
+
+
+def _ckpt_path(out_dir):
+    return os.path.join(out_dir, "checkpoint.msgpack")
+
+
+def save_checkpoint(out_dir, state: dict) -> None:
+    """Atomically write the training state (flax serialization)."""
+    os.makedirs(out_dir, exist_ok=True)
+    tmp = _ckpt_path(out_dir) + ".tmp"
+    with open(tmp, "wb") as f:
+        f.write(serialization.msgpack_serialize(serialization.to_state_dict(jax.device_get(state))))
+    os.replace(tmp, _ckpt_path(out_dir))
+
+
+def load_checkpoint(out_dir, template: dict):
+    """The saved state restored into ``template``'s structure, or None."""
+    path = _ckpt_path(out_dir)
+    if not os.path.exists(path):
+        return None
+    with open(path, "rb") as f:
+        raw = serialization.msgpack_restore(f.read())
+    hist = raw.pop("history", {})
+    state = serialization.from_state_dict({k: v for k, v in template.items() if k != "history"}, raw)
+    state["history"] = {k: [float(x) for x in (v.values() if isinstance(v, dict) else v)] for k, v in hist.items()}
+    return state
+
+
+# --------------------------------------------------------------- evaluation
+
+
+def evaluate(params, model_config: second.SecondConfig, keys, lidar: lidar_mjx.LidarConfig,
+             max_distance: float | None = None, unoccluded_only: bool = False, batch_size: int = 16,
+             num_cars: int = data.NUM_CARS) -> dict:
+    """AP_R40 of a parameter set on generated validation scans.
+
+    Ground-truth levels come from :func:`metrics.box_levels` (virtual KITTI
+    camera at the lidar, lidar visibility); with ``max_distance`` cars farther
+    than that (planar distance) and with ``unoccluded_only`` cars with
+    occlusion level > 0 are set to level 3 (ignored: neither a miss nor, when
+    detected, a false positive).
+
+    Args:
+        params: detector parameters; model_config: their configuration.
+        keys: (V, 2) validation keys.
+        lidar: lidar configuration.
+        max_distance: optional distance limit in metres.
+        unoccluded_only: keep only fully visible cars.
+        batch_size: scans per jitted call.
+
+    Returns:
+        dict with AP_R40 (BEV and 3D; easy / moderate / hard) and counts.
+    """
+    cam = metrics.VirtualCamera(position=(0.0, 0.0, float(lidar.mount_height)))
+
+    @jax.jit
+    def run(ks):
+        def one(k):
+            k_layout, k_scan = jax.random.split(k)
+            cars, present = data.random_layout(k_layout, num_cars, *data.layout_extent(model_config))
+            pts, valid, npts = data.scan_layout(k_scan, cars, lidar)
+            vis = data.visibility(k_scan, cars, present, lidar, npts)
+            det = second._detect_jit.__wrapped__(params, pts, valid, model_config)
+            gt = data.boxes_to_array(cars)
+            lv = metrics.box_levels(cars, vis, cam)
+            lab = present & data.in_range(cars.center, model_config) & (npts >= data.MIN_POINTS)
+            return det, gt, lv, lab, present, vis
+
+        return jax.lax.map(one, ks)
+
+    dets, gts = [], []
+    n_counted = 0
+    for s in range(0, keys.shape[0], batch_size):
+        det, gt, lv, lab, present, vis = jax.device_get(run(keys[s : s + batch_size]))
+        for i in range(gt.shape[0]):
+            level = np.where(lab[i], lv[i], 3)
+            dist = np.hypot(gt[i, :, 0], gt[i, :, 1])
+            if max_distance is not None:
+                level = np.where(dist <= max_distance, level, 3)
+            if unoccluded_only:
+                level = np.where(metrics.occlusion_level(vis[i]) == 0, level, 3)
+            n_counted += int(np.sum(level <= 1))
+            g = gt[i]
+            gts.append({"boxes": Box(center=g[:, :3], size=g[:, 3:6], yaw=g[:, 6]), "levels": level,
+                        "valid": present[i]})
+            dets.append({"boxes": jax.tree_util.tree_map(lambda a: a[i], det.boxes), "scores": det.scores[i],
+                         "valid": det.valid[i]})
+    out = {"num_scans": int(keys.shape[0]), "num_gt_moderate": n_counted}
+    for mode in ("bev", "3d"):
+        for diff in ("easy", "moderate", "hard"):
+            out[f"ap_{mode}_{diff}"] = metrics.ap_r40(dets, gts, diff, 0.7, mode)
+    return out
+
+
+# -------------------------------------------------------------------- train
+
+
+def plot_losses(history: dict, path: str) -> None:
+    """Loss curve PNG (matplotlib imported lazily)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    tr = np.asarray(history.get("train_loss", []))
+    if tr.size:
+        k = max(tr.size // 50, 1)
+        sm = np.convolve(tr, np.ones(k) / k, mode="valid")
+        ax.plot(np.arange(sm.size) + k - 1, sm, label="train (moving average)")
+    va = history.get("val_loss", [])
+    if va:
+        spe = max(len(tr) // max(len(va), 1), 1)
+        ax.plot(spe * (np.arange(len(va)) + 1), va, "o-", label="validation")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = True,
+          time_limit_s: float | None = None, time_budget_s: float | None = None, log=print) -> dict:
+    """Train (or resume) a detector; checkpoints and the loss curve go to ``out_dir``.
+
+    Args:
+        cfg: training settings.
+        out_dir: folder of ``checkpoint.msgpack``, ``loss.png``, ``weights.msgpack/json``.
+        resume: continue from an existing checkpoint.
+        progress: show a tqdm progress bar.
+        time_limit_s: interrupt (after a checkpoint, resumable) when this run's wall time is exceeded.
+        time_budget_s: total training wall time (over resumed runs): the
+            learning-rate schedule anneals by ``max(step / total, time / budget)``
+            and training ends when either reaches 1.
+        log: printer of one-line messages.
+
+    Returns:
+        A record dict (steps, epochs, losses, time, machine).
+    """
+    from tqdm import tqdm
+
+    model_config = cfg.model_config
+    key = jax.random.PRNGKey(cfg.seed)
+    params = second.init_params(jax.random.fold_in(key, 0), model_config)
+    optimizer, step_fn = make_train_step(cfg)
+    opt_state = optimizer.init(params)
+    state = {"params": params, "opt_state": opt_state, "step": 0,
+             "history": {"train_loss": [], "val_loss": [], "epoch_time": []}}
+    if resume:
+        restored = load_checkpoint(out_dir, state)
+        if restored is not None:
+            state = restored
+            log(f"resumed from step {int(state['step'])}")
+    train_keys, val_keys = split_keys(cfg)
+    val_fn = make_eval_loss(cfg)
+    spe = cfg.steps_per_epoch
+    total = cfg.epochs * spe
+    t0 = time.time()
+    params, opt_state, step = state["params"], state["opt_state"], int(state["step"])
+    hist = state["history"]
+    prev_time = float(np.sum(hist["epoch_time"]))
+    bar = tqdm(total=total, initial=step, disable=not progress, desc="train", dynamic_ncols=True)
+    stopped = False
+    while step < total:
+        epoch = step // spe
+        perm = np.asarray(jax.random.permutation(jax.random.fold_in(key, 1000 + epoch), cfg.num_train))
+        t_ep = time.time()
+        while step < total and step // spe == epoch:
+            i = step % spe
+            idx = perm[i * cfg.batch_size : (i + 1) * cfg.batch_size]
+            if idx.size < cfg.batch_size:  # wrap (num_train < batch_size)
+                idx = np.resize(perm, cfg.batch_size)
+            elapsed = prev_time + time.time() - t0
+            progress = step / total
+            if time_budget_s is not None:
+                progress = max(progress, elapsed / time_budget_s)
+                if progress >= 1.0:
+                    break
+            opt_state = _set_lr(opt_state, onecycle_lr(progress, cfg.lr))
+            params, opt_state, loss, parts = step_fn(params, opt_state, train_keys[idx])
+            hist["train_loss"].append(float(loss))
+            step += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{float(loss):.3f}", cls=f"{float(parts['cls']):.3f}",
+                            loc=f"{float(parts['loc']):.3f}")
+        if cfg.num_val:
+            vl = [float(val_fn(params, val_keys[s : s + cfg.batch_size]))
+                  for s in range(0, min(cfg.num_val, 4 * cfg.batch_size), cfg.batch_size)]
+            hist["val_loss"].append(float(np.mean(vl)))
+        hist["epoch_time"].append(time.time() - t_ep)
+        save_checkpoint(out_dir, {"params": params, "opt_state": opt_state, "step": step, "history": hist})
+        log(f"epoch {epoch + 1}/{cfg.epochs} step {step} train {np.mean(hist['train_loss'][-spe:]):.4f}"
+            + (f" val {hist['val_loss'][-1]:.4f}" if cfg.num_val else ""))
+        if time_budget_s is not None and prev_time + time.time() - t0 >= time_budget_s:
+            break
+        if time_limit_s is not None and time.time() - t0 > time_limit_s:
+            stopped = step < total
+            break
+    bar.close()
+    try:
+        plot_losses(hist, os.path.join(out_dir, "loss.png"))
+    except ImportError:  # matplotlib is optional
+        pass
+    record = {
+        "train_config": {k: v for k, v in dataclasses.asdict(cfg).items() if k != "model_override"},
+        "steps": step,
+        "epochs_done": step / spe,
+        "finished": not stopped,
+        "final_train_loss": float(np.mean(hist["train_loss"][-min(spe, 50):])) if hist["train_loss"] else None,
+        "val_loss": hist["val_loss"][-1] if hist["val_loss"] else None,
+        "train_time_s_this_run": time.time() - t0,
+        "train_time_s_total": float(np.sum(hist["epoch_time"])),
+        "machine": f"{platform.node()} {platform.machine()} jax {jax.__version__} {jax.devices()[0].device_kind}",
+    }
+    second.save_weights(os.path.join(out_dir, "weights"), params, model_config, record)
+    return {"params": params, "record": record, "history": hist}
+
+
+def main(argv=None) -> int:
+    """CLI: ``croa-jax train-detector [options]``."""
+    p = argparse.ArgumentParser(prog="croa-jax train-detector", description=__doc__.split("\n")[0])
+    p.add_argument("--model", default="small", choices=["small", "large"])
+    p.add_argument("--num-train", type=int, default=2000)
+    p.add_argument("--num-val", type=int, default=200)
+    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--lr", type=float, default=3e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/detector", help="output folder (checkpoints, loss.png, weights)")
+    p.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint")
+    p.add_argument("--time-limit", type=float, default=None, help="interrupt after this many seconds (resumable)")
+    p.add_argument("--time-budget", type=float, default=None,
+                   help="total training seconds: the schedule anneals by time and training ends at the budget")
+    p.add_argument("--eval-scans", type=int, default=300, help="held-out scans for the final AP (0: skip)")
+    p.add_argument("--install", action="store_true",
+                   help="copy the final weights into croa_jax/weights/ as the shipped detector")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    cfg = TrainConfig(model=args.model, num_train=args.num_train, num_val=args.num_val, epochs=args.epochs,
+                      batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+    out = train(cfg, args.out, resume=not args.no_resume, progress=not args.no_progress,
+                time_limit_s=args.time_limit, time_budget_s=args.time_budget)
+    record = out["record"]
+    record["command"] = "croa-jax train-detector " + " ".join(sys.argv[1:] if argv is None else argv)
+    if args.eval_scans > 0:
+        k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 777)  # held out: neither split's key
+        keys = jax.vmap(lambda i: jax.random.fold_in(k, i))(jnp.arange(args.eval_scans))
+        t = time.time()
+        record["eval_goal_unoccluded_40m"] = evaluate(out["params"], cfg.model_config, keys, cfg.lidar,
+                                                      max_distance=40.0, unoccluded_only=True)
+        record["eval_all"] = evaluate(out["params"], cfg.model_config, keys, cfg.lidar)
+        record["eval_time_s"] = time.time() - t
+        print(json.dumps({"eval_goal_unoccluded_40m": record["eval_goal_unoccluded_40m"],
+                          "eval_all": record["eval_all"]}))
+    prefix = os.path.join(args.out, "weights")
+    second.save_weights(prefix, out["params"], cfg.model_config, record)
+    if args.install:
+        second.save_weights(os.path.join(second.WEIGHTS_DIR, f"second_{cfg.model}"), out["params"],
+                            cfg.model_config, record)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,159 @@
+"""Tests of croa_jax.train_detector and croa_jax.detector_data: target
+assignment, loss, schedule, data generation, and that training from scratch
+overfits a tiny dataset (and resumes from its checkpoint)."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import shapely
+
+from croa_jax import detector_data as D
+from croa_jax import geometry, second
+from croa_jax import train_detector as T
+
+TINY = second.SecondConfig(x_range=(0.0, 25.6), y_range=(-6.4, 6.4), mid_channels=16, block1_channels=16,
+                           block2_channels=32, up_channels=16, pre_nms=32, max_detections=16)
+
+
+def _tiny_cfg(epochs):
+    return T.TrainConfig(num_train=2, num_val=0, epochs=epochs, batch_size=2, lr=3e-3, lidar_channels=32,
+                         lidar_points_per_ring=512, model_override=TINY)
+
+
+def test_aa_iou_matches_shapely():
+    rng = np.random.default_rng(0)
+    a = np.c_[rng.uniform(0, 5, (40, 2)), rng.uniform(0, 5, (40, 2))]
+    a[:, 2:] += a[:, :2] + 0.1
+    b = np.c_[rng.uniform(0, 5, (30, 2)), rng.uniform(0, 5, (30, 2))]
+    b[:, 2:] += b[:, :2] + 0.1
+    got = np.asarray(T._aa_iou(jnp.asarray(a), jnp.asarray(b)))
+    chex.assert_shape(got, (40, 30))
+    pa, pb = shapely.box(*a.T), shapely.box(*b.T)
+    inter = shapely.area(shapely.intersection(pa[:, None], pb[None, :]))
+    ref = inter / (shapely.area(pa)[:, None] + shapely.area(pb)[None, :] - inter)
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+
+
+def test_assign_targets_hand_case():
+    cfg = TINY
+    anc = np.asarray(second.anchors(cfg)).reshape(-1, 7)
+    i0 = 40 * 2 * 16 + 2 * 10  # cell (40, 10), anchor yaw 0
+    gt = np.zeros((3, 7), np.float32)
+    gt[0] = anc[i0] + np.array([0.05, -0.05, 0.02, 0, 0, 0, 0.05])   # a labelled car on that anchor
+    gt[1] = [20.0, -4.0, 0.78, 3.9, 1.6, 1.56, np.pi / 2]              # an ignored car
+    gt[2] = [5.0, 5.0, 0.78, 4.0, 1.7, 1.5, 0.0]                       # an empty slot
+    labelled = jnp.array([True, False, False])
+    ignored = jnp.array([False, True, False])
+    labels, reg, dirt = jax.jit(lambda g, l, i: T.assign_targets(g, l, i, cfg))(jnp.asarray(gt), labelled, ignored)
+    n = cfg.num_anchors
+    chex.assert_shape([labels, dirt], (n,))
+    chex.assert_shape(reg, (n, 7))
+    labels = np.asarray(labels)
+    assert labels[i0] == 1
+    np.testing.assert_allclose(np.asarray(reg[i0]), np.asarray(second.encode_boxes(jnp.asarray(gt[0]),
+                                                                                    jnp.asarray(anc[i0]))),
+                               atol=1e-6)
+    # direction bin: (θ − π/4) mod 2π = 2π − 0.735 ∈ [π, 2π) → bin 1; a car at θ + π gets bin 0
+    assert int(dirt[i0]) == 1
+    flipped = gt.copy()
+    flipped[0, 6] += np.pi
+    assert int(T.assign_targets(jnp.asarray(flipped), labelled, ignored, cfg)[2][i0]) == 0
+    # brute force over anchors: positives are exactly the anchors with nearest-BEV IoU ≥ 0.6 or the best one
+    iou = np.asarray(T._aa_iou(T._nearest_bev(jnp.asarray(anc)), T._nearest_bev(jnp.asarray(gt))))
+    pos_ref = (iou[:, 0] >= T.POS_IOU) | (iou[:, 0] == iou[:, 0].max())
+    np.testing.assert_array_equal(labels == 1, pos_ref)
+    # anchors near the ignored car are ignored (−1), far anchors are negatives; the empty slot is ignored
+    near_ign = (iou[:, 1] >= T.NEG_IOU) & ~pos_ref
+    assert near_ign.sum() > 0 and np.all(labels[near_ign] == -1)
+    neg_ref = (iou[:, 0] < T.NEG_IOU) & ~near_ign & ~pos_ref
+    np.testing.assert_array_equal(labels == 0, neg_ref)
+
+
+def test_loss_terms():
+    cfg = TINY
+    nx, ny, _ = cfg.grid_shape
+    a = cfg.num_anchors_per_cell
+    n = cfg.num_anchors
+    rng = np.random.default_rng(1)
+    labels = jnp.asarray(rng.choice([-1, 0, 1], (2, n), p=[0.1, 0.85, 0.05]))
+    reg = jnp.asarray(rng.normal(0, 0.3, (2, n, 7)), jnp.float32)
+    dirt = jnp.asarray(rng.integers(0, 2, (2, n)))
+    # perfect box / direction prediction: only the classification term remains
+    logits_dir = jax.nn.one_hot(dirt, 2) * 30.0
+    outs = (jnp.zeros((2, nx, ny, a)), reg.reshape(2, nx, ny, a, 7), logits_dir.reshape(2, nx, ny, a, 2))
+    total, parts = jax.jit(T.detection_loss)(outs, (labels, reg, dirt))
+    chex.assert_shape(total, ())
+    assert float(parts["loc"]) == pytest.approx(0.0, abs=1e-6) and float(parts["dir"]) < 1e-6
+    # focal loss at p = 1/2 by hand: α (1/2)² log 2 per positive, (1 − α)(1/2)² log 2 per negative, / #pos
+    npos, nneg = int((labels == 1).sum()), int((labels == 0).sum())
+    ref = (0.25 * npos + 0.75 * nneg) * 0.25 * np.log(2.0) / npos
+    assert float(parts["cls"]) == pytest.approx(ref, rel=1e-4)
+    # a heading error of π costs nothing in the sine term (the direction classifier owns it)
+    flipped = outs[1].at[..., 6].add(jnp.pi)
+    _, parts2 = T.detection_loss((outs[0], flipped, outs[2]), (labels, reg, dirt))
+    assert float(parts2["loc"]) == pytest.approx(0.0, abs=1e-5)
+
+
+def test_onecycle_schedule():
+    peak = 3e-3
+    assert T.onecycle_lr(0.0, peak) == pytest.approx(peak / 10)
+    assert T.onecycle_lr(0.3, peak) == pytest.approx(peak)
+    assert T.onecycle_lr(1.0, peak) == pytest.approx(peak / 1000)
+    lrs = [T.onecycle_lr(p, peak) for p in np.linspace(0.3, 1.0, 20)]
+    assert all(a >= b for a, b in zip(lrs, lrs[1:]))
+
+
+def test_random_layout_and_sample():
+    cars, present = jax.jit(jax.vmap(lambda k: D.random_layout(k)))(jax.random.split(jax.random.PRNGKey(0), 64))
+    chex.assert_shape(cars.center, (64, D.NUM_CARS, 3))
+    chex.assert_shape(present, (64, D.NUM_CARS))
+    c, s, y, pr = (np.asarray(x) for x in (cars.center, cars.size, cars.yaw, present))
+    assert 2 <= pr.sum(1).max() <= D.NUM_CARS and pr.sum(1).min() >= 1
+    # present cars never overlap each other or the ego, and stand on the ground within the layout extent
+    for b in range(8):
+        idx = np.flatnonzero(pr[b])
+        boxes = cars[b]
+        for i in idx:
+            assert 4.0 <= c[b, i, 0] <= 66.0 and abs(c[b, i, 1]) <= 17.0
+            assert c[b, i, 2] == pytest.approx(s[b, i, 2] / 2)
+            for j in idx[idx > i]:
+                assert not bool(geometry.boxes_overlap(boxes[i], boxes[j]))
+    free = np.abs(np.angle(np.exp(1j * y[pr])))
+    assert 0.1 < np.mean((free > 0.3) & (free < np.pi - 0.3)) < 0.5  # some cars at arbitrary yaw
+    cfg = _tiny_cfg(1)
+    pts, valid, gt, lab, ign, npts = jax.jit(lambda k: D.make_sample(k, cfg.lidar, TINY))(jax.random.PRNGKey(5))
+    r = cfg.lidar.num_rays
+    chex.assert_shape(pts, (r, 4))
+    chex.assert_shape([valid], (r,))
+    chex.assert_shape(gt, (D.NUM_CARS, 7))
+    assert not bool(jnp.any(lab & ign))
+    assert bool(jnp.all(npts[lab] >= D.MIN_POINTS))
+    assert int(npts.sum()) <= int(valid.sum())
+
+
+@pytest.mark.timeout(300)
+def test_training_overfits_tiny_dataset_and_resumes(tmp_path):
+    steps = 150
+    out = T.train(_tiny_cfg(steps), str(tmp_path), progress=False, log=lambda *a: None)
+    hist = out["history"]["train_loss"]
+    assert len(hist) == steps
+    first, last = np.mean(hist[:3]), np.mean(hist[-5:])
+    assert first / last >= 10.0, (first, last)
+    assert (tmp_path / "loss.png").exists() and (tmp_path / "weights.msgpack").exists()
+    cfg_w, _ = second.load_weights(str(tmp_path / "weights"))
+    assert cfg_w == TINY
+    # resume: a longer run continues from the checkpoint (same compiled step, history kept)
+    msgs = []
+    out2 = T.train(_tiny_cfg(steps + 5), str(tmp_path), progress=False, log=msgs.append)
+    assert any("resumed from step 150" in m for m in msgs)
+    assert len(out2["history"]["train_loss"]) == steps + 5
+    assert np.mean(out2["history"]["train_loss"][-5:]) < 2 * last
+
+
+def test_cli_help(capsys):
+    with pytest.raises(SystemExit) as e:
+        T.main(["--help"])
+    assert e.value.code == 0
+    assert "--num-train" in capsys.readouterr().out
