@@ -341,67 +341,87 @@ def load_checkpoint(out_dir, template: dict):
 # --------------------------------------------------------------- evaluation
 
 
+GOAL_VIEWS = {
+    # issue 6 goal: unoccluded cars within 40 m (others ignored)
+    "goal_unoccluded_40m": {"max_distance": 40.0, "unoccluded_only": True},
+    # every labelled car at its KITTI level
+    "all": {},
+}
+
+
 def evaluate(params, model_config: second.SecondConfig, keys, lidar: lidar_mjx.LidarConfig,
-             max_distance: float | None = None, unoccluded_only: bool = False, batch_size: int = 16,
-             num_cars: int = data.NUM_CARS) -> dict:
-    """AP_R40 of a parameter set on generated validation scans.
+             views: dict | None = None, batch_size: int = 16, num_cars: int = data.NUM_CARS) -> dict:
+    """AP_R40 of a parameter set on generated held-out scans.
 
     Ground-truth levels come from :func:`metrics.box_levels` (virtual KITTI
-    camera at the lidar, lidar visibility); with ``max_distance`` cars farther
-    than that (planar distance) and with ``unoccluded_only`` cars with
-    occlusion level > 0 are set to level 3 (ignored: neither a miss nor, when
-    detected, a false positive).
+    camera at the lidar, lidar visibility from :func:`detector_data.visibility`);
+    a car that is not labelled (absent, outside the range, < 5 points) has
+    level 3. Each *view* may further set ``max_distance`` (cars farther than
+    that planar distance → level 3) and ``unoccluded_only`` (cars with
+    occlusion level > 0 → level 3); level-3 cars are ignored (neither a miss
+    nor, when detected, a false positive).
 
     Args:
         params: detector parameters; model_config: their configuration.
-        keys: (V, 2) validation keys.
+        keys: (V, 2) held-out keys.
         lidar: lidar configuration.
-        max_distance: optional distance limit in metres.
-        unoccluded_only: keep only fully visible cars.
+        views: name → filter dict (default :data:`GOAL_VIEWS`).
         batch_size: scans per jitted call.
 
     Returns:
-        dict with AP_R40 (BEV and 3D; easy / moderate / hard) and counts.
+        name → dict with AP_R40 (BEV and 3D; easy / moderate / hard) and counts.
     """
+    views = GOAL_VIEWS if views is None else views
     cam = metrics.VirtualCamera(position=(0.0, 0.0, float(lidar.mount_height)))
+    extent = data.layout_extent(model_config)
 
     @jax.jit
     def run(ks):
         def one(k):
             k_layout, k_scan = jax.random.split(k)
-            cars, present = data.random_layout(k_layout, num_cars, *data.layout_extent(model_config))
+            cars, present = data.random_layout(k_layout, num_cars, *extent)
             pts, valid, npts = data.scan_layout(k_scan, cars, lidar)
             vis = data.visibility(k_scan, cars, present, lidar, npts)
             det = second._detect_jit.__wrapped__(params, pts, valid, model_config)
-            gt = data.boxes_to_array(cars)
             lv = metrics.box_levels(cars, vis, cam)
             lab = present & data.in_range(cars.center, model_config) & (npts >= data.MIN_POINTS)
-            return det, gt, lv, lab, present, vis
+            return det, data.boxes_to_array(cars), lv, lab, present, vis
 
         return jax.lax.map(one, ks)
 
-    dets, gts = [], []
-    n_counted = 0
+    frames = []
     for s in range(0, keys.shape[0], batch_size):
         det, gt, lv, lab, present, vis = jax.device_get(run(keys[s : s + batch_size]))
         for i in range(gt.shape[0]):
-            level = np.where(lab[i], lv[i], 3)
-            dist = np.hypot(gt[i, :, 0], gt[i, :, 1])
-            if max_distance is not None:
-                level = np.where(dist <= max_distance, level, 3)
-            if unoccluded_only:
-                level = np.where(metrics.occlusion_level(vis[i]) == 0, level, 3)
-            n_counted += int(np.sum(level <= 1))
-            g = gt[i]
+            frames.append((jax.tree_util.tree_map(lambda a: a[i], det), gt[i], np.where(lab[i], lv[i], 3),
+                           present[i], vis[i]))
+    dets = [{"boxes": d.boxes, "scores": d.scores, "valid": d.valid} for d, *_ in frames]
+    results = {}
+    for name, view in views.items():
+        gts = []
+        for _, g, level, present, vis in frames:
+            level = level.copy()
+            if view.get("max_distance") is not None:
+                level = np.where(np.hypot(g[:, 0], g[:, 1]) <= view["max_distance"], level, 3)
+            if view.get("unoccluded_only"):
+                level = np.where(np.asarray(metrics.occlusion_level(vis)) == 0, level, 3)
             gts.append({"boxes": Box(center=g[:, :3], size=g[:, 3:6], yaw=g[:, 6]), "levels": level,
-                        "valid": present[i]})
-            dets.append({"boxes": jax.tree_util.tree_map(lambda a: a[i], det.boxes), "scores": det.scores[i],
-                         "valid": det.valid[i]})
-    out = {"num_scans": int(keys.shape[0]), "num_gt_moderate": n_counted}
-    for mode in ("bev", "3d"):
-        for diff in ("easy", "moderate", "hard"):
-            out[f"ap_{mode}_{diff}"] = metrics.ap_r40(dets, gts, diff, 0.7, mode)
-    return out
+                        "valid": present})
+        out = {"num_scans": int(keys.shape[0]),
+               "num_gt_easy": int(sum(np.sum(g["levels"] <= 0) for g in gts)),
+               "num_gt_moderate": int(sum(np.sum(g["levels"] <= 1) for g in gts)),
+               "num_gt_hard": int(sum(np.sum(g["levels"] <= 2) for g in gts))}
+        for mode in ("bev", "3d"):
+            for diff in ("easy", "moderate", "hard"):
+                out[f"ap_{mode}_{diff}"] = metrics.ap_r40(dets, gts, diff, 0.7, mode)
+        results[name] = out
+    return results
+
+
+def heldout_keys(seed: int, n: int) -> jax.Array:
+    """(n, 2) evaluation keys, disjoint from both training and validation splits."""
+    k = jax.random.fold_in(jax.random.PRNGKey(seed), 777)
+    return jax.vmap(lambda i: jax.random.fold_in(k, i))(jnp.arange(n))
 
 
 # -------------------------------------------------------------------- train
@@ -434,7 +454,8 @@ def plot_losses(history: dict, path: str) -> None:
 
 
 def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = True,
-          time_limit_s: float | None = None, time_budget_s: float | None = None, log=print) -> dict:
+          time_limit_s: float | None = None, time_budget_s: float | None = None,
+          checkpoint_every_s: float | None = 300.0, log=print) -> dict:
     """Train (or resume) a detector; checkpoints and the loss curve go to ``out_dir``.
 
     Args:
@@ -446,6 +467,9 @@ def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = 
         time_budget_s: total training wall time (over resumed runs): the
             learning-rate schedule anneals by ``max(step / total, time / budget)``
             and training ends when either reaches 1.
+        checkpoint_every_s: also checkpoint inside an epoch this often (a
+            resumed run continues mid-epoch: the epoch's order is a function of
+            the epoch index).
         log: printer of one-line messages.
 
     Returns:
@@ -473,6 +497,7 @@ def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = 
     params, opt_state, step = state["params"], state["opt_state"], int(state["step"])
     hist = state["history"]
     prev_time = float(np.sum(hist["epoch_time"]))
+    t_ckpt = time.time()
     bar = tqdm(total=total, initial=step, disable=not progress, desc="train", dynamic_ncols=True)
     stopped = False
     while step < total:
@@ -495,6 +520,10 @@ def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = 
             hist["train_loss"].append(float(loss))
             step += 1
             bar.update(1)
+            if checkpoint_every_s is not None and time.time() - t_ckpt > checkpoint_every_s:
+                hist["epoch_time"].append(time.time() - t_ep)  # time so far, so a resume keeps the budget
+                save_checkpoint(out_dir, {"params": params, "opt_state": opt_state, "step": step, "history": hist})
+                t_ep = t_ckpt = time.time()
             bar.set_postfix(loss=f"{float(loss):.3f}", cls=f"{float(parts['cls']):.3f}",
                             loc=f"{float(parts['loc']):.3f}")
         if cfg.num_val:
@@ -530,6 +559,24 @@ def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = 
     return {"params": params, "record": record, "history": hist}
 
 
+def _eval_only(prefix: str, n: int) -> int:
+    model_config, params = second.load_weights(prefix)
+    with open(prefix + ".json") as f:
+        meta = json.load(f)
+    rec = meta.get("record", {})
+    tc = rec.get("train_config", {})
+    lidar = lidar_mjx.LidarConfig(channels=tc.get("lidar_channels", 64),
+                                  points_per_ring=tc.get("lidar_points_per_ring", 2048))
+    t = time.time()
+    ev = evaluate(params, model_config, heldout_keys(int(tc.get("seed", 0)), n), lidar)
+    rec["eval"] = ev
+    rec["eval_time_s"] = time.time() - t
+    rec["eval_machine"] = f"{platform.node()} {platform.machine()} jax {jax.__version__} {jax.devices()[0].device_kind}"
+    second.save_weights(prefix, params, model_config, rec)
+    print(json.dumps({"eval": ev}))
+    return 0
+
+
 def main(argv=None) -> int:
     """CLI: ``croa-jax train-detector [options]``."""
     p = argparse.ArgumentParser(prog="croa-jax train-detector", description=__doc__.split("\n")[0])
@@ -549,7 +596,11 @@ def main(argv=None) -> int:
     p.add_argument("--install", action="store_true",
                    help="copy the final weights into croa_jax/weights/ as the shipped detector")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--eval-only", default=None, metavar="WEIGHTS_PREFIX",
+                   help="only evaluate weights (prefix of .msgpack/.json) and add the result to their JSON")
     args = p.parse_args(argv)
+    if args.eval_only:
+        return _eval_only(args.eval_only, args.eval_scans)
     cfg = TrainConfig(model=args.model, num_train=args.num_train, num_val=args.num_val, epochs=args.epochs,
                       batch_size=args.batch_size, lr=args.lr, seed=args.seed)
     out = train(cfg, args.out, resume=not args.no_resume, progress=not args.no_progress,
@@ -557,15 +608,12 @@ def main(argv=None) -> int:
     record = out["record"]
     record["command"] = "croa-jax train-detector " + " ".join(sys.argv[1:] if argv is None else argv)
     if args.eval_scans > 0:
-        k = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 777)  # held out: neither split's key
-        keys = jax.vmap(lambda i: jax.random.fold_in(k, i))(jnp.arange(args.eval_scans))
         t = time.time()
-        record["eval_goal_unoccluded_40m"] = evaluate(out["params"], cfg.model_config, keys, cfg.lidar,
-                                                      max_distance=40.0, unoccluded_only=True)
-        record["eval_all"] = evaluate(out["params"], cfg.model_config, keys, cfg.lidar)
+        ev = evaluate(out["params"], cfg.model_config, heldout_keys(cfg.seed, args.eval_scans), cfg.lidar)
+        record["eval"] = ev
         record["eval_time_s"] = time.time() - t
-        print(json.dumps({"eval_goal_unoccluded_40m": record["eval_goal_unoccluded_40m"],
-                          "eval_all": record["eval_all"]}))
+        record["eval_machine"] = record["machine"]
+        print(json.dumps({"eval": ev}))
     prefix = os.path.join(args.out, "weights")
     second.save_weights(prefix, out["params"], cfg.model_config, record)
     if args.install:

@@ -46,7 +46,8 @@ def test_assign_targets_hand_case():
     gt[2] = [5.0, 5.0, 0.78, 4.0, 1.7, 1.5, 0.0]                       # an empty slot
     labelled = jnp.array([True, False, False])
     ignored = jnp.array([False, True, False])
-    labels, reg, dirt = jax.jit(lambda g, l, i: T.assign_targets(g, l, i, cfg))(jnp.asarray(gt), labelled, ignored)
+    assign = jax.jit(lambda g, l, i: T.assign_targets(g, l, i, cfg))
+    labels, reg, dirt = assign(jnp.asarray(gt), labelled, ignored)
     n = cfg.num_anchors
     chex.assert_shape([labels, dirt], (n,))
     chex.assert_shape(reg, (n, 7))
@@ -59,9 +60,9 @@ def test_assign_targets_hand_case():
     assert int(dirt[i0]) == 1
     flipped = gt.copy()
     flipped[0, 6] += np.pi
-    assert int(T.assign_targets(jnp.asarray(flipped), labelled, ignored, cfg)[2][i0]) == 0
+    assert int(assign(jnp.asarray(flipped), labelled, ignored)[2][i0]) == 0
     # brute force over anchors: positives are exactly the anchors with nearest-BEV IoU ≥ 0.6 or the best one
-    iou = np.asarray(T._aa_iou(T._nearest_bev(jnp.asarray(anc)), T._nearest_bev(jnp.asarray(gt))))
+    iou = np.asarray(jax.jit(lambda a, g: T._aa_iou(T._nearest_bev(a), T._nearest_bev(g)))(anc, gt))
     pos_ref = (iou[:, 0] >= T.POS_IOU) | (iou[:, 0] == iou[:, 0].max())
     np.testing.assert_array_equal(labels == 1, pos_ref)
     # anchors near the ignored car are ignored (−1), far anchors are negatives; the empty slot is ignored
@@ -112,14 +113,15 @@ def test_random_layout_and_sample():
     c, s, y, pr = (np.asarray(x) for x in (cars.center, cars.size, cars.yaw, present))
     assert 2 <= pr.sum(1).max() <= D.NUM_CARS and pr.sum(1).min() >= 1
     # present cars never overlap each other or the ego, and stand on the ground within the layout extent
-    for b in range(8):
-        idx = np.flatnonzero(pr[b])
-        boxes = cars[b]
-        for i in idx:
-            assert 4.0 <= c[b, i, 0] <= 66.0 and abs(c[b, i, 1]) <= 17.0
-            assert c[b, i, 2] == pytest.approx(s[b, i, 2] / 2)
-            for j in idx[idx > i]:
-                assert not bool(geometry.boxes_overlap(boxes[i], boxes[j]))
+    pair = jax.jit(jax.vmap(lambda bx: jax.vmap(lambda a: jax.vmap(lambda b: geometry.boxes_overlap(a, b))(bx))(bx)))
+    ov = np.asarray(pair(cars))
+    both = pr[:, :, None] & pr[:, None, :] & ~np.eye(D.NUM_CARS, dtype=bool)[None]
+    assert not np.any(ov & both)
+    ego = geometry.ego_box(jnp.zeros(3), __import__("croa_jax").VehicleParams())
+    hits_ego = np.asarray(jax.vmap(jax.vmap(lambda b: geometry.boxes_overlap(b, ego)))(cars))
+    assert not np.any(hits_ego & pr)
+    assert np.all((c[..., 0][pr] >= 4.0) & (c[..., 0][pr] <= 66.0) & (np.abs(c[..., 1][pr]) <= 17.0))
+    np.testing.assert_allclose(c[..., 2], s[..., 2] / 2, rtol=1e-6)
     free = np.abs(np.angle(np.exp(1j * y[pr])))
     assert 0.1 < np.mean((free > 0.3) & (free < np.pi - 0.3)) < 0.5  # some cars at arbitrary yaw
     cfg = _tiny_cfg(1)
