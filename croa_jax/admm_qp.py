@@ -125,6 +125,10 @@ class ADMMSettings:
             ``None`` → 1e-7 in float64, 1e-4 in float32.
         polish_refine_iter: iterative-refinement steps of those solves.
         differentiation: ``"implicit"`` or ``"unroll"`` (see module doc).
+        linear_solver: ``"inverse"`` (default): form ``K⁻¹`` from the
+            Cholesky factor once per segment, so an iteration is matrix-vector
+            products only (fast on CPU and GPU, batched); ``"cholesky"``: two
+            triangular solves per iteration (backward stable; slower).
     """
 
     eps_abs: float = 1e-5
@@ -146,8 +150,11 @@ class ADMMSettings:
     polish_delta: Optional[float] = None
     polish_refine_iter: int = 3
     differentiation: str = "implicit"
+    linear_solver: str = "inverse"
 
     def __post_init__(self):
+        if self.linear_solver not in ("inverse", "cholesky"):
+            raise ValueError(f"linear_solver must be 'inverse' or 'cholesky', got {self.linear_solver!r}")
         for name in ("eps_abs", "eps_rel"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"{name} must be a finite number ≥ 0, got {getattr(self, name)}")
@@ -378,10 +385,20 @@ def _scale(P, q, A, l, u, settings: ADMMSettings) -> _Scaled:
 # ----------------------------------------------------------------------------
 # ADMM core
 # ----------------------------------------------------------------------------
-def _factor(sc: _Scaled, rho, sigma):
+def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse"):
+    """Factor of K = P̂ + σI + ρ M: its Cholesky factor, or K⁻¹ (via Cholesky)."""
     n = sc.q.shape[0]
     K = sc.P + sigma * jnp.eye(n, dtype=sc.q.dtype) + rho * sc.M
-    return jnp.linalg.cholesky(K)
+    L = jnp.linalg.cholesky(K)
+    if linear_solver == "inverse":
+        return _cho_solve(L, jnp.eye(n, dtype=K.dtype))
+    return L
+
+
+def _lin_solve(F, b, linear_solver):
+    if linear_solver == "inverse":
+        return F @ b
+    return _cho_solve(F, b)
 
 
 def _cho_solve(L, b):
@@ -389,12 +406,12 @@ def _cho_solve(L, b):
     return jax.scipy.linalg.solve_triangular(L, w, lower=True, trans=1)
 
 
-def _admm_step(sc: _Scaled, L, rho_vec, sigma, alpha, x, z, y):
+def _admm_step(sc: _Scaled, L, rho_vec, sigma, alpha, x, z, y, linear_solver="cholesky"):
     """One iteration of OSQP Algorithm 1 (lines numbered as in the paper)."""
     # line 3: (x̃, ν) from the KKT system, here in its reduced (quasi-definite
     #         eliminated) form  (P + σI + Aᵀ diag(ρ) A) x̃ = σx − q + Aᵀ(ρz − y)
     rhs = sigma * x - sc.q + sc.A.T @ (rho_vec * z - y)
-    x_t = _cho_solve(L, rhs)
+    x_t = _lin_solve(L, rhs, linear_solver)
     # line 4: z̃ = z + ρ⁻¹(ν − y)  ==  A x̃ in the reduced form
     z_t = sc.A @ x_t
     # line 5: x ← α x̃ + (1 − α) x
@@ -491,14 +508,15 @@ def _infeasibility(sc: _Scaled, settings: ADMMSettings, l, u, dx_s, dy_s):
 def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, early_exit: bool) -> _State:
     """``check_every`` ADMM iterations with one factorisation, then the checks."""
     alpha = settings.alpha
-    L = _factor(sc, state.rho, sigma)
+    ls = settings.linear_solver
+    L = _factor(sc, state.rho, sigma, ls)
     rho_vec = state.rho * sc.rho_w
 
     def body(_, c):
-        return _admm_step(sc, L, rho_vec, sigma, alpha, *c)
+        return _admm_step(sc, L, rho_vec, sigma, alpha, *c, linear_solver=ls)
 
     x, z, y = lax.fori_loop(0, int(settings.check_every) - 1, body, (state.x, state.z, state.y))
-    x1, z1, y1 = _admm_step(sc, L, rho_vec, sigma, alpha, x, z, y)
+    x1, z1, y1 = _admm_step(sc, L, rho_vec, sigma, alpha, x, z, y, linear_solver=ls)
     prim, dual, converged, ratio = _residuals(sc, settings, x1, z1, y1)
     prim_inf, dual_inf, dy = _infeasibility(sc, settings, l, u, x1 - x, y1 - y)
     it = state.it + int(settings.check_every)
