@@ -16,6 +16,9 @@ with a validity mask, of a random training layout):
   CPU for the small configuration.
 * ``detector_batched_ms_per_scan/<model>/B=<B>``: a jitted ``vmap`` of detect
   over B scans, per scan; the evaluation's CPU goal is ≤ 20 ms per scan.
+* ``detector_detect_batch_ms_per_scan/<model>/B=<B>`` (CPU only):
+  :func:`croa_jax.second.detect_batch` (``lax.map`` over the scans, one
+  compiled call), per scan; same goal.
 * ``detector_batched_scans_per_s/<model>/B=<B>``: the same as a rate; goal on
   an H100 ≥ 1,000 scans/s (use ``--batch 256``).
 * ``detector_train_samples_per_s/<model>/B=<B>`` (with ``--train-batch B``):
@@ -101,6 +104,12 @@ def main(argv=None) -> int:
         emit(f"detector_batched_ms_per_scan/{args.model}/B={b}", ms, "ms",
              "evaluation budget (2-core CPU)" if on_cpu else None, 20.0 if on_cpu else None,
              "≤ 20 ms per scan batched on the 2-core CPU", (ms <= 20.0) if on_cpu else None)
+        if on_cpu:
+            t_map = timed(lambda p, v: second.detect_batch(params, p, cfg, v), pb, vb, repeats=repeats)
+            ms_map = 1e3 * t_map / b
+            emit(f"detector_detect_batch_ms_per_scan/{args.model}/B={b}", ms_map, "ms",
+                 "evaluation budget (2-core CPU)", 20.0, "≤ 20 ms per scan batched on the 2-core CPU (lax.map)",
+                 ms_map <= 20.0)
         rate = b / t
         emit(f"detector_batched_scans_per_s/{args.model}/B={b}", rate, "scans/s",
              None if on_cpu else "issue 6 goal (H100)", None if on_cpu else 1000.0,

@@ -85,6 +85,7 @@ __all__ = [
     "anchors",
     "decode",
     "detect",
+    "detect_batch",
     "encode_boxes",
     "decode_boxes",
     "init_params",
@@ -476,6 +477,47 @@ def detect(params, points: jax.Array, config: SecondConfig, valid: jax.Array | N
     if valid is None:
         valid = jnp.ones(points.shape[:1], bool)
     return _detect_jit(params, points, jnp.asarray(valid, bool), config)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "batch_size"))
+def _detect_batch_jit(params, points, valid, config, batch_size):
+    fn = lambda pv: _detect_jit.__wrapped__(params, pv[0], pv[1], config)  # noqa: E731
+    return jax.lax.map(fn, (points, valid), batch_size=batch_size)
+
+
+def detect_batch(params, points: jax.Array, config: SecondConfig, valid: jax.Array | None = None,
+                 batch_size: int | None = None) -> Detections:
+    """:func:`detect` over a batch of scans in one compiled call.
+
+    Same result as ``jax.vmap(detect)``, but computed with :func:`jax.lax.map`
+    (``batch_size`` scans at a time, default 1), which on a CPU keeps each
+    scan's feature maps in cache and is faster than a wide ``vmap``; on a GPU
+    pass a large ``batch_size`` (or use ``vmap``).
+
+    Args:
+        params: network parameters.
+        points: (B, N, 4) scans; valid: optional (B, N) masks.
+        config: the :class:`SecondConfig` (static).
+        batch_size: scans per vectorised chunk (static).
+
+    Returns:
+        :class:`Detections` with leading (B, M).
+    """
+    if not isinstance(config, SecondConfig):
+        raise ValueError(f"config must be a SecondConfig, got {type(config).__name__}")
+    if not isinstance(points, jax.core.Tracer):
+        shape = np.shape(points)
+        if len(shape) != 3 or shape[2] != 4:
+            raise ValueError(f"points must have shape (B, N, 4), got {shape}")
+        if valid is not None and np.shape(valid) != shape[:2]:
+            raise ValueError(f"valid must have shape {shape[:2]}, got {np.shape(valid)}")
+    points = jnp.asarray(points, jnp.float32)
+    if points.shape[1] == 0:
+        points = jnp.zeros((points.shape[0], 1, 4), jnp.float32)
+        valid = jnp.zeros(points.shape[:2], bool)
+    if valid is None:
+        valid = jnp.ones(points.shape[:2], bool)
+    return _detect_batch_jit(params, points, jnp.asarray(valid, bool), config, batch_size)
 
 
 # -------------------------------------------------------------------- weights
