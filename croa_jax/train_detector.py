@@ -71,6 +71,7 @@ class TrainConfig:
         lidar_channels / lidar_points_per_ring: lidar pattern (defaults:
             the evaluation's ``LidarConfig()``).
         model_override: a custom :class:`second.SecondConfig` instead of ``model``.
+        crop: optional (cx, cy) BEV training window in cells (see ``_batch``).
     """
 
     model: str = "small"
@@ -84,8 +85,14 @@ class TrainConfig:
     lidar_channels: int = 64
     lidar_points_per_ring: int = 2048
     model_override: second.SecondConfig | None = None
+    crop: tuple | None = None
 
     def __post_init__(self):
+        if self.crop is not None:
+            nx, ny, _ = self.model_config.grid_shape
+            cx, cy = self.crop
+            if cx % 2 or cy % 2 or not (0 < cx <= nx and 0 < cy <= ny):
+                raise ValueError(f"crop must be even cell counts within the grid {nx} × {ny}, got {self.crop}")
         if self.model not in ("small", "large"):
             raise ValueError(f"model must be 'small' or 'large', got {self.model!r}")
         for name in ("num_train", "epochs", "batch_size"):
@@ -213,11 +220,33 @@ def detection_loss(outputs, targets):
 # --------------------------------------------------------------- train step
 
 
-def _batch(keys, lidar, model_config):
-    """Generate scans + targets of a batch of keys (inside jit)."""
+def _batch(keys, lidar, model_config, crop=None):
+    """Generate scans + targets of a batch of keys (inside jit).
+
+    With ``crop = (cx, cy)`` (even cell counts) the BEV input and the anchor
+    targets are cut to a random cx × cy window (one per batch, at even
+    offsets so block 2's stride stays aligned): the network is fully
+    convolutional, and a smaller window makes a CPU step cheaper.
+    """
     pts, valid, gt, lab, ign, _ = jax.vmap(lambda k: data.make_sample(k, lidar, model_config))(keys)
     bev = jax.vmap(lambda p, v: second.voxelize(p, v, model_config))(pts, valid)
     targets = jax.vmap(lambda g, l, i: assign_targets(g, l, i, model_config))(gt, lab, ign)
+    if crop is not None:
+        nx, ny, _ = model_config.grid_shape
+        a = model_config.num_anchors_per_cell
+        cx, cy = crop
+        k = jax.random.fold_in(keys[0], 99)
+        ox = 2 * jax.random.randint(k, (), 0, (nx - cx) // 2 + 1)
+        oy = 2 * jax.random.randint(jax.random.fold_in(k, 1), (), 0, (ny - cy) // 2 + 1)
+        b = bev.shape[0]
+        bev = jax.lax.dynamic_slice(bev, (0, ox, oy, 0), (b, cx, cy, bev.shape[-1]))
+
+        def cut(t):
+            t = t.reshape(b, nx, ny, a, *t.shape[2:])
+            t = jax.lax.dynamic_slice(t, (0, ox, oy) + (0,) * (t.ndim - 3), (b, cx, cy) + t.shape[3:])
+            return t.reshape(b, cx * cy * a, *t.shape[4:])
+
+        targets = tuple(cut(t) for t in targets)
     return bev, targets
 
 
@@ -255,20 +284,20 @@ def _set_lr(opt_state, lr: float):
 
 def _step_key(cfg: TrainConfig):
     """What a compiled step depends on (not epochs / sizes: the schedule is injected)."""
-    return (cfg.model_config, cfg.lidar, cfg.weight_decay, cfg.lr)
+    return (cfg.model_config, cfg.lidar, cfg.weight_decay, cfg.lr, cfg.crop)
 
 
 @functools.lru_cache(maxsize=8)
 def _cached_steps(key):
-    model_config, lidar, weight_decay, lr = key
+    model_config, lidar, weight_decay, lr, crop = key
     cfg = TrainConfig(model_override=model_config, lidar_channels=lidar.channels,
-                      lidar_points_per_ring=lidar.points_per_ring, weight_decay=weight_decay, lr=lr)
+                      lidar_points_per_ring=lidar.points_per_ring, weight_decay=weight_decay, lr=lr, crop=crop)
     optimizer = make_optimizer(cfg)
     net = second.SecondNet(model_config)
 
     @jax.jit
     def step(params, opt_state, keys):
-        bev, targets = _batch(keys, lidar, model_config)
+        bev, targets = _batch(keys, lidar, model_config, crop)
 
         def loss_fn(p):
             return detection_loss(net.apply(p, bev), targets)
@@ -587,6 +616,8 @@ def main(argv=None) -> int:
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=3e-3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--crop", type=int, nargs=2, default=None, metavar=("CX", "CY"),
+                   help="train on random CX × CY-cell BEV windows (cheaper steps on a CPU)")
     p.add_argument("--out", default="runs/detector", help="output folder (checkpoints, loss.png, weights)")
     p.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint")
     p.add_argument("--time-limit", type=float, default=None, help="interrupt after this many seconds (resumable)")
@@ -602,7 +633,8 @@ def main(argv=None) -> int:
     if args.eval_only:
         return _eval_only(args.eval_only, args.eval_scans)
     cfg = TrainConfig(model=args.model, num_train=args.num_train, num_val=args.num_val, epochs=args.epochs,
-                      batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+                      batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                      crop=tuple(args.crop) if args.crop else None)
     out = train(cfg, args.out, resume=not args.no_resume, progress=not args.no_progress,
                 time_limit_s=args.time_limit, time_budget_s=args.time_budget)
     record = out["record"]
