@@ -1,0 +1,403 @@
+"""Benchmark runner (issue 9): ``python -m benchmarks [--quick] [--out FILE] [--device] [--only NAME,...]``.
+
+Runs every ``benchmarks/bench_*.py`` module, each in its own Python process
+(fresh JAX state, fixed seeds inside each module, a time limit, and a crash or
+an out-of-memory in one module costs only that module), collects the JSON
+lines each prints, and writes:
+
+* ``--out FILE`` (default ``benchmarks/results_<cpu|gpu>.json``): one JSON
+  list of entries ``{name, machine, value, unit, reference, reference_value,
+  ratio, goal, met}`` (see :mod:`benchmarks.common`); a module that fails or
+  times out adds an entry with ``error`` (its partial output is kept);
+* ``FILE`` with ``.md``: the Markdown table (REPORT.md format) and the
+  issue-9 goal checklist;
+* ``FILE`` with ``.meta.json``: machine, load average, per-module wall time,
+  arguments and exit status;
+* ``--plots DIR`` (default ``benchmarks/plots``): the scaling-curve PNGs.
+
+Modes: default (full CPU sweep), ``--quick`` (< 10 min on the 2-core CPU,
+still every CPU goal of issue 9), ``--device`` (the GPU sweep: batch sizes
+1 … 4,096), ``--report`` (no runs: rebuild ``benchmarks/REPORT.md`` and the
+plots from saved result files).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from benchmarks import common
+
+ROOT = Path(__file__).resolve().parent.parent
+BENCH_DIR = ROOT / "benchmarks"
+
+GPU_BATCHES = ["1", "4", "16", "64", "256", "1024", "4096"]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """How the runner calls one benchmark module in each mode (argv lists; ``None`` = skip)."""
+
+    module: str  # benchmarks.<module>
+    quick: list | None
+    full: list | None
+    device: list | None
+    timeout_quick: float = 120.0
+    timeout_full: float = 900.0
+    timeout_device: float = 120.0
+    doc: str = ""
+
+    def argv(self, mode: str):
+        return {"quick": self.quick, "full": self.full, "device": self.device}[mode]
+
+    def timeout(self, mode: str) -> float:
+        return {"quick": self.timeout_quick, "full": self.timeout_full, "device": self.timeout_device}[mode]
+
+
+# Order: short ones first, the evaluation (longest) last.
+PLANS: dict[str, Plan] = {
+    "admm_qp": Plan("bench_admm_qp", ["--quick"], [], ["--device"],
+                    timeout_quick=120, timeout_device=90,
+                    doc="ADMM QP vs OSQP / Clarabel / cvxpy+OSQP (issue 3)"),
+    "collision": Plan("bench_collision", ["--quick"], [], ["--device"],
+                      timeout_quick=60, timeout_device=45,
+                      doc="box-distance duals (issue 3/4)"),
+    "lidar": Plan("bench_lidar", ["--quick", "--repeats", "10"], [],
+                  ["--scenes", *GPU_BATCHES, "--boxes", "16", "--mjx-max-scenes", "64", "--repeats", "10"],
+                  timeout_quick=90, timeout_device=90,
+                  doc="lidar backends (issue 5)"),
+    "detector": Plan("bench_detector", ["--quick"], ["--batch", "1", "8"],
+                     ["--batch", "1", "64", "256", "--repeats", "5"],
+                     timeout_quick=90, timeout_device=60,
+                     doc="SECOND detector inference / training (issue 6)"),
+    "planner": Plan("bench_planner", ["--quick"], [], ["--device"],
+                    timeout_quick=150, timeout_device=90,
+                    doc="CROA / RDA / OMPC / PF planner step (issue 4)"),
+    "tuning": Plan("bench_tuning", ["--quick"], [], ["--device"],
+                   timeout_quick=90, timeout_device=60,
+                   doc="tuning iteration (issue 8)"),
+    "evaluation": Plan("bench_evaluation", [], [], ["--runs", "1000", "--max-batch", "1000", "--goal-s", "120"],
+                       timeout_quick=360, timeout_full=1200, timeout_device=240,
+                       doc="end-to-end evaluation (issue 7)"),
+}
+
+
+# --------------------------------------------------------------------------- issue-9 goal checklist
+@dataclass(frozen=True)
+class Goal:
+    """One goal of issue 9, checked against the best matching entry of a machine kind.
+
+    ``pattern`` is a regular expression on entry names; the best value of the
+    matching entries (max for ``>=``, min for ``<=``) is compared with
+    ``threshold`` (in ``unit``; time entries are converted).
+    """
+
+    key: str
+    text: str
+    kind: str  # "cpu" | "gpu" | "multi-gpu"
+    pattern: str
+    op: str  # ">=" | "<="
+    threshold: float
+    unit: str
+    note: str = ""
+
+
+ISSUE9_GOALS: tuple[Goal, ...] = (
+    Goal("qp_cpu_vs_osqp", "ADMM QP: batched warm-started planner QPs/s ≥ OSQP sequential solve-only (CPU)",
+         "cpu", r"^admm_qp.*vs_osqp.*(speedup|ratio)", ">=", 1.0, "x",
+         "ratio of ADMM batched QPs/s to OSQP's sequential solve-only QPs/s at matching accuracy"),
+    Goal("qp_cpu_vs_cvxpy", "ADMM QP: ≥ 20× the cvxpy + OSQP path (CPU)",
+         "cpu", r"^admm_qp.*vs_cvxpy.*(speedup|ratio)", ">=", 20.0, "x"),
+    Goal("qp_gpu_rate", "ADMM QP: ≥ 1e5 planner QPs/s (H100)",
+         "gpu", r"^admm_qp.*(qps_per_s|solves_per_s)", ">=", 1e5, "QPs/s"),
+    Goal("planner_cpu_latency", "CROA planner: ≤ 10 ms per step, single scenario (CPU)",
+         "cpu", r"^planner.*step_ms.*croa", "<=", 10.0, "ms"),
+    Goal("planner_gpu_rate", "CROA planner: ≥ 1e5 scenario-steps/s batched (H100)",
+         "gpu", r"^planner.*steps_per_s.*croa", ">=", 1e5, "scenario-steps/s"),
+    Goal("planner_cpu_vs_cvxpy", "CROA planner: ≥ 20× faster than the cvxpy formulation (CPU)",
+         "cpu", r"^planner.*vs_cvxpy.*croa|^planner.*croa.*vs_cvxpy", ">=", 20.0, "x"),
+    Goal("lidar_cpu_rate", "Lidar: ≥ 25 M rays/s per scene (CPU, default multilane scan, boxes backend)",
+         "cpu", r"^lidar_multilane_rays_per_s/boxes$", ">=", 2.5e7, "rays/s"),
+    Goal("lidar_gpu_rate", "Lidar: ≥ 1e10 rays/s summed over a batch of scenes (H100)",
+         "gpu", r"^lidar_rays_per_s/boxes/", ">=", 1e10, "rays/s"),
+    Goal("eval_cpu_wall", "Evaluation: default README run (4 methods × 20 runs, detector) ≤ 5 min (CPU)",
+         "cpu", r"^evaluate_wall_s \(4 methods x 20 runs", "<=", 300.0, "s"),
+    Goal("eval_gpu_wall", "Evaluation: 1,000 runs × 4 methods ≤ 2 min (H100)",
+         "gpu", r"^evaluate_wall_s \(4 methods x 1000 runs", "<=", 120.0, "s"),
+    Goal("multi_gpu_scaling", "Evaluation/tuning sharded: ≥ 1.8× on 2 GPUs",
+         "multi-gpu", r"^evaluate_.*scaling_2gpu", ">=", 1.8, "x"),
+)
+
+
+def check_goal(goal: Goal, entries: list) -> dict:
+    """Check one issue-9 goal against ``entries``.
+
+    Returns ``{key, text, kind, status, value, unit, entry, machine, shortfall}`` with
+    ``status`` one of ``"met"``, ``"missed"``, ``"not measured"``.
+    """
+    cands = []
+    for e in entries:
+        if e.get("error") or e.get("value") is None or not isinstance(e.get("value"), (int, float)):
+            continue
+        kind = common.machine_kind(str(e.get("machine", "")))
+        if goal.kind == "multi-gpu":
+            if kind != "gpu":
+                continue
+        elif kind != goal.kind:
+            continue
+        if re.search(goal.pattern, str(e.get("name", ""))):
+            v = float(e["value"])
+            if e.get("unit") in common.TIME_UNITS and goal.unit in common.TIME_UNITS:
+                v = v * common.TIME_UNITS[e["unit"]] / common.TIME_UNITS[goal.unit]
+            cands.append((v, e))
+    out = {"key": goal.key, "text": goal.text, "kind": goal.kind, "unit": goal.unit,
+           "threshold": goal.threshold, "op": goal.op}
+    if not cands:
+        return {**out, "status": "not measured", "value": None, "entry": None, "machine": None, "shortfall": None}
+    best = max(cands, key=lambda c: c[0]) if goal.op == ">=" else min(cands, key=lambda c: c[0])
+    v, e = best
+    met = v >= goal.threshold if goal.op == ">=" else v <= goal.threshold
+    sf = common.shortfall(v, f"{goal.op} {goal.threshold}")
+    return {**out, "status": "met" if met else "missed", "value": v, "entry": e["name"],
+            "machine": e.get("machine"), "shortfall": sf}
+
+
+def goals_table(entries: list, note_unmeasured: dict | None = None) -> str:
+    """Markdown checklist of :data:`ISSUE9_GOALS` against ``entries``."""
+    note_unmeasured = note_unmeasured or {}
+    lines = ["| goal | status | best value | entry | machine |", "| --- | --- | ---: | --- | --- |"]
+    for g in ISSUE9_GOALS:
+        r = check_goal(g, entries)
+        if r["status"] == "missed" and r["shortfall"] is not None:
+            status = f"**missed** ({r['shortfall']:.2f}× off)"
+        elif r["status"] == "not measured":
+            status = "not measured" + (f": {note_unmeasured[g.key]}" if g.key in note_unmeasured else "")
+        else:
+            status = r["status"]
+        val = "" if r["value"] is None else f"{common.fmt_value(r['value'])} {g.unit}"
+        lines.append(f"| {g.text} | {status} | {val} | {r['entry'] or ''} | {r['machine'] or ''} |")
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- running modules
+def _child_env(device: bool) -> dict:
+    env = dict(os.environ)
+    env["PYTHONUNBUFFERED"] = "1"
+    env.setdefault("PYTHONHASHSEED", "0")
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    if not device:
+        env.setdefault("JAX_PLATFORMS", "cpu")
+    return env
+
+
+def run_module(plan: Plan, mode: str, machine: str, log_dir: Path | None = None, timeout: float | None = None,
+               extra_args: list | None = None) -> tuple[list, dict]:
+    """Run one module in a subprocess; (entries, meta). Never raises for a failing module."""
+    name = plan.module
+    argv = list(plan.argv(mode) or []) + list(extra_args or [])
+    timeout = plan.timeout(mode) if timeout is None else timeout
+    meta = {"module": name, "argv": argv, "timeout_s": timeout}
+    path = BENCH_DIR / f"{name}.py"
+    if not path.exists():
+        meta.update(status="missing", wall_s=0.0)
+        return [common.error_entry(f"{name}: not run", f"benchmarks/{name}.py does not exist (not written yet)",
+                                   machine, module=name)], meta
+    cmd = [sys.executable, "-m", f"benchmarks.{name}", *argv]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=_child_env(mode == "device"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    timed_out = False
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        timed_out = True
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)  # this child's own process group only
+        except ProcessLookupError:
+            pass
+        out, err = proc.communicate()
+    wall = time.perf_counter() - t0
+    meta.update(wall_s=wall, returncode=proc.returncode, timed_out=timed_out)
+    if log_dir is not None:
+        log_dir.mkdir(parents=True, exist_ok=True)
+        (log_dir / f"{name}.{mode}.log").write_text(f"$ {' '.join(cmd)}\n--- stdout\n{out}\n--- stderr\n{err}\n")
+    raw, infos = common.parse_lines(out or "")
+    entries = []
+    for r in raw:
+        try:
+            entries.append(common.normalize_entry(r, machine, module=name))
+        except ValueError:
+            continue
+    if infos:
+        meta["info"] = infos
+    if timed_out or proc.returncode != 0:
+        tail = (err or "").strip().splitlines()
+        reason = (f"timed out after {timeout:.0f} s" if timed_out else f"exit code {proc.returncode}")
+        last = next((line for line in reversed(tail) if line.strip()), "")
+        entries.append(common.error_entry(f"{name}: failed", f"{reason}: {last[-300:]}", machine, module=name,
+                                          wall_s=wall, partial_entries=len(raw)))
+        meta["status"] = "timeout" if timed_out else "error"
+        meta["stderr_tail"] = "\n".join(tail[-30:])
+    else:
+        meta["status"] = "ok"
+    return entries, meta
+
+
+def load_average() -> list | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def detect_machine(device: bool) -> str:
+    """The machine label, computed in a child process so this one never holds the accelerator."""
+    code = "from benchmarks.common import machine_label; print(machine_label())"
+    env = _child_env(device)
+    env["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
+    try:
+        res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+                             timeout=120)
+        label = res.stdout.strip().splitlines()[-1] if res.stdout.strip() else ""
+    except (subprocess.TimeoutExpired, OSError):
+        label = ""
+    if not label:
+        label = f"CPU: {common.cpu_model()}, {common.cpu_cores()} cores"
+    return label
+
+
+def run_all(mode: str, only: list | None, machine: str, log_dir: Path | None, budget_s: float | None = None,
+            extra: dict | None = None, progress=print) -> tuple[list, list]:
+    """Run the selected modules in order; (entries, per-module meta)."""
+    entries, metas = [], []
+    t_start = time.perf_counter()
+    for key, plan in PLANS.items():
+        if only and key not in only and plan.module not in only:
+            continue
+        if plan.argv(mode) is None:
+            continue
+        timeout = plan.timeout(mode)
+        if budget_s is not None:
+            left = budget_s - (time.perf_counter() - t_start)
+            if left < 15:
+                entries.append(common.error_entry(f"{plan.module}: not run", "runner time budget spent", machine,
+                                                  module=plan.module))
+                metas.append({"module": plan.module, "status": "skipped (budget)"})
+                continue
+            timeout = min(timeout, left)
+        progress(f"[bench] {plan.module} ({mode}, limit {timeout:.0f} s) ...")
+        e, m = run_module(plan, mode, machine, log_dir, timeout=timeout, extra_args=(extra or {}).get(key))
+        progress(f"[bench] {plan.module}: {m['status']} in {m.get('wall_s', 0):.1f} s, {len(e)} entries")
+        entries += e
+        metas.append(m)
+    return entries, metas
+
+
+# --------------------------------------------------------------------------- outputs
+def write_results(entries: list, out: Path, meta: dict) -> list:
+    """Write the JSON list, the Markdown table and the meta file; returns the paths written."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(entries, indent=1, default=str) + "\n")
+    md = out.with_suffix(".md")
+    md.write_text(f"# Benchmark results ({meta.get('mode')})\n\nMachine: {meta.get('machine')}  \n"
+                  f"Load average at start / end: {meta.get('load_start')} / {meta.get('load_end')}  \n"
+                  f"Started {meta.get('started_utc')}, wall {meta.get('wall_s', 0):.0f} s\n\n"
+                  "## Issue 9 goals\n\n" + goals_table(entries) + "\n## All entries\n\n"
+                  + common.markdown_table(entries))
+    mpath = out.with_suffix(".meta.json")
+    mpath.write_text(json.dumps(meta, indent=1, default=str) + "\n")
+    return [out, md, mpath]
+
+
+def load_entries(paths) -> list:
+    """Entries from saved result files (JSON lists); missing files are skipped."""
+    entries = []
+    for p in paths:
+        p = Path(p)
+        if p.exists():
+            data = json.loads(p.read_text())
+            entries += [e for e in data if isinstance(e, dict) and "name" in e]
+    return entries
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    args = p.parse_args(argv)
+    return run(args)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The runner's options (shared with ``croa-jax bench``)."""
+    p.add_argument("--quick", action="store_true", help="the < 10 min CPU run that still measures every CPU goal")
+    p.add_argument("--device", action="store_true", help="the accelerator sweep (batch sizes 1 … 4,096)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="JSON list of entries (default benchmarks/results_<cpu|gpu>[_quick].json)")
+    p.add_argument("--only", default="", help="comma-separated modules (admm_qp,lidar,... or bench_lidar)")
+    p.add_argument("--plots", type=Path, default=BENCH_DIR / "plots", help="folder for the scaling-curve PNGs")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--logs", type=Path, default=None, help="folder for each module's stdout/stderr")
+    p.add_argument("--budget-s", type=float, default=None, help="stop starting modules after this many seconds")
+    p.add_argument("--list", action="store_true", help="print the modules and their arguments, run nothing")
+    p.add_argument("--report", nargs="*", default=None, metavar="RESULTS.json",
+                   help="run nothing: rebuild benchmarks/REPORT.md and the plots from these result files")
+    p.add_argument("--notes", type=Path, default=BENCH_DIR / "report_notes.md",
+                   help="hand-written notes included in REPORT.md by --report")
+
+
+def run(args) -> int:
+    mode = "device" if args.device else ("quick" if args.quick else "full")
+    only = [s.strip() for s in args.only.split(",") if s.strip()] or None
+    if only:
+        known = set(PLANS) | {pl.module for pl in PLANS.values()}
+        bad = [o for o in only if o not in known]
+        if bad:
+            raise ValueError(f"unknown benchmark module(s) {bad}; known: {sorted(PLANS)}")
+    if args.list:
+        for key, plan in PLANS.items():
+            print(f"{key:12s} {plan.module:18s} {mode}: {plan.argv(mode)} (limit {plan.timeout(mode):.0f} s)"
+                  f"  {plan.doc}")
+        return 0
+    if args.report is not None:
+        from benchmarks import report
+
+        files = args.report or [BENCH_DIR / "results_cpu.json", BENCH_DIR / "results_gpu.json"]
+        path = report.write_report(files, BENCH_DIR / "REPORT.md", args.notes, None if args.no_plots else args.plots)
+        print(f"[bench] wrote {path}")
+        return 0
+    kind = "gpu" if args.device else "cpu"
+    out = args.out or BENCH_DIR / f"results_{kind}{'_quick' if args.quick else ''}.json"
+    t0 = time.perf_counter()
+    started = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+    load_start = load_average()
+    machine = detect_machine(args.device)
+    print(f"[bench] machine: {machine}; load average {load_start}", flush=True)
+    entries, metas = run_all(mode, only, machine, args.logs, args.budget_s,
+                             progress=lambda s: print(s, flush=True))
+    meta = {"mode": mode, "machine": machine, "started_utc": started, "load_start": load_start,
+            "load_end": load_average(), "wall_s": time.perf_counter() - t0, "only": only, "modules": metas,
+            "python": sys.version.split()[0], "argv": sys.argv[1:]}
+    paths = write_results(entries, out, meta)
+    if not args.no_plots:
+        try:
+            from benchmarks import plotting
+
+            paths += plotting.write_plots(entries, args.plots)
+        except Exception as err:  # noqa: BLE001 - plots are a convenience, never fail the run
+            print(f"[bench] plots failed: {err}", flush=True)
+    print(common.markdown_table(entries), flush=True)
+    print(goals_table(entries), flush=True)
+    print(f"[bench] wrote {', '.join(str(x) for x in paths)} in {meta['wall_s']:.0f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,130 @@
+"""Scaling-curve PNGs of the benchmark suite (issue 9), drawn from result entries.
+
+Curves (one line per machine and series, log-log axes):
+
+* ``planner_latency_vs_batch.png``: per-step planner latency (one batched
+  call, ms) vs batch size B, from ``planner`` entries whose name carries
+  ``B=<n>`` (a rate in scenario-steps/s is turned into ``B / rate``);
+* ``lidar_rays_vs_scenes.png``: rays/s vs scenes, from
+  ``lidar_rays_per_s/<backend>/scenes=<n>/boxes=<m>``;
+* ``qp_solves_vs_batch.png``: QP solves/s vs batch size, from ``admm_qp``
+  entries with ``B=<n>`` and a unit ending in ``/s``;
+* ``evaluation_runs_vs_devices.png``: evaluation runs/s (methods × runs / wall
+  s) vs the number of devices of the machine.
+
+matplotlib is imported lazily (Agg backend).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+_B_RE = re.compile(r"(?:^|[/_ (,])(?:B|batch|scenes)=(\d+)")
+
+
+def _batch_of(name: str):
+    m = _B_RE.search(name)
+    return int(m.group(1)) if m else None
+
+
+def _series_name(name: str) -> str:
+    """The entry name with its batch field removed (``a/B=64/b`` → ``a/b``)."""
+    s = re.sub(r"(?:[/_ ,])?(?:B|batch|scenes)=\d+", "", name)
+    return s.strip("/_ ,")
+
+
+def _devices_of(machine: str) -> int:
+    m = re.match(r"^[A-Z]+: (\d+)x ", machine or "")
+    if m:
+        return int(m.group(1))
+    m = re.search(r"(\d+) XLA host devices", machine or "")
+    return int(m.group(1)) if m else 1
+
+
+def _short_machine(machine: str) -> str:
+    m = machine or "?"
+    m = re.sub(r"\s*\(.*\)$", "", m)
+    return m[:40]
+
+
+def curves(entries: list) -> dict:
+    """``{plot: {(machine, series): [(x, y), ...]}}`` for the four scaling plots."""
+    out = {"planner": {}, "lidar": {}, "qp": {}, "evaluation": {}}
+    for e in entries:
+        name, v, unit = str(e.get("name", "")), e.get("value"), e.get("unit") or ""
+        if e.get("error") or not isinstance(v, (int, float)) or v <= 0:
+            continue
+        mach = _short_machine(e.get("machine", ""))
+        b = _batch_of(name)
+        if name.startswith("lidar_rays_per_s/") and b is not None:
+            out["lidar"].setdefault((mach, _series_name(name)), []).append((b, v))
+        elif name.startswith("planner") and b is not None:
+            if unit == "ms":
+                y = v
+            elif unit.endswith("/s"):
+                y = 1e3 * b / v
+            else:
+                continue
+            out["planner"].setdefault((mach, _series_name(name)), []).append((b, y))
+        elif name.startswith("admm_qp") and b is not None and unit.endswith("/s"):
+            out["qp"].setdefault((mach, _series_name(name)), []).append((b, v))
+        elif name.startswith("evaluate_wall_s (") and unit == "s":
+            m = re.search(r"(\d+) methods x (\d+) runs", name)
+            if m:
+                runs = int(m.group(1)) * int(m.group(2))
+                out["evaluation"].setdefault((mach, "runs/s"), []).append((_devices_of(e.get("machine")),
+                                                                           runs / v))
+    for plot in out.values():
+        for k in plot:
+            plot[k] = sorted(set(plot[k]))
+    return out
+
+
+_META = {
+    "planner": ("planner_latency_vs_batch.png", "Planner: latency of one batched step", "batch size B",
+                "ms per batched step"),
+    "lidar": ("lidar_rays_vs_scenes.png", "Lidar: rays per second vs scenes", "scenes", "rays/s"),
+    "qp": ("qp_solves_vs_batch.png", "ADMM QP: solves per second vs batch size", "batch size B", "QP solves/s"),
+    "evaluation": ("evaluation_runs_vs_devices.png", "Evaluation: runs per second vs devices", "devices",
+                   "runs/s (methods × runs / wall s)"),
+}
+
+
+def write_plots(entries: list, folder) -> list:
+    """Write the scaling PNGs that have data to ``folder``; returns the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for key, data in curves(entries).items():
+        if not data:
+            continue
+        fname, title, xlabel, ylabel = _META[key]
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for (mach, series), pts in sorted(data.items()):
+            xs, ys = zip(*pts)
+            ax.plot(xs, ys, "o-", label=f"{series} — {mach}" if key != "evaluation" else mach)
+        if key == "evaluation":
+            ax.set_xscale("linear")
+            ax.set_xticks(sorted({x for pts in data.values() for x, _ in pts} | {1, 2}))
+            ax.text(0.02, 0.02, "multi-GPU machines withheld this session: >1 device not measured",
+                    transform=ax.transAxes, fontsize=8)
+        else:
+            ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_title(title)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        path = folder / fname
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    return written

@@ -1,0 +1,252 @@
+"""Plumbing of the benchmark runner (issue 9): entry schema, goal/met logic, robustness, report.
+
+No timed assertion here (speed goals live in benchmarks/); the runner is
+exercised on tiny fake benchmark modules written to a temporary folder.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from benchmarks import __main__ as runner  # noqa: E402
+from benchmarks import common, plotting, report  # noqa: E402
+
+MACHINE_CPU = "CPU: Test CPU, 2 cores (jax 0)"
+MACHINE_GPU = "GPU: 1x NVIDIA H100 80GB HBM3 (+16 CPU cores, jax 0)"
+
+
+# ------------------------------------------------------------------ goal parsing and met logic
+@pytest.mark.parametrize(
+    "text,expected",
+    [
+        ("<= 5 ms", ("<=", 5.0, "ms")),
+        ("≤ 50 ms per scan on the 2-core CPU (small)", ("<=", 50.0, "ms per scan on the 2-core CPU (small)")),
+        (">= 2.5e7 rays/s", (">=", 2.5e7, "rays/s")),
+        ("≥ 1,000 scans/s on an H100", (">=", 1000.0, "scans/s on an H100")),
+        (">= 10", (">=", 10.0, "")),
+        ("<= 300.0 s", ("<=", 300.0, "s")),
+    ],
+)
+def test_parse_goal(text, expected):
+    assert common.parse_goal(text) == expected
+
+
+@pytest.mark.parametrize("text", [None, "", "fast", "about 5 ms", 5.0])
+def test_parse_goal_rejects_non_goals(text):
+    assert common.parse_goal(text) is None
+
+
+def test_goal_met_and_shortfall():
+    assert common.goal_met(4.0, "<= 5 ms", "ms") is True
+    assert common.goal_met(6.0, "<= 5 ms", "ms") is False
+    assert common.goal_met(5.0, "< 5 ms", "ms") is False
+    # units are converted between time units: 0.004 s <= 5 ms
+    assert common.goal_met(0.004, "<= 5 ms", "s") is True
+    assert common.goal_met(0.006, "<= 5 ms", "s") is False
+    assert common.goal_met(3e7, ">= 2.5e7 rays/s", "rays/s") is True
+    assert common.goal_met(2e7, ">= 2.5e7 rays/s", "rays/s") is False
+    assert common.goal_met(None, "<= 5 ms", "ms") is None
+    assert common.goal_met(float("nan"), "<= 5 ms", "ms") is None
+    assert common.goal_met(1.0, "fast", "ms") is None
+    # shortfall: factor off the goal, > 1 = missed
+    assert common.shortfall(20.0, "<= 10 ms", "ms") == pytest.approx(2.0)
+    assert common.shortfall(5e4, ">= 1e5 QPs/s", "QPs/s") == pytest.approx(2.0)
+    assert common.shortfall(2e5, ">= 1e5", None) == pytest.approx(0.5)
+    assert common.shortfall(0.0, ">= 1e5", None) == math.inf
+
+
+def test_ratio_is_times_better_than_reference():
+    assert common.ratio_of(2.0, 10.0, "ms") == pytest.approx(5.0)  # 5x faster than the reference
+    assert common.ratio_of(10.0, 2.0, "rays/s") == pytest.approx(5.0)
+    assert common.ratio_of(1.0, None, "ms") is None
+    assert common.ratio_of(0.0, 1.0, "ms") is None
+
+
+def test_make_entry_schema_and_auto_met():
+    e = common.make_entry("x", 4.0, "ms", "ref", 8.0, "<= 5 ms", "auto", machine=MACHINE_CPU, iters=12)
+    assert tuple(k for k in common.ENTRY_KEYS) == tuple(list(e)[: len(common.ENTRY_KEYS)])
+    assert e["ratio"] == pytest.approx(2.0) and e["met"] is True and e["iters"] == 12
+    json.dumps(e)  # JSON-serialisable
+    e2 = common.make_entry("y", 6.0, "ms", goal="<= 5 ms", met=None, machine=MACHINE_CPU)
+    assert e2["met"] is None  # a goal for another machine stays unjudged
+
+
+def test_normalize_entry_relabels_and_adds_shortfall():
+    raw = {"name": "planner_step_ms/croa", "machine": "cpu:x86_64 x1", "value": 20.0, "unit": "ms",
+           "reference": "cvxpy", "reference_value": 100.0, "ratio": 123.0, "goal": "<= 10 ms", "met": False}
+    e = common.normalize_entry(raw, MACHINE_CPU, module="bench_planner")
+    assert set(common.ENTRY_KEYS) <= set(e)
+    assert e["machine"] == MACHINE_CPU and e["machine_module"] == "cpu:x86_64 x1"
+    assert e["ratio"] == pytest.approx(5.0)  # recomputed with the suite's one definition
+    assert e["shortfall"] == pytest.approx(2.0)
+    with pytest.raises(ValueError):
+        common.normalize_entry({"value": 1}, MACHINE_CPU)
+
+
+def test_parse_lines_separates_entries_from_other_json():
+    text = "\n".join([
+        "compiling...",
+        json.dumps({"name": "a", "value": 1.0, "unit": "s"}),
+        json.dumps({"method": "croa", "frames": 10}),
+        "{not json",
+    ])
+    entries, infos = common.parse_lines(text)
+    assert [e["name"] for e in entries] == ["a"] and infos == [{"method": "croa", "frames": 10}]
+
+
+def test_time_call_separates_compile_and_reports_median():
+    import jax
+    import jax.numpy as jnp
+
+    fn = jax.jit(lambda x: jnp.sin(x) * 2.0)
+    t = common.time_call(fn, jnp.ones(8), repeats=5)
+    assert t.repeats == 5 and t.compile_s > 0 and 0 < t.min_s <= t.median_s
+    calls = []
+    t2 = common.time_call(lambda: calls.append(1), repeats=3)  # plain callable: first call is the warm-up
+    assert len(calls) == 4 and t2.repeats == 3
+    with pytest.raises(ValueError):
+        common.time_call(fn, jnp.ones(8), repeats=0)
+
+
+def test_machine_label_names_cpu_model_and_cores():
+    label = common.machine_label()
+    assert label.startswith("CPU: ") and f"{common.cpu_cores()} cores" in label
+    assert common.machine_kind(label) == "cpu" and common.machine_kind(MACHINE_GPU) == "gpu"
+
+
+# ------------------------------------------------------------------ issue-9 checklist
+def _e(name, value, unit, machine=MACHINE_CPU, **kw):
+    return common.make_entry(name, value, unit, machine=machine, **kw)
+
+
+def test_check_goal_best_value_machine_kind_and_status():
+    g = next(g for g in runner.ISSUE9_GOALS if g.key == "lidar_gpu_rate")
+    entries = [
+        _e("lidar_rays_per_s/boxes/scenes=1/boxes=16", 1e9, "rays/s", MACHINE_GPU),
+        _e("lidar_rays_per_s/boxes/scenes=64/boxes=16", 4e9, "rays/s", MACHINE_GPU),
+        _e("lidar_rays_per_s/boxes/scenes=8/boxes=16", 9e10, "rays/s", MACHINE_CPU),  # wrong machine kind
+    ]
+    r = runner.check_goal(g, entries)
+    assert r["status"] == "missed" and r["value"] == 4e9 and r["shortfall"] == pytest.approx(2.5)
+    entries.append(_e("lidar_rays_per_s/boxes/scenes=4096/boxes=16", 2e10, "rays/s", MACHINE_GPU))
+    assert runner.check_goal(g, entries)["status"] == "met"
+    assert runner.check_goal(g, [entries[2]])["status"] == "not measured"
+    # an upper-bound goal takes the smallest value; time units are converted
+    g2 = next(g for g in runner.ISSUE9_GOALS if g.key == "eval_cpu_wall")
+    r2 = runner.check_goal(g2, [_e("evaluate_wall_s (4 methods x 20 runs, detector, 1024 pts/ring)", 6.0, "min")])
+    assert r2["status"] == "missed" and r2["value"] == pytest.approx(360.0)
+    # an error entry never counts as a measurement
+    err = common.error_entry("bench_lidar: failed", "boom", MACHINE_GPU)
+    assert runner.check_goal(g, [err])["status"] == "not measured"
+    table = runner.goals_table(entries, {"multi_gpu_scaling": "withheld"})
+    assert "not measured: withheld" in table and table.count("\n") == len(runner.ISSUE9_GOALS) + 2
+
+
+# ------------------------------------------------------------------ the runner on fake modules
+@pytest.fixture()
+def fake_bench(tmp_path, monkeypatch):
+    """Three fake modules in a temporary benchmarks folder: one fine, one crashing, one hanging."""
+    pkg = tmp_path / "benchmarks"
+    pkg.mkdir()
+    for f in ("__init__.py", "common.py"):
+        (pkg / f).write_text((ROOT / "benchmarks" / f).read_text())
+    (pkg / "bench_ok.py").write_text(textwrap.dedent("""
+        import json, sys
+        def main(argv=None):
+            argv = sys.argv[1:] if argv is None else argv
+            print("some log line")
+            for b in (1, 4):
+                print(json.dumps({"name": f"admm_qp_qps_per_s/B={b}", "machine": "m", "value": 10.0 * b,
+                                  "unit": "QPs/s", "reference": "osqp", "reference_value": 5.0, "ratio": None,
+                                  "goal": ">= 1e5", "met": None, "argv": argv}))
+        if __name__ == "__main__":
+            main()
+        """))
+    (pkg / "bench_crash.py").write_text(textwrap.dedent("""
+        import json
+        print(json.dumps({"name": "partial", "machine": "m", "value": 1.0, "unit": "s", "reference": None,
+                          "reference_value": None, "ratio": None, "goal": None, "met": None}), flush=True)
+        raise RuntimeError("planted failure")
+        """))
+    (pkg / "bench_hang.py").write_text("import time\nprint('{\"name\": \"h\", \"value\": 2.0}', flush=True)\n"
+                                       "time.sleep(60)\n")
+    monkeypatch.setattr(runner, "ROOT", tmp_path)
+    monkeypatch.setattr(runner, "BENCH_DIR", pkg)
+    plans = {
+        "ok": runner.Plan("bench_ok", ["--quick"], [], ["--device"]),
+        "crash": runner.Plan("bench_crash", [], [], []),
+        "hang": runner.Plan("bench_hang", [], [], [], timeout_quick=3),
+        "missing": runner.Plan("bench_missing", [], [], []),
+    }
+    monkeypatch.setattr(runner, "PLANS", plans)
+    return tmp_path
+
+
+@pytest.mark.timeout(120)
+def test_runner_end_to_end_is_robust(fake_bench, tmp_path):
+    out = tmp_path / "res" / "results.json"
+    rc = runner.main(["--quick", "--out", str(out), "--no-plots", "--logs", str(tmp_path / "logs")])
+    assert rc == 0
+    entries = json.loads(out.read_text())
+    assert isinstance(entries, list)
+    for e in entries:
+        assert set(common.ENTRY_KEYS) <= set(e)
+        json.dumps(e)
+    names = [e["name"] for e in entries]
+    ok = [e for e in entries if e["name"].startswith("admm_qp")]
+    assert [e["value"] for e in ok] == [10.0, 40.0] and ok[0]["argv"] == ["--quick"]
+    assert all(e["machine"] == entries[0]["machine"] and e["machine_module"] == "m" for e in ok)
+    assert ok[0]["ratio"] == pytest.approx(2.0)
+    # the crashing module keeps its partial output and adds an error entry; the hang is cut off
+    assert "partial" in names and "h" in names
+    errs = {e["name"]: e["error"] for e in entries if e.get("error")}
+    assert "planted failure" in errs["bench_crash: failed"]
+    assert "timed out" in errs["bench_hang: failed"]
+    assert "does not exist" in errs["bench_missing: not run"]
+    md = out.with_suffix(".md").read_text()
+    assert "| admm_qp_qps_per_s/B=4 |" in md and "ERROR" in md
+    meta = json.loads(out.with_suffix(".meta.json").read_text())
+    assert [m["status"] for m in meta["modules"]] == ["ok", "error", "timeout", "missing"]
+    assert len(meta["load_start"]) == 3
+    assert (tmp_path / "logs" / "bench_crash.quick.log").exists()
+    # --only picks modules; an unknown one is a clear error
+    rc = runner.main(["--device", "--only", "ok", "--out", str(out), "--no-plots"])
+    assert rc == 0 and all(e["argv"] == ["--device"] for e in json.loads(out.read_text()) if "argv" in e)
+    with pytest.raises(ValueError, match="unknown benchmark"):
+        runner.main(["--only", "nope", "--out", str(out)])
+
+
+def test_plots_and_report(tmp_path):
+    entries = [
+        _e("lidar_rays_per_s/boxes/scenes=1/boxes=16", 1e8, "rays/s"),
+        _e("lidar_rays_per_s/boxes/scenes=8/boxes=16", 3e8, "rays/s"),
+        _e("admm_qp_qps_per_s/B=1", 1e3, "QPs/s", MACHINE_GPU),
+        _e("admm_qp_qps_per_s/B=64", 5e4, "QPs/s", MACHINE_GPU),
+        _e("planner_steps_per_s/croa/B=64", 6400.0, "scenario-steps/s"),
+        _e("evaluate_wall_s (4 methods x 20 runs, detector, 1024 pts/ring)", 100.0, "s"),
+    ]
+    c = plotting.curves(entries)
+    assert c["lidar"][(plotting._short_machine(MACHINE_CPU), "lidar_rays_per_s/boxes/boxes=16")] == [
+        (1, 1e8), (8, 3e8)]
+    assert list(c["planner"].values()) == [[(64, pytest.approx(10.0))]]  # 64 steps / 6400 per s = 10 ms
+    assert list(c["evaluation"].values()) == [[(1, pytest.approx(0.8))]]
+    res = tmp_path / "results_cpu.json"
+    res.write_text(json.dumps(entries))
+    notes = tmp_path / "notes.md"
+    notes.write_text("## Notes\n\nplanted note\n")
+    md = report.write_report([res, tmp_path / "absent.json"], tmp_path / "REPORT.md", notes, tmp_path / "plots")
+    text = md.read_text()
+    assert "planted note" in text and "## Issue 9 goals" in text and "lidar_rays_vs_scenes.png" in text
+    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
+        "evaluation_runs_vs_devices.png", "lidar_rays_vs_scenes.png", "planner_latency_vs_batch.png",
+        "qp_solves_vs_batch.png"]
