@@ -90,6 +90,19 @@ PLANS: dict[str, Plan] = {
 }
 
 
+# On the accelerator the issue-9 goals come first (QP, planner, lidar, evaluation), so that a time budget
+# that runs out cuts the secondary figures.
+DEVICE_ORDER = ("lidar", "admm_qp", "planner", "evaluation", "detector", "tuning", "collision")
+
+
+def ordered_plans(mode: str) -> list:
+    """(key, Plan) pairs in the order the runner calls them in ``mode``."""
+    if mode == "device":
+        keys = [k for k in DEVICE_ORDER if k in PLANS] + [k for k in PLANS if k not in DEVICE_ORDER]
+        return [(k, PLANS[k]) for k in keys]
+    return list(PLANS.items())
+
+
 # --------------------------------------------------------------------------- issue-9 goal checklist
 @dataclass(frozen=True)
 class Goal:
@@ -279,7 +292,7 @@ def run_all(mode: str, only: list | None, machine: str, log_dir: Path | None, bu
     """Run the selected modules in order; (entries, per-module meta)."""
     entries, metas = [], []
     t_start = time.perf_counter()
-    for key, plan in PLANS.items():
+    for key, plan in ordered_plans(mode):
         if only and key not in only and plan.module not in only:
             continue
         if plan.argv(mode) is None:
@@ -346,6 +359,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--logs", type=Path, default=None, help="folder for each module's stdout/stderr")
     p.add_argument("--budget-s", type=float, default=None, help="stop starting modules after this many seconds")
+    p.add_argument("--profile", default="", metavar="STAGE[:B]",
+                   help="after the modules, profile a stage (planner or evaluation, batch B) with jax.profiler; "
+                        "summary and trace go to --profile-out")
+    p.add_argument("--profile-out", type=Path, default=None, help="folder for --profile (default: beside --out)")
     p.add_argument("--list", action="store_true", help="print the modules and their arguments, run nothing")
     p.add_argument("--report", nargs="*", default=None, metavar="RESULTS.json",
                    help="run nothing: rebuild benchmarks/REPORT.md and the plots from these result files")
@@ -382,6 +399,23 @@ def run(args) -> int:
     print(f"[bench] machine: {machine}; load average {load_start}", flush=True)
     entries, metas = run_all(mode, only, machine, args.logs, args.budget_s,
                              progress=lambda s: print(s, flush=True))
+    if args.profile:
+        stage, _, b = args.profile.partition(":")
+        pout = args.profile_out or out.parent
+        cmd = [sys.executable, "-m", "benchmarks.profile_stage", "--stage", stage, "--out", str(pout)]
+        if b:
+            cmd += ["--batch", b]
+        print(f"[bench] profiling: {' '.join(cmd)}", flush=True)
+        try:
+            res = subprocess.run(cmd, cwd=ROOT, env=_child_env(args.device), capture_output=True, text=True,
+                                 timeout=300)
+            print(res.stdout[-4000:], res.stderr[-2000:] if res.returncode else "", flush=True)
+            pe, _ = common.parse_lines(res.stdout)
+            entries += [common.normalize_entry(e, machine, module="profile_stage") for e in pe]
+            metas.append({"module": "profile_stage", "status": "ok" if res.returncode == 0 else "error",
+                          "argv": cmd[2:], "returncode": res.returncode})
+        except subprocess.TimeoutExpired:
+            metas.append({"module": "profile_stage", "status": "timeout", "argv": cmd[2:]})
     meta = {"mode": mode, "machine": machine, "started_utc": started, "load_start": load_start,
             "load_end": load_average(), "wall_s": time.perf_counter() - t0, "only": only, "modules": metas,
             "python": sys.version.split()[0], "argv": sys.argv[1:]}

@@ -1,0 +1,207 @@
+"""Profile one hot stage with ``jax.profiler`` and summarise it (issue 9: "profile the slowest stage").
+
+Run: ``python -m benchmarks.profile_stage --stage planner|evaluation [--batch B] [--out DIR]``.
+
+For the chosen stage it (1) compiles outside the trace and records the
+compile time, the executable's XLA cost analysis and its optimised HLO (the
+XLA dump: ``<stage>.hlo.txt``, with a count of ``while`` loops, host
+callbacks/transfers and float64 ops); (2) times a few blocked calls; (3) traces
+``--steps`` calls with ``jax.profiler.trace(create_perfetto_trace=True)`` and
+summarises the Perfetto trace: the busy time of the device (GPU) timeline vs
+wall time (idle gaps = launch / host round-trip overhead), and the top
+kernels / ops by total duration. Writes ``profile_<stage>.json`` (summary) and
+``profile_<stage>.tar.gz`` (raw trace + HLO) into ``--out``, and prints one
+benchmark entry line per headline figure.
+
+Stages:
+
+* ``planner``: one CROA MPC step (``get_planner("croa").step``) vmapped over B
+  jittered multilane scenarios with oracle observations — the QP-heavy stage
+  inside every closed loop.
+* ``evaluation``: the closed loop of one method (lidar + detector + tracker +
+  planner) for B runs and a short time limit, through
+  :func:`croa_jax.evaluation.evaluate` (compiled by a warm-up call first).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import re
+import tarfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from benchmarks import common
+
+
+def hlo_stats(text: str) -> dict:
+    """Counts in optimised HLO text: while loops, custom calls, host transfers, float64 ops, fusions."""
+    return {
+        "while_loops": len(re.findall(r"\bwhile\(", text)),
+        "conditionals": len(re.findall(r"\bconditional\(", text)),
+        "custom_calls": len(re.findall(r"custom-call\(", text)),
+        "host_callbacks": len(re.findall(r"xla_python_(?:cpu|gpu)_callback|host_callback|send\(|recv\(", text)),
+        "f64_ops": len(re.findall(r"= f64\[", text)),
+        "fusions": len(re.findall(r"\bfusion\(", text)),
+        "lines": text.count("\n"),
+    }
+
+
+def summarize_trace(trace_dir: str, top: int = 25) -> dict:
+    """Busy time per timeline and top ops of the Perfetto trace under ``trace_dir``."""
+    files = glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)
+    if not files:
+        files = glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True)
+    if not files:
+        return {"error": "no perfetto/trace json found", "files": glob.glob(os.path.join(trace_dir, "**"),
+                                                                              recursive=True)[:20]}
+    with gzip.open(files[0], "rt") as f:
+        data = json.load(f)
+    events = data["traceEvents"] if isinstance(data, dict) else data
+    pname = {}
+    for ev in events:
+        if ev.get("ph") == "M" and ev.get("name") == "process_name":
+            pname[ev.get("pid")] = str(ev.get("args", {}).get("name", ""))
+    per_proc = collections.defaultdict(list)
+    for ev in events:
+        if ev.get("ph") == "X" and "dur" in ev:
+            per_proc[pname.get(ev.get("pid"), str(ev.get("pid")))].append(ev)
+    out = {"file": os.path.relpath(files[0], trace_dir), "timelines": {}}
+    for proc, evs in per_proc.items():
+        ts0 = min(e["ts"] for e in evs)
+        ts1 = max(e["ts"] + e["dur"] for e in evs)
+        # busy = union of intervals (µs)
+        iv = sorted((e["ts"], e["ts"] + e["dur"]) for e in evs)
+        busy, cur_s, cur_e = 0.0, None, None
+        for s, e in iv:
+            if cur_e is None or s > cur_e:
+                if cur_e is not None:
+                    busy += cur_e - cur_s
+                cur_s, cur_e = s, e
+            else:
+                cur_e = max(cur_e, e)
+        if cur_e is not None:
+            busy += cur_e - cur_s
+        by_name = collections.defaultdict(lambda: [0.0, 0])
+        for e in evs:
+            key = e.get("name", "?")
+            by_name[key][0] += e["dur"]
+            by_name[key][1] += 1
+        tops = sorted(by_name.items(), key=lambda kv: -kv[1][0])[:top]
+        out["timelines"][proc] = {
+            "events": len(evs), "span_ms": (ts1 - ts0) / 1e3, "busy_ms": busy / 1e3,
+            "busy_fraction": busy / max(ts1 - ts0, 1e-9),
+            "top": [{"name": k[:160], "total_ms": v[0] / 1e3, "count": v[1]} for k, v in tops],
+        }
+    return out
+
+
+def _planner_stage(batch: int):
+    from croa_jax import planner as P
+    from croa_jax import scenarios
+
+    sc = scenarios.get_scenario("multilane")(jax.random.PRNGKey(0), batch)
+    pl = P.get_planner("croa")
+    cfg = P.PlannerConfig()
+    keys = jax.random.split(jax.random.PRNGKey(1), batch)
+    state = jax.jit(jax.vmap(lambda s, k: pl.init(s, cfg, key=k)))(sc, keys)
+    obs = jax.vmap(P.oracle_observation)(sc, sc.ego)
+    fn = jax.jit(jax.vmap(pl.step))
+    return fn, (state, obs), batch, "scenario-steps/s"
+
+
+def _evaluation_stage(batch: int, time_limit: float):
+    from croa_jax import evaluation as E
+
+    cfg = E.EvaluationConfig(time_limit=time_limit, max_batch=batch)
+
+    def call():
+        return E.evaluate(jax.random.PRNGKey(0), ["croa"], batch, cfg, progress=False)
+
+    return call, (), batch, "runs/s"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--stage", choices=["planner", "evaluation"], default="planner")
+    p.add_argument("--batch", type=int, default=1024)
+    p.add_argument("--steps", type=int, default=3, help="traced calls")
+    p.add_argument("--time-limit", type=float, default=3.0, help="evaluation stage: simulated seconds")
+    p.add_argument("--out", default=os.environ.get("OUT", "profile_out"))
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    machine = common.machine_label()
+    summary = {"stage": args.stage, "batch": args.batch, "machine": machine}
+    if args.stage == "planner":
+        fn, fargs, units, unit = _planner_stage(args.batch)
+        t0 = time.perf_counter()
+        lowered = fn.lower(*fargs)
+        compiled = lowered.compile()
+        summary["compile_s"] = time.perf_counter() - t0
+        text = compiled.as_text()
+        (out / f"{args.stage}.hlo.txt").write_text(text)
+        summary["hlo"] = hlo_stats(text)
+        try:
+            ca = compiled.cost_analysis()
+            ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+            summary["cost_analysis"] = {k: float(v) for k, v in ca.items()
+                                        if k in ("flops", "bytes accessed", "transcendentals")}
+        except Exception as err:  # noqa: BLE001
+            summary["cost_analysis"] = {"error": str(err)}
+        call = lambda: compiled(*fargs)  # noqa: E731
+    else:
+        call, _, units, unit = _evaluation_stage(args.batch, args.time_limit)
+        t0 = time.perf_counter()
+        call()  # warm-up: compiles the method's runner (cached for the calls below)
+        summary["compile_and_first_run_s"] = time.perf_counter() - t0
+    t = common.time_call(call, repeats=3)
+    summary["median_s"] = t.median_s
+    summary["rate"] = units / t.median_s
+    tdir = out / f"trace_{args.stage}"
+    with jax.profiler.trace(str(tdir), create_perfetto_trace=True):
+        for _ in range(args.steps):
+            common.block(call())
+    summary["trace"] = summarize_trace(str(tdir))
+    (out / f"profile_{args.stage}.json").write_text(json.dumps(summary, indent=1, default=str))
+    with tarfile.open(out / f"profile_{args.stage}.tar.gz", "w:gz") as tar:
+        tar.add(tdir, arcname=f"trace_{args.stage}")
+        hlo = out / f"{args.stage}.hlo.txt"
+        if hlo.exists():
+            tar.add(hlo, arcname=hlo.name)
+    tpath = out / f"profile_{args.stage}.tar.gz"
+    if tpath.stat().st_size > 15 * 2**20:  # the device tool returns files up to 16 MiB: keep the HLO only
+        with tarfile.open(tpath, "w:gz") as tar:
+            hlo = out / f"{args.stage}.hlo.txt"
+            if hlo.exists():
+                tar.add(hlo, arcname=hlo.name)
+        summary["trace_archived"] = False
+        (out / f"profile_{args.stage}.json").write_text(json.dumps(summary, indent=1, default=str))
+    # keep $OUT small (the device tool returns at most 8 files): drop the loose copies
+    import shutil
+
+    shutil.rmtree(tdir, ignore_errors=True)
+    if (out / f"{args.stage}.hlo.txt").exists():
+        (out / f"{args.stage}.hlo.txt").unlink()
+    common.emit(common.make_entry(f"profile/{args.stage}/B={args.batch}", summary["rate"], unit,
+                                  machine=machine, median_s=t.median_s))
+    for proc, tl in summary["trace"].get("timelines", {}).items():
+        print(f"[profile] {proc}: span {tl['span_ms']:.1f} ms, busy {tl['busy_ms']:.1f} ms "
+              f"({100 * tl['busy_fraction']:.0f} %), {tl['events']} events", flush=True)
+        for row in tl["top"][:8]:
+            print(f"[profile]    {row['total_ms']:9.2f} ms  x{row['count']:<5d} {row['name'][:100]}", flush=True)
+    if "hlo" in summary:
+        print(f"[profile] HLO: {summary['hlo']}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
