@@ -264,6 +264,45 @@ def run_module(plan: Plan, mode: str, machine: str, log_dir: Path | None = None,
     return entries, meta
 
 
+def profile_command(spec: str, out_dir) -> list:
+    """argv of :mod:`benchmarks.profile_stage` for ``spec`` = ``stage[:B[:solver[:notrace]]]``."""
+    parts = spec.split(":")
+    if parts[0] not in ("planner", "evaluation") or len(parts) > 4:
+        raise ValueError(f"bad --profile spec {spec!r}; use stage[:B[:solver[:notrace]]] with stage planner|evaluation")
+    cmd = [sys.executable, "-m", "benchmarks.profile_stage", "--stage", parts[0], "--out", str(out_dir)]
+    if len(parts) > 1 and parts[1]:
+        cmd += ["--batch", str(int(parts[1]))]
+    if len(parts) > 2 and parts[2]:
+        cmd += ["--linear-solver", parts[2]]
+    if len(parts) > 3 and parts[3] == "notrace":
+        cmd += ["--no-trace"]
+    return cmd
+
+
+def run_profile(spec: str, out_dir, machine: str, device: bool, timeout: float = 300.0) -> tuple[list, dict]:
+    """Run one profile spec in a subprocess; (entries, meta). Never raises for a failing profile."""
+    cmd = profile_command(spec, out_dir)
+    print(f"[bench] profiling: {' '.join(cmd[2:])}", flush=True)
+    t0 = time.perf_counter()
+    try:
+        res = subprocess.run(cmd, cwd=ROOT, env=_child_env(device), capture_output=True, text=True,
+                             timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return ([common.error_entry(f"profile {spec}: failed", f"timed out after {timeout:.0f} s", machine)],
+                {"module": "profile_stage", "spec": spec, "status": "timeout"})
+    print("\n".join(x for x in res.stdout.splitlines() if x.startswith("[profile]"))[-4000:], flush=True)
+    pe, _ = common.parse_lines(res.stdout)
+    entries = [common.normalize_entry(e, machine, module="profile_stage") for e in pe]
+    meta = {"module": "profile_stage", "spec": spec, "returncode": res.returncode,
+            "status": "ok" if res.returncode == 0 else "error", "wall_s": time.perf_counter() - t0}
+    if res.returncode != 0:
+        last = (res.stderr.strip().splitlines() or [""])[-1]
+        entries.append(common.error_entry(f"profile {spec}: failed", f"exit {res.returncode}: {last[-300:]}",
+                                          machine))
+        meta["stderr_tail"] = "\n".join(res.stderr.strip().splitlines()[-30:])
+    return entries, meta
+
+
 def load_average() -> list | None:
     try:
         return [round(x, 2) for x in os.getloadavg()]
@@ -359,9 +398,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--logs", type=Path, default=None, help="folder for each module's stdout/stderr")
     p.add_argument("--budget-s", type=float, default=None, help="stop starting modules after this many seconds")
-    p.add_argument("--profile", default="", metavar="STAGE[:B]",
-                   help="after the modules, profile a stage (planner or evaluation, batch B) with jax.profiler; "
-                        "summary and trace go to --profile-out")
+    p.add_argument("--profile", default="", metavar="SPEC[,SPEC]",
+                   help="after the modules, profile stages with jax.profiler; SPEC = stage[:B[:solver[:notrace]]] "
+                        "(stage planner|evaluation, solver cholesky|inverse); output to --profile-out")
     p.add_argument("--profile-out", type=Path, default=None, help="folder for --profile (default: beside --out)")
     p.add_argument("--list", action="store_true", help="print the modules and their arguments, run nothing")
     p.add_argument("--report", nargs="*", default=None, metavar="RESULTS.json",
@@ -378,8 +417,10 @@ def run(args) -> int:
         bad = [o for o in only if o not in known]
         if bad:
             raise ValueError(f"unknown benchmark module(s) {bad}; known: {sorted(PLANS)}")
+    for spec in [x for x in args.profile.split(",") if x.strip()]:
+        profile_command(spec.strip(), ".")  # a bad spec is an error before anything runs
     if args.list:
-        for key, plan in PLANS.items():
+        for key, plan in ordered_plans(mode):
             print(f"{key:12s} {plan.module:18s} {mode}: {plan.argv(mode)} (limit {plan.timeout(mode):.0f} s)"
                   f"  {plan.doc}")
         return 0
@@ -399,23 +440,10 @@ def run(args) -> int:
     print(f"[bench] machine: {machine}; load average {load_start}", flush=True)
     entries, metas = run_all(mode, only, machine, args.logs, args.budget_s,
                              progress=lambda s: print(s, flush=True))
-    if args.profile:
-        stage, _, b = args.profile.partition(":")
-        pout = args.profile_out or out.parent
-        cmd = [sys.executable, "-m", "benchmarks.profile_stage", "--stage", stage, "--out", str(pout)]
-        if b:
-            cmd += ["--batch", b]
-        print(f"[bench] profiling: {' '.join(cmd)}", flush=True)
-        try:
-            res = subprocess.run(cmd, cwd=ROOT, env=_child_env(args.device), capture_output=True, text=True,
-                                 timeout=300)
-            print(res.stdout[-4000:], res.stderr[-2000:] if res.returncode else "", flush=True)
-            pe, _ = common.parse_lines(res.stdout)
-            entries += [common.normalize_entry(e, machine, module="profile_stage") for e in pe]
-            metas.append({"module": "profile_stage", "status": "ok" if res.returncode == 0 else "error",
-                          "argv": cmd[2:], "returncode": res.returncode})
-        except subprocess.TimeoutExpired:
-            metas.append({"module": "profile_stage", "status": "timeout", "argv": cmd[2:]})
+    for spec in [x for x in args.profile.split(",") if x.strip()]:
+        e, m = run_profile(spec.strip(), args.profile_out or out.parent, machine, args.device)
+        entries += e
+        metas.append(m)
     meta = {"mode": mode, "machine": machine, "started_utc": started, "load_start": load_start,
             "load_end": load_average(), "wall_s": time.perf_counter() - t0, "only": only, "modules": metas,
             "python": sys.version.split()[0], "argv": sys.argv[1:]}

@@ -104,13 +104,17 @@ def summarize_trace(trace_dir: str, top: int = 25) -> dict:
     return out
 
 
-def _planner_stage(batch: int):
+def _planner_stage(batch: int, linear_solver: str | None = None):
+    import dataclasses
+
     from croa_jax import planner as P
     from croa_jax import scenarios
 
     sc = scenarios.get_scenario("multilane")(jax.random.PRNGKey(0), batch)
     pl = P.get_planner("croa")
     cfg = P.PlannerConfig()
+    if linear_solver:
+        cfg = dataclasses.replace(cfg, admm=dataclasses.replace(cfg.admm, linear_solver=linear_solver))
     keys = jax.random.split(jax.random.PRNGKey(1), batch)
     state = jax.jit(jax.vmap(lambda s, k: pl.init(s, cfg, key=k)))(sc, keys)
     obs = jax.vmap(P.oracle_observation)(sc, sc.ego)
@@ -134,21 +138,27 @@ def main(argv=None) -> int:
     p.add_argument("--stage", choices=["planner", "evaluation"], default="planner")
     p.add_argument("--batch", type=int, default=1024)
     p.add_argument("--steps", type=int, default=3, help="traced calls")
+    p.add_argument("--repeats", type=int, default=5, help="timed calls (median)")
     p.add_argument("--time-limit", type=float, default=3.0, help="evaluation stage: simulated seconds")
     p.add_argument("--out", default=os.environ.get("OUT", "profile_out"))
+    p.add_argument("--linear-solver", default="", choices=["", "cholesky", "inverse"],
+                   help="planner stage: override the ADMM linear solver (default: the planner's)")
+    p.add_argument("--no-trace", action="store_true", help="time only (compile, cost analysis, median)")
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    tag = args.stage + (f"_{args.linear_solver}" if args.linear_solver else "") + f"_B{args.batch}"
     machine = common.machine_label()
-    summary = {"stage": args.stage, "batch": args.batch, "machine": machine}
+    summary = {"stage": args.stage, "batch": args.batch, "machine": machine, "tag": tag}
+    hlo_path = out / f"{tag}.hlo.txt"
     if args.stage == "planner":
-        fn, fargs, units, unit = _planner_stage(args.batch)
+        fn, fargs, units, unit = _planner_stage(args.batch, args.linear_solver or None)
+        summary["linear_solver"] = args.linear_solver or "planner default"
         t0 = time.perf_counter()
-        lowered = fn.lower(*fargs)
-        compiled = lowered.compile()
+        compiled = fn.lower(*fargs).compile()
         summary["compile_s"] = time.perf_counter() - t0
         text = compiled.as_text()
-        (out / f"{args.stage}.hlo.txt").write_text(text)
+        hlo_path.write_text(text)
         summary["hlo"] = hlo_stats(text)
         try:
             ca = compiled.cost_analysis()
@@ -158,42 +168,50 @@ def main(argv=None) -> int:
         except Exception as err:  # noqa: BLE001
             summary["cost_analysis"] = {"error": str(err)}
         call = lambda: compiled(*fargs)  # noqa: E731
+        try:
+            info = call()[2]
+            it = np.asarray(info.qp_iterations)
+            summary["qp_iterations"] = {"mean": float(it.mean()), "max": int(it.max())}
+            summary["qp_status_counts"] = {str(k): int(v) for k, v in
+                                           zip(*np.unique(np.asarray(info.qp_status), return_counts=True))}
+        except Exception as err:  # noqa: BLE001 - diagnostics only
+            summary["qp_iterations"] = {"error": str(err)}
     else:
         call, _, units, unit = _evaluation_stage(args.batch, args.time_limit)
         t0 = time.perf_counter()
         call()  # warm-up: compiles the method's runner (cached for the calls below)
         summary["compile_and_first_run_s"] = time.perf_counter() - t0
-    t = common.time_call(call, repeats=3)
+    t = common.time_call(call, repeats=args.repeats)
     summary["median_s"] = t.median_s
     summary["rate"] = units / t.median_s
-    tdir = out / f"trace_{args.stage}"
-    with jax.profiler.trace(str(tdir), create_perfetto_trace=True):
-        for _ in range(args.steps):
-            common.block(call())
-    summary["trace"] = summarize_trace(str(tdir))
-    (out / f"profile_{args.stage}.json").write_text(json.dumps(summary, indent=1, default=str))
-    with tarfile.open(out / f"profile_{args.stage}.tar.gz", "w:gz") as tar:
-        tar.add(tdir, arcname=f"trace_{args.stage}")
-        hlo = out / f"{args.stage}.hlo.txt"
-        if hlo.exists():
-            tar.add(hlo, arcname=hlo.name)
-    tpath = out / f"profile_{args.stage}.tar.gz"
-    if tpath.stat().st_size > 15 * 2**20:  # the device tool returns files up to 16 MiB: keep the HLO only
+    if not args.no_trace:
+        tdir = out / f"trace_{tag}"
+        with jax.profiler.trace(str(tdir), create_perfetto_trace=True):
+            for _ in range(args.steps):
+                common.block(call())
+        summary["trace"] = summarize_trace(str(tdir))
+        tpath = out / f"profile_{tag}.tar.gz"
         with tarfile.open(tpath, "w:gz") as tar:
-            hlo = out / f"{args.stage}.hlo.txt"
-            if hlo.exists():
-                tar.add(hlo, arcname=hlo.name)
-        summary["trace_archived"] = False
-        (out / f"profile_{args.stage}.json").write_text(json.dumps(summary, indent=1, default=str))
-    # keep $OUT small (the device tool returns at most 8 files): drop the loose copies
-    import shutil
+            tar.add(tdir, arcname=f"trace_{tag}")
+            if hlo_path.exists():
+                tar.add(hlo_path, arcname=hlo_path.name)
+        if tpath.stat().st_size > 15 * 2**20:  # the device tool returns files up to 16 MiB: HLO only
+            with tarfile.open(tpath, "w:gz") as tar:
+                if hlo_path.exists():
+                    tar.add(hlo_path, arcname=hlo_path.name)
+            summary["trace_archived"] = False
+        import shutil
 
-    shutil.rmtree(tdir, ignore_errors=True)
-    if (out / f"{args.stage}.hlo.txt").exists():
-        (out / f"{args.stage}.hlo.txt").unlink()
-    common.emit(common.make_entry(f"profile/{args.stage}/B={args.batch}", summary["rate"], unit,
-                                  machine=machine, median_s=t.median_s))
-    for proc, tl in summary["trace"].get("timelines", {}).items():
+        shutil.rmtree(tdir, ignore_errors=True)  # keep the output folder to a few files
+    if hlo_path.exists():
+        hlo_path.unlink()
+    (out / f"profile_{tag}.json").write_text(json.dumps(summary, indent=1, default=str))
+    extra = {"median_s": t.median_s, "compile_s": summary.get("compile_s", summary.get("compile_and_first_run_s"))}
+    for k in ("linear_solver", "qp_iterations"):
+        if k in summary:
+            extra[k] = summary[k]
+    common.emit(common.make_entry(f"profile/{tag}", summary["rate"], unit, machine=machine, **extra))
+    for proc, tl in summary.get("trace", {}).get("timelines", {}).items():
         print(f"[profile] {proc}: span {tl['span_ms']:.1f} ms, busy {tl['busy_ms']:.1f} ms "
               f"({100 * tl['busy_fraction']:.0f} %), {tl['events']} events", flush=True)
         for row in tl["top"][:8]:

@@ -226,6 +226,16 @@ def test_runner_end_to_end_is_robust(fake_bench, tmp_path):
         runner.main(["--only", "nope", "--out", str(out)])
 
 
+def test_profile_spec_parsing():
+    cmd = runner.profile_command("planner:1024:inverse:notrace", "/tmp/x")
+    assert cmd[1:] == ["-m", "benchmarks.profile_stage", "--stage", "planner", "--out", "/tmp/x", "--batch", "1024",
+                       "--linear-solver", "inverse", "--no-trace"]
+    assert runner.profile_command("evaluation", "o")[-2:] == ["--out", "o"]
+    for bad in ("lidar:4", "planner:x", "planner:1:2:3:4"):
+        with pytest.raises(ValueError):
+            runner.profile_command(bad, "o")
+
+
 def test_plots_and_report(tmp_path):
     entries = [
         _e("lidar_rays_per_s/boxes/scenes=1/boxes=16", 1e8, "rays/s"),
