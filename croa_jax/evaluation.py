@@ -606,11 +606,37 @@ class LoopCarry:
 
 
 class Detector(NamedTuple):
-    """The detector in the loop: ``fn(params, points (R, 4), valid (R,)) -> (boxes Box (D,), scores (D,), valid (D,))``."""
+    """The detector in the loop, batched over runs.
+
+    ``fn(params, points (B, R, 4), valid (B, R)) -> (boxes Box (B, D), scores (B, D), valid (B, D))``
+    in the ego frame of each scan.
+    """
 
     fn: Callable
     params: Any
     max_detections: int
+
+
+def make_detector(model_config, params) -> Detector:
+    """Wrap :mod:`croa_jax.second` weights as the loop's :class:`Detector`.
+
+    On a CPU the batch goes through :func:`croa_jax.second.detect_batch`
+    (``lax.map``, one scan at a time, which keeps each scan's feature maps in
+    cache: about 3× faster than a wide ``vmap`` on 2 cores); on an accelerator
+    through ``jax.vmap`` of :func:`croa_jax.second.detect`.
+    """
+    from croa_jax import second
+
+    on_cpu = jax.default_backend() == "cpu"
+
+    def fn(p, points, valid):
+        if on_cpu:
+            det = second.detect_batch(p, points, model_config, valid=valid)
+        else:
+            det = jax.vmap(lambda pt, v: second.detect(p, pt, model_config, valid=v))(points, valid)
+        return det.boxes, det.scores, det.valid
+
+    return Detector(fn=fn, params=params, max_detections=int(model_config.max_detections))
 
 
 @functools.lru_cache(maxsize=1)
@@ -618,14 +644,7 @@ def load_detector() -> Detector:
     """The shipped SECOND detector (:func:`croa_jax.second.load_pretrained`), loaded once."""
     from croa_jax import second
 
-    model_config, params = second.load_pretrained()
-
-    def fn(p, points, valid):
-        det = second.detect(p, points, model_config, valid=valid)
-        return det.boxes, det.scores, det.valid
-
-    probe = jax.eval_shape(fn, params, jax.ShapeDtypeStruct((8, 4), jnp.float32), jax.ShapeDtypeStruct((8,), bool))
-    return Detector(fn=fn, params=params, max_detections=int(probe[1].shape[0]))
+    return make_detector(*second.load_pretrained())
 
 
 def _no_detections(max_det: int, dtype):
@@ -659,7 +678,12 @@ def _ego_clearance(pose, boxes: Box, vehicle: VehicleParams):
 
 
 def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Detector | None):
-    """Per-run ``init(scenario, key)`` and ``segment(carry, scenario, det_params)`` of one method."""
+    """Batched ``init(scenario, key)`` and ``segment(carry, scenario, det_params)`` of one method.
+
+    Every leaf of the carry and the scenario has a leading batch axis B. The
+    per-run pieces (scan, association, planner step, motion) are written for
+    one run and vmapped; the detector runs on the whole batch in between.
+    """
     from croa_jax import lidar_mjx, metrics
     from croa_jax.planner import Observation, get_planner
 
@@ -695,22 +719,22 @@ def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Det
             key=k_sense,
         )
 
-    def sense(carry: LoopCarry, scenario: Scenario, det_params):
-        """Scan, detect, associate; returns (carry, record, observation)."""
+    def scan_one(carry: LoopCarry, scenario: Scenario):
+        """One run's lidar sweep: (point cloud (R, 4), valid (R,), target points, target points alone)."""
+        key = jax.random.fold_in(carry.key, carry.tick)
+        scan = lidar_mjx.scan(scene, scenario, carry.pose, cfg.lidar, key, backend="boxes")
+        n_target = lidar_mjx.target_point_count(scene, scan)
+        n_alone = _target_alone_points(scene, scenario, scan, cfg.lidar)
+        points, pvalid = lidar_mjx.to_point_cloud(scan)
+        return points.astype(jnp.float32), pvalid, n_target, n_alone
+
+    def perceive_one(carry: LoopCarry, scenario: Scenario, n_target, n_alone, d_boxes, d_scores, d_valid):
+        """One run's association, metrics bookkeeping and planner input; returns (carry, record, observation)."""
         pose = carry.pose
         dtype = pose.dtype
         t = carry.tick.astype(dtype) * cfg.tick_dt
-        key = jax.random.fold_in(carry.key, carry.tick)
-        scan = lidar_mjx.scan(scene, scenario, pose, cfg.lidar, key, backend="boxes")
-        n_target = lidar_mjx.target_point_count(scene, scan)
-        n_alone = _target_alone_points(scene, scenario, scan, cfg.lidar)
-        if use_det:
-            points, pvalid = lidar_mjx.to_point_cloud(scan)
-            d_boxes, d_scores, d_valid = detector.fn(det_params, points.astype(jnp.float32), pvalid)
-            d_boxes = jax.tree_util.tree_map(lambda a: a.astype(dtype), d_boxes)
-            d_scores = d_scores.astype(dtype)
-        else:
-            d_boxes, d_scores, d_valid = _no_detections(max_det, dtype)
+        d_boxes = jax.tree_util.tree_map(lambda a: a.astype(dtype), d_boxes)
+        d_scores = d_scores.astype(dtype)
         # ground truth in the ego frame, KITTI levels, greedy matches (target first, then obstacles)
         tgt_ego = perception.boxes_to_ego(jax.tree_util.tree_map(lambda a: a[None], scenario.target), pose)
         obs_ego = perception.boxes_to_ego(scenario.obstacles, pose)
@@ -770,6 +794,17 @@ def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Det
         )
         return carry.replace(track=track, memory=memory), rec, obs
 
+    def sense(carry: LoopCarry, scenario: Scenario, det_params):
+        """Batched sensing of every run: scans (vmap), detector (batched), association (vmap)."""
+        points, pvalid, n_target, n_alone = jax.vmap(scan_one)(carry, scenario)
+        B = n_target.shape[0]
+        if use_det:
+            d_boxes, d_scores, d_valid = detector.fn(det_params, points, pvalid)
+        else:
+            d_boxes, d_scores, d_valid = jax.vmap(lambda _: _no_detections(max_det, carry.pose.dtype))(
+                jnp.arange(B))
+        return jax.vmap(perceive_one)(carry, scenario, n_target, n_alone, d_boxes, d_scores, d_valid)
+
     def act(carry: LoopCarry, rec: FrameRecord, scenario: Scenario):
         """Apply the held control over one tick and check the end of the run."""
         control = jnp.where(carry.done, jnp.zeros_like(carry.control), carry.control)
@@ -787,30 +822,37 @@ def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Det
                               reach_time=reach_time, still_time=still, stuck=carry.stuck | stuck_now)
         return carry, rec.replace(control=control)
 
+    act_b = jax.vmap(act)
+
     def period(carry: LoopCarry, scenario: Scenario, det_params):
+        """One planning period for the batch: sense, plan, act, then plan_every − 1 × (sense, act)."""
         carry, rec0, obs = sense(carry, scenario, det_params)
-        control, pstate, info = planner.step(carry.planner, obs)
+        control, pstate, info = jax.vmap(planner.step)(carry.planner, obs)
         control = control.astype(carry.pose.dtype)
         carry = carry.replace(planner=pstate, control=control, risk=info.collision_risk)
         rec0 = rec0.replace(collision_risk=info.collision_risk)
-        carry, rec0 = act(carry, rec0, scenario)
+        carry, rec0 = act_b(carry, rec0, scenario)
         if cfg.plan_every == 1:
-            return carry, jax.tree_util.tree_map(lambda a: a[None], rec0)
+            return carry, jax.tree_util.tree_map(lambda a: a[:, None], rec0)
 
         def inner(c, _):
             c, rec, _ = sense(c, scenario, det_params)
-            return act(c, rec, scenario)
+            return act_b(c, rec, scenario)
 
         carry, recs = jax.lax.scan(inner, carry, None, length=cfg.plan_every - 1)
-        return carry, jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), rec0, recs)
+        # rec0: (B, ...), recs: (P − 1, B, ...) -> (B, P, ...)
+        return carry, jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[:, None], jnp.moveaxis(b, 0, 1)], 1),
+                                             rec0, recs)
 
     def segment(carry: LoopCarry, scenario: Scenario, det_params):
+        """``periods_per_segment`` periods for the batch; records (B, S·P, ...)."""
         carry, recs = jax.lax.scan(lambda c, _: period(c, scenario, det_params), carry, None,
                                    length=cfg.periods_per_segment)
-        # (S, P, ...) -> (S·P, ...)
-        return carry, jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), recs)
+        # (S, B, P, ...) -> (B, S·P, ...)
+        return carry, jax.tree_util.tree_map(
+            lambda a: jnp.moveaxis(a, 0, 1).reshape((a.shape[1], -1) + a.shape[3:]), recs)
 
-    return init, segment
+    return jax.vmap(init), segment
 
 
 # =============================================================================== batching / sharding
@@ -866,9 +908,7 @@ class MethodRunner:
         from jax.sharding import PartitionSpec as P
 
         self.method, self.cfg, self.mesh, self.detector = method, cfg, mesh, detector
-        init, segment = _make_run_functions(method, cfg, scene, detector)
-        b_init = jax.vmap(init)
-        b_segment = jax.vmap(segment, in_axes=(0, 0, None))
+        b_init, b_segment = _make_run_functions(method, cfg, scene, detector)
         spec = P(BATCH_AXIS)
         self.init = jax.jit(jax.shard_map(b_init, mesh=mesh, in_specs=(spec, spec), out_specs=spec,
                                           check_vma=False))
