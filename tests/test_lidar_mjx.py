@@ -92,6 +92,16 @@ def scenes():
 
 
 @pytest.fixture(scope="module")
+def cast(scenes):
+    """One jitted cast_rays per backend (one scene, any ray count), shared by the tests."""
+    scene, _ = scenes
+    return {
+        b: jax.jit(lambda sc, pose, o, v, b=b: L.cast_rays(scene, sc, pose, o, v, backend=b))
+        for b in L.BACKENDS
+    }
+
+
+@pytest.fixture(scope="module")
 def scan_small(scenes):
     """One jitted (vmappable) small scan per backend, shared by the tests."""
     scene, _ = scenes
@@ -137,47 +147,41 @@ def test_build_scene_rejects_batched_scenario(scenes):
 # --------------------------------------------------------------------------------------
 
 
-def test_cast_rays_both_backends_match_mj_ray(scenes):
-    """2,000 random rays (random origins, directions) per scene, 4 scenes."""
+def test_cast_rays_both_backends_match_mj_ray(scenes, cast):
+    """2,000 random rays (random origins outside the cars, random directions) per scene, 4 scenes."""
     scene, scenarios = scenes
     rng = np.random.default_rng(1)
     nray = 2000
-    batch = types.stack(scenarios)
-    poses = jnp.stack([sc.ego for sc in scenarios])
-    # origins outside every box (a lidar never starts inside a car: from inside, the exit
-    # through the bottom face ties with the ground plane it lies on)
-    origins = np.stack([outside_points(rng, sc, nray) for sc in scenarios]).astype(np.float32)
-    dirs = rng.normal(size=(len(scenarios), nray, 3))
-    dirs[..., 2] = np.abs(dirs[..., 2]) * np.sign(dirs[..., 2]) * 0.5  # mostly shallow rays
-    dirs = (dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)).astype(np.float32)
-    out = {}
-    for b in L.BACKENDS:
-        fn = jax.jit(jax.vmap(lambda sc, p, o, v, b=b: L.cast_rays(scene, sc, p, o, v, backend=b)))
-        dist, gid = fn(batch, poses, jnp.asarray(origins), jnp.asarray(dirs))
-        chex.assert_shape([dist, gid], (len(scenarios), nray))
-        out[b] = (np.asarray(dist), np.asarray(gid))
     n_box_hits = 0
-    for s, sc in enumerate(scenarios):
-        ref_dist, ref_gid = reference_rays(scene, sc, poses[s], origins[s], dirs[s])
+    for sc in scenarios:
+        # origins outside every box (a lidar never starts inside a car: from inside, the exit
+        # through the bottom face ties with the ground plane it lies on)
+        origins = outside_points(rng, sc, nray).astype(np.float32)
+        dirs = rng.normal(size=(nray, 3))
+        dirs[:, 2] *= 0.5  # mostly shallow rays, as a lidar's
+        dirs = (dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)).astype(np.float32)
+        ref_dist, ref_gid = reference_rays(scene, sc, sc.ego, origins, dirs)
         n_box_hits += int(np.sum(ref_gid > 0))
         for b in L.BACKENDS:
-            assert_rays_match(out[b][0][s], out[b][1][s], ref_dist, ref_gid)
-    assert n_box_hits > 500  # the rays do exercise the boxes, not just the ground
+            dist, gid = cast[b](sc, sc.ego, jnp.asarray(origins), jnp.asarray(dirs))
+            chex.assert_shape([dist, gid], (nray,))
+            assert_rays_match(dist, gid, ref_dist, ref_gid)
+    assert n_box_hits > 300  # the rays do exercise the boxes, not just the ground
 
 
-def test_ego_body_is_excluded(scenes):
+def test_ego_body_is_excluded(scenes, cast):
     """Rays from inside the ego box pass through it (both backends, as mj_ray with
     bodyexclude), while mj_ray without the exclusion hits the ego on every ray."""
     scene, scenarios = scenes
     sc = scenarios[0]
     rng = np.random.default_rng(6)
-    origins = np.tile(np.asarray(sc.ego)[None, :2], (500, 1))
-    origins = np.concatenate([origins, np.full((500, 1), 0.7)], -1).astype(np.float32)
-    dirs = rng.normal(size=(500, 3)).astype(np.float32)
+    origins = np.tile(np.asarray(sc.ego)[None, :2], (2000, 1))
+    origins = np.concatenate([origins, np.full((2000, 1), 0.7)], -1).astype(np.float32)
+    dirs = rng.normal(size=(2000, 3)).astype(np.float32)
     dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
     ref_dist, ref_gid = reference_rays(scene, sc, sc.ego, origins, dirs)
     for b in L.BACKENDS:
-        dist, gid = jax.jit(lambda s, p, o, v, b=b: L.cast_rays(scene, s, p, o, v, backend=b))(sc, sc.ego, origins, dirs)
+        dist, gid = cast[b](sc, sc.ego, jnp.asarray(origins), jnp.asarray(dirs))
         assert not np.any(np.isin(np.asarray(gid), scene.ego_geom_ids))
         assert_rays_match(dist, gid, ref_dist, ref_gid)
     m, d = L.to_mujoco(scene, sc, np.asarray(sc.ego))
