@@ -287,7 +287,11 @@ def normalize_entry(raw: dict, machine: str, module: str | None = None) -> dict:
     if entry.get("met") is not None:
         entry["met"] = bool(entry["met"])
     if entry.get("met") is False:
-        entry["shortfall"] = shortfall(entry["value"], entry["goal"], entry["unit"])
+        goal = entry["goal"]
+        if isinstance(goal, str) and goal.strip().lower().startswith("ratio"):  # "ratio >= 1": judged on ratio
+            entry["shortfall"] = shortfall(entry["ratio"], goal.strip()[5:], None)
+        else:
+            entry["shortfall"] = shortfall(entry["value"], goal, entry["unit"])
     return entry
 
 

@@ -91,6 +91,10 @@ def test_normalize_entry_relabels_and_adds_shortfall():
     assert e["shortfall"] == pytest.approx(2.0)
     with pytest.raises(ValueError):
         common.normalize_entry({"value": 1}, MACHINE_CPU)
+    # a goal on the ratio ("ratio >= 1") is measured on the ratio
+    raw2 = {"name": "tuning_value_and_grad_s", "value": 8.0, "unit": "s", "reference_value": 4.0,
+            "goal": "ratio >= 1", "met": False}
+    assert common.normalize_entry(raw2, MACHINE_CPU)["shortfall"] == pytest.approx(2.0)
 
 
 def test_parse_lines_separates_entries_from_other_json():
