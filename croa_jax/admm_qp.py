@@ -125,16 +125,16 @@ class ADMMSettings:
             ``None`` → 1e-7 in float64, 1e-4 in float32.
         polish_refine_iter: iterative-refinement steps of those solves.
         differentiation: ``"implicit"`` or ``"unroll"`` (see module doc).
-        linear_solver: ``"inverse"`` (default): form ``K⁻¹`` from the
+        linear_solver: ``"inverse"``: form ``K⁻¹`` from the
             Cholesky factor once per segment, so an iteration is matrix-vector
             products only (fast on CPU and GPU, batched); ``"cholesky"``: two
-            triangular solves per iteration (backward stable; slower).
+            triangular solves per iteration (default; backward stable).
     """
 
     eps_abs: float = 1e-5
     eps_rel: float = 1e-5
-    eps_prim_inf: float = 1e-5
-    eps_dual_inf: float = 1e-5
+    eps_prim_inf: float = 1e-4
+    eps_dual_inf: float = 1e-4
     max_iter: int = 4000
     rho: float = 0.1
     sigma: Optional[float] = None
@@ -150,7 +150,7 @@ class ADMMSettings:
     polish_delta: Optional[float] = None
     polish_refine_iter: int = 3
     differentiation: str = "implicit"
-    linear_solver: str = "inverse"
+    linear_solver: str = "cholesky"
 
     def __post_init__(self):
         if self.linear_solver not in ("inverse", "cholesky"):
@@ -351,8 +351,9 @@ def _scale(P, q, A, l, u, settings: ADMMSettings) -> _Scaled:
         v = jnp.clip(v, _MIN_SCALING, _MAX_SCALING)
         return 1.0 / jnp.sqrt(v)
 
-    for _ in range(int(settings.scaling)):
-        # column norms of the KKT matrix
+    def ruiz_pass(_, carry):
+        Ps, qs, As, D, E, c = carry
+        # column norms of the KKT matrix [[P, Aᵀ], [A, 0]]
         col_x = jnp.maximum(jnp.max(jnp.abs(Ps), axis=0, initial=0.0), jnp.max(jnp.abs(As), axis=0, initial=0.0))
         col_z = jnp.max(jnp.abs(As), axis=1, initial=0.0)
         dD = safe_inv_sqrt(col_x)
@@ -368,9 +369,10 @@ def _scale(P, q, A, l, u, settings: ADMMSettings) -> _Scaled:
         g = jnp.maximum(pnorm, qnorm)
         g = jnp.where(g < _MIN_SCALING, 1.0, g)
         g = 1.0 / jnp.clip(g, _MIN_SCALING, _MAX_SCALING)
-        Ps = g * Ps
-        qs = g * qs
-        c = c * g
+        return g * Ps, g * qs, As, D, E, c * g
+
+    if int(settings.scaling) > 0:
+        Ps, qs, As, D, E, c = lax.fori_loop(0, int(settings.scaling), ruiz_pass, (Ps, qs, As, D, E, c))
 
     ls = jnp.where(l <= -_INF_BOUND, -jnp.inf, E * l)
     us = jnp.where(u >= _INF_BOUND, jnp.inf, E * u)
@@ -513,10 +515,13 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
     rho_vec = state.rho * sc.rho_w
 
     def body(_, c):
-        return _admm_step(sc, L, rho_vec, sigma, alpha, *c, linear_solver=ls)
+        x, z, y, _, _ = c
+        x1, z1, y1 = _admm_step(sc, L, rho_vec, sigma, alpha, x, z, y, linear_solver=ls)
+        return x1, z1, y1, x, y
 
-    x, z, y = lax.fori_loop(0, int(settings.check_every) - 1, body, (state.x, state.z, state.y))
-    x1, z1, y1 = _admm_step(sc, L, rho_vec, sigma, alpha, x, z, y, linear_solver=ls)
+    x1, z1, y1, x, y = lax.fori_loop(
+        0, int(settings.check_every), body, (state.x, state.z, state.y, state.x, state.y)
+    )
     prim, dual, converged, ratio = _residuals(sc, settings, x1, z1, y1)
     prim_inf, dual_inf, dy = _infeasibility(sc, settings, l, u, x1 - x, y1 - y)
     it = state.it + int(settings.check_every)
@@ -585,12 +590,16 @@ def _kkt_solve(P, A, mask, r1, r2, delta, refine):
         b = mask * (Am @ a - s2) / delta
         return a, b
 
-    w, v = reg_solve(r1, r2)
-    for _ in range(int(refine)):
+    def refine_step(_, wv):
+        w, v = wv
         e1 = r1 - (P @ w + Am.T @ v)
         e2 = r2 - Am @ w
         dw, dv = reg_solve(e1, e2)
-        w, v = w + dw, v + dv
+        return w + dw, v + dv
+
+    w, v = reg_solve(r1, r2)
+    if int(refine) > 0:
+        w, v = lax.fori_loop(0, int(refine), refine_step, (w, v))
     return w, v
 
 

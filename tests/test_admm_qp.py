@@ -43,13 +43,17 @@ def clarabel_solve(P, q, A, l, u):
 
 
 def random_qp(rng, n, m, *, singular=False, eq_frac=0.15, inf_frac=0.2):
-    """A random feasible, bounded QP with equality rows, one-sided and free bounds."""
+    """A random feasible, bounded QP with equality rows, one-sided and free bounds.
+
+    Singular ``P`` (rank n/2) keeps a generic ``q`` and gets a box on x, so the
+    solution stays bounded and (generically) unique.
+    """
     M = rng.normal(size=(n, n))
     if singular:
         k = max(1, n // 2)
         P = M[:, :k] @ M[:, :k].T
     else:
-        P = M @ M.T + 0.1 * np.eye(n)
+        P = M @ M.T / n + 0.1 * np.eye(n)
     A = rng.normal(size=(m, n))
     x0 = rng.normal(size=n)
     z0 = A @ x0
@@ -61,11 +65,9 @@ def random_qp(rng, n, m, *, singular=False, eq_frac=0.15, inf_frac=0.2):
     l[e] = u[e] = z0[e]
     q = rng.normal(size=n)
     if singular:
-        # keep it bounded: the linear cost lies in the range of P (+ a box on x)
-        q = P @ rng.normal(size=n)
         A = np.vstack([A, np.eye(n)])
-        l = np.concatenate([l, x0 - 3.0])
-        u = np.concatenate([u, x0 + 3.0])
+        l = np.concatenate([l, x0 - 2.0])
+        u = np.concatenate([u, x0 + 2.0])
     return P, q, A, l, u
 
 
@@ -85,23 +87,393 @@ def pad_qp(P, q, A, l, u, N, Mrows):
     return Pp, qp, Ap, lp, up
 
 
-def test_quick_batch_vs_clarabel(x64):
-    rng = np.random.default_rng(0)
-    N, Mr = 24, 56
-    probs, refs = [], []
-    for i in range(24):
-        n = int(rng.integers(2, 20))
-        m = int(rng.integers(1, 30))
-        qp = random_qp(rng, n, m, singular=bool(i % 3 == 0))
-        probs.append(pad_qp(*qp, N, Mr))
-        refs.append((n, clarabel_solve(*qp)))
+# groups of padded fixed shapes: (count, n range, m range, padded n, padded m)
+GROUPS = [
+    (320, (2, 20), (1, 40), 20, 60),
+    (200, (20, 61), (10, 100), 60, 160),
+]
+
+
+@pytest.fixture(scope="module")
+def random_batches():
+    """≥ 500 random feasible QPs of mixed structure, grouped into padded batches."""
+    rng = np.random.default_rng(1234)
+    out = []
+    for count, (n_lo, n_hi), (m_lo, m_hi), N, Mr in GROUPS:
+        probs, refs, sizes = [], [], []
+        while len(probs) < count:
+            n = int(rng.integers(n_lo, n_hi))
+            m = int(rng.integers(m_lo, m_hi))
+            singular = bool(rng.random() < 0.35)
+            qp = random_qp(rng, n, m, singular=singular)
+            if qp[2].shape[0] > Mr:
+                continue
+            xr, fr, st = clarabel_solve(*qp)
+            if st != "Solved":
+                continue
+            probs.append(pad_qp(*qp, N, Mr))
+            refs.append((xr, fr))
+            sizes.append(n)
+        batch = tuple(np.stack(a) for a in zip(*probs))
+        out.append((batch, refs, sizes))
+    return out
+
+
+def _batched_solver(settings):
+    return jax.jit(jax.vmap(functools.partial(solve_qp, settings=settings)))
+
+
+def _check_kkt(batch, sol):
+    """KKT conditions of the returned solutions, evaluated in numpy (relative 1e-4)."""
+    P, q, A, l, u = batch
+    x, y = np.asarray(sol.x), np.asarray(sol.y)
+    Px = np.einsum("bij,bj->bi", P, x)
+    Aty = np.einsum("bji,bj->bi", A, y)
+    Ax = np.einsum("bij,bj->bi", A, x)
+    stat = np.abs(Px + q + Aty).max(axis=1)
+    dual_scale = np.maximum.reduce([np.abs(Px).max(1), np.abs(Aty).max(1), np.abs(q).max(1), np.ones(len(q))])
+    assert np.all(stat <= 1e-4 * dual_scale)
+    tol = 1e-4 * np.maximum(1.0, np.abs(Ax).max(axis=1, keepdims=True))
+    assert np.all(Ax <= u + tol) and np.all(Ax >= l - tol)
+    # multiplier signs: y > 0 only at the upper bound, y < 0 only at the lower
+    ys = 1e-4 * np.maximum(1.0, np.abs(y).max(axis=1, keepdims=True))
+    assert np.all(np.where(y > ys, np.abs(Ax - u) <= tol, True))
+    assert np.all(np.where(y < -ys, np.abs(Ax - l) <= tol, True))
+
+
+def _check_against_reference(sol, refs, sizes, rtol):
+    x = np.asarray(sol.x)
+    obj = np.asarray(sol.objective)
+    for i, ((xr, fr), n) in enumerate(zip(refs, sizes)):
+        scale = max(1.0, np.abs(xr).max())
+        err_x = np.abs(x[i, :n] - xr).max() / scale
+        err_f = abs(obj[i] - fr) / max(1.0, abs(fr))
+        assert err_x <= rtol, f"problem {i} (n={n}): x error {err_x:.2e}"
+        assert err_f <= rtol, f"problem {i} (n={n}): objective error {err_f:.2e}"
+
+
+@pytest.mark.timeout(300)
+def test_random_qps_default_tolerance(x64, random_batches):
+    """≥ 500 QPs (n 2..60, equalities, one-sided / free rows, singular and PD P) vs Clarabel, 1e-4."""
+    solve = _batched_solver(ADMMSettings())
+    total = 0
+    for batch, refs, sizes in random_batches:
+        sol = solve(*batch)
+        B, N = batch[1].shape
+        chex.assert_shape(sol.x, (B, N))
+        chex.assert_shape(sol.y, (B, batch[2].shape[1]))
+        chex.assert_shape(sol.status, (B,))
+        assert sol.x.dtype == jnp.float64
+        assert np.all(np.asarray(sol.status) == admm_qp.SOLVED)
+        _check_against_reference(sol, refs, sizes, 1e-4)
+        _check_kkt(batch, sol)
+        total += B
+    assert total >= 500
+
+
+@pytest.mark.timeout(300)
+def test_random_qps_tight_tolerance(x64, random_batches):
+    """The same QPs with tight tolerances (eps 1e-9): x and objective to 1e-7."""
+    solve = _batched_solver(ADMMSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=20000))
+    for batch, refs, sizes in random_batches:
+        sol = solve(*batch)
+        assert np.all(np.asarray(sol.status) == admm_qp.SOLVED)
+        _check_against_reference(sol, refs, sizes, 1e-7)
+
+
+# ----------------------------------------------------------------------------
+# infeasibility
+# ----------------------------------------------------------------------------
+def _infeasible_batch(rng, count, n=6, m=8):
+    """Primal-infeasible (contradictory rows) and dual-infeasible (unbounded) QPs."""
+    prim, dual = [], []
+    for _ in range(count):
+        # primal infeasible: a row and its negative with incompatible bounds
+        A = rng.normal(size=(m, n))
+        A[1] = -A[0]
+        l = np.full(m, -np.inf)
+        u = np.full(m, np.inf)
+        l[0], u[0] = 1.0, 2.0
+        l[1], u[1] = 0.5, np.inf  # −a·x ≥ 0.5 ⇔ a·x ≤ −0.5
+        M = rng.normal(size=(n, n))
+        prim.append((M @ M.T, rng.normal(size=n), A, l, u))
+        # dual infeasible: P singular, q has a component along null(P) that is unconstrained
+        k = n // 2
+        Mk = rng.normal(size=(n, k))
+        Pd = Mk @ Mk.T
+        w = np.linalg.svd(Pd)[2][-1]  # null direction of P
+        Ad = rng.normal(size=(m, n))
+        Ad -= np.outer(Ad @ w, w)  # constraints blind to w
+        zd = Ad @ rng.normal(size=n)
+        qd = rng.normal(size=n)
+        qd -= (qd @ w) * w
+        qd -= 1.0 * w  # cost decreases along +w
+        dual.append((Pd, qd, Ad, zd - 1.0, zd + 1.0))
+    return prim, dual
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_infeasibility_detection(dtype, x64):
+    rng = np.random.default_rng(7)
+    prim, dual = _infeasible_batch(rng, 16)
+    solve = _batched_solver(ADMMSettings())
+    for probs, expected in ((prim, admm_qp.PRIMAL_INFEASIBLE), (dual, admm_qp.DUAL_INFEASIBLE)):
+        batch = [jnp.asarray(np.stack(a), dtype) for a in zip(*probs)]
+        sol = solve(*batch)
+        status = np.asarray(sol.status)
+        assert np.all(status == expected), status
+    # the primal certificate: Aᵀδy ≈ 0 and uᵀδy₊ + lᵀδy₋ < 0
+    batch = [np.stack(a) for a in zip(*prim)]
+    sol = solve(*[jnp.asarray(b, dtype) for b in batch])
+    dy = np.asarray(sol.certificate, np.float64)
+    A, l, u = batch[2], batch[3], batch[4]
+    Atdy = np.einsum("bji,bj->bi", A, dy)
+    lf, uf = np.where(np.isfinite(l), l, 0.0), np.where(np.isfinite(u), u, 0.0)
+    support = np.sum(uf * np.maximum(dy, 0) + lf * np.minimum(dy, 0), axis=1)
+    ndy = np.abs(dy).max(axis=1)
+    assert np.all(support < 0)
+    assert np.all(np.abs(Atdy).max(axis=1) <= 1e-3 * ndy)
+
+
+# ----------------------------------------------------------------------------
+# vmap, jit, dtype, warm start
+# ----------------------------------------------------------------------------
+def test_vmap_equals_loop_and_compiles_once(x64):
+    rng = np.random.default_rng(3)
+    probs = [pad_qp(*random_qp(rng, int(rng.integers(2, 8)), int(rng.integers(1, 10))), 8, 20) for _ in range(4)]
     batch = [np.stack(a) for a in zip(*probs)]
-    solve = jax.jit(jax.vmap(functools.partial(solve_qp, settings=ADMMSettings())))
-    sol = solve(*batch)
-    chex.assert_shape(sol.x, (24, N))
-    chex.assert_shape(sol.y, (24, Mr))
-    assert np.all(np.asarray(sol.status) == admm_qp.SOLVED)
-    for i, (n, (xr, fr, st)) in enumerate(refs):
-        assert st == "Solved"
-        np.testing.assert_allclose(np.asarray(sol.x[i, :n]), xr, rtol=0, atol=1e-4 * max(1.0, np.abs(xr).max()))
-        assert abs(float(sol.objective[i]) - fr) <= 1e-4 * max(1.0, abs(fr))
+    settings = ADMMSettings()
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def solve_one(P, q, A, l, u):
+        return solve_qp(P, q, A, l, u, settings=settings)
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def solve_batch(P, q, A, l, u):
+        return jax.vmap(lambda *a: solve_qp(*a, settings=settings))(P, q, A, l, u)
+
+    sol_b = solve_batch(*batch)
+    sol_b2 = solve_batch(*[b + 0.0 for b in batch])  # same shapes: no retrace
+    for i, p in enumerate(probs):
+        s = solve_one(*p)
+        chex.assert_shape(s.x, (8,))
+        np.testing.assert_allclose(np.asarray(sol_b.x[i]), np.asarray(s.x), rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(sol_b.y[i]), np.asarray(s.y), rtol=1e-9, atol=1e-9)
+        assert int(sol_b.status[i]) == int(s.status)
+        assert int(sol_b.iterations[i]) == int(s.iterations)
+    np.testing.assert_array_equal(np.asarray(sol_b.x), np.asarray(sol_b2.x))
+    chex.clear_trace_counter()
+
+
+def test_float32_follows_inputs_and_warm_start():
+    rng = np.random.default_rng(5)
+    P, q, A, l, u = random_qp(rng, 12, 20, inf_frac=0.1)
+    args = [jnp.asarray(a, jnp.float32) for a in (P, q, A, l, u)]
+    solve = jax.jit(lambda init, *a: solve_qp(*a, init=init))
+    n, m = len(q), len(l)
+    cold = QPInit(jnp.zeros(n, jnp.float32), jnp.zeros(m, jnp.float32), jnp.zeros(m, jnp.float32), jnp.float32(0.1))
+    sol = solve(cold, *args)
+    assert sol.x.dtype == jnp.float32 and sol.y.dtype == jnp.float32
+    assert int(sol.status) == admm_qp.SOLVED
+    xr, fr, _ = clarabel_solve(P, q, A, l, u)
+    assert np.abs(np.asarray(sol.x) - xr).max() <= 2e-3 * max(1.0, np.abs(xr).max())
+    # warm start from the solution: converges in the first segment
+    warm = solve(QPInit(sol.x, sol.z, sol.y, sol.rho), *args)
+    assert int(warm.status) == admm_qp.SOLVED
+    assert int(warm.iterations) <= ADMMSettings().check_every < int(sol.iterations)
+
+
+# ----------------------------------------------------------------------------
+# bad input
+# ----------------------------------------------------------------------------
+def test_bad_inputs_raise():
+    P, q, A, l, u = np.eye(3), np.ones(3), np.ones((2, 3)), -np.ones(2), np.ones(2)
+    with pytest.raises(ValueError, match="square"):
+        solve_qp(np.ones((3, 2)), q, A, l, u)
+    with pytest.raises(ValueError, match="q must have shape"):
+        solve_qp(P, np.ones(4), A, l, u)
+    with pytest.raises(ValueError, match="A must have shape"):
+        solve_qp(P, q, np.ones((2, 4)), l, u)
+    with pytest.raises(ValueError, match="l and u"):
+        solve_qp(P, q, A, -np.ones(3), u)
+    with pytest.raises(ValueError, match="l > u"):
+        solve_qp(P, q, A, np.array([2.0, -1.0]), u)
+    with pytest.raises(ValueError, match="NaN"):
+        solve_qp(P, np.array([1.0, np.nan, 0.0]), A, l, u)
+    with pytest.raises(ValueError, match="NaN"):
+        solve_qp(P, q, A, np.array([np.nan, -1.0]), u)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        solve_qp(P * np.inf, q, A, l, u)
+    with pytest.raises(ValueError, match="positive semi-definite"):
+        solve_qp(np.diag([1.0, -1.0, 1.0]), q, A, l, u)
+    with pytest.raises(ValueError, match="init shapes"):
+        solve_qp(P, q, A, l, u, init=QPInit(np.zeros(2), np.zeros(2), np.zeros(2)))
+    for bad in (dict(alpha=2.0), dict(eps_abs=-1.0), dict(max_iter=0), dict(rho=0.0),
+                dict(check_every=0), dict(differentiation="magic"), dict(eps_abs=0.0, eps_rel=0.0)):
+        with pytest.raises(ValueError):
+            ADMMSettings(**bad)
+
+
+def test_traced_non_convex_is_reported():
+    """Under jit a non-PSD P cannot raise; it is reported as NON_CONVEX."""
+    P = jnp.diag(jnp.array([1.0, -1.0, 1.0]))
+    q, A, l, u = jnp.ones(3), jnp.eye(3), -jnp.ones(3), jnp.ones(3)
+    sol = jax.jit(solve_qp)(P, q, A, l, u)
+    assert int(sol.status) == admm_qp.NON_CONVEX
+
+
+# ----------------------------------------------------------------------------
+# differentiation
+# ----------------------------------------------------------------------------
+GRAD_SETTINGS = ADMMSettings(eps_abs=1e-10, eps_rel=1e-10, max_iter=20000)
+
+
+def planted_qp(rng, n, m, n_eq=1):
+    """A strictly complementary QP with a known solution (non-degenerate)."""
+    M = rng.normal(size=(n, n))
+    P = M @ M.T / n + 0.5 * np.eye(n)
+    A = rng.normal(size=(m, n))
+    x = rng.normal(size=n)
+    z = A @ x
+    kind = rng.integers(0, 3, size=m)  # 0 inactive, 1 upper active, 2 lower active
+    kind[:n_eq] = 3  # equality rows
+    n_act = max(1, min(n - 1, m // 3))
+    act = np.zeros(m, bool)
+    act[: n_act] = True
+    kind = np.where(act & (kind == 0), 1, kind)
+    kind = np.where(~act & (kind != 0), 0, kind)
+    kind[:n_eq] = 3
+    y = np.zeros(m)
+    l = z - rng.uniform(0.5, 1.5, m)
+    u = z + rng.uniform(0.5, 1.5, m)
+    up, lo, eq = kind == 1, kind == 2, kind == 3
+    y[up] = rng.uniform(0.5, 1.5, up.sum())
+    u[up] = z[up]
+    y[lo] = -rng.uniform(0.5, 1.5, lo.sum())
+    l[lo] = z[lo]
+    y[eq] = rng.normal(size=eq.sum())
+    l[eq] = u[eq] = z[eq]
+    q = -P @ x - A.T @ y
+    return P, q, A, l, u, x, y
+
+
+
+
+def _loss(settings, wx, wy):
+    def f(P, q, A, l, u):
+        s = solve_qp(P, q, A, l, u, settings=settings)
+        return jnp.sum(wx * s.x) + jnp.sum(wy * s.y)
+
+    return f
+
+
+def _weighted_loss(settings):
+    """Loss with the weights as arguments, so one compilation serves several tests."""
+
+    def f(P, q, A, l, u, wx, wy):
+        s = solve_qp(P, q, A, l, u, settings=settings)
+        return jnp.sum(wx * s.x) + jnp.sum(wy * s.y)
+
+    return f
+
+
+_IMPLICIT_GRAD = jax.jit(jax.vmap(jax.grad(_weighted_loss(GRAD_SETTINGS), argnums=(0, 1, 2, 3, 4)), in_axes=(0, 0, 0, 0, 0, None, None)))
+
+
+def test_planted_solution_recovered(x64):
+    rng = np.random.default_rng(11)
+    P, q, A, l, u, x, y = planted_qp(rng, 6, 9)
+    sol = jax.jit(lambda *a: solve_qp(*a, settings=GRAD_SETTINGS))(P, q, A, l, u)
+    np.testing.assert_allclose(np.asarray(sol.x), x, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(sol.y), y, atol=1e-7)
+
+
+@pytest.mark.timeout(300)
+def test_implicit_gradient_vs_finite_differences(x64):
+    """Implicit gradients vs central differences on random non-degenerate QPs (vectorised)."""
+    rng = np.random.default_rng(12)
+    n, m, B = 5, 8, 6
+    probs = [planted_qp(rng, n, m)[:5] for _ in range(B)]
+    P, q, A, l, u = (np.stack(a) for a in zip(*probs))
+    wx, wy = rng.normal(size=n), rng.normal(size=m)
+    f = _loss(GRAD_SETTINGS, wx, wy)
+    grads = _IMPLICIT_GRAD(P, q, A, l, u, wx, wy)
+    chex.assert_shape(grads[0], (B, n, n))
+    chex.assert_shape(grads[2], (B, m, n))
+    fb = jax.jit(jax.vmap(f))
+    h = 1e-6
+    names = ["P", "q", "A", "l", "u"]
+    for k, arg in enumerate((P, q, A, l, u)):
+        g = np.asarray(grads[k])
+        # random directions (symmetric for P), all problems at once
+        d = rng.normal(size=arg.shape)
+        if k == 0:
+            d = d + np.swapaxes(d, 1, 2)
+        if k in (3, 4):
+            # equality rows: moving only one of l = u is a kink (l > u is infeasible);
+            # they are checked below by moving both together
+            d = np.where(l == u, 0.0, d)
+        args_p = [P, q, A, l, u]
+        args_m = [P, q, A, l, u]
+        args_p[k] = arg + h * d
+        args_m[k] = arg - h * d
+        fd = (np.asarray(fb(*args_p)) - np.asarray(fb(*args_m))) / (2 * h)
+        an = np.sum((g * d).reshape(B, -1), axis=1)
+        np.testing.assert_allclose(an, fd, rtol=1e-4, atol=1e-6, err_msg=names[k])
+    # equality rows: b = l = u moved together; gradient = ḡ_l + ḡ_u
+    eq = l == u
+    assert eq.any()
+    d = np.where(eq, rng.normal(size=l.shape), 0.0)
+    fd = (np.asarray(fb(P, q, A, l + h * d, u + h * d)) - np.asarray(fb(P, q, A, l - h * d, u - h * d))) / (2 * h)
+    an = np.sum((np.asarray(grads[3]) + np.asarray(grads[4])) * d, axis=1)
+    np.testing.assert_allclose(an, fd, rtol=1e-4, atol=1e-6, err_msg="l = u")
+
+
+def test_check_grads(x64):
+    from jax.test_util import check_grads
+
+    rng = np.random.default_rng(13)
+    # no equality rows: check_grads moves l and u separately (l = u is a kink)
+    P, q, A, l, u, _, _ = planted_qp(rng, 4, 6, n_eq=0)
+    wx, wy = rng.normal(size=4), rng.normal(size=6)
+    f = _loss(GRAD_SETTINGS, wx, wy)
+    check_grads(jax.jit(f), (P, q, A, l, u), order=1, modes=["rev"], eps=1e-6, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.timeout(300)
+def test_implicit_matches_unrolled(x64):
+    rng = np.random.default_rng(14)
+    n, m, B = 5, 8, 6
+    probs = [planted_qp(rng, n, m)[:5] for _ in range(B)]
+    P, q, A, l, u = (np.stack(a) for a in zip(*probs))
+    wx, wy = rng.normal(size=n), rng.normal(size=m)
+    gi = _IMPLICIT_GRAD(P, q, A, l, u, wx, wy)
+    unroll = ADMMSettings(differentiation="unroll", max_iter=1500, eps_abs=1e-12, eps_rel=1e-12)
+    gu = jax.jit(jax.vmap(jax.grad(_loss(unroll, wx, wy), argnums=(0, 1, 2, 3, 4))))(P, q, A, l, u)
+    close = functools.partial(np.testing.assert_allclose, rtol=1e-3, atol=1e-4)
+    for k in range(3):  # P, q, A
+        close(np.asarray(gi[k]), np.asarray(gu[k]))
+    # bounds: on equality rows l = u only the sum is defined (unrolling splits it
+    # between l and u, the implicit rule gives it to the active side)
+    eq = l == u
+    close(np.where(eq, 0.0, np.asarray(gi[3])), np.where(eq, 0.0, np.asarray(gu[3])))
+    close(np.where(eq, 0.0, np.asarray(gi[4])), np.where(eq, 0.0, np.asarray(gu[4])))
+    close(np.asarray(gi[3] + gi[4]), np.asarray(gu[3] + gu[4]))
+
+
+def test_gradient_under_vmap_float32():
+    """grad w.r.t. q and u stays vmap-able and finite in float32 (the tuning use case)."""
+    rng = np.random.default_rng(15)
+    probs = [planted_qp(rng, 5, 8)[:5] for _ in range(8)]
+    P, q, A, l, u = (jnp.asarray(np.stack(a), jnp.float32) for a in zip(*probs))
+    f = lambda q, u, P, A, l: jnp.sum(solve_qp(P, q, A, l, u).x ** 2)
+    gq, gu = jax.jit(jax.vmap(jax.grad(f, argnums=(0, 1))))(q, u, P, A, l)
+    chex.assert_shape(gq, (8, 5))
+    chex.assert_shape(gu, (8, 8))
+    assert gq.dtype == jnp.float32
+    assert np.all(np.isfinite(np.asarray(gq))) and np.all(np.isfinite(np.asarray(gu)))
+    with jax.enable_x64(True):
+        g64 = jax.jit(jax.vmap(jax.grad(f, argnums=(0, 1))))(*(jnp.asarray(np.asarray(a), jnp.float64) for a in (q, u, P, A, l)))
+    np.testing.assert_allclose(np.asarray(gq), np.asarray(g64[0]), rtol=2e-2, atol=2e-2)
