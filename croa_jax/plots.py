@@ -157,8 +157,8 @@ def plot_points_bars(path, summary: dict) -> None:
 
     Args:
         path: output PNG path.
-        summary: {method: summary dict with ``target_points_{mean,median,top15}``
-            and ``ci95`` of the same keys}.
+        summary: {method: summary dict with ``target_points`` = {mean, median, top15}
+            and ``ci95`` with keys ``target_points_{mean,median,top15}``}.
     """
     plt = _plt()
     keys = ("target_points_mean", "target_points_median", "target_points_top15")
@@ -168,7 +168,8 @@ def plot_points_bars(path, summary: dict) -> None:
     width = 0.8 / max(len(methods), 1)
     x = np.arange(len(keys))
     for i, m in enumerate(methods):
-        vals = np.array([np.nan if summary[m][k] is None else summary[m][k] for k in keys], float)
+        tp = summary[m]["target_points"]
+        vals = np.array([np.nan if tp[k.rsplit("_", 1)[1]] is None else tp[k.rsplit("_", 1)[1]] for k in keys], float)
         lo = np.array([np.nan if summary[m]["ci95"][k][0] is None else summary[m]["ci95"][k][0] for k in keys])
         hi = np.array([np.nan if summary[m]["ci95"][k][1] is None else summary[m]["ci95"][k][1] for k in keys])
         err = np.stack([np.clip(vals - lo, 0, None), np.clip(hi - vals, 0, None)])

@@ -198,3 +198,127 @@ def test_cli_bad_input_exit_code_2_nothing_written(extra, message, tmp_path, mon
     assert len(err.splitlines()) == 1 and "error" in err and message in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing written, no staging folder left
     assert blocker.read_text() == "a file, not a folder"
+
+
+# ----------------------------------------------------------------------------- closed loop (tiny)
+
+TIME_LIMIT = 0.9  # 9 ticks = 3 planning periods: one jitted segment
+PPR = 256  # 64 × 256 rays: a cheap lidar for CI that still sees the target
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """PF in the loop for 2 runs, detector and oracle perception (shared by the tests below)."""
+    from croa_jax.lidar_mjx import LidarConfig
+
+    cfg_det = evaluation.EvaluationConfig(time_limit=TIME_LIMIT, lidar=LidarConfig(points_per_ring=PPR),
+                                          n_boot=50, n_boot_ap=10)
+    cfg_or = evaluation.EvaluationConfig(time_limit=TIME_LIMIT, lidar=LidarConfig(points_per_ring=PPR),
+                                         perception="oracle", run_detector=False, n_boot=50, n_boot_ap=10)
+    key = jax.random.PRNGKey(0)
+    det = evaluation.evaluate(key, ("pf",), 2, cfg_det)
+    orc = evaluation.evaluate(key, ("pf",), 2, cfg_or)
+    return {"cfg_det": cfg_det, "det": det, "cfg_or": cfg_or, "orc": orc}
+
+
+@pytest.mark.timeout(300)
+def test_records_shapes_and_frame_flags(tiny):
+    fr = tiny["det"]["methods"]["pf"]["frames"]
+    B, T = 2, 9
+    D = evaluation.load_detector().max_detections
+    K = tiny["det"]["scenario"]["obstacle_center"].shape[1]
+    chex.assert_shape(fr["pose"], (B, T, 3))
+    chex.assert_shape(fr["target_points"], (B, T))
+    chex.assert_shape(fr["det_boxes_center"], (B, T, D, 3))
+    chex.assert_shape(fr["det_match_bev"], (B, T, D))
+    chex.assert_shape(fr["track_cov"], (B, T, 2, 2))
+    chex.assert_shape(fr["target_box_center"], (B, T, 3))
+    np.testing.assert_allclose(fr["time"], np.arange(T) * 0.1, atol=1e-6)
+    np.testing.assert_array_equal(fr["detectable"], fr["target_points"] >= 10)
+    np.testing.assert_array_equal(fr["occluded"], ~fr["detectable"])
+    assert fr["active"].all()  # nobody reaches the target in 0.9 s
+    assert not fr["collision"].any() and (fr["clearance"] > 0).all()
+    assert (fr["target_points"] <= fr["target_points_alone"]).all()
+    assert ((fr["det_match_bev"] >= -1) & (fr["det_match_bev"] <= K)).all()
+
+
+@pytest.mark.timeout(300)
+def test_oracle_vs_detector_perception_plumbing(tiny):
+    from croa_jax import lidar_mjx, scenarios, second
+
+    det, orc = tiny["det"], tiny["orc"]
+    for k in ("ego_start", "target_center", "obstacle_center"):  # same scenarios in both modes
+        np.testing.assert_array_equal(det["scenario"][k], orc["scenario"][k])
+    fd, fo = det["methods"]["pf"]["frames"], orc["methods"]["pf"]["frames"]
+    sc = orc["scenario"]
+    K = sc["obstacle_center"].shape[1]
+    # oracle: the planner gets the scenario prior and every ground-truth obstacle
+    prior = scenarios.get_scenario("multilane")(jax.random.split(jax.random.PRNGKey(0))[0], 2)
+    np.testing.assert_allclose(fo["track_mean"], np.broadcast_to(np.asarray(prior.target_mean)[:, None], fo["track_mean"].shape))
+    np.testing.assert_allclose(fo["track_cov"], np.broadcast_to(np.asarray(prior.target_cov)[:, None], fo["track_cov"].shape))
+    assert (fo["confirmed_obstacles"] == K).all() and (fo["target_det_index"] == -1).all()
+    # same start: the first frame is the same scan in both modes
+    np.testing.assert_allclose(fd["pose"][:, 0], fo["pose"][:, 0])
+    np.testing.assert_array_equal(fd["target_points"][:, 0], fo["target_points"][:, 0])
+    # detector: the recorded frame equals an independent scan + detection at the recorded pose
+    cfg = tiny["cfg_det"]
+    b, t = 1, 5
+    one = prior[b]
+    scene = lidar_mjx.build_scene(one)
+    scan = lidar_mjx.scan(scene, one, jnp.asarray(fd["pose"][b, t]), cfg.lidar, jax.random.PRNGKey(9))
+    assert int(lidar_mjx.target_point_count(scene, scan)) == fd["target_points"][b, t]
+    mc, params = second.load_pretrained()
+    pts, valid = lidar_mjx.to_point_cloud(scan)
+    ref = second.detect(params, pts, mc, valid=valid)
+    np.testing.assert_array_equal(np.asarray(ref.valid), fd["det_valid"][b, t])
+    v = np.asarray(ref.valid)
+    np.testing.assert_allclose(np.asarray(ref.boxes.center)[v], fd["det_boxes_center"][b, t][v], atol=1e-3)
+    np.testing.assert_allclose(np.asarray(ref.scores)[v], fd["det_scores"][b, t][v], atol=1e-4)
+    # detector: where the tracker associated a detection, the planner's mean is that detection (world frame)
+    idx = fd["target_det_index"]
+    seen = np.zeros(2, bool)
+    for bb in range(2):
+        for tt in range(fd["pose"].shape[1]):
+            j = idx[bb, tt]
+            if j >= 0:
+                seen[bb] = True
+                c = fd["det_boxes_center"][bb, tt, j]
+                x, y, th = fd["pose"][bb, tt]
+                world = [x + np.cos(th) * c[0] - np.sin(th) * c[1], y + np.sin(th) * c[0] + np.cos(th) * c[1]]
+                np.testing.assert_allclose(fd["track_mean"][bb, tt], world, atol=1e-3)
+            elif not seen[bb]:  # before the first detection: the scenario prior
+                np.testing.assert_allclose(fd["track_mean"][bb, tt], np.asarray(prior.target_mean)[bb], atol=1e-6)
+    assert (fd["confirmed_obstacles"] <= K).all()
+
+
+@pytest.mark.timeout(300)
+def test_cli_writes_results_schema(tiny, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "res"
+    argv = ["evaluate", "--methods", "pf", "--runs", "2", "--time-limit", str(TIME_LIMIT), "--points-per-ring",
+            str(PPR), "--out", str(out), "--no-progress"]
+    assert _cli_main(argv, monkeypatch) == 0
+    printed = capsys.readouterr().out
+    assert "Table 1" in printed and "PF" in printed and "97.1%" in printed  # paper's numbers beside ours
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(["results.json", "frames.csv", "trajectories.png", "occlusion_states.png",
+                            "target_points_cdf.png", "target_points_bars.png"])
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".croa")]
+    res = json.loads((out / "results.json").read_text())
+    for key in ("methods", "comparisons", "paper_table1", "config", "machine", "runs", "seed", "perception"):
+        assert key in res
+    pf = res["methods"]["pf"]
+    for key in ("detectable_frames", "frames", "occlusion_ratio", "ap_r40_moderate", "ap_r40_hard", "collisions",
+                "stuck_runs", "ci95"):
+        assert key in pf, key
+    assert set(pf["target_points"]) == {"mean", "median", "top15"}
+    assert "mean" in pf["time_to_target"]
+    for key in ("detectable_frames", "occlusion_ratio", "target_points_mean", "ap_r40_moderate"):
+        assert len(pf["ci95"][key]) == 2
+    fr = tiny["det"]["methods"]["pf"]["frames"]
+    assert pf["frames"] == int(fr["active"].sum()) == 18
+    assert pf["detectable_frames"] == int((fr["active"] & fr["detectable"]).sum())
+    assert pf["occlusion_ratio"] == pytest.approx(1 - pf["detectable_frames"] / pf["frames"])
+    assert res["config"]["lidar"]["points_per_ring"] == PPR and res["config"]["perception"] == "detector"
+    rows = (out / "frames.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + pf["frames"]
+    assert rows[0].split(",") == list(evaluation.CSV_COLUMNS)

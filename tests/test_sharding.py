@@ -1,0 +1,68 @@
+"""Sharded evaluation on 8 fake CPU devices equals the 1-device evaluation (issue 7).
+
+Runs in a subprocess because the device count is fixed when JAX starts
+(``XLA_FLAGS=--xla_force_host_platform_device_count=8``).
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+SCRIPT = r"""
+import json, sys
+import jax, numpy as np
+assert len(jax.devices()) == 8, jax.devices()
+from croa_jax import evaluation
+from croa_jax.lidar_mjx import LidarConfig
+
+cfg = evaluation.EvaluationConfig(time_limit=0.9, lidar=LidarConfig(channels=16, points_per_ring=128),
+                                  n_boot=20, n_boot_ap=0)
+key = jax.random.PRNGKey(7)
+one = evaluation.evaluate(key, ("pf",), 5, cfg, devices=jax.devices()[:1])
+eight = evaluation.evaluate(key, ("pf",), 5, cfg, devices=jax.devices())
+a, b = one["methods"]["pf"], eight["methods"]["pf"]
+report = {"devices_one": one["devices"], "devices_eight": eight["devices"], "chunk_eight": eight["chunk_size"],
+          "mismatch": [], "max_float_diff": 0.0, "frames": int(a["frames"]["active"].sum()),
+          "detections": int(a["frames"]["det_valid"].sum())}
+for part in ("frames", "runs"):
+    for k, x in a[part].items():
+        y = b[part][k]
+        if x.shape != y.shape:
+            report["mismatch"].append(f"{k}: shape {x.shape} vs {y.shape}")
+        elif np.issubdtype(x.dtype, np.floating):
+            d = float(np.nanmax(np.abs(np.where(np.isnan(x) & np.isnan(y), 0.0, x - y)), initial=0.0))
+            report["max_float_diff"] = max(report["max_float_diff"], d)
+            if not np.allclose(x, y, rtol=1e-5, atol=1e-4, equal_nan=True):
+                report["mismatch"].append(f"{k}: max diff {d}")
+        elif not np.array_equal(x, y):
+            report["mismatch"].append(f"{k}: {int((x != y).sum())} entries differ")
+# sharded placement really happened: the scenario batch sits on 8 devices
+from croa_jax import scenarios
+mesh = evaluation.batch_mesh()
+sc = evaluation.shard_batch(scenarios.get_scenario("multilane")(key, 8), mesh)
+report["scenario_devices"] = len(sc.ego.sharding.device_set)
+print("REPORT" + json.dumps(report))
+"""
+
+
+@pytest.mark.timeout(400)
+def test_sharded_equals_single_device():
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8").strip()
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run([sys.executable, "-c", SCRIPT], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=380)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [l for l in proc.stdout.splitlines() if l.startswith("REPORT")][-1]
+    rep = json.loads(line[len("REPORT"):])
+    assert len(rep["devices_one"]) == 1 and len(rep["devices_eight"]) == 8
+    assert rep["chunk_eight"] == 8  # 5 runs padded to a multiple of the 8 devices
+    assert rep["scenario_devices"] == 8
+    assert rep["frames"] > 0
+    assert rep["mismatch"] == [], rep
