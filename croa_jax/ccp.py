@@ -57,6 +57,14 @@ inner, approximation:
   with ``ω*`` the closed-form update at the expansion point (Candès, Wakin &
   Boyd 2008); at ``ω = ω*`` each occluded sample costs ≈ ``Q_i``, as in eq. 7a.
 
+Disc model. Every function accepts one disc per obstacle (``centers`` (K, 2),
+``radii`` (K,), the paper's model) or one disc per (sample, obstacle) pair
+(``(M, K, 2)``, ``(M, K)``). The MPC uses :func:`shadow_discs`, whose cone
+from each sample is the box's exact angular shadow: a single enclosing disc per
+car closes the narrow gap between two neighbouring cars, which is the case
+CROA is meant to exploit (beyond the paper; the constraint's form is unchanged
+because the discs do not depend on p).
+
 Every function is written for one sample/obstacle pair or one end point and
 batched with ``jax.vmap`` inside.
 """
@@ -161,12 +169,73 @@ def _check_shapes(p, samples, centers, radii) -> None:
         raise ValueError(f"p must have shape (2,), got {np.shape(p)}")
     if len(np.shape(samples)) != 2 or np.shape(samples)[1] != 2:
         raise ValueError(f"samples must have shape (M, 2), got {np.shape(samples)}")
-    if len(np.shape(centers)) != 2 or np.shape(centers)[1] != 2:
-        raise ValueError(f"centers must have shape (K, 2), got {np.shape(centers)}")
-    if np.shape(radii) != np.shape(centers)[:1]:
-        raise ValueError(f"radii must have shape (K,) = {np.shape(centers)[:1]}, got {np.shape(radii)}")
+    M = np.shape(samples)[0]
+    cs = np.shape(centers)
+    if not ((len(cs) == 2 and cs[1] == 2) or (len(cs) == 3 and cs[0] == M and cs[2] == 2)):
+        raise ValueError(f"centers must have shape (K, 2) or (M, K, 2), got {cs}")
+    K = cs[-2]
+    if np.shape(radii) not in ((K,), (M, K)):
+        raise ValueError(f"radii must have shape (K,) = ({K},) or (M, K) = ({M}, {K}), got {np.shape(radii)}")
     if not isinstance(radii, jax.core.Tracer) and np.any(np.asarray(radii) <= 0):
         raise ValueError("obstacle radii must be positive")
+
+
+def _radii_mk(radii, samples):
+    """Broadcast radii (K,) or (M, K) to (M, K)."""
+    radii = jnp.asarray(radii)
+    if radii.ndim == 1:
+        radii = jnp.broadcast_to(radii[None, :], (samples.shape[0], radii.shape[0]))
+    return radii
+
+
+def _centers_mk(centers, samples):
+    """Broadcast centres (K, 2) or (M, K, 2) to (M, K, 2)."""
+    centers = jnp.asarray(centers)
+    if centers.ndim == 2:
+        centers = jnp.broadcast_to(centers[None], (samples.shape[0],) + centers.shape)
+    return centers
+
+
+def shadow_discs(samples: jax.Array, boxes) -> tuple[jax.Array, jax.Array]:
+    """Per-pair discs ``(o_ik, R_ik)`` whose cone from ``g_i`` is box k's exact angular shadow.
+
+    Beyond the paper (one disc (o_k, R_k) per obstacle, whose cone from a
+    sample overestimates a long box's shadow and closes the narrow gap
+    between two neighbouring cars — the very case CROA targets): for sample
+    ``g_i`` the footprint corners of box k span the angles ``[φ_min, φ_max]``
+    about the direction to the box centre; the disc is centred on the bisector
+    at the centre's projected distance ``D``, with ``R = D sin((φ_max − φ_min)/2)``.
+    Its cone from ``g_i`` is exactly the box's shadow cone, so eq. 4 with these
+    discs is the exact test for ego positions beyond ``o_ik``. (7c) keeps its
+    form since ``(o_ik, R_ik)`` do not depend on ``p``.
+
+    Args:
+        samples: (M, 2) target samples (outside the boxes).
+        boxes: Box with leading K.
+
+    Returns:
+        centers: (M, K, 2); radii: (M, K) > 0.
+    """
+    from croa_jax import geometry  # local import keeps ccp free of geometry at import time
+
+    verts = jax.vmap(geometry.box_vertices)(boxes)  # (K, 4, 2)
+    centers = boxes.center[:, :2]
+
+    def one(g, o, v):
+        d = o - g
+        D0 = jnp.sqrt(jnp.dot(d, d))
+        u = d / jnp.maximum(D0, 1e-9)
+        rel = v - g[None, :]
+        ang = jnp.arctan2(rel[:, 0] * u[1] * -1.0 + rel[:, 1] * u[0], rel @ u)  # angle of each corner from u
+        lo, hi = jnp.min(ang), jnp.max(ang)
+        mid = 0.5 * (lo + hi)
+        half = jnp.clip(0.5 * (hi - lo), 1e-4, 0.45 * jnp.pi)
+        c, s = jnp.cos(mid), jnp.sin(mid)
+        bis = jnp.stack([c * u[0] - s * u[1], s * u[0] + c * u[1]])
+        D = jnp.maximum(D0 * c, 1e-3)
+        return g + D * bis, D * jnp.sin(half)
+
+    return jax.vmap(lambda g: jax.vmap(one, (None, 0, 0))(g, centers, verts))(samples)
 
 
 def xi_w_update(
@@ -180,16 +249,17 @@ def xi_w_update(
     Args:
         p: (2,) ego end position.
         samples: (M, 2) target samples g_i.
-        centers: (K, 2) obstacle disc centres o_k.
-        radii: (K,) obstacle disc radii R_k.
+        centers: (K, 2) obstacle disc centres o_k, or (M, K, 2) per-pair centres.
+        radii: (K,) obstacle disc radii R_k, or (M, K) per-pair radii R_ik.
         xi_max: cap of the ratio on the line of sight (dist = 0).
 
     Returns:
         xi: (M,) slacks ξ_i ≥ 0; w: (M,) ``[ξ_i − 1]^+``.
     """
     _check_shapes(p, samples, centers, radii)
-    per_pair = jax.vmap(jax.vmap(_pair_ratio, (None, None, 0, 0, None)), (None, 0, None, None, None))
-    ratio, between = per_pair(p, samples, centers, radii, xi_max)  # (M, K)
+    radii = _radii_mk(radii, samples)
+    per_pair = jax.vmap(jax.vmap(_pair_ratio, (None, None, 0, 0, None)), (None, 0, 0, 0, None))
+    ratio, between = per_pair(p, samples, _centers_mk(centers, samples), radii, xi_max)  # (M, K)
     xi = jnp.max(jnp.where(between, ratio, 0.0), axis=1)
     return xi, jnp.maximum(xi - 1.0, 0.0)
 
@@ -211,7 +281,7 @@ def omega_update(p: jax.Array, samples: jax.Array, centers: jax.Array, radii: ja
     ``ω_i > 0`` iff sample i is occluded by the disc model (eq. 4) iff ``w_i > 0``.
 
     Args:
-        p: (2,) ego end position. samples: (M, 2). centers: (K, 2). radii: (K,).
+        p: (2,) ego end position. samples: (M, 2). centers: (K, 2) or (M, K, 2). radii: (K,) or (M, K).
 
     Returns:
         (M,) ω ≥ 0 (0 when no obstacle is between).
@@ -221,7 +291,7 @@ def omega_update(p: jax.Array, samples: jax.Array, centers: jax.Array, radii: ja
     def pair(g, o, r):
         return _normalised_residual(p, p, g, o, r), is_between(p, g, o)
 
-    f, between = jax.vmap(jax.vmap(pair, (None, 0, 0)), (0, None, None))(samples, centers, radii)
+    f, between = jax.vmap(jax.vmap(pair, (None, 0, 0)), (0, 0, 0))(samples, _centers_mk(centers, samples), _radii_mk(radii, samples))
     return jnp.maximum(jnp.max(jnp.where(between, f, 0.0), axis=1), 0.0)
 
 
@@ -238,8 +308,8 @@ def ccp_rows(
     Args:
         p_star: (2,) expansion point (previous solution's p_H).
         samples: (M, 2) target samples g_i.
-        centers: (K, 2) obstacle centres o_k.
-        radii: (K,) obstacle radii R_k.
+        centers: (K, 2) obstacle centres o_k, or (M, K, 2) per-pair centres.
+        radii: (K,) obstacle radii R_k, or (M, K) per-pair radii.
 
     Returns:
         G: (M, K, 2) row coefficients on p; h: (M, K) right-hand sides;
@@ -252,7 +322,7 @@ def ccp_rows(
         val, grad = jax.value_and_grad(f)(p_star)
         return grad, jnp.dot(grad, p_star) - val, is_between(p_star, g, o)
 
-    return jax.vmap(jax.vmap(pair, (None, 0, 0)), (0, None, None))(samples, centers, radii)
+    return jax.vmap(jax.vmap(pair, (None, 0, 0)), (0, 0, 0))(samples, _centers_mk(centers, samples), _radii_mk(radii, samples))
 
 
 def reweighted_cost(weights: jax.Array, omega_star: jax.Array, eps: float) -> jax.Array:

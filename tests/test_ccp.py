@@ -154,3 +154,42 @@ def test_reweighted_cost_and_bad_input(x64):
         ccp.ccp_rows(jnp.zeros(2), jnp.zeros((3, 2)), jnp.ones((2, 2)), jnp.array([1.0, -1.0]))
     with pytest.raises(ValueError, match="p must"):
         ccp.ccp_rows(jnp.zeros(3), jnp.zeros((3, 2)), jnp.ones((2, 2)), jnp.ones(2))
+
+
+def test_shadow_discs_match_exact_box_shadow(rng):
+    """Eq. 4 with the per-pair shadow discs equals the exact segment test beyond the disc centre."""
+    from croa_jax import geometry
+    from croa_jax.types import Box
+
+    K, M, N = 3, 16, 400
+    centers = np.stack([rng.uniform(10, 30, K), rng.uniform(-5, 5, K)], 1)
+    boxes = Box(
+        center=jnp.asarray(np.concatenate([centers, np.ones((K, 1))], 1), jnp.float32),
+        size=jnp.asarray(np.stack([rng.uniform(3, 6, K), rng.uniform(1.5, 2.5, K), np.ones(K)], 1), jnp.float32),
+        yaw=jnp.asarray(rng.uniform(-0.5, 0.5, K), jnp.float32),
+    )
+    samples = jnp.asarray(np.array([40.0, 0.0]) + rng.normal(scale=1.5, size=(M, 2)), jnp.float32)
+    oc, rad = jax.jit(ccp.shadow_discs)(samples, boxes)
+    chex.assert_shape(oc, (M, K, 2))
+    chex.assert_shape(rad, (M, K))
+    ps = jnp.asarray(np.stack([rng.uniform(-10, 5, N), rng.uniform(-12, 12, N)], 1), jnp.float32)
+
+    def disc_occluded(p, g, o, r):  # eq. 4 with between-ness, one pair
+        return ccp.is_between(p, g, o) & (r**2 * jnp.sum((p - g) ** 2) >= ccp._cross(o - g, p - o) ** 2)
+
+    def exact(p, g, box):
+        return geometry.segment_intersects_box(p, g, box)
+
+    f_disc = jax.jit(jax.vmap(lambda p: jax.vmap(lambda g, o_row, r_row: jax.vmap(disc_occluded, (None, None, 0, 0))(p, g, o_row, r_row))(samples, oc, rad)))
+    f_exact = jax.jit(jax.vmap(lambda p: jax.vmap(lambda g: jax.vmap(lambda b: exact(p, g, b))(boxes))(samples)))
+    d, e = np.asarray(f_disc(ps)), np.asarray(f_exact(ps))
+    chex.assert_shape(d, (N, M, K))
+    assert e.any() and (~e).any()
+    agree = (d == e).mean()
+    assert agree > 0.995, agree
+    # the paper's single enclosing disc is much coarser on the same triples
+    from croa_jax import geometry as geo
+
+    r_enc = jax.vmap(geo.disc_radius)(boxes)
+    f_enc = jax.jit(jax.vmap(lambda p: jax.vmap(lambda g: jax.vmap(disc_occluded, (None, None, 0, 0))(p, g, boxes.center[:, :2], r_enc))(samples)))
+    assert (np.asarray(f_enc(ps)) == e).mean() < agree
