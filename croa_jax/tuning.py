@@ -1,0 +1,855 @@
+"""Gradient-based tuning of ρ and d0 through the closed-loop CROA planner (SPEC §10, issue 8).
+
+Notation: ``ρ`` is the weight of ``C_tar`` (paper eq. 1; the MPC divides its
+objective by ρ, see :mod:`croa_jax.mpc`), ``d0`` the safety distance (paper
+eq. 2), ``B`` scenarios, ``T`` simulation ticks of ``sim_dt`` (the planner
+replans every ``Δt / sim_dt`` ticks, :mod:`croa_jax.rollout`), ``K``
+obstacles, ``N`` points on the true target's footprint boundary.
+
+Objective (:func:`closed_loop_objective`, one value for a batch of
+scenarios; every term is a mean over the B runs of a per-run value computed
+from the closed-loop ego poses ``s_t`` of :func:`croa_jax.rollout.simulate_one`)::
+
+    J(ρ, d0) = w_occ · J_occ + w_prog · J_prog + w_clear · J_clear
+
+* ``J_occ`` — smooth occlusion of the *true* target, the quantity CROA exists
+  to lower: the mean over active ticks and over the N boundary points ``z_j``
+  of the true target box of the sigmoid-relaxed disc test
+  (:func:`croa_jax.sampling.occluded_disc_smooth`, temperature
+  ``temperature`` metres) with, for every point, the per-pair shadow discs of
+  :func:`croa_jax.ccp.shadow_discs` (their cone from ``z_j`` is exactly the
+  box's angular shadow, so as T → 0 this is the exact box test that the
+  evaluation counts, for ego positions beyond the obstacle). The exact test
+  itself is piecewise constant (zero gradient); its relaxation is not.
+* ``J_prog`` — a smooth time-to-target proxy. Time to target is an integer
+  number of ticks (no gradient) and a short rollout rarely reaches the
+  target, so we use the mean over all T ticks of the remaining distance
+  ``[‖p_t − c_tgt‖ − reach_distance]^+ / [‖p_0 − c_tgt‖ − reach_distance]^+``
+  (0 after arrival). At constant speed this is an affine function of the
+  arrival time; without it the occlusion term alone would reward braking or
+  crawling behind the gap (a standing ego that sees nothing better is never
+  penalised), which is what ρ → 0 does.
+* ``J_clear`` — a clearance barrier that keeps d0 meaningful: the mean over
+  active ticks of ``Σ_k τ · softplus((m − c_tk)/τ)`` with ``c_tk`` the true
+  box–box clearance (:func:`croa_jax.mpc.box_clearance`) of the ego to
+  obstacle k and to the target, ``m = safety_margin`` and softness ``τ``.
+  Smaller d0 lets the planner pass closer to obstacles, which shortens the
+  path and opens views, so ``J_occ + J_prog`` alone would drive d0 to its
+  lower bound. The barrier (≈ 0 for ``c ≫ m``, ≈ ``m − c`` metres inside
+  the margin) prices real proximity, so the tuned d0 ends where the gain of
+  a tighter plan balances the margin's cost; d0 itself stays ≥ ``d0_min``.
+
+Parameterisation (:func:`constrain`): ``ρ = exp(log ρ)`` (positive,
+scale-free steps: ρ spans decades) and ``d0 = d0_min + softplus(d̃0)``
+(bounded below). Adam (optax) steps on ``(log ρ, d̃0)``.
+
+Common random numbers: the planner's target samples come from a PRNG key
+fixed by ``TuningConfig.sample_seed`` (:func:`closed_loop_objective`), or
+passed explicitly to :func:`objective_terms`; so J is a deterministic
+function of (ρ, d0) — required for finite-difference checks and for a
+full-batch optimiser with early stopping.
+
+How the gradient gets through (reverse mode, ``jax.grad``):
+
+* The closed loop is the ``lax.scan`` of :func:`croa_jax.rollout.simulate_one`
+  (plan steps × ``lax.scan`` of ticks); each planner step is wrapped in
+  ``jax.checkpoint`` (``TuningConfig.remat``) so the backward pass stores
+  only the step inputs and recomputes the step (memory O(steps) instead of
+  O(steps × QP data)).
+* Inside a step, the CROA planner's penalty-alternating iterations are a
+  ``lax.scan`` (differentiated as such). Each MPC QP and each box-distance
+  QP is solved by :func:`croa_jax.admm_qp.solve_qp` with
+  ``differentiation="implicit"``: the ADMM loop (a ``lax.while_loop``,
+  which has no reverse mode) runs on stop-gradient data and the solution is
+  attached to the QP data by a ``jax.custom_vjp`` that solves the KKT system
+  on the active set read from the multipliers. We use implicit
+  differentiation rather than unrolling because (i) the MPC's ADMM runs with
+  early exit and adaptive ρ, which unrolling cannot follow (it needs a fixed
+  ``max_iter``), (ii) unrolling needs ≥ 400 iterations for accurate
+  gradients (issue 3's measurements), i.e. storing ~400 iterates of a
+  92-variable, ~400-row QP per solve × 3 iterations × steps × scenarios,
+  against one small KKT solve per QP, and (iii) the implicit gradient is the
+  derivative of the *exact* QP solution, whatever the warm start and
+  iteration count were. The gradient is a generalised (one-sided) one where
+  the active set is degenerate (admm_qp's docstring).
+* Warm starts (previous multipliers, ADMM step size) enter only the ADMM
+  iterations, which are stop-gradient: the QP solution does not depend on
+  them, so this is exact, not an approximation.
+
+Non-differentiable pieces, and why they do not produce NaN:
+
+* argmin choices — the planner's expansion-point candidate (``argmin`` of
+  candidate costs), the target's nearest lane, ``max`` over obstacles of the
+  CCP slacks — are integer selections: the gradient flows through the
+  selected value only (piecewise derivative), integer indices carry none.
+* The safety fallback (emergency stop when the planned first step violates
+  d0) and the QP-failure fallback are ``jnp.where`` selections between two
+  finite values; the boolean condition has no gradient. Termination
+  (target reached) freezes the state with ``jnp.where`` as well.
+* Control clipping (bounds, rate limits) has zero gradient where active.
+* The objective's own pieces are NaN-safe: target points and their shadow
+  discs depend on the scenario only (``stop_gradient``), distances use
+  ``sqrt(d·d + ε)``, the barrier uses ``softplus``.
+* The evaluation metrics (exact occlusion, collisions) are reported, not
+  differentiated.
+
+Everything that varies between gradient steps (ρ, d0) is traced, so one
+compiled ``value_and_grad`` serves the whole optimisation
+(:func:`make_value_and_grad`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from croa_jax import ccp, mpc, rollout, sampling
+from croa_jax.types import Scenario
+
+
+def _default_planner():
+    from croa_jax.planner import PlannerConfig
+
+    return PlannerConfig()
+
+
+def _is_traced(x) -> bool:
+    return any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(x))
+
+
+def _finite_number(x) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningConfig:
+    """Settings of the tuning objective and optimiser (static, hashable, validated).
+
+    Attributes:
+        scenario: registered scenario name used by :func:`tune` to draw scenarios.
+        planner: the CROA ``planner.PlannerConfig`` (its ``rho``/``d0`` are
+            ignored: they are the traced arguments).
+        time_limit: rollout length in seconds (short: gradients through long
+            closed loops get expensive and, with many kinks, noisy).
+        sim_dt: simulation tick (s); ``planner.dt`` must be a multiple.
+        reach_distance: the run ends (and J_prog hits 0) within this distance
+            (m) of the target centre.
+        occlusion_weight, progress_weight, clearance_weight: ``w_occ``,
+            ``w_prog``, ``w_clear`` of the module docstring.
+        safety_margin: ``m`` (m) of the clearance barrier.
+        barrier_softness: ``τ`` (m) of the barrier's softplus.
+        temperature: sigmoid temperature T (m) of the smooth occlusion.
+        num_target_points: N points on the true target's boundary.
+        d0_min: lower bound of d0 in the parameterisation (m).
+        remat: ``jax.checkpoint`` every planner step (memory vs recompute).
+        sample_seed: seed of the fixed planner key of :func:`closed_loop_objective`.
+        learning_rate: Adam step on (log ρ, d̃0).
+        iterations: maximum optimiser iterations.
+        patience: early stopping: stop after this many iterations without a
+            relative improvement of ``min_improvement`` of the best loss.
+        min_improvement: relative improvement that resets the patience.
+    """
+
+    scenario: str = "multilane"
+    planner: Any = dataclasses.field(default_factory=_default_planner)
+    time_limit: float = 6.0
+    sim_dt: float = 0.1
+    reach_distance: float = 10.0
+    occlusion_weight: float = 1.0
+    progress_weight: float = 1.0
+    clearance_weight: float = 5.0
+    safety_margin: float = 0.5
+    barrier_softness: float = 0.1
+    temperature: float = 0.5
+    num_target_points: int = 16
+    d0_min: float = 0.25
+    remat: bool = True
+    sample_seed: int = 0
+    learning_rate: float = 0.2
+    iterations: int = 30
+    patience: int = 6
+    min_improvement: float = 1e-3
+
+    def __post_init__(self):
+        from croa_jax import scenarios
+        from croa_jax.planner import PlannerConfig
+
+        scenarios.get_scenario(self.scenario)  # raises ValueError for an unknown name
+        if not isinstance(self.planner, PlannerConfig):
+            raise ValueError(f"planner must be a PlannerConfig, got {type(self.planner).__name__}")
+        for name in ("time_limit", "sim_dt", "reach_distance", "barrier_softness", "temperature", "learning_rate"):
+            v = getattr(self, name)
+            if not (_finite_number(v) and v > 0):
+                raise ValueError(f"{name} must be a finite positive number, got {v!r}")
+        for name in ("occlusion_weight", "progress_weight", "clearance_weight", "safety_margin", "d0_min",
+                     "min_improvement"):
+            v = getattr(self, name)
+            if not (_finite_number(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number ≥ 0, got {v!r}")
+        if self.occlusion_weight + self.progress_weight + self.clearance_weight <= 0:
+            raise ValueError("at least one objective weight must be positive")
+        for name in ("num_target_points", "iterations", "patience"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.num_target_points < 4:
+            raise ValueError(f"num_target_points must be ≥ 4, got {self.num_target_points}")
+        if isinstance(self.sample_seed, bool) or not isinstance(self.sample_seed, (int, np.integer)):
+            raise ValueError(f"sample_seed must be an integer, got {self.sample_seed!r}")
+        n_sub = self.planner.dt / self.sim_dt
+        if abs(n_sub - round(n_sub)) > 1e-9 or round(n_sub) < 1:
+            raise ValueError(f"planner.dt ({self.planner.dt}) must be a multiple of sim_dt ({self.sim_dt})")
+        if self.time_limit < self.planner.dt:
+            raise ValueError(f"time_limit ({self.time_limit} s) must cover at least one planner step ({self.planner.dt} s)")
+
+    @property
+    def sim(self) -> rollout.SimConfig:
+        """The :class:`croa_jax.rollout.SimConfig` of the tuning rollout."""
+        return rollout.SimConfig(sim_dt=self.sim_dt, time_limit=self.time_limit, reach_distance=self.reach_distance)
+
+    def to_dict(self) -> dict:
+        """JSON-friendly description (nested dataclasses as dicts)."""
+        def conv(x):
+            if dataclasses.is_dataclass(x) and not isinstance(x, type):
+                return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
+            if isinstance(x, (list, tuple)):
+                return [conv(v) for v in x]
+            if isinstance(x, (np.floating, np.integer)):
+                return x.item()
+            if isinstance(x, np.ndarray):
+                return x.tolist()
+            if hasattr(x, "tolist"):
+                return np.asarray(x).tolist()
+            return x
+
+        return conv(self)
+
+
+def tiny_config(**overrides) -> TuningConfig:
+    """A CI-sized :class:`TuningConfig`: one obstacle, H = 4, M = 4, 4 plan steps, tight float64-ready QPs.
+
+    Used by the tests (gradient vs finite differences). The QP tolerances are
+    tight and the solutions polished, so that the forward objective is an
+    accurate (piecewise smooth) function of (ρ, d0) and a central finite
+    difference is itself a trustworthy reference.
+    """
+    from croa_jax import admm_qp
+    from croa_jax.planner import PlannerConfig
+
+    admm = admm_qp.ADMMSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=4000, check_every=25, polish=True)
+    planner = PlannerConfig(horizon=4, num_samples=4, occlusion_steps=(2, 4), outer_iterations=2, admm=admm,
+                            candidates=False)
+    kw = dict(scenario="one_obstacle", planner=planner, time_limit=1.2, num_target_points=8, remat=False)
+    kw.update(overrides)
+    return TuningConfig(**kw)
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+def validate_parameters(rho, d0) -> None:
+    """Raise ``ValueError`` for a concrete ρ ≤ 0 or d0 < 0 (or non-finite); traced values are skipped."""
+    if not _is_traced(rho):
+        r = np.asarray(rho, dtype=float)
+        if not np.all(np.isfinite(r)) or np.any(r <= 0):
+            raise ValueError(f"rho must be a finite number > 0, got {rho!r}")
+    if not _is_traced(d0):
+        d = np.asarray(d0, dtype=float)
+        if not np.all(np.isfinite(d)) or np.any(d < 0):
+            raise ValueError(f"d0 must be a finite number ≥ 0 (metres), got {d0!r}")
+
+
+def _inverse_softplus(y: float) -> float:
+    return float(y + math.log(-math.expm1(-y)))
+
+
+def unconstrain(rho: float, d0: float, config: TuningConfig) -> dict:
+    """Optimiser parameters ``{"log_rho", "d0_raw"}`` for a start (ρ, d0).
+
+    d0 is mapped through ``d0 = d0_min + softplus(d0_raw)``; a start at or
+    below ``d0_min`` is lifted to ``d0_min + 0.01`` m (the bound is strict).
+    """
+    validate_parameters(rho, d0)
+    excess = max(float(d0) - config.d0_min, 1e-2)
+    return {"log_rho": jnp.asarray(math.log(float(rho))), "d0_raw": jnp.asarray(_inverse_softplus(excess))}
+
+
+def constrain(params: dict, config: TuningConfig) -> tuple[jax.Array, jax.Array]:
+    """(ρ, d0) = (exp(log_rho), d0_min + softplus(d0_raw)); both () arrays."""
+    return jnp.exp(params["log_rho"]), config.d0_min + jax.nn.softplus(params["d0_raw"])
+
+
+# ----------------------------------------------------------------------------- objective
+
+
+def target_shadows(scenario: Scenario, num_points: int):
+    """Target boundary points and their per-pair shadow discs (no gradient: scenario data only).
+
+    Args:
+        scenario: one scenario (no batch dimension).
+        num_points: N.
+
+    Returns:
+        points: (N, 2); centers: (N, K, 2); radii: (N, K).
+    """
+    pts = rollout.target_points(scenario.target, num_points)
+    centers, radii = ccp.shadow_discs(pts, scenario.obstacles)
+    sg = jax.lax.stop_gradient
+    return sg(pts), sg(centers), sg(radii)
+
+
+def smooth_target_occlusion(p: jax.Array, points: jax.Array, centers: jax.Array, radii: jax.Array, temperature) -> jax.Array:
+    """() mean sigmoid-relaxed occlusion of the target points seen from ``p`` (J_occ of one tick).
+
+    Args:
+        p: (2,) ego (lidar) position.
+        points: (N, 2) target points; centers: (N, K, 2) and radii: (N, K)
+            their shadow discs (:func:`target_shadows`).
+        temperature: () T > 0 (m).
+    """
+    occ = jax.vmap(lambda z, c, r: sampling.occluded_disc_smooth(p, z, c, r, temperature))(points, centers, radii)
+    return jnp.mean(occ)
+
+
+def _planner(config: TuningConfig):
+    from croa_jax.planner import Planner, get_planner
+
+    base = get_planner("croa")
+    if not config.remat:
+        return base
+    return Planner(base.name, base.init, jax.checkpoint(base.step))
+
+
+def run_terms(key: jax.Array, rho, d0, scenario: Scenario, config: TuningConfig) -> dict:
+    """Objective terms of ONE closed-loop run (jit/vmap/grad-able in ρ and d0).
+
+    Args:
+        key: PRNG key of the planner's target samples.
+        rho, d0: () traced ρ > 0 and d0 ≥ 0.
+        scenario: one scenario (no batch dimension).
+        config: static :class:`TuningConfig`.
+
+    Returns:
+        dict of () values: ``objective``, ``occlusion`` (J_occ), ``progress``
+        (J_prog), ``clearance`` (J_clear) — differentiable — and diagnostics
+        ``exact_occlusion`` (fraction of active ticks occluded by the
+        rollout's exact test), ``min_clearance`` (m), ``collision`` (bool),
+        ``safety_stops`` (count), ``reached`` (bool).
+    """
+    pcfg = config.planner
+    records, _ = rollout.simulate_one(_planner(config), scenario, pcfg, key, rho, d0, sim=config.sim)
+    dtype = records.pose.dtype
+    active = jax.lax.stop_gradient(records.active).astype(dtype)  # (T,)
+    n_active = jnp.maximum(jnp.sum(active), 1.0)
+    xy = records.pose[:, :2]  # (T, 2)
+
+    # J_occ: smooth occlusion of the true target
+    pts, centers, radii = target_shadows(scenario, config.num_target_points)
+    occ_t = jax.vmap(lambda p: smooth_target_occlusion(p, pts, centers, radii, config.temperature))(xy)
+    j_occ = jnp.sum(active * occ_t) / n_active
+
+    # J_prog: remaining distance to the target, normalised, over all ticks
+    c_tgt = jax.lax.stop_gradient(scenario.target.center[:2])
+    d = xy - c_tgt[None]
+    dist = jnp.sqrt(jnp.sum(d * d, axis=-1) + 1e-9)
+    d_start = jnp.sqrt(jnp.sum((jax.lax.stop_gradient(scenario.ego[:2]) - c_tgt) ** 2) + 1e-9)
+    denom = jnp.maximum(d_start - config.reach_distance, 1.0)
+    j_prog = jnp.mean(jax.nn.relu(dist - config.reach_distance)) / denom
+
+    # J_clear: softplus barrier on the true clearance to every box
+    tau = config.barrier_softness
+    clear = records.clearance  # (T, K + 1)
+    barrier = jnp.sum(tau * jax.nn.softplus((config.safety_margin - clear) / tau), axis=-1)
+    j_clear = jnp.sum(active * barrier) / n_active
+
+    objective = config.occlusion_weight * j_occ + config.progress_weight * j_prog + config.clearance_weight * j_clear
+    min_clear = jnp.min(jnp.where(records.active[:, None], clear, jnp.inf))
+    return {
+        "objective": objective,
+        "occlusion": j_occ,
+        "progress": j_prog,
+        "clearance": j_clear,
+        "exact_occlusion": jnp.sum(active * records.occluded.astype(dtype)) / n_active,
+        "min_clearance": jax.lax.stop_gradient(min_clear),
+        "collision": jax.lax.stop_gradient(min_clear <= 0.0),
+        "safety_stops": jnp.sum(records.collision_risk & records.active),
+        "reached": records.reached,
+    }
+
+
+def _check_scenarios(scenarios: Scenario) -> int:
+    if _is_traced(scenarios):
+        return int(np.shape(scenarios.ego)[0])
+    if np.ndim(scenarios.ego) != 2 or np.shape(scenarios.ego)[-1] != 3:
+        raise ValueError(f"scenarios must be a batch (ego (B, 3)), got ego {np.shape(scenarios.ego)}")
+    return int(np.shape(scenarios.ego)[0])
+
+
+def objective_terms(key: jax.Array, rho, d0, scenarios: Scenario, config: Optional[TuningConfig] = None) -> dict:
+    """Per-run objective terms for a batch of B scenarios (vmap of :func:`run_terms`).
+
+    Args:
+        key: PRNG key, split into B per-run planner keys.
+        rho, d0: () ρ > 0 and d0 ≥ 0 (traced or concrete; concrete values are validated).
+        scenarios: batched scenario (leading B).
+        config: :class:`TuningConfig` (default ``TuningConfig()``).
+
+    Returns:
+        dict of (B,) arrays (keys as :func:`run_terms`).
+    """
+    config = TuningConfig() if config is None else config
+    if not isinstance(config, TuningConfig):
+        raise ValueError(f"config must be a TuningConfig, got {type(config).__name__}")
+    validate_parameters(rho, d0)
+    B = _check_scenarios(scenarios)
+    if not _is_traced((rho, d0, scenarios)):  # eager call: check the scenarios too
+        from croa_jax.planner import validate_scenario
+
+        validate_scenario(scenarios, config.planner.vehicle)
+    dtype = jnp.asarray(scenarios.ego).dtype
+    rho = jnp.asarray(rho, dtype)
+    d0 = jnp.asarray(d0, dtype)
+    keys = jax.random.split(key, B)
+    return jax.vmap(lambda k, sc: run_terms(k, rho, d0, sc, config))(keys, scenarios)
+
+
+def sample_key(config: TuningConfig) -> jax.Array:
+    """The fixed planner key of :func:`closed_loop_objective` (common random numbers)."""
+    return jax.random.PRNGKey(config.sample_seed)
+
+
+def closed_loop_objective(rho, d0, scenarios: Scenario, config: Optional[TuningConfig] = None) -> jax.Array:
+    """() closed-loop objective J(ρ, d0) over a batch of scenarios (module docstring).
+
+    Differentiable in ``rho`` and ``d0`` with ``jax.grad``; the planner's
+    samples use the fixed key :func:`sample_key` (so J is deterministic).
+
+    Args:
+        rho: () ρ > 0 (weight of C_tar).
+        d0: () d0 ≥ 0 (safety distance, m).
+        scenarios: batched scenario (leading B).
+        config: :class:`TuningConfig` (default ``TuningConfig()``).
+
+    Returns:
+        () mean over the B runs of ``w_occ J_occ + w_prog J_prog + w_clear J_clear``.
+
+    Raises:
+        ValueError: (concrete inputs) ρ ≤ 0, d0 < 0, non-finite values, an
+            unbatched or invalid scenario, a bad config.
+    """
+    config = TuningConfig() if config is None else config
+    return jnp.mean(objective_terms(sample_key(config), rho, d0, scenarios, config)["objective"])
+
+
+_VG_CACHE: dict = {}
+
+
+def make_value_and_grad(config: TuningConfig, key: Optional[jax.Array] = None):
+    """A jitted ``f(params, scenarios) -> ((loss, terms), grads)`` on the unconstrained parameters.
+
+    ``params = {"log_rho", "d0_raw"}`` (:func:`constrain`); ``terms`` holds the
+    batch means of the objective terms and (ρ, d0). Compiled once per batch
+    shape and dtype; ρ and d0 are traced. With the default key the function is
+    cached per ``config``, so repeated :func:`tune` calls share the compilation.
+    """
+    if key is None:
+        if config not in _VG_CACHE:
+            _VG_CACHE[config] = make_value_and_grad(config, sample_key(config))
+        return _VG_CACHE[config]
+
+    def loss(params, scenarios):
+        rho, d0 = constrain(params, config)
+        t = objective_terms(key, rho, d0, scenarios, config)
+        means = {k: jnp.mean(t[k].astype(rho.dtype)) for k in ("objective", "occlusion", "progress", "clearance")}
+        means.update(rho=rho, d0=d0)
+        return means["objective"], means
+
+    return jax.jit(jax.value_and_grad(loss, has_aux=True))
+
+
+# ----------------------------------------------------------------------------- optimisation
+
+
+def split_keys(seed: int) -> tuple[jax.Array, jax.Array]:
+    """(train_key, heldout_key): disjoint scenario streams of one seed (fold_in 0 and 1)."""
+    base = jax.random.PRNGKey(int(seed))
+    return jax.random.fold_in(base, 0), jax.random.fold_in(base, 1)
+
+
+def tune(train_scenarios: Scenario, rho0: float, d00: float, config: Optional[TuningConfig] = None, *,
+         iterations: Optional[int] = None, progress: bool = True, value_and_grad=None) -> dict:
+    """Adam on (log ρ, d̃0) over a fixed training batch, with early stopping.
+
+    Args:
+        train_scenarios: batched training scenarios (leading B).
+        rho0, d00: start ρ > 0 and d0 ≥ 0.
+        config: :class:`TuningConfig`.
+        iterations: overrides ``config.iterations``.
+        progress: show a tqdm progress bar (stderr).
+        value_and_grad: optional precompiled :func:`make_value_and_grad` (shared across calls).
+
+    Returns:
+        ``{"history": [{iteration, loss, rho, d0, occlusion, progress, clearance,
+        grad_log_rho, grad_d0_raw, seconds}], "best": {iteration, loss, rho, d0},
+        "start": {rho, d0}, "stopped_early": bool, "iterations_run": int}``.
+        The history entry of iteration i holds the loss at the parameters
+        *before* update i (so entry 0 is the start).
+    """
+    import optax
+
+    config = TuningConfig() if config is None else config
+    validate_parameters(rho0, d00)
+    n_iter = config.iterations if iterations is None else int(iterations)
+    if n_iter < 1:
+        raise ValueError(f"iterations must be a positive integer, got {iterations!r}")
+    _check_scenarios(train_scenarios)
+    from croa_jax.planner import validate_scenario
+
+    validate_scenario(train_scenarios, config.planner.vehicle)
+    dtype = jnp.asarray(train_scenarios.ego).dtype
+    params = {k: v.astype(dtype) for k, v in unconstrain(rho0, d00, config).items()}
+    vg = make_value_and_grad(config) if value_and_grad is None else value_and_grad
+    opt = optax.adam(config.learning_rate)
+    opt_state = opt.init(params)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n_iter, desc="tune", unit="it", file=sys.stderr, dynamic_ncols=True)
+    history, best, since_best, stopped = [], None, 0, False
+    for it in range(n_iter):
+        t0 = time.perf_counter()
+        (loss, aux), grads = vg(params, train_scenarios)
+        loss = float(loss)
+        g = {k: float(v) for k, v in grads.items()}
+        entry = {"iteration": it, "loss": loss, "rho": float(aux["rho"]), "d0": float(aux["d0"]),
+                 "occlusion": float(aux["occlusion"]), "progress": float(aux["progress"]),
+                 "clearance": float(aux["clearance"]), "grad_log_rho": g["log_rho"], "grad_d0_raw": g["d0_raw"],
+                 "seconds": time.perf_counter() - t0}
+        history.append(entry)
+        if not (math.isfinite(loss) and all(math.isfinite(v) for v in g.values())):
+            stopped = True  # never step on a non-finite value; keep the best so far
+            if bar is not None:
+                bar.set_postfix_str("non-finite loss/gradient: stopped")
+            break
+        if best is None or loss < best["loss"] * (1.0 - config.min_improvement) - 1e-12:
+            best, since_best = {"iteration": it, "loss": loss, "rho": entry["rho"], "d0": entry["d0"]}, 0
+        else:
+            since_best += 1
+            if loss < best["loss"]:
+                best = {"iteration": it, "loss": loss, "rho": entry["rho"], "d0": entry["d0"]}
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"loss {loss:.4f} rho {entry['rho']:.4g} d0 {entry['d0']:.3f}")
+        if since_best >= config.patience:
+            stopped = True
+            break
+        updates, opt_state = opt.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+    if bar is not None:
+        bar.close()
+    return {"history": history, "best": best, "start": {"rho": float(rho0), "d0": float(d00)},
+            "stopped_early": bool(stopped and len(history) < n_iter), "iterations_run": len(history)}
+
+
+# ----------------------------------------------------------------------------- held-out evaluation
+
+
+def heldout_evaluation(key: jax.Array, rho: float, d0: float, num_runs: int, config: TuningConfig, *,
+                       progress: bool = False, time_limit: float = 20.0, lidar=None) -> dict:
+    """The evaluation's metrics (oracle perception) and the tuning objective on held-out scenarios.
+
+    Runs :func:`croa_jax.evaluation.evaluate` for CROA with the planner's ρ and
+    d0 set to the given values (oracle perception, no detector: lidar target
+    points decide occlusion, SPEC §8–9; full ``time_limit``), and
+    :func:`objective_terms` on the *same* scenarios (the evaluation draws them
+    from the first half of ``split(key)``).
+
+    Returns:
+        ``{"objective", "objective_ci95", "occlusion_ratio", "occlusion_ratio_ci95",
+        "collisions", "stuck_runs", "time_to_target", "detectable_frames", "frames",
+        "min_clearance", "safety_stops", "runs", "rho", "d0", "_stats"}`` where
+        ``_stats`` (removed before writing JSON) holds the
+        :class:`~croa_jax.evaluation.RunStats` and per-run objective for paired comparisons.
+    """
+    from croa_jax import evaluation, scenarios
+
+    validate_parameters(rho, d0)
+    # 6 significant digits: exp(log ρ) round trips give the same static config (one compilation)
+    rho, d0 = float(f"{float(rho):.6g}"), float(f"{float(d0):.6g}")
+    pcfg = dataclasses.replace(config.planner, rho=rho, d0=d0)
+    extra = {} if lidar is None else {"lidar": lidar}
+    ecfg = evaluation.EvaluationConfig(scenario=config.scenario, perception="oracle", run_detector=False,
+                                       planner=pcfg, time_limit=float(time_limit),
+                                       reach_distance=config.reach_distance, **extra)
+    result = evaluation.evaluate(key, ("croa",), int(num_runs), ecfg, progress=progress)
+    summary = evaluation.summarize(result, ecfg)["methods"]["croa"]
+    r = result["methods"]["croa"]
+    stats = evaluation.RunStats(r["frames"]["active"], r["frames"]["target_points"], r["runs"]["reached"],
+                                r["runs"]["time_to_target"], r["frames"]["collision"])
+    # the same scenarios for the tuning objective
+    k_scen, _ = jax.random.split(key)
+    sc = scenarios.get_scenario(config.scenario)(k_scen, int(num_runs))
+    if not np.allclose(np.asarray(sc.ego), result["scenario"]["ego_start"]):
+        raise RuntimeError("held-out scenarios differ from the evaluation's (key convention changed)")
+    terms = objective_terms(sample_key(config), float(rho), float(d0), sc, config)
+    obj = np.asarray(terms["objective"], float)
+    W = evaluation.bootstrap_weights(int(num_runs), ecfg.n_boot, 0)
+    obj_ci = evaluation.percentile_ci(W @ obj / num_runs, ecfg.ci_level)
+    return {
+        "rho": float(rho),
+        "d0": float(d0),
+        "runs": int(num_runs),
+        "objective": float(obj.mean()),
+        "objective_ci95": obj_ci,
+        "occlusion_ratio": summary["occlusion_ratio"],
+        "occlusion_ratio_ci95": summary["ci95"]["occlusion_ratio"],
+        "detectable_frames": summary["detectable_frames"],
+        "frames": summary["frames"],
+        "collisions": summary["collisions"],
+        "stuck_runs": summary["stuck_runs"],
+        "time_to_target": summary["time_to_target"]["mean"],
+        "time_to_target_ci95": summary["ci95"].get("time_to_target_mean"),
+        "min_clearance": summary["min_clearance"],
+        "safety_stops": summary["safety_stops"],
+        "_stats": {"run_stats": stats, "objective": obj, "weights": W, "level": ecfg.ci_level},
+    }
+
+
+def compare_heldout(before: dict, after: dict) -> dict:
+    """Paired (same scenarios) after − before differences with bootstrap CIs."""
+    from croa_jax import evaluation
+
+    sb, sa = before["_stats"], after["_stats"]
+    W = sb["weights"]
+    out = evaluation.paired_differences(sa["run_stats"], sb["run_stats"], W, sb["level"],
+                                        keys=("occlusion_ratio", "detectable_frames", "time_to_target_mean"))
+    n = len(sb["objective"])
+    diff = sa["objective"] - sb["objective"]
+    ci = evaluation.percentile_ci(W @ diff / n, sb["level"])
+    out["objective"] = {"difference": float(diff.mean()), "ci95": ci,
+                        "excludes_zero": bool(ci[0] is not None and (ci[0] > 0 or ci[1] < 0))}
+    return out
+
+
+def _public(d: dict) -> dict:
+    return {k: v for k, v in d.items() if not k.startswith("_")}
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def plot_report(path, report: dict) -> None:
+    """PNG: loss, ρ and d0 over iterations, and held-out before/after with 95 % CIs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h = report["history"]
+    it = [e["iteration"] for e in h]
+    fig, ax = plt.subplots(2, 2, figsize=(10, 7))
+    ax[0, 0].plot(it, [e["loss"] for e in h], "o-", label="J (train)")
+    for k, lab in (("occlusion", "J_occ"), ("progress", "J_prog")):
+        ax[0, 0].plot(it, [e[k] for e in h], ".--", label=lab)
+    ax[0, 0].set(xlabel="iteration", ylabel="objective", title="training objective")
+    ax[0, 0].legend(fontsize=8)
+    ax[0, 1].semilogy(it, [e["rho"] for e in h], "o-")
+    ax[0, 1].set(xlabel="iteration", ylabel="ρ", title="ρ (weight of C_tar)")
+    ax[1, 0].plot(it, [e["d0"] for e in h], "o-")
+    ax[1, 0].set(xlabel="iteration", ylabel="d0 [m]", title="safety distance d0")
+    b, a = report["heldout_before"], report["heldout_after"]
+    labels = ["objective", "occlusion ratio"]
+    for j, (key, cik) in enumerate((("objective", "objective_ci95"), ("occlusion_ratio", "occlusion_ratio_ci95"))):
+        for off, res, name, col in ((-0.18, b, "before", "tab:gray"), (0.18, a, "after", "tab:blue")):
+            v = res[key]
+            lo, hi = res[cik] if res[cik][0] is not None else (v, v)
+            ax[1, 1].bar(j + off, v, 0.34, color=col, label=name if j == 0 else None,
+                         yerr=[[v - lo], [hi - v]], capsize=4)
+    ax[1, 1].set_xticks(range(len(labels)), labels)
+    ax[1, 1].set_title(f"held-out ({b['runs']} runs, oracle perception, 95 % CI)")
+    ax[1, 1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _machine() -> str:
+    dev = jax.devices()[0]
+    kind = dev.device_kind if dev.platform != "cpu" else (platform.processor() or platform.machine())
+    return f"{dev.platform}:{kind} x{jax.device_count()}, {os.cpu_count()} CPU cores, jax {jax.__version__}"
+
+
+def run_tuning(seed: int, rho0: float, d00: float, batch: int, heldout_runs: int, config: TuningConfig, *,
+               iterations: Optional[int] = None, progress: bool = True, heldout_time_limit: float = 20.0,
+               lidar=None) -> dict:
+    """The whole protocol: train/held-out split, held-out before, tune, held-out after.
+
+    Returns:
+        the report dict written to ``tuning.json`` (see :func:`run`).
+    """
+    from croa_jax import scenarios
+
+    validate_parameters(rho0, d00)
+    for name, v in (("batch", batch), ("heldout_runs", heldout_runs)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    t_start = time.perf_counter()
+    k_train, k_held = split_keys(seed)
+    train = scenarios.get_scenario(config.scenario)(k_train, int(batch))
+    before = heldout_evaluation(k_held, rho0, d00, heldout_runs, config, progress=progress,
+                                time_limit=heldout_time_limit, lidar=lidar)
+    res = tune(train, rho0, d00, config, iterations=iterations, progress=progress)
+    best = res["best"] if res["best"] is not None else {"rho": float(rho0), "d0": float(d00)}
+    after = heldout_evaluation(k_held, best["rho"], best["d0"], heldout_runs, config, progress=progress,
+                               time_limit=heldout_time_limit, lidar=lidar)
+    report = {
+        "history": res["history"],
+        "start": res["start"],
+        "best": res["best"],
+        "stopped_early": res["stopped_early"],
+        "iterations_run": res["iterations_run"],
+        "heldout_before": _public(before),
+        "heldout_after": _public(after),
+        "heldout_change": compare_heldout(before, after),
+        "train_batch": int(batch),
+        "seed": int(seed),
+        "split": "train scenarios from fold_in(PRNGKey(seed), 0), held-out from fold_in(PRNGKey(seed), 1)",
+        "definitions": {
+            "loss": "closed_loop_objective on the training batch: w_occ·J_occ + w_prog·J_prog + w_clear·J_clear "
+                    f"over a {config.time_limit} s rollout (see croa_jax.tuning)",
+            "objective": "the same objective, per held-out scenario, mean and 95 % bootstrap CI",
+            "occlusion_ratio": "evaluation metric, oracle perception: frames with < 10 lidar points on the "
+                               f"target / frames, {heldout_time_limit} s runs",
+            "collisions": "held-out runs whose ego box overlapped a ground-truth box",
+            "heldout_change": "after − before on the same scenarios, paired 95 % bootstrap CI",
+        },
+        "config": config.to_dict(),
+        "machine": _machine(),
+        "wall_time_s": time.perf_counter() - t_start,
+    }
+    return report
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``croa-jax tune`` (validated in :func:`run`, before any computation)."""
+    from croa_jax.planner import PlannerConfig
+
+    d = TuningConfig.__dataclass_fields__
+    parser.add_argument("--iterations", type=int, default=d["iterations"].default,
+                        help=f"maximum Adam iterations (default: {d['iterations'].default})")
+    parser.add_argument("--batch", type=int, default=64, help="training scenarios (default: 64)")
+    parser.add_argument("--heldout", type=int, default=32, help="held-out scenarios for before/after (default: 32)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the train/held-out scenario split (default: 0)")
+    parser.add_argument("--rho", type=float, default=PlannerConfig().rho,
+                        help=f"start ρ > 0 (default: the planner's {PlannerConfig().rho})")
+    parser.add_argument("--d0", type=float, default=PlannerConfig().d0,
+                        help=f"start d0 ≥ 0 in metres (default: the planner's {PlannerConfig().d0})")
+    parser.add_argument("--time-limit", type=float, default=None,
+                        help=f"tuning rollout length in seconds (default: {d['time_limit'].default}; tiny preset 1.2)")
+    parser.add_argument("--lr", type=float, default=d["learning_rate"].default,
+                        help=f"Adam learning rate on (log ρ, d0_raw) (default: {d['learning_rate'].default})")
+    parser.add_argument("--patience", type=int, default=d["patience"].default,
+                        help=f"early-stopping patience in iterations (default: {d['patience'].default})")
+    parser.add_argument("--heldout-time-limit", type=float, default=20.0,
+                        help="seconds per held-out evaluation run (default: 20, the evaluation protocol)")
+    parser.add_argument("--preset", choices=("default", "tiny"), default="default",
+                        help="default: multilane with the planner's settings; tiny: CI-sized smoke problem "
+                             "(one obstacle, H = 4, M = 4, 1.2 s rollouts; see tuning.tiny_config)")
+    parser.add_argument("--out", required=True, help="output folder (tuning.json, tuning.png)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def config_from_args(args) -> TuningConfig:
+    """:class:`TuningConfig` of parsed CLI arguments (``ValueError`` on bad values)."""
+    validate_parameters(args.rho, args.d0)
+    for name in ("iterations", "batch", "heldout", "patience"):
+        v = getattr(args, name)
+        if v < 1:
+            raise ValueError(f"--{name} must be a positive integer, got {v}")
+    if args.time_limit is not None and not (math.isfinite(args.time_limit) and args.time_limit > 0):
+        raise ValueError(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise ValueError(f"--lr must be a positive number, got {args.lr}")
+    if not (math.isfinite(args.heldout_time_limit) and args.heldout_time_limit > 0):
+        raise ValueError(f"--heldout-time-limit must be a positive number of seconds, got {args.heldout_time_limit}")
+    kw = dict(learning_rate=float(args.lr), iterations=int(args.iterations), patience=int(args.patience))
+    if args.time_limit is not None:
+        kw["time_limit"] = float(args.time_limit)
+    if args.preset == "tiny":
+        return tiny_config(**kw)
+    return TuningConfig(**kw)
+
+
+def _check_out(out) -> Path:
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"--out {out} exists and is not a directory")
+    return path
+
+
+def write_report(out, report: dict) -> list[str]:
+    """Write ``tuning.json`` and ``tuning.png`` into ``out`` (created); returns the file names."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / "tuning.json.tmp"
+    tmp.write_text(json.dumps(report, indent=2, default=float))
+    tmp.replace(out / "tuning.json")
+    plot_report(out / "tuning.png", report)
+    return ["tuning.json", "tuning.png"]
+
+
+def format_summary(report: dict) -> str:
+    """A few lines: start → tuned parameters and held-out before/after with CIs."""
+    b, a = report["heldout_before"], report["heldout_after"]
+
+    def ci(c, pct=False):
+        if c is None or c[0] is None:
+            return ""
+        s = 100.0 if pct else 1.0
+        return f" [{s * c[0]:.{1 if pct else 4}f}, {s * c[1]:.{1 if pct else 4}f}]"
+
+    lines = [
+        f"start  rho {report['start']['rho']:.4g}  d0 {report['start']['d0']:.3f} m",
+        f"tuned  rho {a['rho']:.4g}  d0 {a['d0']:.3f} m  ({report['iterations_run']} iterations"
+        + (", stopped early" if report["stopped_early"] else "") + ")",
+        f"held-out ({b['runs']} runs, oracle perception)         before                    after",
+        f"  objective        {b['objective']:.4f}{ci(b['objective_ci95'])}   {a['objective']:.4f}{ci(a['objective_ci95'])}",
+        f"  occlusion ratio  {100 * b['occlusion_ratio']:.1f}%{ci(b['occlusion_ratio_ci95'], True)}"
+        f"    {100 * a['occlusion_ratio']:.1f}%{ci(a['occlusion_ratio_ci95'], True)}",
+        f"  collisions       {b['collisions']}                          {a['collisions']}",
+        f"  stuck runs       {b['stuck_runs']}                          {a['stuck_runs']}",
+    ]
+    ch = report["heldout_change"]
+    lines.append(f"  paired change: objective {ch['objective']['difference']:+.4f}{ci(ch['objective']['ci95'])}, "
+                 f"occlusion ratio {100 * ch['occlusion_ratio']['difference']:+.1f} pts"
+                 f"{ci(ch['occlusion_ratio']['ci95'], True)}")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    """``croa-jax tune``: validate, tune, write ``--out/tuning.json`` and ``tuning.png``."""
+    config = config_from_args(args)
+    out = _check_out(args.out)
+    report = run_tuning(int(args.seed), float(args.rho), float(args.d0), int(args.batch), int(args.heldout), config,
+                        progress=not args.no_progress, heldout_time_limit=float(args.heldout_time_limit))
+    report["command"] = "croa-jax tune " + " ".join(sys.argv[2:]) if len(sys.argv) > 1 else "tune"
+    names = write_report(out, report)
+    print(format_summary(report))
+    print(f"wrote {', '.join(names)} to {out}")
+    return 0
