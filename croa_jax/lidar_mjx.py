@@ -89,6 +89,7 @@ __all__ = [
     "LidarConfig",
     "Scan",
     "Scene",
+    "SceneMeta",
     "build_scene",
     "geom_class",
     "geom_frames",
