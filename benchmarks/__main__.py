@@ -54,6 +54,9 @@ class Plan:
     timeout_full: float = 900.0
     timeout_device: float = 120.0
     doc: str = ""
+    # A module that measures one wall-time goal may be cut off at its limit: the runner then records
+    # (name, goal) with value = the wall time at the cut (a lower bound) and met = False, per mode.
+    timeout_entry: dict = field(default_factory=dict)
 
     def argv(self, mode: str):
         return {"quick": self.quick, "full": self.full, "device": self.device}[mode]
@@ -81,13 +84,19 @@ PLANS: dict[str, Plan] = {
     "planner": Plan("bench_planner", ["--quick"], [], ["--device"],
                     timeout_quick=150, timeout_device=90,
                     doc="CROA / RDA / OMPC / PF planner step (issue 4)"),
-    "tuning": Plan("bench_tuning", ["--batch", "64", "--time-limit", "0.9", "--repeats", "1"], [],
+    "tuning": Plan("bench_tuning", ["--batch", "64", "--time-limit", "0.3", "--repeats", "1"], [],
                    ["--batch", "64", "--repeats", "2"],
-                   timeout_quick=150, timeout_full=1200, timeout_device=90,
+                   timeout_quick=200, timeout_full=1200, timeout_device=90,
                    doc="tuning iteration (issue 8)"),
     "evaluation": Plan("bench_evaluation", [], [], ["--runs", "1000", "--max-batch", "1000", "--goal-s", "120"],
-                       timeout_quick=360, timeout_full=1200, timeout_device=240,
-                       doc="end-to-end evaluation (issue 7)"),
+                       timeout_quick=330, timeout_full=1200, timeout_device=240,
+                       doc="end-to-end evaluation (issue 7)",
+                       timeout_entry={
+                           "quick": ("evaluate_wall_s (4 methods x 20 runs, detector, 1024 pts/ring)", "<= 300.0 s"),
+                           "full": ("evaluate_wall_s (4 methods x 20 runs, detector, 1024 pts/ring)", "<= 300.0 s"),
+                           "device": ("evaluate_wall_s (4 methods x 1000 runs, detector, 1024 pts/ring)",
+                                      "<= 120.0 s"),
+                       }),
 }
 
 
@@ -258,6 +267,11 @@ def run_module(plan: Plan, mode: str, machine: str, log_dir: Path | None = None,
         last = next((line for line in reversed(tail) if line.strip()), "")
         entries.append(common.error_entry(f"{name}: failed", f"{reason}: {last[-300:]}", machine, module=name,
                                           wall_s=wall, partial_entries=len(raw)))
+        cut = plan.timeout_entry.get(mode)
+        if timed_out and cut and not any(e["name"] == cut[0] for e in entries):
+            entries.append(common.normalize_entry(
+                {"name": cut[0], "value": wall, "unit": "s", "reference": "lower bound: cut off at the runner's limit",
+                 "goal": cut[1], "met": False, "lower_bound": True}, machine, module=name))
         meta["status"] = "timeout" if timed_out else "error"
         meta["stderr_tail"] = "\n".join(tail[-30:])
     else:

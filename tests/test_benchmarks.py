@@ -189,7 +189,8 @@ def fake_bench(tmp_path, monkeypatch):
     plans = {
         "ok": runner.Plan("bench_ok", ["--quick"], [], ["--device"]),
         "crash": runner.Plan("bench_crash", [], [], []),
-        "hang": runner.Plan("bench_hang", [], [], [], timeout_quick=3),
+        "hang": runner.Plan("bench_hang", [], [], [], timeout_quick=3,
+                            timeout_entry={"quick": ("evaluate_wall_s (hang)", "<= 2 s")}),
         "missing": runner.Plan("bench_missing", [], [], []),
     }
     monkeypatch.setattr(runner, "PLANS", plans)
@@ -217,6 +218,9 @@ def test_runner_end_to_end_is_robust(fake_bench, tmp_path):
     assert "planted failure" in errs["bench_crash: failed"]
     assert "timed out" in errs["bench_hang: failed"]
     assert "does not exist" in errs["bench_missing: not run"]
+    # a cut-off wall-time module records its goal as missed with the wall time as a lower bound
+    cut = next(e for e in entries if e["name"] == "evaluate_wall_s (hang)")
+    assert cut["met"] is False and cut["lower_bound"] and cut["value"] >= 3 and cut["shortfall"] >= 1.5
     md = out.with_suffix(".md").read_text()
     assert "| admm_qp_qps_per_s/B=4 |" in md and "ERROR" in md
     meta = json.loads(out.with_suffix(".meta.json").read_text())
