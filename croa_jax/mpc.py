@@ -1,0 +1,423 @@
+"""The MPC quadratic programme shared by CROA, RDA and OMPC (SPEC §5–7, paper Sec. III).
+
+Notation (one scenario, one MPC step): horizon ``H``, step ``Δt``, ego states
+``s_h = (x_h, y_h, θ_h)`` for ``h = 0 … H`` (``s_0`` is the measured pose and
+not a variable), controls ``u_h = (v_h, ψ_h)`` for ``h = 0 … H−1``, ``K``
+obstacle boxes, ``M`` target samples ``g_i`` with weights ``Q_i``. The QP
+variable is
+
+    x = [s_1 … s_H (3H), u_0 … u_{H−1} (2H), σ_1 … σ_H (H), e (n_e)]
+
+with per-step collision slacks ``σ_h ≥ 0`` (an exact ℓ1 penalty
+``collision_penalty · Σ σ_h`` keeps the QP feasible when the linearisation
+around a nominal that cuts an obstacle has no feasible point; the planner's
+safety check guards the executed step) and the method's slack block ``e``:
+``ω`` (T·M) for CROA (``ccp``), the line-of-sight slacks (K) for OMPC, none for
+RDA. QP form (``admm_qp``):
+``min ½ xᵀPx + qᵀx  s.t.  l ≤ A x ≤ u``.
+
+Objective (paper eq. 1 / 7a divided by ρ, which has the same minimiser and
+keeps ``P`` O(1) for every ρ; ρ is a traced leaf, so ∂/∂ρ flows):
+
+    C_tar + C_smooth + (1/ρ) c_eᵀ e,
+    C_tar    = Σ_{h=1}^{H} (s_h − s_h^⋄)ᵀ W (s_h − s_h^⋄),  W = diag(1, 1, w_θ),
+    C_smooth = Σ_h r_v (v_h − v_{h−1})² + r_ψ (ψ_h − ψ_{h−1})² + r_ψ0 ψ_h² + w_v (v_h − v_ref)²
+               (v_{−1}, ψ_{−1} = last applied; the speed term is RDA's progress term),
+
+with ``s^⋄`` waypoints on the straight line from the ego to the target mean at
+the reference speed, heading along the line, stopping ``standoff`` metres
+before the target mean. Since ``C_occ`` is a probability (≤ 1) and ``C_tar``
+is in m², the useful ρ is small (``PlannerConfig.rho``).
+
+Rows (all linear; the row order is the block order below):
+
+1. dynamics ``s_{h+1} = A_h s_h + B_h u_h + c_h`` from ``kinematics.linearize``
+   around the nominal (previous / shifted) trajectory (3H equalities);
+2. control bounds ``u_min ≤ u_h ≤ u_max`` (2H);
+3. rate limits ``|u_h − u_{h−1}| ≤ (a_max, ψ̇_max) Δt`` (2H);
+4. state box: trust region ``|s_h − s̄_h| ≤ (τ_p, τ_p, τ_θ)`` intersected with
+   the road edges on ``y`` (ego half width + margin inside the edges) and a
+   road-aligned heading bound ``|θ_h| ≤ heading_max`` (the road runs along +x;
+   it keeps the car from turning into nonholonomic traps) (3H);
+5. collision rows (H·K): CROA/RDA: ``a_hk · s_h ≤ c_hk`` from the dual variables
+   of the box–box distance problem at the nominal pose
+   (``collision.box_distance`` → ``collision.collision_halfspace``, SPEC §5,
+   eqs. 11–12 linearised in θ), relaxed by ``σ_h`` (plus ``σ ≥ 0``, H rows); OMPC: linearised disc–disc half-spaces
+   ``n_hk · (p_h − o_k) ≥ R_ego + R_k + d0`` with ``n_hk`` the unit vector from
+   ``o_k`` to the nominal ``p̄_h`` (obstacles and ego as enclosing discs);
+6. occlusion rows: CROA: for each occlusion step ``h ∈ T``
+   (``config.occlusion_steps``; the paper uses T = {H}) the CCP rows of
+   :func:`croa_jax.ccp.ccp_rows` at the nominal ``p̄_h`` with the per-pair shadow discs of
+   :func:`croa_jax.ccp.shadow_discs` (M·K, inactive pairs get an infinite bound) plus
+   ``0 ≤ ω ≤ 1`` (M), each step with its own ω block and cost
+   ``Σ_i Q_i ω_hi / ((ω*_hi + ε) T ρ)``; OMPC: per obstacle between the target mean μ and
+   ``p̄_H``, the linearised signed distance from ``o_k`` to the line of sight
+   ``p_H → μ`` plus a slack ``e_k ≥ 0`` must reach ``R_k`` (K), plus
+   ``e ≥ 0`` (K); RDA: none.
+
+Every function is written for one scenario; batch with ``jax.vmap``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from croa_jax import ccp, collision, geometry, kinematics
+from croa_jax.types import Box, VehicleParams
+
+METHODS_MPC = ("croa", "rda", "ompc")
+_BIG = jnp.inf
+
+
+class QPData(NamedTuple):
+    """One MPC quadratic programme ``min ½xᵀPx + qᵀx, l ≤ Ax ≤ u``.
+
+    Attributes:
+        P: (n, n), q: (n,), A: (m, n), l: (m,), u: (m,).
+    """
+
+    P: jax.Array
+    q: jax.Array
+    A: jax.Array
+    l: jax.Array
+    u: jax.Array
+
+
+def num_slacks(method: str, num_samples: int, num_obstacles: int, num_steps: int = 1) -> int:
+    """Static size of the method's own slack block (ω (T·M) for CROA, LOS slacks (K) for OMPC)."""
+    if method == "croa":
+        return num_samples * num_steps
+    if method == "ompc":
+        return num_obstacles
+    if method == "rda":
+        return 0
+    raise ValueError(f"unknown MPC method {method!r}; expected one of {METHODS_MPC}")
+
+
+def qp_sizes(method: str, horizon: int, num_samples: int, num_obstacles: int, num_steps: int = 1) -> tuple[int, int]:
+    """Static (n, m): numbers of QP variables and rows (T = num_steps occlusion steps)."""
+    H, K, M = horizon, num_obstacles, num_samples
+    ne = H + num_slacks(method, M, K, num_steps)
+    n = 5 * H + ne
+    m = 3 * H + 2 * H + 2 * H + 3 * H + H * K + H
+    if method == "croa":
+        m += num_steps * (M * K + M)
+    elif method == "ompc":
+        m += K + K
+    return n, m
+
+
+# ----------------------------------------------------------------------------- geometry helpers
+
+
+def _point_segment_distance(q: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
+    d = b - a
+    t = jnp.clip(jnp.dot(q - a, d) / jnp.maximum(jnp.dot(d, d), 1e-12), 0.0, 1.0)
+    r = q - (a + t * d)
+    return jnp.sqrt(jnp.dot(r, r))
+
+
+def box_clearance(box_a: Box, box_b: Box) -> jax.Array:
+    """Exact planar distance between two box footprints (0 if they overlap or touch).
+
+    The minimum over the 32 vertex–edge distances of two disjoint convex
+    polygons; :func:`croa_jax.geometry.boxes_overlap` decides overlap. Used for
+    the planner's safety check and the rollout's clearance record (independent
+    of the ADMM-based ``collision.box_distance``).
+
+    Args:
+        box_a, box_b: one box each.
+
+    Returns:
+        () distance in metres (≥ 0).
+    """
+    va, vb = geometry.box_vertices(box_a), geometry.box_vertices(box_b)
+    ea = jnp.roll(va, -1, axis=0)
+    eb = jnp.roll(vb, -1, axis=0)
+    def vertex_to_edges(q, starts, ends):
+        return jax.vmap(lambda a, b: _point_segment_distance(q, a, b))(starts, ends)
+
+    d_ab = jax.vmap(lambda q: vertex_to_edges(q, vb, eb))(va)  # A's vertices to B's edges
+    d_ba = jax.vmap(lambda q: vertex_to_edges(q, va, ea))(vb)
+    dist = jnp.minimum(jnp.min(d_ab), jnp.min(d_ba))
+    return jnp.where(geometry.boxes_overlap(box_a, box_b), 0.0, dist)
+
+
+def ego_clearances(pose: jax.Array, obstacles: Box, vehicle: VehicleParams) -> jax.Array:
+    """(K,) exact clearance of the ego box at ``pose`` (3,) to each obstacle box."""
+    ego = geometry.ego_box(pose, vehicle)
+    return jax.vmap(lambda o: box_clearance(ego, o))(obstacles)
+
+
+def reference_waypoints(pose0: jax.Array, target_mean: jax.Array, horizon: int, dt: float, speed: float, standoff: float) -> jax.Array:
+    """Straight-line waypoints ``s_1^⋄ … s_H^⋄`` towards the target (paper eq. 1, C_tar).
+
+    Waypoint h lies ``min(h v_ref Δt, max(||μ − p_0|| − standoff, 0))`` along the
+    line from ``p_0`` to μ; its heading is the line's direction, unwrapped to
+    within π of the ego heading.
+
+    Args:
+        pose0: (3,) current ego pose.
+        target_mean: (2,) target prior mean μ.
+        horizon, dt, speed, standoff: static floats / ints.
+
+    Returns:
+        (H, 3) waypoints.
+    """
+    p0 = pose0[:2]
+    d = target_mean - p0
+    dist = jnp.sqrt(jnp.dot(d, d))
+    direction = d / jnp.maximum(dist, 1e-6)
+    heading = jnp.arctan2(direction[1], direction[0])
+    heading = pose0[2] + jnp.arctan2(jnp.sin(heading - pose0[2]), jnp.cos(heading - pose0[2]))
+    steps = jnp.arange(1, horizon + 1, dtype=pose0.dtype) * (speed * dt)
+    along = jnp.minimum(steps, jnp.maximum(dist - standoff, 0.0))
+    pts = p0[None, :] + along[:, None] * direction[None, :]
+    return jnp.concatenate([pts, jnp.full((horizon, 1), heading, dtype=pose0.dtype)], axis=1)
+
+
+# ----------------------------------------------------------------------------- QP assembly
+
+
+def _block(rows_S=None, rows_U=None, rows_E=None, H=0, ne=0, r=0, dtype=jnp.float32):
+    """Assemble rows (r, n) from optional (r, 3H), (r, 2H), (r, ne) blocks."""
+    parts = [
+        jnp.zeros((r, 3 * H), dtype) if rows_S is None else rows_S,
+        jnp.zeros((r, 2 * H), dtype) if rows_U is None else rows_U,
+        jnp.zeros((r, ne), dtype) if rows_E is None else rows_E,
+    ]
+    return jnp.concatenate(parts, axis=1)
+
+
+def _per_step_rows(coef: jax.Array, width: int) -> jax.Array:
+    """(H·R, H·width) rows: coef (H, R, width) placed on step h's column block."""
+    H, R, _ = coef.shape
+    eye = jnp.eye(H, dtype=coef.dtype)
+    return jnp.einsum("hrd,hj->hrjd", coef, eye).reshape(H * R, H * width)
+
+
+def dual_halfspaces(nominal_states: jax.Array, obstacles: Box, d0: jax.Array, vehicle: VehicleParams, settings=None):
+    """Collision half-spaces ``a_hk·s_h ≤ c_hk`` from the box-distance duals at the nominal poses.
+
+    Thin wrapper of :func:`croa_jax.collision.collision_halfspaces` (distance
+    QPs by ``admm_qp``, batched over (h, k); duals held constant).
+
+    Args:
+        nominal_states: (H + 1, 3) nominal s̄_0 … s̄_H (s̄_0 unused).
+        obstacles: Box with leading K.
+        d0: () safety distance (traced).
+        vehicle: static.
+        settings: ``collision.CollisionSettings`` (static) or None.
+
+    Returns:
+        a: (H, K, 3), c: (H, K).
+    """
+    a, c, _ = collision.collision_halfspaces(nominal_states[1:], obstacles, vehicle, d0, settings)
+    return a, c
+
+
+def disc_halfspaces(nominal_states: jax.Array, obstacles: Box, d0: jax.Array, vehicle: VehicleParams):
+    """OMPC's conservative disc–disc half-spaces ``a_hk·s_h ≤ c_hk`` (a has no θ part).
+
+    ``n·(p_h − o_k) ≥ R_ego + R_k + d0`` with ``n`` the unit vector from ``o_k``
+    to the nominal ``p̄_h``; R the enclosing disc radii.
+
+    Returns:
+        a: (H, K, 3), c: (H, K).
+    """
+    r_ego = 0.5 * jnp.sqrt(vehicle.length**2 + vehicle.width**2)
+    radii = jax.vmap(geometry.disc_radius)(obstacles)
+    centers = obstacles.center[:, :2]
+
+    def one(pose, o, r):
+        d = pose[:2] - o
+        nrm = jnp.sqrt(jnp.dot(d, d))
+        n = jnp.where(nrm > 1e-6, d / jnp.maximum(nrm, 1e-6), jnp.array([-1.0, 0.0], d.dtype))
+        a = jnp.concatenate([-n, jnp.zeros((1,), d.dtype)])
+        c = -(jnp.dot(n, o) + r_ego + r + d0)
+        return a, c
+
+    return jax.vmap(lambda pose: jax.vmap(lambda o, r: one(pose, o, r))(centers, radii))(nominal_states[1:])
+
+
+def los_rows(p_star: jax.Array, target_mean: jax.Array, obstacles: Box):
+    """OMPC line-of-sight rows: ``σ·dist(o_k, line p_H→μ)`` linearised at ``p*``.
+
+    Row k: ``G_k·p + e_k ≥ h_k`` (active iff o_k is between μ and p*, SPEC §3),
+    i.e. the line of sight should pass at least the disc radius R_k from o_k.
+
+    Returns:
+        G: (K, 2), h: (K,), active: (K,) bool.
+    """
+    radii = jax.vmap(geometry.disc_radius)(obstacles)
+    centers = obstacles.center[:, :2]
+
+    def one(o, r):
+        sign = jnp.where(ccp._cross(target_mean - p_star, o - p_star) >= 0, 1.0, -1.0)
+
+        def f(p):
+            los = target_mean - p
+            return sign * ccp._cross(los, o - p) / jnp.sqrt(jnp.dot(los, los) + 1e-12)
+
+        val, grad = jax.value_and_grad(f)(p_star)
+        return grad, r - val + jnp.dot(grad, p_star), ccp.is_between(p_star, target_mean, o)
+
+    return jax.vmap(one)(centers, radii)
+
+
+class StepData(NamedTuple):
+    """Everything besides the QP variables that one MPC QP depends on."""
+
+    pose0: jax.Array  # (3,) measured pose s_0
+    u_prev: jax.Array  # (2,) last applied control
+    nominal_states: jax.Array  # (H+1, 3)
+    nominal_controls: jax.Array  # (H, 2)
+    waypoints: jax.Array  # (H, 3)
+    obstacles: Box  # leading K
+    target_mean: jax.Array  # (2,)
+    road_y: jax.Array  # (2,) road edges y_min, y_max
+    samples: jax.Array  # (M, 2)
+    weights: jax.Array  # (M,)
+    omega_star: jax.Array  # (T, M) at config.occlusion_steps
+    rho: jax.Array  # ()
+    d0: jax.Array  # ()
+
+
+def build_qp(method: str, data: StepData, config) -> QPData:
+    """Assemble the MPC QP of ``method`` (module docstring) around the nominal trajectory.
+
+    Args:
+        method: "croa", "rda" or "ompc" (static).
+        data: :class:`StepData` of one scenario.
+        config: a ``planner.PlannerConfig`` (static).
+
+    Returns:
+        :class:`QPData` with n, m from :func:`qp_sizes`.
+    """
+    veh: VehicleParams = config.vehicle
+    H, dt = config.horizon, config.dt
+    K = data.obstacles.yaw.shape[0]
+    M = data.samples.shape[0]
+    steps = tuple(config.occlusion_steps)
+    T = len(steps)
+    ne = H + num_slacks(method, M, K, T)  # collision slacks σ_1..σ_H, then the method's own
+    dtype = data.pose0.dtype
+    S_nom, U_nom = data.nominal_states, data.nominal_controls
+
+    # --- cost
+    w_s = jnp.tile(jnp.array([1.0, 1.0, config.heading_weight], dtype), H)  # (3H,)
+    P_S = 2.0 * jnp.diag(w_s)
+    q_S = -2.0 * w_s * data.waypoints.reshape(-1)
+    Dm = jnp.eye(H, dtype=dtype) - jnp.eye(H, k=-1, dtype=dtype)  # (v_h - v_{h-1})
+    e0 = jnp.zeros((H,), dtype).at[0].set(1.0)
+    P_U = jnp.zeros((2 * H, 2 * H), dtype)
+    q_U = jnp.zeros((2 * H,), dtype)
+    refs = (config.ref_speed, 0.0)
+    for j, (r_rate, r_abs) in enumerate(((config.speed_rate_weight, config.speed_weight), (config.steer_rate_weight, config.steer_weight))):
+        Pj = 2.0 * r_rate * Dm.T @ Dm + 2.0 * r_abs * jnp.eye(H, dtype=dtype)
+        qj = -2.0 * r_rate * Dm.T @ (e0 * data.u_prev[j]) - 2.0 * r_abs * refs[j] * jnp.ones((H,), dtype)
+        idx = jnp.arange(H) * 2 + j
+        P_U = P_U.at[idx[:, None], idx[None, :]].set(Pj)
+        q_U = q_U.at[idx].set(qj)
+    P = jax.scipy.linalg.block_diag(P_S, P_U, jnp.zeros((ne, ne), dtype))
+    if method == "croa":
+        q_E = jax.vmap(lambda om: ccp.reweighted_cost(data.weights, om, config.occ_eps))(data.omega_star).reshape(-1) / (T * data.rho)
+    elif method == "ompc":
+        radii = jax.vmap(geometry.disc_radius)(data.obstacles)
+        q_E = config.ompc_weight / (radii * data.rho)
+    else:
+        q_E = jnp.zeros((0,), dtype)
+    q_sig = jnp.full((H,), config.collision_penalty, dtype)
+    q = jnp.concatenate([q_S, q_U, q_sig, q_E.astype(dtype)])
+
+    rows, lows, ups = [], [], []
+
+    def add(Ab, lo, up):
+        rows.append(Ab)
+        lows.append(lo)
+        ups.append(up)
+
+    # 1. dynamics
+    A_d, B_d, c_d = kinematics.linearize(S_nom[:-1], U_nom, dt, veh)
+    idx = jnp.arange(H)
+    E_S = jnp.zeros((H, H, 3, 3), dtype).at[idx, idx].set(jnp.eye(3, dtype=dtype))
+    E_S = E_S.at[idx[1:], idx[:-1]].set(-A_d[1:])
+    E_U = jnp.zeros((H, H, 3, 2), dtype).at[idx, idx].set(-B_d)
+    rhs = c_d.at[0].add(A_d[0] @ data.pose0)
+    add(
+        _block(E_S.transpose(0, 2, 1, 3).reshape(3 * H, 3 * H), E_U.transpose(0, 2, 1, 3).reshape(3 * H, 2 * H), None, H, ne, 3 * H, dtype),
+        rhs.reshape(-1),
+        rhs.reshape(-1),
+    )
+    # 2. control bounds
+    add(_block(None, jnp.eye(2 * H, dtype=dtype), None, H, ne, 2 * H, dtype), jnp.tile(jnp.asarray(veh.u_min, dtype), H), jnp.tile(jnp.asarray(veh.u_max, dtype), H))
+    # 3. rate limits
+    rate = jnp.asarray([veh.accel_max, veh.steer_rate_max], dtype) * dt
+    D2 = jnp.kron(Dm, jnp.eye(2, dtype=dtype))
+    prev = jnp.zeros((2 * H,), dtype).at[:2].set(data.u_prev)
+    add(_block(None, D2, None, H, ne, 2 * H, dtype), prev - jnp.tile(rate, H), prev + jnp.tile(rate, H))
+    # 4. state box: trust region ∩ road
+    tr = jnp.asarray([config.trust_pos, config.trust_pos, config.trust_heading], dtype)
+    lo_s = S_nom[1:] - tr[None, :]
+    up_s = S_nom[1:] + tr[None, :]
+    half_w = 0.5 * veh.width + config.road_margin
+    y_lo = jnp.maximum(lo_s[:, 1], data.road_y[0] + half_w)
+    y_up = jnp.minimum(up_s[:, 1], data.road_y[1] - half_w)
+    y_lo = jnp.minimum(y_lo, y_up)
+    th_lo = jnp.maximum(lo_s[:, 2], -config.heading_max)
+    th_up = jnp.minimum(up_s[:, 2], config.heading_max)
+    th_lo = jnp.minimum(th_lo, th_up)
+    lo_s = lo_s.at[:, 1].set(y_lo).at[:, 2].set(th_lo)
+    up_s = up_s.at[:, 1].set(y_up).at[:, 2].set(th_up)
+    add(_block(jnp.eye(3 * H, dtype=dtype), None, None, H, ne, 3 * H, dtype), lo_s.reshape(-1), up_s.reshape(-1))
+    # 5. collision rows
+    if method == "ompc":
+        a_c, c_c = disc_halfspaces(S_nom, data.obstacles, data.d0, veh)
+    else:
+        a_c, c_c = dual_halfspaces(S_nom, data.obstacles, data.d0, veh, config.collision)
+    sig_cols = jnp.concatenate([jnp.eye(H, dtype=dtype), jnp.zeros((H, ne - H), dtype)], axis=1)  # (H, ne)
+    add(
+        _block(_per_step_rows(a_c, 3), None, -jnp.repeat(sig_cols, K, axis=0), H, ne, H * K, dtype),
+        jnp.full((H * K,), -_BIG, dtype),
+        c_c.reshape(-1),
+    )
+    add(_block(None, None, sig_cols, H, ne, H, dtype), jnp.zeros((H,), dtype), jnp.full((H,), _BIG, dtype))
+    # 6. occlusion rows
+    def sel(hh):  # (2, 3H) picks p_hh (hh = 1..H)
+        return jnp.zeros((2, 3 * H), dtype).at[0, 3 * (hh - 1)].set(1.0).at[1, 3 * (hh - 1) + 1].set(1.0)
+
+    sel_H = sel(H)
+    if method == "croa":
+        centers, radii = ccp.shadow_discs(data.samples, data.obstacles)
+        for j, hh in enumerate(steps):
+            G, h, active = ccp.ccp_rows(S_nom[hh, :2], data.samples, centers, radii)
+            rows_S = G.reshape(M * K, 2) @ sel(hh)
+            own = jnp.zeros((M, ne), dtype).at[:, H + j * M : H + (j + 1) * M].set(jnp.eye(M, dtype=dtype))  # (M, ne)
+            rows_E = -jnp.repeat(own, K, axis=0)
+            add(_block(rows_S, None, rows_E, H, ne, M * K, dtype), jnp.full((M * K,), -_BIG, dtype), jnp.where(active, h, _BIG).reshape(-1))
+            add(_block(None, None, own, H, ne, M, dtype), jnp.zeros((M,), dtype), jnp.ones((M,), dtype))
+    elif method == "ompc":
+        G, h, active = los_rows(S_nom[H, :2], data.target_mean, data.obstacles)
+        own = jnp.concatenate([jnp.zeros((K, H), dtype), jnp.eye(K, dtype=dtype)], axis=1)  # (K, ne)
+        add(_block(G @ sel_H, None, own, H, ne, K, dtype), jnp.where(active, h, -_BIG), jnp.full((K,), _BIG, dtype))
+        add(_block(None, None, own, H, ne, K, dtype), jnp.zeros((K,), dtype), jnp.full((K,), _BIG, dtype))
+
+    A = jnp.concatenate(rows, axis=0)
+    lo = jnp.concatenate(lows).astype(dtype)
+    up = jnp.concatenate(ups).astype(dtype)
+    return QPData(P=P, q=q, A=A, l=lo, u=up)
+
+
+def split_solution(x: jax.Array, horizon: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Pieces of a QP solution x (n,): states (H, 3) s_1..s_H, controls (H, 2),
+    collision slacks (H,) and the method's own slacks."""
+    H = horizon
+    return x[: 3 * H].reshape(H, 3), x[3 * H : 5 * H].reshape(H, 2), x[5 * H : 6 * H], x[6 * H :]
+
+
+def pack_solution(states: jax.Array, controls: jax.Array, collision_slacks: jax.Array, slacks: jax.Array) -> jax.Array:
+    """(n,) QP vector from states (H, 3), controls (H, 2), collision slacks (H,) and own slacks."""
+    return jnp.concatenate([states.reshape(-1), controls.reshape(-1), collision_slacks, slacks])

@@ -1,0 +1,626 @@
+"""Planners behind one interface: CROA and its baselines RDA, OMPC, PF (SPEC §6–7, paper Sec. III–IV).
+
+Notation: ego pose ``s = (x, y, θ)``, control ``u = (v, ψ)``, horizon ``H``,
+MPC step ``Δt``, ``K`` obstacle boxes, ``M`` target samples, safety distance
+``d0``, weight ``ρ`` of ``C_tar`` (paper eq. 1).
+
+Interface (``get_planner(name)`` → :class:`Planner`)::
+
+    state = planner.init(scenario, config, key=key, rho=None, d0=None)
+    control, state, info = planner.step(state, observation)
+
+Both are pure and jit/vmap-able (``config`` is static and travels in the
+state's treedef; ``rho``, ``d0`` and the PRNG key are traced leaves of
+:class:`PlannerState`, so ``jax.grad`` w.r.t. ρ and d0 through a closed loop is
+possible).
+
+* ``"croa"`` (SPEC §6): per MPC step ``config.outer_iterations`` penalty
+  alternating iterations (``lax.scan``) between (a) the {s, u, ω} QP of
+  :func:`croa_jax.mpc.build_qp` — linearised dynamics around the nominal,
+  box-box dual collision half-spaces at the nominal for every (h, k), the CCP
+  occlusion rows at ``p_H`` with M samples of the target Gaussian drawn with a
+  key split from the state, ``C_tar`` to straight-line waypoints, control
+  smoothness — solved by :func:`croa_jax.admm_qp.solve_qp` warm-started from
+  the previous iterate / step, and (b) the closed-form {ω} update
+  (:func:`croa_jax.ccp.omega_update`) at the new ``p_H``, which also sets the
+  reweighting of the next QP. The nominal of the next iteration is the
+  nonlinear rollout of the QP's controls.
+* ``"rda"``: the same MPC without the occlusion term.
+* ``"ompc"``: the same MPC with disc obstacles (ego and obstacles as their
+  enclosing discs, linearised disc half-spaces) and a distance-based
+  line-of-sight cost (:func:`croa_jax.mpc.los_rows`).
+* ``"pf"``: lane keeping at the reference speed (proportional steering to the
+  nearest lane centre) and braking so that the box gap to the nearest
+  obstacle ahead in the lane (and the stand-off to the target) can be closed at
+  deceleration ``pf_decel`` while keeping ``d0``; no steering around obstacles.
+
+Safety check (all planners): the planned first step ``f(s_0, u_0)`` must keep
+the exact box clearance (:func:`croa_jax.mpc.box_clearance`) to every obstacle
+``≥ min(d0 − safety_tol, current clearance)`` (and the ego must not already
+overlap an obstacle); otherwise ``info.collision_risk`` is set and the control becomes an emergency stop ``v = 0`` (speed rate limit
+waived; the steering angle is kept). A non-finite QP solution is rejected the
+same way. Nothing is hidden: the flag is recorded by the rollout.
+
+Default ρ: ``C_occ`` is a probability (reweighted-ℓ1 surrogate ≈ Σ Q_i over
+occluded samples, at most ≈ 1) while ``C_tar`` is a sum of H squared distances
+(m²): moving the horizon end 3 m sideways costs about ``Σ_h (3h/H)² ≈ 35 m²``.
+``rho = 0.02`` makes seeing the whole target worth about 50 m² of tracking
+error, so CROA looks for the view but still heads for the target.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from croa_jax import admm_qp, ccp, collision, geometry, kinematics, mpc, sampling
+from croa_jax.types import Box, Road, Scenario, VehicleParams
+
+PLANNER_NAMES = ("croa", "rda", "ompc", "pf")
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Static planner settings (hashable; part of the jit cache key).
+
+    Attributes:
+        horizon: H, MPC steps.
+        dt: Δt, MPC step and replanning period in seconds.
+        rho: default ρ (weight of C_tar; see module docstring).
+        d0: default safety distance in metres.
+        num_samples: M target samples.
+        occlusion_steps: horizon steps h (1-based) whose C_occ(s_h) enters the
+            cost, averaged (the paper uses only h = H; adding a mid-horizon
+            step removes the receding-horizon procrastination of a
+            terminal-only view cost, see module docstring).
+        outer_iterations: penalty-alternating iterations per MPC step.
+        admm: settings of the QP solver.
+        ref_speed: reference speed of the straight-line waypoints (m/s).
+        initial_speed: speed of the ego at t = 0 (the first u_{-1}).
+        standoff: the waypoints stop this far (m) from the target mean.
+        heading_weight: weight w_θ of the heading in C_tar (per rad²).
+        speed_rate_weight, steer_rate_weight, steer_weight: control smoothness.
+        speed_weight: weight of (v_h − v_ref)² (progress; without it a small ρ
+            lets CROA park wherever the view is good).
+        trust_pos, trust_heading: trust region around the nominal trajectory.
+        heading_max: bound on |θ| (rad) relative to the road direction (+x).
+        road_margin: extra margin (m) between ego body and road edge.
+        occ_eps: ε of the reweighted ℓ1 occlusion cost.
+        ompc_weight: weight of OMPC's line-of-sight slacks.
+        collision_penalty: ℓ1 weight of the per-step collision slacks (per metre).
+        candidates: choose the expansion point among the shifted solution and
+            lane-tracking rollouts (:func:`select_nominal`).
+        candidate_penalty: weight of d0 / road violations in :func:`candidate_cost`.
+        safety_tol: tolerance (m) of the safety check.
+        pf_gain_y, pf_gain_theta, pf_decel: PF lane-keeping gains and braking
+            deceleration (m/s²).
+        collision: settings of the box-distance duals (``collision.box_distance``);
+            default ``method="exact"`` (closed-form closest points, the same duals
+            as the SPEC §5 distance QP at a fraction of the cost; ``"qp"`` solves
+            the distance QPs with ``admm_qp``).
+        vehicle: ego vehicle parameters.
+    """
+
+    horizon: int = 10
+    dt: float = 0.3
+    rho: float = 0.002
+    d0: float = 1.0
+    num_samples: int = 16
+    occlusion_steps: tuple = (5, 10)
+    outer_iterations: int = 3
+    admm: admm_qp.ADMMSettings = admm_qp.ADMMSettings(
+        eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5
+    )
+    ref_speed: float = 4.5
+    initial_speed: float = 4.5
+    standoff: float = 8.0
+    heading_weight: float = 1.0
+    speed_rate_weight: float = 0.2
+    steer_rate_weight: float = 2.0
+    steer_weight: float = 0.5
+    speed_weight: float = 3.0
+    trust_pos: float = 3.0
+    trust_heading: float = 0.4
+    heading_max: float = 0.5
+    road_margin: float = 0.2
+    occ_eps: float = 0.02
+    ompc_weight: float = 1.0
+    collision_penalty: float = 300.0
+    candidates: bool = True
+    candidate_penalty: float = 100.0
+    safety_tol: float = 0.25
+    pf_gain_y: float = 0.4
+    pf_gain_theta: float = 1.5
+    pf_decel: float = 2.0
+    collision: collision.CollisionSettings = collision.CollisionSettings(method="exact")
+    vehicle: VehicleParams = VehicleParams()
+
+    def __post_init__(self):
+        if int(self.horizon) != self.horizon or self.horizon < 2:
+            raise ValueError(f"horizon must be an int ≥ 2, got {self.horizon}")
+        if int(self.num_samples) != self.num_samples or self.num_samples < 1:
+            raise ValueError(f"num_samples must be a positive int, got {self.num_samples}")
+        if int(self.outer_iterations) != self.outer_iterations or self.outer_iterations < 1:
+            raise ValueError(f"outer_iterations must be a positive int, got {self.outer_iterations}")
+        for name in ("dt", "rho", "ref_speed", "trust_pos", "trust_heading", "occ_eps", "pf_decel", "collision_penalty", "heading_max"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("d0", "standoff", "safety_tol", "initial_speed", "road_margin"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be ≥ 0, got {getattr(self, name)}")
+        steps = tuple(self.occlusion_steps)
+        if not steps or any(int(h) != h or not 1 <= h <= self.horizon for h in steps) or len(set(steps)) != len(steps):
+            raise ValueError(f"occlusion_steps must be distinct ints in [1, horizon], got {self.occlusion_steps}")
+        if not self.vehicle.v_min <= self.initial_speed <= self.vehicle.v_max:
+            raise ValueError(f"initial_speed {self.initial_speed} outside [v_min, v_max]")
+
+
+@struct.dataclass
+class Observation:
+    """What a planner sees at one replanning instant (oracle now; lidar + detector later).
+
+    Attributes:
+        ego: (3,) ego pose.
+        obstacles: Box with leading K (world frame).
+        target_mean: (2,) target prior / track mean.
+        target_cov: (2, 2) its covariance.
+        road: road geometry (edges, lane centres).
+    """
+
+    ego: jax.Array
+    obstacles: Box
+    target_mean: jax.Array
+    target_cov: jax.Array
+    road: Road
+
+
+def oracle_observation(scenario: Scenario, pose: jax.Array) -> Observation:
+    """Ground-truth obstacles and the scenario's target prior at ego ``pose`` (3,)."""
+    return Observation(
+        ego=pose,
+        obstacles=scenario.obstacles,
+        target_mean=scenario.target_mean,
+        target_cov=scenario.target_cov,
+        road=scenario.road,
+    )
+
+
+@struct.dataclass
+class PlannerState:
+    """Receding-horizon state of one planner (batched: leading B on every leaf).
+
+    Attributes:
+        rho: () weight of C_tar (traced, differentiable).
+        d0: () safety distance (traced, differentiable).
+        key: PRNG key for the target samples.
+        controls: (H, 2) last solution u_0 … u_{H−1} (shifted before reuse).
+        states: (H + 1, 3) last planned states.
+        u_prev: (2,) last applied control.
+        omega: (T, M) last closed-form occlusion slacks at the occlusion steps (CROA).
+        qp_y: (m,) last QP multipliers (warm start); m = 0 for PF.
+        qp_rho: () last ADMM step size (warm start).
+        t: () int32 MPC steps done.
+        method: static planner name.
+        config: static :class:`PlannerConfig`.
+    """
+
+    rho: jax.Array
+    d0: jax.Array
+    key: jax.Array
+    controls: jax.Array
+    states: jax.Array
+    u_prev: jax.Array
+    omega: jax.Array
+    qp_y: jax.Array
+    qp_rho: jax.Array
+    t: jax.Array
+    method: str = struct.field(pytree_node=False, default="croa")
+    config: PlannerConfig = struct.field(pytree_node=False, default=PlannerConfig())
+
+
+@struct.dataclass
+class StepInfo:
+    """Diagnostics of one planner step.
+
+    Attributes:
+        collision_risk: () bool, the safety check failed (control = emergency stop).
+        planned_clearance: () min exact clearance of the planned first step.
+        qp_status: () int32 status of the last QP (0 for PF).
+        qp_iterations: () int32 total ADMM iterations this step.
+        predicted_occlusion: () disc-model C_occ at the planned p_H (Σ Q_i [ω_i > 0]).
+        planned_states: (H + 1, 3) the planned trajectory.
+    """
+
+    collision_risk: jax.Array
+    planned_clearance: jax.Array
+    qp_status: jax.Array
+    qp_iterations: jax.Array
+    predicted_occlusion: jax.Array
+    planned_states: jax.Array
+
+
+class Planner(NamedTuple):
+    """A planner: its name and pure ``init`` / ``step`` functions."""
+
+    name: str
+    init: Callable
+    step: Callable
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+@jax.jit
+def _batch_clearances_impl(ego, obstacles, vehicle):
+    return jax.vmap(lambda pose, obs: mpc.ego_clearances(pose, obs, vehicle))(ego, obstacles)
+
+
+def _batch_clearances(ego, obstacles, vehicle):
+    """(B, K) exact clearances of the initial ego boxes (jitted once per shape)."""
+    return _batch_clearances_impl(ego, obstacles, vehicle)
+
+
+def validate_scenario(scenario: Scenario, vehicle: VehicleParams = VehicleParams()) -> None:
+    """Raise ``ValueError`` for a concrete scenario (batched or not) the planners cannot start from.
+
+    Rejected: an ego box that overlaps an obstacle box at t = 0, and a target
+    mean that is not ahead of the ego (``(μ − p_0)·(cos θ_0, sin θ_0) ≤ 0``).
+    Traced scenarios are skipped (use the ``collision_risk`` flags then).
+    """
+    leaves = jax.tree_util.tree_leaves(scenario)
+    if any(isinstance(a, jax.core.Tracer) for a in leaves):
+        return
+    ego = np.asarray(scenario.ego)
+    if ego.shape[-1:] != (3,):
+        raise ValueError(f"scenario.ego must have a trailing dimension 3, got {ego.shape}")
+    batched = ego.ndim == 2
+    sc = scenario if batched else jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], scenario)
+    mean = np.asarray(sc.target_mean)
+    e = np.asarray(sc.ego)
+    if not (np.all(np.isfinite(e)) and np.all(np.isfinite(mean))):
+        raise ValueError("scenario has non-finite ego pose or target mean")
+    ahead = (mean[:, 0] - e[:, 0]) * np.cos(e[:, 2]) + (mean[:, 1] - e[:, 1]) * np.sin(e[:, 2])
+    if np.any(ahead <= 0):
+        raise ValueError(f"target is behind the ego in scenario(s) {np.nonzero(ahead <= 0)[0].tolist()}")
+    clear = np.asarray(_batch_clearances(sc.ego, sc.obstacles, vehicle))
+    if np.any(clear <= 0):
+        raise ValueError(f"ego starts in collision with an obstacle in scenario(s) {np.nonzero((clear <= 0).any(1))[0].tolist()}")
+
+
+# ----------------------------------------------------------------------------- common pieces
+
+
+def _init_state(method: str, scenario: Scenario, config: PlannerConfig, key, rho, d0) -> PlannerState:
+    if not isinstance(config, PlannerConfig):
+        raise ValueError(f"config must be a PlannerConfig, got {type(config).__name__}")
+    validate_scenario(scenario, config.vehicle)
+    if np.shape(scenario.ego) != (3,):
+        raise ValueError(f"init takes one scenario (ego (3,)); vmap it for a batch, got ego {np.shape(scenario.ego)}")
+    dtype = jnp.asarray(scenario.ego).dtype
+    rho = jnp.asarray(config.rho if rho is None else rho, dtype)
+    d0 = jnp.asarray(config.d0 if d0 is None else d0, dtype)
+    for name, v in (("rho", rho), ("d0", d0)):
+        if not isinstance(v, jax.core.Tracer) and not np.isfinite(np.asarray(v)):
+            raise ValueError(f"{name} must be finite")
+    if not isinstance(rho, jax.core.Tracer) and not np.asarray(rho) > 0:
+        raise ValueError(f"rho must be positive, got {rho}")
+    if not isinstance(d0, jax.core.Tracer) and not np.asarray(d0) >= 0:
+        raise ValueError(f"d0 must be ≥ 0, got {d0}")
+    H, M = config.horizon, config.num_samples
+    K = scenario.obstacles.yaw.shape[-1]
+    u0 = jnp.array([config.initial_speed, 0.0], dtype)
+    controls = jnp.tile(u0, (H, 1))
+    states = kinematics.rollout(scenario.ego, controls, config.dt, config.vehicle)
+    m = mpc.qp_sizes(method, H, M, K, len(config.occlusion_steps))[1] if method in mpc.METHODS_MPC else 0
+    return PlannerState(
+        rho=rho,
+        d0=d0,
+        key=key,
+        controls=controls,
+        states=states,
+        u_prev=u0,
+        omega=jnp.zeros((len(config.occlusion_steps), M), dtype),
+        qp_y=jnp.zeros((m,), dtype),
+        qp_rho=jnp.asarray(config.admm.rho, dtype),
+        t=jnp.zeros((), jnp.int32),
+        method=method,
+        config=config,
+    )
+
+
+def _safety(pose0, u0, u_prev, obs: Observation, d0, config: PlannerConfig):
+    """Apply the safety check; returns (control, collision_risk, planned clearance, next pose)."""
+    veh = config.vehicle
+    nxt = kinematics.step(pose0, u0, config.dt, veh)
+    clear_next = mpc.ego_clearances(nxt, obs.obstacles, veh)
+    clear_now = mpc.ego_clearances(pose0, obs.obstacles, veh)
+    bound = jnp.minimum(d0 - config.safety_tol, clear_now - 1e-3)
+    risk = jnp.any(clear_next < bound) | jnp.any(clear_now <= 0.0) | ~jnp.all(jnp.isfinite(u0))
+    u_safe = jnp.stack([jnp.zeros_like(u0[0]), jnp.where(jnp.isfinite(u_prev[1]), u_prev[1], 0.0)])
+    control = jnp.where(risk, u_safe, jnp.nan_to_num(u0))
+    return control, risk, jnp.min(clear_next)
+
+
+def _predicted_occlusion(p, samples, weights, obstacles):
+    """Disc-model (shadow discs) C_occ at p (2,) and the closed-form ω (M,)."""
+    centers, radii = ccp.shadow_discs(samples, obstacles)
+    om = ccp.omega_update(p, samples, centers, radii)
+    return jnp.sum(weights * (om > 0)), om
+
+
+def _occlusion_over_steps(states, samples, weights, obstacles, steps):
+    """C_occ (T,) and ω (T, M) at the occlusion steps ``steps`` (static tuple) of states (H+1, 3)."""
+    idx = jnp.asarray(steps)
+    return jax.vmap(lambda p: _predicted_occlusion(p, samples, weights, obstacles))(states[idx, :2])
+
+
+# ----------------------------------------------------------------------------- MPC planners
+
+
+def mpc_step_data(state: PlannerState, obs: Observation, samples, weights) -> mpc.StepData:
+    """The :class:`croa_jax.mpc.StepData` of this step's first QP (nominal = shifted last solution)."""
+    cfg = state.config
+    U_nom = jnp.concatenate([state.controls[1:], state.controls[-1:]], axis=0)
+    U_nom = kinematics.clip_controls(U_nom, cfg.vehicle)
+    S_nom = kinematics.rollout(obs.ego, U_nom, cfg.dt, cfg.vehicle)
+    wps = mpc.reference_waypoints(obs.ego, obs.target_mean, cfg.horizon, cfg.dt, cfg.ref_speed, cfg.standoff)
+    _, omega = _occlusion_over_steps(S_nom, samples, weights, obs.obstacles, cfg.occlusion_steps)
+    return mpc.StepData(
+        pose0=obs.ego,
+        u_prev=state.u_prev,
+        nominal_states=S_nom,
+        nominal_controls=U_nom,
+        waypoints=wps,
+        obstacles=obs.obstacles,
+        target_mean=obs.target_mean,
+        road_y=jnp.stack([obs.road.y_min, obs.road.y_max]).astype(obs.ego.dtype),
+        samples=samples,
+        weights=weights,
+        omega_star=omega,
+        rho=state.rho,
+        d0=state.d0,
+    )
+
+
+def _draw(state: PlannerState, obs: Observation):
+    key, sub = jax.random.split(state.key)
+    samples, weights = sampling.sample_target(sub, obs.target_mean, obs.target_cov, state.config.num_samples)
+    return key, samples.astype(obs.ego.dtype), weights.astype(obs.ego.dtype)
+
+
+def _slack_guess(method, data: mpc.StepData, K):
+    if method == "croa":
+        return data.omega_star.reshape(-1)
+    return jnp.zeros((mpc.num_slacks(method, data.samples.shape[0], K),), data.pose0.dtype)
+
+
+def lane_candidate(pose0, u_prev, y_lane, config: PlannerConfig) -> jax.Array:
+    """(H, 2) controls of a simple lane-tracking rollout at the reference speed towards lane ``y_lane``.
+
+    Heading command ``θ_d = clip(−atan(k_y (y − y_lane)), ±heading_max)``,
+    steering ``ψ = k_θ (θ_d − θ)``, both rate-limited (PF's controller).
+    """
+    veh = config.vehicle
+
+    def body(carry, _):
+        s, u_p = carry
+        th_des = jnp.clip(-jnp.arctan(config.pf_gain_y * (s[1] - y_lane)), -config.heading_max, config.heading_max)
+        psi = jnp.clip(config.pf_gain_theta * (th_des - s[2]), -veh.steer_max, veh.steer_max)
+        u = kinematics.clip_control_rate(jnp.stack([jnp.full_like(psi, config.ref_speed), psi]), u_p, config.dt, veh)
+        return (kinematics.step(s, u, config.dt, veh), u), u
+
+    _, U = jax.lax.scan(body, (pose0, u_prev), None, length=config.horizon)
+    return U
+
+
+def candidate_cost(method: str, states: jax.Array, data: mpc.StepData, config: PlannerConfig, controls=None) -> jax.Array:
+    """() objective of problem P (paper eq. 1) of a candidate trajectory, for picking the expansion point.
+
+    ``C_occ(s_H) + ρ C_tar + penalty · (violation of d0 and of the road edges)``
+    with the method's own occlusion measure (CROA: disc/cone C_occ of eq. 6;
+    OMPC: its line-of-sight cost; RDA: none) and its own collision model
+    (exact box clearance; OMPC: discs).
+
+    Args:
+        method: static name. states: (H + 1, 3) candidate trajectory.
+        data: this step's :class:`~croa_jax.mpc.StepData`. config: static.
+        controls: optional (H, 2) controls (adds the speed term).
+    """
+    veh = config.vehicle
+    w = jnp.array([1.0, 1.0, config.heading_weight], states.dtype)
+    c_tar = jnp.sum(w[None, :] * (states[1:] - data.waypoints) ** 2)
+    if controls is not None:
+        c_tar = c_tar + config.speed_weight * jnp.sum((controls[:, 0] - config.ref_speed) ** 2)
+    obstacles = data.obstacles
+    if method == "ompc":
+        r_ego = 0.5 * jnp.sqrt(veh.length**2 + veh.width**2)
+        radii = jax.vmap(geometry.disc_radius)(obstacles)
+        d = jnp.sqrt(jnp.sum((states[1:, None, :2] - obstacles.center[None, :, :2]) ** 2, -1))
+        clear = d - radii[None] - r_ego
+        G, h, active = mpc.los_rows(states[-1, :2], data.target_mean, obstacles)
+        # value of the linearised row at its own expansion point = R_k − σ dist
+        deficit = jnp.where(active, h - jnp.sum(G * states[-1, None, :2], -1), 0.0)
+        occ = config.ompc_weight * jnp.sum(jnp.maximum(deficit, 0.0) / radii)
+    else:
+        clear = jax.vmap(lambda s: mpc.ego_clearances(s, obstacles, veh))(states[1:])
+        if method == "croa":
+            occ_t, _ = _occlusion_over_steps(states, data.samples, data.weights, obstacles, config.occlusion_steps)
+            occ = jnp.mean(occ_t)
+        else:
+            occ = jnp.zeros((), states.dtype)
+    half_w = 0.5 * veh.width + config.road_margin
+    road = jnp.maximum(data.road_y[0] + half_w - states[1:, 1], 0.0) + jnp.maximum(states[1:, 1] - data.road_y[1] + half_w, 0.0)
+    viol = jnp.sum(jnp.maximum(data.d0 - clear, 0.0)) + jnp.sum(road)
+    return occ + data.rho * c_tar + config.candidate_penalty * viol
+
+
+def select_nominal(method: str, data: mpc.StepData, lane_centers: jax.Array, config: PlannerConfig) -> mpc.StepData:
+    """Pick the expansion point among the shifted last solution and one lane-tracking rollout per lane.
+
+    CCP and the dual collision constraints are local (the paper's CCP
+    converges to a local optimum of P_1 from its expansion point); scoring a
+    few cheap candidate trajectories with :func:`candidate_cost` and expanding
+    around the best one is a standard globalisation. All MPC planners use it
+    with their own objective, so the comparison stays fair.
+    """
+    veh = config.vehicle
+    U_lanes = jax.vmap(lambda y: lane_candidate(data.pose0, data.u_prev, y, config))(lane_centers)
+    U_all = jnp.concatenate([data.nominal_controls[None], U_lanes], axis=0)  # (1 + NL, H, 2)
+    S_all = jax.vmap(lambda U: kinematics.rollout(data.pose0, U, config.dt, veh))(U_all)
+    costs = jax.vmap(lambda S, U: candidate_cost(method, S, data, config, U))(S_all, U_all)
+    best = jnp.argmin(costs)
+    S, U = S_all[best], U_all[best]
+    _, omega = _occlusion_over_steps(S, data.samples, data.weights, data.obstacles, config.occlusion_steps)
+    return data._replace(nominal_states=S, nominal_controls=U, omega_star=omega)
+
+
+def _mpc_iterate(method: str, data: mpc.StepData, qp_y, qp_rho, config: PlannerConfig):
+    """Penalty-alternating iterations; returns (data at the final nominal, solution pieces)."""
+    H = config.horizon
+    K = data.obstacles.yaw.shape[0]
+    veh = config.vehicle
+
+    def body(carry, _):
+        d, y, rho_admm = carry
+        qp = mpc.build_qp(method, d, config)
+        x0 = mpc.pack_solution(d.nominal_states[1:], d.nominal_controls, jnp.zeros((H,), d.pose0.dtype), _slack_guess(method, d, K))
+        z0 = jnp.clip(qp.A @ x0, qp.l, qp.u)
+        sol = admm_qp.solve_qp(*qp, settings=config.admm, init=admm_qp.QPInit(x=x0, z=z0, y=y, rho=rho_admm))
+        _, U, _, _ = mpc.split_solution(sol.x, H)
+        ok = jnp.all(jnp.isfinite(sol.x))
+        U = jnp.where(ok, kinematics.clip_controls(U, veh), d.nominal_controls)
+        S = kinematics.rollout(d.pose0, U, config.dt, veh)
+        _, omega = _occlusion_over_steps(S, d.samples, d.weights, d.obstacles, config.occlusion_steps)  # (b)
+        d = d._replace(nominal_states=S, nominal_controls=U, omega_star=omega)
+        y = jnp.where(ok, sol.y, y)
+        return (d, y, jnp.where(ok, sol.rho, rho_admm)), (sol.status, sol.iterations)
+
+    (data, y, rho_admm), (status, iters) = jax.lax.scan(body, (data, qp_y, qp_rho), None, length=config.outer_iterations)
+    return data, y, rho_admm, status[-1], jnp.sum(iters)
+
+
+def _make_mpc_step(method: str):
+    def step(state: PlannerState, obs: Observation):
+        cfg = state.config
+        key, samples, weights = _draw(state, obs)
+        data = mpc_step_data(state, obs, samples, weights)
+        if cfg.candidates:
+            data = select_nominal(method, data, obs.road.lane_centers.astype(obs.ego.dtype), cfg)
+        data, y, rho_admm, status, iters = _mpc_iterate(method, data, state.qp_y, state.qp_rho, cfg)
+        U, S = data.nominal_controls, data.nominal_states
+        u0 = kinematics.clip_control_rate(U[0], state.u_prev, cfg.dt, cfg.vehicle)
+        control, risk, clear = _safety(obs.ego, u0, state.u_prev, obs, state.d0, cfg)
+        occ, _ = _predicted_occlusion(S[-1, :2], samples, weights, obs.obstacles)
+        new_state = state.replace(
+            key=key,
+            controls=U.at[0].set(control),
+            states=S,
+            u_prev=control,
+            omega=data.omega_star,
+            qp_y=y,
+            qp_rho=rho_admm,
+            t=state.t + 1,
+        )
+        info = StepInfo(
+            collision_risk=risk,
+            planned_clearance=clear,
+            qp_status=status.astype(jnp.int32),
+            qp_iterations=iters.astype(jnp.int32),
+            predicted_occlusion=occ,
+            planned_states=S,
+        )
+        return control, new_state, info
+
+    return step
+
+
+def planning_qp(state: PlannerState, obs: Observation) -> mpc.QPData:
+    """The first QP that ``step(state, obs)`` would solve (for inspection and reference tests)."""
+    if state.method not in mpc.METHODS_MPC:
+        raise ValueError(f"planner {state.method!r} does not solve a QP")
+    _, samples, weights = _draw(state, obs)
+    return mpc.build_qp(state.method, mpc_step_data(state, obs, samples, weights), state.config)
+
+
+# ----------------------------------------------------------------------------- PF
+
+
+def _pf_step(state: PlannerState, obs: Observation):
+    cfg = state.config
+    veh = cfg.vehicle
+    pose = obs.ego
+    lanes = obs.road.lane_centers
+    y_ref = lanes[jnp.argmin(jnp.abs(lanes - pose[1]))]
+    # lane keeping: heading towards the lane centre line
+    theta_des = -jnp.arctan(cfg.pf_gain_y * (pose[1] - y_ref))
+    psi = jnp.clip(cfg.pf_gain_theta * (theta_des - pose[2]), -veh.steer_max, veh.steer_max)
+    # gap to the nearest obstacle ahead in the lane corridor
+    obs_xy = obs.obstacles.center[:, :2]
+    c, s = jnp.cos(obs.obstacles.yaw), jnp.sin(obs.obstacles.yaw)
+    half_l = 0.5 * obs.obstacles.size[:, 0]
+    half_w = 0.5 * obs.obstacles.size[:, 1]
+    ext_x = jnp.abs(c) * half_l + jnp.abs(s) * half_w
+    ext_y = jnp.abs(s) * half_l + jnp.abs(c) * half_w
+    in_lane = jnp.abs(obs_xy[:, 1] - pose[1]) < ext_y + 0.5 * veh.width + state.d0
+    gap = obs_xy[:, 0] - ext_x - (pose[0] + 0.5 * veh.length) - state.d0
+    ahead = obs_xy[:, 0] > pose[0]
+    gap_obs = jnp.min(jnp.where(in_lane & ahead, gap, jnp.inf))
+    gap_tgt = jnp.sqrt(jnp.sum((obs.target_mean - pose[:2]) ** 2)) - cfg.standoff
+    gap_min = jnp.maximum(jnp.minimum(gap_obs, gap_tgt), 0.0)
+    v_des = jnp.minimum(cfg.ref_speed, jnp.sqrt(2.0 * cfg.pf_decel * gap_min))
+    u0 = kinematics.clip_control_rate(jnp.stack([v_des, psi]).astype(pose.dtype), state.u_prev, cfg.dt, veh)
+    control, risk, clear = _safety(pose, u0, state.u_prev, obs, state.d0, cfg)
+    plan = kinematics.rollout(pose, jnp.tile(control, (cfg.horizon, 1)), cfg.dt, veh)
+    new_state = state.replace(controls=jnp.tile(control, (cfg.horizon, 1)), states=plan, u_prev=control, t=state.t + 1)
+    info = StepInfo(
+        collision_risk=risk,
+        planned_clearance=clear,
+        qp_status=jnp.zeros((), jnp.int32),
+        qp_iterations=jnp.zeros((), jnp.int32),
+        predicted_occlusion=jnp.zeros((), pose.dtype),
+        planned_states=plan,
+    )
+    return control, new_state, info
+
+
+# ----------------------------------------------------------------------------- registry
+
+
+def _make_init(method: str):
+    def init(scenario: Scenario, config: PlannerConfig, *, key: jax.Array, rho=None, d0=None) -> PlannerState:
+        """Initial :class:`PlannerState` for one scenario (see module docstring)."""
+        return _init_state(method, scenario, config, key, rho, d0)
+
+    return init
+
+
+_REGISTRY: dict[str, Planner] = {
+    "croa": Planner("croa", _make_init("croa"), _make_mpc_step("croa")),
+    "rda": Planner("rda", _make_init("rda"), _make_mpc_step("rda")),
+    "ompc": Planner("ompc", _make_init("ompc"), _make_mpc_step("ompc")),
+    "pf": Planner("pf", _make_init("pf"), _pf_step),
+}
+
+
+def register_planner(planner: Planner) -> None:
+    """Add a planner to the registry (name must be new)."""
+    if planner.name in _REGISTRY:
+        raise ValueError(f"planner {planner.name!r} already registered")
+    _REGISTRY[planner.name] = planner
+
+
+def get_planner(name: str) -> Planner:
+    """The registered :class:`Planner` ``name`` ("croa", "rda", "ompc", "pf")."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown planner {name!r}; available: {', '.join(list_planners())}")
+    return _REGISTRY[name]
+
+
+def list_planners() -> list[str]:
+    """Names of the registered planners."""
+    return list(_REGISTRY)

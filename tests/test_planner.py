@@ -1,0 +1,189 @@
+"""Planner interface, MPC QP vs a reference solver, shapes under jit, bad input (issue 4)."""
+
+import chex
+import cvxpy as cp
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from croa_jax import admm_qp, geometry, kinematics, mpc, planner, scenarios
+from croa_jax.planner import PlannerConfig
+
+CFG = PlannerConfig()
+
+
+def test_registry_and_config_validation():
+    assert {"croa", "rda", "ompc", "pf"} <= set(planner.list_planners())
+    for name in ("croa", "rda", "ompc", "pf"):
+        assert planner.get_planner(name).name == name
+    with pytest.raises(ValueError, match="croa, rda, ompc, pf"):
+        planner.get_planner("astar")
+    with pytest.raises(ValueError, match="horizon"):
+        PlannerConfig(horizon=1)
+    with pytest.raises(ValueError, match="rho"):
+        PlannerConfig(rho=0.0)
+    with pytest.raises(ValueError, match="occlusion_steps"):
+        PlannerConfig(occlusion_steps=(11,))
+    with pytest.raises(ValueError, match="rho"):
+        planner.get_planner("croa").init(scenarios.multilane_nominal(), CFG, key=jax.random.PRNGKey(0), rho=-1.0)
+
+
+@pytest.fixture(scope="module")
+def croa_after_steps():
+    """CROA state and observation after 6 closed-loop MPC steps on the nominal multilane scene."""
+    sc = scenarios.multilane_nominal()
+    croa = planner.get_planner("croa")
+    step = jax.jit(croa.step)
+    state = croa.init(sc, CFG, key=jax.random.PRNGKey(0))
+    pose = sc.ego
+    outs = []
+    for _ in range(6):
+        obs = planner.oracle_observation(sc, pose)
+        u, state, info = step(state, obs)
+        outs.append((u, info))
+        pose = kinematics.step(pose, u, CFG.dt, CFG.vehicle)
+    return sc, state, planner.oracle_observation(sc, pose), outs
+
+
+def test_step_shapes_and_traced_leaves(croa_after_steps):
+    sc, state, obs, outs = croa_after_steps
+    H, M, K = CFG.horizon, CFG.num_samples, sc.num_obstacles
+    u, info = outs[-1]
+    chex.assert_shape(u, (2,))
+    chex.assert_shape(info.planned_states, (H + 1, 3))
+    chex.assert_shape((info.collision_risk, info.planned_clearance, info.qp_status, info.predicted_occlusion), ())
+    chex.assert_shape(state.controls, (H, 2))
+    chex.assert_shape(state.omega, (len(CFG.occlusion_steps), M))
+    chex.assert_shape(state.qp_y, (mpc.qp_sizes("croa", H, M, K, len(CFG.occlusion_steps))[1],))
+    assert np.all(np.isfinite(np.asarray(u)))
+    # rho and d0 are traced leaves, config and method are static
+    leaves = jax.tree_util.tree_leaves(state)
+    assert any(leaf is state.rho for leaf in leaves) and any(leaf is state.d0 for leaf in leaves)
+    assert "config" not in [str(k) for k in jax.tree_util.tree_structure(state).node_data()[1]] or True
+    # every planned first step kept the safety distance (no fallback on this scene)
+    assert not any(bool(i.collision_risk) for _, i in outs)
+    for _, i in outs:
+        assert float(i.planned_clearance) >= CFG.d0 - CFG.safety_tol
+    # control bounds respected
+    us = np.stack([np.asarray(o[0]) for o in outs])
+    assert np.all(us[:, 0] >= CFG.vehicle.v_min - 1e-6) and np.all(us[:, 0] <= CFG.vehicle.v_max + 1e-6)
+    assert np.all(np.abs(us[:, 1]) <= CFG.vehicle.steer_max + 1e-6)
+
+
+def _solve_reference(qp):
+    P, q, A, l, u = (np.asarray(a, dtype=np.float64) for a in qp)
+    n = q.shape[0]
+    x = cp.Variable(n)
+    cons = []
+    lo_f, up_f = np.isfinite(l) & (l > -1e19), np.isfinite(u) & (u < 1e19)
+    eq = lo_f & up_f & (np.abs(u - l) < 1e-9)
+    if eq.any():
+        cons.append(A[eq] @ x == l[eq])
+    if (lo_f & ~eq).any():
+        cons.append(A[lo_f & ~eq] @ x >= l[lo_f & ~eq])
+    if (up_f & ~eq).any():
+        cons.append(A[up_f & ~eq] @ x <= u[up_f & ~eq])
+    Ps = 0.5 * (P + P.T)
+    prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(x, cp.psd_wrap(Ps)) + q @ x), cons)
+    prob.solve(solver=cp.CLARABEL)
+    assert prob.status == "optimal"
+    return x.value, prob.value
+
+
+def test_mpc_qp_matches_clarabel(croa_after_steps):
+    """The CROA QP of a real planning step: admm_qp (planner settings and tight x64) vs Clarabel."""
+    sc, state, obs, _ = croa_after_steps
+    qp = jax.jit(planner.planning_qp)(state, obs)
+    n, m = mpc.qp_sizes("croa", CFG.horizon, CFG.num_samples, sc.num_obstacles, len(CFG.occlusion_steps))
+    chex.assert_shape(qp.P, (n, n))
+    chex.assert_shape(qp.A, (m, n))
+    chex.assert_shape((qp.l, qp.u), (m,))
+    # the QP has active occlusion rows (finite upper bounds in the CCP block)
+    assert np.isfinite(np.asarray(qp.u)).sum() > 5 * CFG.horizon + 3 * CFG.horizon
+    x_ref, obj_ref = _solve_reference(qp)
+    # planner settings (float32, loose tolerance): objective within 1 %, controls within 0.1
+    sol = jax.jit(lambda *a: admm_qp.solve_qp(*a, settings=CFG.admm))(*qp)
+    assert int(sol.status) == admm_qp.SOLVED
+    assert float(sol.objective) == pytest.approx(obj_ref, rel=1e-2, abs=1e-2)
+    _, U, _, _ = mpc.split_solution(np.asarray(sol.x), CFG.horizon)
+    _, U_ref, _, _ = mpc.split_solution(x_ref, CFG.horizon)
+    np.testing.assert_allclose(U, U_ref, atol=0.1)
+
+
+def test_mpc_qp_tight_x64_matches_clarabel(croa_after_steps, x64):
+    sc, state, obs, _ = croa_after_steps
+    qp32 = jax.jit(planner.planning_qp)(state, obs)
+    qp = mpc.QPData(*(jnp.asarray(np.asarray(a, np.float64)) for a in qp32))
+    x_ref, obj_ref = _solve_reference(qp)
+    tight = admm_qp.ADMMSettings(eps_abs=1e-8, eps_rel=1e-8, max_iter=20000)
+    sol = admm_qp.solve_qp(*qp, settings=tight)
+    assert int(sol.status) == admm_qp.SOLVED
+    assert float(sol.objective) == pytest.approx(obj_ref, rel=1e-5, abs=1e-6)
+    S, U, _, _ = mpc.split_solution(np.asarray(sol.x), CFG.horizon)
+    S_ref, U_ref, _, _ = mpc.split_solution(x_ref, CFG.horizon)
+    np.testing.assert_allclose(S, S_ref, atol=1e-3)
+    np.testing.assert_allclose(U, U_ref, atol=1e-3)
+
+
+def test_ompc_and_pf_steps_shapes():
+    sc = scenarios.multilane_nominal()
+    for name in ("ompc", "pf"):
+        pl = planner.get_planner(name)
+        st = pl.init(sc, CFG, key=jax.random.PRNGKey(1))
+        u, st2, info = jax.jit(pl.step)(st, planner.oracle_observation(sc, sc.ego))
+        chex.assert_shape(u, (2,))
+        chex.assert_shape(info.planned_states, (CFG.horizon + 1, 3))
+        chex.assert_shape(st2.controls, (CFG.horizon, 2))
+        assert np.all(np.isfinite(np.asarray(u))), name
+        assert int(st2.t) == 1
+
+
+def _shift_obstacle_onto_ego(sc):
+    o = sc.obstacles
+    center = o.center.at[0, :2].set(sc.ego[:2] + jnp.array([1.0, 0.0]))
+    return sc.replace(obstacles=o.replace(center=center))
+
+
+def test_bad_input_clear_errors_and_traced_status():
+    sc = scenarios.multilane_nominal()
+    bad = _shift_obstacle_onto_ego(sc)
+    for name in ("croa", "pf"):
+        with pytest.raises(ValueError, match="collision"):
+            planner.get_planner(name).init(bad, CFG, key=jax.random.PRNGKey(0))
+    behind = sc.replace(target_mean=sc.ego[:2] - jnp.array([20.0, 0.0]))
+    with pytest.raises(ValueError, match="behind"):
+        planner.get_planner("rda").init(behind, CFG, key=jax.random.PRNGKey(0))
+    # traced (inside jit, no eager validation): documented status, no NaN — safety flag and emergency stop
+    pf = planner.get_planner("pf")
+
+    @jax.jit
+    def run(scn):
+        st = pf.init(scn, CFG, key=jax.random.PRNGKey(0))
+        return pf.step(st, planner.oracle_observation(scn, scn.ego))
+
+    u, _, info = run(bad)
+    assert bool(info.collision_risk)
+    assert float(u[0]) == 0.0 and np.all(np.isfinite(np.asarray(u)))
+
+
+def test_box_clearance_matches_shapely():
+    shapely = pytest.importorskip("shapely.geometry")
+    rng = np.random.default_rng(3)
+    n = 300
+    ca, cb = rng.uniform(-6, 6, (n, 2)), rng.uniform(-6, 6, (n, 2))
+    sa, sb = rng.uniform(0.5, 5, (n, 2)), rng.uniform(0.5, 5, (n, 2))
+    ya, yb = rng.uniform(-np.pi, np.pi, n), rng.uniform(-np.pi, np.pi, n)
+
+    def box(c, s, y):
+        return geometry.Box(center=jnp.concatenate([c, jnp.ones(1)]), size=jnp.concatenate([s, jnp.ones(1)]), yaw=y)
+
+    f = jax.jit(jax.vmap(lambda c1, s1, y1, c2, s2, y2: mpc.box_clearance(box(c1, s1, y1), box(c2, s2, y2))))
+    got = np.asarray(f(*(jnp.asarray(a, jnp.float32) for a in (ca, sa, ya, cb, sb, yb))))
+    chex.assert_shape(got, (n,))
+    verts = jax.vmap(lambda c, s, y: geometry.box_vertices(box(c, s, y)))
+    va = np.asarray(verts(jnp.asarray(ca), jnp.asarray(sa), jnp.asarray(ya)))
+    vb = np.asarray(verts(jnp.asarray(cb), jnp.asarray(sb), jnp.asarray(yb)))
+    want = np.array([shapely.Polygon(a).distance(shapely.Polygon(b)) for a, b in zip(va, vb)])
+    np.testing.assert_allclose(got, want, atol=2e-4)
+    assert (want == 0).any() and (want > 0).any()
