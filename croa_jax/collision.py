@@ -45,8 +45,11 @@ nᵀp``). ``σ`` is linearised in θ at the nominal pose with the derivative of
 the ego vertex that is active there (the vertex minimising ``nᵀx``), giving
 ``a·s ≤ c``. The θ-linearisation error is bounded by ``r Δθ²/2`` (r the ego's
 circumradius) when the active vertex is unique, and by
-``2 max(half) |Δθ| + r Δθ²/2`` when two vertices tie (an ego face parallel to
-the separating face), see :func:`linearisation_error_bound`.
+``2 max(half) |Δθ| + r Δθ²/2`` near a tie of two vertices (an ego face
+parallel to the separating face: at an exact tie the slope is taken as 0, so
+the error is ``max(half)|Δθ|`` on both sides), see
+:func:`linearisation_error_bound`. Planners should keep θ close to the
+nominal heading (trust region) or add that bound to ``d0``.
 
 All functions are written for one pair and batched with ``jax.vmap``; see
 :func:`pairwise_distances` and :func:`collision_halfspaces` for the
@@ -77,6 +80,7 @@ class CollisionSettings:
         qp: settings of the distance QP (``None``: eps 1e-8 in float64, 2e-6
             in float32, ``check_every=10``).
         touch_tol: distances below this (m) use the SAT direction for the
+            duals, and only overlaps deeper than this count as penetrating
             duals (the direction ``(x − y)/d`` is ill-conditioned there).
     """
 
@@ -108,10 +112,10 @@ class BoxDistance(NamedTuple):
         lam: (4,) dual of box_b's polytope ``H y ≤ h``.
         mu: (4,) dual of box_a's polytope ``G x ≤ g``.
         penetrating: () bool, the footprints overlap with positive depth.
-        point_a: (2,) closest point on box_a (support point along −n if
-            penetrating).
-        point_b: (2,) closest point on box_b (support point along n if
-            penetrating).
+        point_a: (2,) closest point on box_a (if penetrating: the vertex of
+            box_a furthest along −n).
+        point_b: (2,) closest point on box_b (if penetrating: the vertex of
+            box_b furthest along n).
         status: () int32, the QP status (``admm_qp.SOLVED`` ...;
             ``SOLVED`` for ``method="exact"``).
         signed_distance: () ``−λᵀh − μᵀg``: the distance, or minus the
@@ -238,28 +242,37 @@ def box_distance(box_a: Box, box_b: Box, settings: Optional[CollisionSettings] =
     box_a = Box(center=ca - shift, size=jnp.asarray(box_a.size, dtype), yaw=jnp.asarray(box_a.yaw, dtype))
     box_b = Box(center=cb - shift, size=jnp.asarray(box_b.size, dtype), yaw=jnp.asarray(box_b.yaw, dtype))
 
+    n_sat, gap = _sat_axis(box_a, box_b)
+    # Overlapping / touching pairs take their duals from the SAT axis; their
+    # QP (whose minimiser would not be unique) is replaced by one with box_b
+    # moved 1 m clear along −n, so that every QP of a vmapped batch is well
+    # posed and converges fast. Its result is not used.
+    qp_ok = gap > settings.touch_tol
+    away = jnp.where(qp_ok, 0.0, jnp.maximum(-gap, 0.0) + 1.0)
+    shift_b = jnp.concatenate([-away * n_sat, jnp.zeros((1,), dtype)])
+    box_b_qp = Box(center=box_b.center + shift_b, size=box_b.size, yaw=box_b.yaw)
     if settings.method == "qp":
-        xa, yb, status = _closest_points_qp(box_a, box_b, settings.qp_for(dtype))
+        xa, yb, status = _closest_points_qp(box_a, box_b_qp, settings.qp_for(dtype))
     else:
-        xa, yb, status = _closest_points_exact(box_a, box_b)
+        xa, yb, status = _closest_points_exact(box_a, box_b_qp)
     G, g = box_polytope(box_a)
     H, h = box_polytope(box_b)
-    n_sat, gap = _sat_axis(box_a, box_b)
     diff = xa - yb
     d_pts = jnp.sqrt(jnp.sum(diff**2))
-    use_pts = (gap > 0) & (d_pts > settings.touch_tol)
+    use_pts = qp_ok & (d_pts > settings.touch_tol)
     n = jnp.where(use_pts, diff / jnp.where(use_pts, d_pts, 1.0), n_sat)
     lam = _face_duals(H, n)
     mu = _face_duals(G, -n)
     signed = -lam @ h - mu @ g
-    penetrating = gap < 0
+    penetrating = gap < -settings.touch_tol
     distance = jnp.maximum(jnp.where(gap > 0, signed, 0.0), 0.0)
     # support points along the SAT axis when the boxes overlap
     va, vb = box_vertices(box_a), box_vertices(box_b)
     sa = va[jnp.argmin(va @ n)]
     sb = vb[jnp.argmax(vb @ n)]
-    point_a = jnp.where(penetrating, sa, xa)
-    point_b = jnp.where(penetrating, sb, yb)
+    xt, yt, _ = _closest_points_exact(box_a, box_b)  # touching: contact points
+    point_a = jnp.where(qp_ok, xa, jnp.where(penetrating, sa, xt))
+    point_b = jnp.where(qp_ok, yb, jnp.where(penetrating, sb, yt))
     return BoxDistance(
         distance=distance,
         lam=lam,
@@ -272,12 +285,21 @@ def box_distance(box_a: Box, box_b: Box, settings: Optional[CollisionSettings] =
     )
 
 
-def ego_support(n: jax.Array, theta: jax.Array, vehicle: VehicleParams):
+TIE_EPS = 0.05  # |nᵀR e_i| below this counts as an active-vertex tie (≈ 3°)
+
+
+def ego_support(n: jax.Array, theta: jax.Array, vehicle: VehicleParams, tie_eps: float = TIE_EPS):
     """Ego support σ(n, θ) = Σ_i half_i |nᵀR(θ)e_i| and its θ-derivative.
 
     ``σ`` is ``max_{x ∈ ego} (−n)ᵀ(x − p)``: how far the ego body reaches from
     its centre ``p`` towards ``−n``. The derivative is the one of the active
-    vertex (the ego vertex minimising ``nᵀx``); at ties it is one-sided.
+    vertex (the ego vertex minimising ``nᵀx``): ``half_i sign(p_i) p_i'`` with
+    ``p_i = nᵀR e_i``. Near a tie (an ego face parallel to the separating
+    face, ``|p_i| < tie_eps``, the common case of cars parked along the road)
+    σ has a convex kink and no single slope is safe on both sides; there
+    ``sign(p_i)`` is replaced by ``p_i / tie_eps`` (slope 0 at an exact tie),
+    which halves the worst first-order error and keeps the linearisation
+    continuous in the nominal pose.
 
     Args:
         n: (2,) direction (unit).
@@ -294,8 +316,8 @@ def ego_support(n: jax.Array, theta: jax.Array, vehicle: VehicleParams):
     e2 = jnp.stack([-s, c])
     p1, p2 = n @ e1, n @ e2  # nᵀR e_i
     dp1, dp2 = n @ e2, -(n @ e1)  # ∂/∂θ of nᵀR e_i
-    s1 = jnp.where(p1 >= 0, 1.0, -1.0)
-    s2 = jnp.where(p2 >= 0, 1.0, -1.0)
+    s1 = jnp.clip(p1 / tie_eps, -1.0, 1.0)
+    s2 = jnp.clip(p2 / tie_eps, -1.0, 1.0)
     sigma = half[0] * jnp.abs(p1) + half[1] * jnp.abs(p2)
     dsigma = half[0] * s1 * dp1 + half[1] * s2 * dp2
     return sigma, dsigma
@@ -354,7 +376,10 @@ def linearisation_error_bound(dtheta, vehicle: VehicleParams, tie: bool = True):
         tie: allow an active-vertex tie (ego face parallel to ``n``).
 
     Returns:
-        (...) bound in metres: ``r Δθ²/2`` (+ ``2 max(half)|Δθ|`` with ties).
+        (...) bound in metres: ``r Δθ²/2`` when the active vertex is unique
+        (``|nᵀR e_i| ≥ TIE_EPS`` at θ₀ and no sign change of ``nᵀR e_i``
+        up to θ); with ties add ``2 max(half)|Δθ|`` (at an exact tie the
+        smoothed slope makes it ``max(half)|Δθ|``).
     """
     half = 0.5 * np.array([vehicle.length, vehicle.width])
     r = float(np.hypot(*half))
