@@ -81,8 +81,11 @@ PLANS: dict[str, Plan] = {
                      ["--batch", "1", "64", "256", "--repeats", "5"],
                      timeout_quick=90, timeout_device=60,
                      doc="SECOND detector inference / training (issue 6)"),
-    "planner": Plan("bench_planner", ["--quick"], [], ["--device"],
-                    timeout_quick=150, timeout_device=90,
+    "planner": Plan("bench_planner",
+                    ["--methods", "croa", "--throughput-methods", "croa", "--batches", "1,64", "--repeats", "3"], [],
+                    ["--methods", "croa", "--throughput-methods", "croa", "--batches", "1,64,1024,4096",
+                     "--repeats", "5"],
+                    timeout_quick=240, timeout_full=1800, timeout_device=180,
                     doc="CROA / RDA / OMPC / PF planner step (issue 4)"),
     "tuning": Plan("bench_tuning", ["--batch", "64", "--time-limit", "0.3", "--repeats", "1"], [],
                    ["--batch", "64", "--repeats", "2"],
@@ -103,6 +106,16 @@ PLANS: dict[str, Plan] = {
 # On the accelerator the issue-9 goals come first (QP, planner, lidar, evaluation), so that a time budget
 # that runs out cuts the secondary figures.
 DEVICE_ORDER = ("lidar", "admm_qp", "planner", "evaluation", "detector", "tuning", "collision")
+
+
+def default_extra_args(mode: str) -> dict:
+    """Arguments that depend on the checkout: without shipped detector weights (croa_jax/weights/ not
+    trained yet) the detector benchmark times random weights and the evaluation uses oracle perception
+    (its entries then say ``oracle`` and no detector-perception goal is judged on them)."""
+    weights = ROOT / "croa_jax" / "weights" / "second_small.msgpack"
+    if weights.exists():
+        return {}
+    return {"detector": ["--random-weights"], "evaluation": ["--perception", "oracle"]}
 
 
 def ordered_plans(mode: str) -> list:
@@ -131,6 +144,7 @@ class Goal:
     threshold: float
     unit: str
     note: str = ""
+    field: str = "value"  # or "ratio" (times better than the entry's reference)
 
 
 ISSUE9_GOALS: tuple[Goal, ...] = (
@@ -140,21 +154,21 @@ ISSUE9_GOALS: tuple[Goal, ...] = (
     Goal("qp_cpu_vs_cvxpy", "ADMM QP: ≥ 20× the cvxpy + OSQP path (CPU)",
          "cpu", r"^admm_qp.*vs_cvxpy.*(speedup|ratio)", ">=", 20.0, "x"),
     Goal("qp_gpu_rate", "ADMM QP: ≥ 1e5 planner QPs/s (H100)",
-         "gpu", r"^admm_qp.*(qps_per_s|solves_per_s)", ">=", 1e5, "QPs/s"),
+         "gpu", r"^admm_qp.*(qps_per_s|solves_per_s)|^profile/qp_", ">=", 1e5, "QPs/s"),
     Goal("planner_cpu_latency", "CROA planner: ≤ 10 ms per step, single scenario (CPU)",
-         "cpu", r"^planner.*step_ms.*croa", "<=", 10.0, "ms"),
+         "cpu", r"^planner_step_ms/croa$", "<=", 10.0, "ms"),
     Goal("planner_gpu_rate", "CROA planner: ≥ 1e5 scenario-steps/s batched (H100)",
-         "gpu", r"^planner.*steps_per_s.*croa", ">=", 1e5, "scenario-steps/s"),
+         "gpu", r"^planner_throughput/croa/B=|^profile/planner_", ">=", 1e5, "scenario-steps/s"),
     Goal("planner_cpu_vs_cvxpy", "CROA planner: ≥ 20× faster than the cvxpy formulation (CPU)",
-         "cpu", r"^planner.*vs_cvxpy.*croa|^planner.*croa.*vs_cvxpy", ">=", 20.0, "x"),
+         "cpu", r"^planner_step_ms/croa$", ">=", 20.0, "x", field="ratio"),
     Goal("lidar_cpu_rate", "Lidar: ≥ 25 M rays/s per scene (CPU, default multilane scan, boxes backend)",
          "cpu", r"^lidar_multilane_rays_per_s/boxes$", ">=", 2.5e7, "rays/s"),
     Goal("lidar_gpu_rate", "Lidar: ≥ 1e10 rays/s summed over a batch of scenes (H100)",
          "gpu", r"^lidar_rays_per_s/boxes/", ">=", 1e10, "rays/s"),
     Goal("eval_cpu_wall", "Evaluation: default README run (4 methods × 20 runs, detector) ≤ 5 min (CPU)",
-         "cpu", r"^evaluate_wall_s \(4 methods x 20 runs", "<=", 300.0, "s"),
+         "cpu", r"^evaluate_wall_s \(4 methods x 20 runs, detector", "<=", 300.0, "s"),
     Goal("eval_gpu_wall", "Evaluation: 1,000 runs × 4 methods ≤ 2 min (H100)",
-         "gpu", r"^evaluate_wall_s \(4 methods x 1000 runs", "<=", 120.0, "s"),
+         "gpu", r"^evaluate_wall_s \(4 methods x 1000 runs, detector", "<=", 120.0, "s"),
     Goal("multi_gpu_scaling", "Evaluation/tuning sharded: ≥ 1.8× on 2 GPUs",
          "multi-gpu", r"^evaluate_.*scaling_2gpu", ">=", 1.8, "x"),
 )
@@ -177,6 +191,11 @@ def check_goal(goal: Goal, entries: list) -> dict:
         elif kind != goal.kind:
             continue
         if re.search(goal.pattern, str(e.get("name", ""))):
+            if goal.field != "value":
+                if not isinstance(e.get(goal.field), (int, float)):
+                    continue
+                cands.append((float(e[goal.field]), e))
+                continue
             v = float(e["value"])
             if e.get("unit") in common.TIME_UNITS and goal.unit in common.TIME_UNITS:
                 v = v * common.TIME_UNITS[e["unit"]] / common.TIME_UNITS[goal.unit]
@@ -268,6 +287,8 @@ def run_module(plan: Plan, mode: str, machine: str, log_dir: Path | None = None,
         entries.append(common.error_entry(f"{name}: failed", f"{reason}: {last[-300:]}", machine, module=name,
                                           wall_s=wall, partial_entries=len(raw)))
         cut = plan.timeout_entry.get(mode)
+        if cut and "--perception" in argv[:-1]:
+            cut = (cut[0].replace("detector", argv[argv.index("--perception") + 1]), cut[1])
         if timed_out and cut and not any(e["name"] == cut[0] for e in entries):
             entries.append(common.normalize_entry(
                 {"name": cut[0], "value": wall, "unit": "s", "reference": "lower bound: cut off at the runner's limit",
@@ -282,8 +303,8 @@ def run_module(plan: Plan, mode: str, machine: str, log_dir: Path | None = None,
 def profile_command(spec: str, out_dir) -> list:
     """argv of :mod:`benchmarks.profile_stage` for ``spec`` = ``stage[:B[:solver[:notrace]]]``."""
     parts = spec.split(":")
-    if parts[0] not in ("planner", "evaluation") or len(parts) > 4:
-        raise ValueError(f"bad --profile spec {spec!r}; use stage[:B[:solver[:notrace]]] with stage planner|evaluation")
+    if parts[0] not in ("planner", "qp", "evaluation") or len(parts) > 4:
+        raise ValueError(f"bad --profile spec {spec!r}; use stage[:B[:solver[:notrace]]], stage planner|qp|evaluation")
     cmd = [sys.executable, "-m", "benchmarks.profile_stage", "--stage", parts[0], "--out", str(out_dir)]
     if len(parts) > 1 and parts[1]:
         cmd += ["--batch", str(int(parts[1]))]
@@ -342,27 +363,41 @@ def detect_machine(device: bool) -> str:
 
 
 def run_all(mode: str, only: list | None, machine: str, log_dir: Path | None, budget_s: float | None = None,
-            extra: dict | None = None, progress=print) -> tuple[list, list]:
-    """Run the selected modules in order; (entries, per-module meta)."""
+            extra: dict | None = None, progress=print, profiles: list | None = None, profile_out=None,
+            profile_after: str = "planner") -> tuple[list, list]:
+    """Run the selected modules in order, the ``profiles`` specs right after ``profile_after``.
+
+    With ``budget_s``, nothing starts once the budget is spent (an entry says so) and each
+    step's limit is cut to what is left. Returns (entries, per-step meta).
+    """
     entries, metas = [], []
     t_start = time.perf_counter()
+    steps = []
     for key, plan in ordered_plans(mode):
-        if only and key not in only and plan.module not in only:
-            continue
-        if plan.argv(mode) is None:
-            continue
-        timeout = plan.timeout(mode)
+        if (not only or key in only or plan.module in only) and plan.argv(mode) is not None:
+            steps.append(("module", key, plan))
+        if key == profile_after:
+            steps += [("profile", spec, None) for spec in (profiles or [])]
+    if profiles and not any(s[0] == "profile" for s in steps):
+        steps += [("profile", spec, None) for spec in profiles]
+
+    for kind, key, plan in steps:
+        label = plan.module if plan is not None else f"profile {key}"
+        timeout = plan.timeout(mode) if plan is not None else 300.0
         if budget_s is not None:
             left = budget_s - (time.perf_counter() - t_start)
             if left < 15:
-                entries.append(common.error_entry(f"{plan.module}: not run", "runner time budget spent", machine,
-                                                  module=plan.module))
-                metas.append({"module": plan.module, "status": "skipped (budget)"})
+                entries.append(common.error_entry(f"{label}: not run", "runner time budget spent", machine,
+                                                  module=label))
+                metas.append({"module": label, "status": "skipped (budget)"})
                 continue
             timeout = min(timeout, left)
-        progress(f"[bench] {plan.module} ({mode}, limit {timeout:.0f} s) ...")
-        e, m = run_module(plan, mode, machine, log_dir, timeout=timeout, extra_args=(extra or {}).get(key))
-        progress(f"[bench] {plan.module}: {m['status']} in {m.get('wall_s', 0):.1f} s, {len(e)} entries")
+        progress(f"[bench] {label} ({mode}, limit {timeout:.0f} s) ...")
+        if kind == "module":
+            e, m = run_module(plan, mode, machine, log_dir, timeout=timeout, extra_args=(extra or {}).get(key))
+        else:
+            e, m = run_profile(key, profile_out or ".", machine, mode == "device", timeout=timeout)
+        progress(f"[bench] {label}: {m['status']} in {m.get('wall_s', 0):.1f} s, {len(e)} entries")
         entries += e
         metas.append(m)
     return entries, metas
@@ -453,12 +488,10 @@ def run(args) -> int:
     load_start = load_average()
     machine = detect_machine(args.device)
     print(f"[bench] machine: {machine}; load average {load_start}", flush=True)
+    profiles = [x.strip() for x in args.profile.split(",") if x.strip()]
     entries, metas = run_all(mode, only, machine, args.logs, args.budget_s,
-                             progress=lambda s: print(s, flush=True))
-    for spec in [x for x in args.profile.split(",") if x.strip()]:
-        e, m = run_profile(spec.strip(), args.profile_out or out.parent, machine, args.device)
-        entries += e
-        metas.append(m)
+                             extra=default_extra_args(mode), progress=lambda s: print(s, flush=True),
+                             profiles=profiles, profile_out=args.profile_out or out.parent)
     meta = {"mode": mode, "machine": machine, "started_utc": started, "load_start": load_start,
             "load_end": load_average(), "wall_s": time.perf_counter() - t0, "only": only, "modules": metas,
             "python": sys.version.split()[0], "argv": sys.argv[1:]}

@@ -18,6 +18,8 @@ Stages:
 * ``planner``: one CROA MPC step (``get_planner("croa").step``) vmapped over B
   jittered multilane scenarios with oracle observations — the QP-heavy stage
   inside every closed loop.
+* ``qp``: the first CROA QP of B jittered multilane scenarios, solved cold by
+  :func:`croa_jax.admm_qp.solve_qp` (planner settings), ``jit(vmap)``.
 * ``evaluation``: the closed loop of one method (lidar + detector + tracker +
   planner) for B runs and a short time limit, through
   :func:`croa_jax.evaluation.evaluate` (compiled by a warm-up call first).
@@ -122,6 +124,31 @@ def _planner_stage(batch: int, linear_solver: str | None = None):
     return fn, (state, obs), batch, "scenario-steps/s"
 
 
+def _qp_stage(batch: int, linear_solver: str | None = None):
+    """B planner-sized QPs (the first CROA QP of B jittered multilane scenarios), solved cold, batched."""
+    import dataclasses
+
+    from croa_jax import admm_qp
+    from croa_jax import planner as P
+    from croa_jax import scenarios
+
+    sc = scenarios.get_scenario("multilane")(jax.random.PRNGKey(0), batch)
+    pl = P.get_planner("croa")
+    cfg = P.PlannerConfig()
+    settings = cfg.admm if not linear_solver else dataclasses.replace(cfg.admm, linear_solver=linear_solver)
+    keys = jax.random.split(jax.random.PRNGKey(1), batch)
+    state = jax.jit(jax.vmap(lambda s, k: pl.init(s, cfg, key=k)))(sc, keys)
+    obs = jax.vmap(P.oracle_observation)(sc, sc.ego)
+    qp = jax.jit(jax.vmap(P.planning_qp))(state, obs)
+
+    def one(P_, q, A, l, u):
+        sol = admm_qp.solve_qp(P_, q, A, l, u, settings)
+        return sol.x, sol.iterations, sol.status
+
+    fn = jax.jit(jax.vmap(one))
+    return fn, tuple(qp), batch, "QPs/s"
+
+
 def _evaluation_stage(batch: int, time_limit: float):
     from croa_jax import evaluation as E
 
@@ -135,7 +162,7 @@ def _evaluation_stage(batch: int, time_limit: float):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--stage", choices=["planner", "evaluation"], default="planner")
+    p.add_argument("--stage", choices=["planner", "qp", "evaluation"], default="planner")
     p.add_argument("--batch", type=int, default=1024)
     p.add_argument("--steps", type=int, default=3, help="traced calls")
     p.add_argument("--repeats", type=int, default=5, help="timed calls (median)")
@@ -151,8 +178,11 @@ def main(argv=None) -> int:
     machine = common.machine_label()
     summary = {"stage": args.stage, "batch": args.batch, "machine": machine, "tag": tag}
     hlo_path = out / f"{tag}.hlo.txt"
-    if args.stage == "planner":
-        fn, fargs, units, unit = _planner_stage(args.batch, args.linear_solver or None)
+    if args.stage in ("planner", "qp"):
+        stage_fn = _planner_stage if args.stage == "planner" else _qp_stage
+        fn, fargs, units, unit = stage_fn(args.batch, args.linear_solver or None)
+        summary["qp_shape"] = None if args.stage == "planner" else {"n": int(fargs[1].shape[-1]),
+                                                                     "m": int(fargs[3].shape[-1])}
         summary["linear_solver"] = args.linear_solver or "planner default"
         t0 = time.perf_counter()
         compiled = fn.lower(*fargs).compile()
@@ -169,11 +199,12 @@ def main(argv=None) -> int:
             summary["cost_analysis"] = {"error": str(err)}
         call = lambda: compiled(*fargs)  # noqa: E731
         try:
-            info = call()[2]
-            it = np.asarray(info.qp_iterations)
+            res = call()
+            it, st = (res[2].qp_iterations, res[2].qp_status) if args.stage == "planner" else (res[1], res[2])
+            it = np.asarray(it)
             summary["qp_iterations"] = {"mean": float(it.mean()), "max": int(it.max())}
             summary["qp_status_counts"] = {str(k): int(v) for k, v in
-                                           zip(*np.unique(np.asarray(info.qp_status), return_counts=True))}
+                                           zip(*np.unique(np.asarray(st), return_counts=True))}
         except Exception as err:  # noqa: BLE001 - diagnostics only
             summary["qp_iterations"] = {"error": str(err)}
     else:
@@ -207,7 +238,7 @@ def main(argv=None) -> int:
         hlo_path.unlink()
     (out / f"profile_{tag}.json").write_text(json.dumps(summary, indent=1, default=str))
     extra = {"median_s": t.median_s, "compile_s": summary.get("compile_s", summary.get("compile_and_first_run_s"))}
-    for k in ("linear_solver", "qp_iterations"):
+    for k in ("linear_solver", "qp_iterations", "qp_shape"):
         if k in summary:
             extra[k] = summary[k]
     common.emit(common.make_entry(f"profile/{tag}", summary["rate"], unit, machine=machine, **extra))

@@ -149,6 +149,10 @@ def test_check_goal_best_value_machine_kind_and_status():
     g2 = next(g for g in runner.ISSUE9_GOALS if g.key == "eval_cpu_wall")
     r2 = runner.check_goal(g2, [_e("evaluate_wall_s (4 methods x 20 runs, detector, 1024 pts/ring)", 6.0, "min")])
     assert r2["status"] == "missed" and r2["value"] == pytest.approx(360.0)
+    # a goal on the ratio to the reference (CROA step vs cvxpy)
+    g3 = next(g for g in runner.ISSUE9_GOALS if g.key == "planner_cpu_vs_cvxpy")
+    r3 = runner.check_goal(g3, [_e("planner_step_ms/croa", 20.0, "ms", reference="cvxpy", reference_value=200.0)])
+    assert r3["status"] == "missed" and r3["value"] == pytest.approx(10.0) and r3["shortfall"] == pytest.approx(2.0)
     # an error entry never counts as a measurement
     err = common.error_entry("bench_lidar: failed", "boom", MACHINE_GPU)
     assert runner.check_goal(g, [err])["status"] == "not measured"
