@@ -13,7 +13,21 @@ import importlib
 import sys
 
 # subcommand name -> (module implementing add_arguments/run, one-line help)
-SUBCOMMANDS: dict[str, tuple[str, str]] = {}
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "evaluate": (
+        "croa_jax.evaluation",
+        "run the paper's experiment: CROA vs OMPC, RDA, PF with lidar + detector in the loop (Table 1, Fig. 5)",
+    ),
+    "tune": ("croa_jax.tuning", "tune rho and d0 by gradient through the closed-loop planner"),
+    "bench": ("croa_jax.bench", "run the benchmark suite (source checkout) and write its report"),
+}
+# subcommands whose module parses its own arguments: name -> (module with main(argv), help)
+PASSTHROUGH: dict[str, tuple[str, str]] = {
+    "train-detector": (
+        "croa_jax.train_detector",
+        "train the SECOND-style detector on scans from random layouts (see --help of the subcommand)",
+    ),
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -34,11 +48,21 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text, description=help_text)
         module.add_arguments(p)
         p.set_defaults(_module=module)
+    for name, (_, help_text) in PASSTHROUGH.items():
+        sub.add_parser(name, help=help_text, add_help=False)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``croa-jax`` console script."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in PASSTHROUGH:
+        module = importlib.import_module(PASSTHROUGH[argv[0]][0])
+        try:
+            return int(module.main(argv[1:]) or 0)
+        except ValueError as err:
+            print(f"croa-jax {argv[0]}: error: {err}", file=sys.stderr)
+            return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

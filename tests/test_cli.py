@@ -17,7 +17,7 @@ def test_help_lists_every_subcommand(capsys):
         assert exit_.code == 0
     out = capsys.readouterr().out
     assert "croa-jax" in out
-    for name in cli.SUBCOMMANDS:
+    for name in [*cli.SUBCOMMANDS, *cli.PASSTHROUGH]:
         assert name in out
 
 
