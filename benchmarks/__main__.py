@@ -24,6 +24,7 @@ plots from saved result files).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import re
@@ -67,8 +68,8 @@ class Plan:
 
 # Order: short ones first, the evaluation (longest) last.
 PLANS: dict[str, Plan] = {
-    "admm_qp": Plan("bench_admm_qp", ["--quick"], [], ["--device"],
-                    timeout_quick=120, timeout_device=90,
+    "admm_qp": Plan("bench_admm_qp", ["--quick"], [], [["--batch", "256"], ["--batch", "4096"]],
+                    timeout_quick=150, timeout_device=150,
                     doc="ADMM QP vs OSQP / Clarabel / cvxpy+OSQP (issue 3)"),
     "collision": Plan("bench_collision", ["--quick"], [], ["--device"],
                       timeout_quick=60, timeout_device=45,
@@ -149,12 +150,12 @@ class Goal:
 
 ISSUE9_GOALS: tuple[Goal, ...] = (
     Goal("qp_cpu_vs_osqp", "ADMM QP: batched warm-started planner QPs/s ≥ OSQP sequential solve-only (CPU)",
-         "cpu", r"^admm_qp.*vs_osqp.*(speedup|ratio)", ">=", 1.0, "x",
-         "ratio of ADMM batched QPs/s to OSQP's sequential solve-only QPs/s at matching accuracy"),
+         "cpu", r"^admm_qp/planner_[^/]*/batched_warm", ">=", 1.0, "x",
+         "ratio of ADMM batched QPs/s to OSQP's sequential solve-only QPs/s at matching accuracy", field="ratio"),
     Goal("qp_cpu_vs_cvxpy", "ADMM QP: ≥ 20× the cvxpy + OSQP path (CPU)",
-         "cpu", r"^admm_qp.*vs_cvxpy.*(speedup|ratio)", ">=", 20.0, "x"),
+         "cpu", r"^admm_qp/planner_[^/]*/vs_cvxpy", ">=", 20.0, "x", field="ratio"),
     Goal("qp_gpu_rate", "ADMM QP: ≥ 1e5 planner QPs/s (H100)",
-         "gpu", r"^admm_qp.*(qps_per_s|solves_per_s)|^profile/qp_", ">=", 1e5, "QPs/s"),
+         "gpu", r"^admm_qp/planner_[^/]*/batched_(warm|cold)|^profile/qp_", ">=", 1e5, "QPs/s"),
     Goal("planner_cpu_latency", "CROA planner: ≤ 10 ms per step, single scenario (CPU)",
          "cpu", r"^planner_step_ms/croa$", "<=", 10.0, "ms"),
     Goal("planner_gpu_rate", "CROA planner: ≥ 1e5 scenario-steps/s batched (H100)",
@@ -241,10 +242,30 @@ def _child_env(device: bool) -> dict:
 
 
 def run_module(plan: Plan, mode: str, machine: str, log_dir: Path | None = None, timeout: float | None = None,
-               extra_args: list | None = None) -> tuple[list, dict]:
+               extra_args: list | None = None, log_suffix: str = "") -> tuple[list, dict]:
     """Run one module in a subprocess; (entries, meta). Never raises for a failing module."""
     name = plan.module
-    argv = list(plan.argv(mode) or []) + list(extra_args or [])
+    argv = plan.argv(mode) or []
+    if argv and isinstance(argv[0], (list, tuple)):  # a sweep: one run per argument list, names tagged B=
+        entries, metas = [], []
+        t0 = time.perf_counter()
+        for i, a in enumerate(argv):
+            left = (timeout if timeout is not None else plan.timeout(mode)) - (time.perf_counter() - t0)
+            if left < 10:
+                entries.append(common.error_entry(f"{name}: sweep {a} not run", "module time limit spent", machine,
+                                                  module=name))
+                continue
+            sub = dataclasses.replace(plan, quick=list(a), full=list(a), device=list(a))
+            e, m = run_module(sub, mode, machine, log_dir, timeout=left, extra_args=extra_args, log_suffix=f".{i}")
+            for x in e:
+                b = x.get("batch")
+                if b is not None and "B=" not in x["name"]:
+                    x["name"] = f"{x['name']}/B={b}"
+            entries += e
+            metas.append(m)
+        status = "ok" if all(m["status"] == "ok" for m in metas) else "error"
+        return entries, {"module": name, "sweep": metas, "status": status, "wall_s": time.perf_counter() - t0}
+    argv = list(argv) + list(extra_args or [])
     timeout = plan.timeout(mode) if timeout is None else timeout
     meta = {"module": name, "argv": argv, "timeout_s": timeout}
     path = BENCH_DIR / f"{name}.py"
@@ -270,7 +291,7 @@ def run_module(plan: Plan, mode: str, machine: str, log_dir: Path | None = None,
     meta.update(wall_s=wall, returncode=proc.returncode, timed_out=timed_out)
     if log_dir is not None:
         log_dir.mkdir(parents=True, exist_ok=True)
-        (log_dir / f"{name}.{mode}.log").write_text(f"$ {' '.join(cmd)}\n--- stdout\n{out}\n--- stderr\n{err}\n")
+        (log_dir / f"{name}.{mode}{log_suffix}.log").write_text(f"$ {' '.join(cmd)}\n--- stdout\n{out}\n--- stderr\n{err}\n")
     raw, infos = common.parse_lines(out or "")
     entries = []
     for r in raw:

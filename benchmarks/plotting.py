@@ -57,6 +57,8 @@ def curves(entries: list) -> dict:
             continue
         mach = _short_machine(e.get("machine", ""))
         b = _batch_of(name)
+        if b is None and isinstance(e.get("batch"), int):
+            b = e["batch"]
         if name.startswith("lidar_rays_per_s/") and b is not None:
             out["lidar"].setdefault((mach, _series_name(name)), []).append((b, v))
         elif name.startswith("planner") and b is not None:

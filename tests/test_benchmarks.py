@@ -191,7 +191,7 @@ def fake_bench(tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "ROOT", tmp_path)
     monkeypatch.setattr(runner, "BENCH_DIR", pkg)
     plans = {
-        "ok": runner.Plan("bench_ok", ["--quick"], [], ["--device"]),
+        "ok": runner.Plan("bench_ok", ["--quick"], [], [["--device", "1"], ["--device", "2"]]),
         "crash": runner.Plan("bench_crash", [], [], []),
         "hang": runner.Plan("bench_hang", [], [], [], timeout_quick=3,
                             timeout_entry={"quick": ("evaluate_wall_s (hang)", "<= 2 s")}),
@@ -233,7 +233,8 @@ def test_runner_end_to_end_is_robust(fake_bench, tmp_path):
     assert (tmp_path / "logs" / "bench_crash.quick.log").exists()
     # --only picks modules; an unknown one is a clear error
     rc = runner.main(["--device", "--only", "ok", "--out", str(out), "--no-plots"])
-    assert rc == 0 and all(e["argv"] == ["--device"] for e in json.loads(out.read_text()) if "argv" in e)
+    dev = json.loads(out.read_text())
+    assert rc == 0 and [e["argv"] for e in dev] == [["--device", "1"]] * 2 + [["--device", "2"]] * 2  # a sweep
     with pytest.raises(ValueError, match="unknown benchmark"):
         runner.main(["--only", "nope", "--out", str(out)])
 
