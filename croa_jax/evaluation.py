@@ -1396,6 +1396,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--points-per-ring", type=int, default=None,
                         help="lidar azimuth resolution (default: 1024; the sensor default is 2048)")
     parser.add_argument("--max-batch", type=int, default=100, help="most runs in one batched call (default: 100)")
+    parser.add_argument("--detector-weights", default=None,
+                        help="path prefix of other detector weights (<prefix>.msgpack/.json as written by "
+                             "croa_jax.second.save_weights); default: the shipped weights")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -1424,8 +1427,14 @@ def run(args) -> int:
         raise ValueError(f"--runs must be a positive integer, got {args.runs}")
     out = check_output_dir(args.out)
     cfg = config_from_args(args)
+    detector = None
+    if getattr(args, "detector_weights", None):
+        from croa_jax import second
+
+        detector = make_detector(*second.load_weights(str(args.detector_weights)))  # ValueError if missing
     t0 = time.perf_counter()
-    result = evaluate(jax.random.PRNGKey(args.seed), methods, args.runs, cfg, progress=not args.no_progress)
+    result = evaluate(jax.random.PRNGKey(args.seed), methods, args.runs, cfg, detector=detector,
+                      progress=not args.no_progress)
     summary = summarize(result, cfg, seed=args.seed)
     wall = time.perf_counter() - t0
     payload = {
@@ -1450,9 +1459,26 @@ def run(args) -> int:
         "config": cfg.to_dict(),
         "machine": machine_info(),
         "devices_used": result["devices"],
+        "detector_weights": getattr(args, "detector_weights", None) or "shipped (croa_jax/weights)",
         "wall_time_s": wall,
     }
     print(format_table(summary, int(args.runs), cfg.perception, cfg.ap_mode))
     names = write_outputs(out, payload, result, summary, plots=not args.no_plots)
     print(f"wrote {', '.join(names)} to {out} in {wall:.1f} s")
     return 0
+
+
+def main(argv=None) -> int:
+    """``python -m croa_jax.evaluation [...]``: the same as ``croa-jax evaluate [...]``."""
+    parser = argparse.ArgumentParser(prog="croa-jax evaluate", description="The paper's evaluation (issue 7).")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return int(run(args) or 0)
+    except ValueError as err:
+        print(f"croa-jax evaluate: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
