@@ -1,0 +1,257 @@
+"""Benchmark of croa_jax.admm_qp against OSQP (issue 3 / issue 9 goals).
+
+Prints one JSON line per measurement:
+{name, machine, value, unit, reference, reference_value, ratio, goal, met}.
+
+Problems:
+* ``random``: n = 40, m = 60 (20 equality rows), as in issue 3's measured facts.
+* ``planner``: an MPC-shaped QP (SPEC §4): H = 10 steps of a linearised
+  kinematic car, variables (s_1..s_H, u_0..u_{H-1}) (n = 50), dynamics as
+  equality rows, control / road bounds and H × K = 60 collision half-spaces
+  (m = 150). Warm-started solves re-solve a slightly perturbed problem (the
+  next MPC step) from the previous solution.
+
+Usage: python benchmarks/bench_admm_qp.py [--batch 256] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from croa_jax.admm_qp import ADMMSettings, QPInit, SOLVED, solve_qp
+
+
+def machine() -> str:
+    dev = jax.devices()[0]
+    return f"{platform.node()} {os.cpu_count()}cpu {dev.platform}:{getattr(dev, 'device_kind', '')}"
+
+
+def emit(name, value, unit, reference=None, reference_value=None, goal=None, met=None, **extra):
+    ratio = None
+    if reference_value not in (None, 0) and value is not None:
+        ratio = float(value) / float(reference_value)
+    rec = dict(name=name, machine=machine(), value=value, unit=unit, reference=reference,
+               reference_value=reference_value, ratio=ratio, goal=goal, met=met)
+    rec.update(extra)
+    print(json.dumps(rec), flush=True)
+
+
+def random_qp(rng, n=40, m=60, n_eq=20):
+    M = rng.normal(size=(n, n))
+    P = M @ M.T / n + 1e-2 * np.eye(n)
+    q = rng.normal(size=n)
+    A = rng.normal(size=(m, n))
+    x0 = rng.normal(size=n)
+    z0 = A @ x0
+    l = z0 - rng.uniform(0, 1, m)
+    u = z0 + rng.uniform(0, 1, m)
+    l[:n_eq] = u[:n_eq] = z0[:n_eq]
+    return P, q, A, l, u
+
+
+def planner_qp(rng, H=10, K=6, dt=0.3, L=2.87, v=5.0):
+    """MPC-shaped QP with variables (s_1..s_H (3 each), u_0..u_{H-1} (2 each))."""
+    ns, nu = 3, 2
+    n = H * (ns + nu)
+    theta = rng.normal(0, 0.05, H)
+    s0 = np.array([0.0, rng.uniform(-1, 1), theta[0]])
+    iS = lambda k: slice(k * ns, (k + 1) * ns)  # s_{k+1}
+    iU = lambda k: slice(H * ns + k * nu, H * ns + (k + 1) * nu)  # u_k
+    rows, lo, hi = [], [], []
+    # dynamics: s_{k+1} − A_k s_k − B_k u_k = c_k (about a nominal v, θ)
+    s_nom = s0.copy()
+    traj = []
+    for k in range(H):
+        th = theta[k]
+        Ak = np.eye(3) + dt * np.array([[0, 0, -v * np.sin(th)], [0, 0, v * np.cos(th)], [0, 0, 0]])
+        Bk = dt * np.array([[np.cos(th), 0], [np.sin(th), 0], [0, v / L]])
+        f = s_nom + dt * np.array([v * np.cos(th), v * np.sin(th), 0.0])
+        ck = f - Ak @ s_nom - Bk @ np.array([v, 0.0])
+        R = np.zeros((ns, n))
+        R[:, iS(k)] = np.eye(ns)
+        if k > 0:
+            R[:, iS(k - 1)] = -Ak
+            rhs = ck
+        else:
+            rhs = ck + Ak @ s0
+        R[:, iU(k)] = -Bk
+        rows.append(R)
+        lo.append(rhs)
+        hi.append(rhs)
+        s_nom = f
+        traj.append(f)
+    # control bounds and road edges
+    Ru = np.zeros((H * nu, n))
+    Ru[:, H * ns:] = np.eye(H * nu)
+    rows.append(Ru)
+    lo.append(np.tile([0.0, -0.5], H))
+    hi.append(np.tile([8.0, 0.5], H))
+    Ry = np.zeros((H, n))
+    for k in range(H):
+        Ry[k, k * ns + 1] = 1.0
+    rows.append(Ry)
+    lo.append(np.full(H, -5.0))
+    hi.append(np.full(H, 5.0))  # |y| ≤ 5 holds on the nominal trajectory (|y0| ≤ 1, small θ)
+    # collision half-spaces a·s ≤ c: mostly inactive, some active; the nominal
+    # trajectory (dynamically feasible with u = (v, 0)) satisfies them, so the QP is feasible
+    Rc = np.zeros((H * K, n))
+    cc = np.zeros(H * K)
+    for k in range(H):
+        for j in range(K):
+            ang = rng.uniform(-np.pi, np.pi)
+            a = np.array([np.cos(ang), np.sin(ang), rng.normal(0, 0.5)])
+            Rc[k * K + j, iS(k)] = a
+            cc[k * K + j] = a @ traj[k] + rng.uniform(0.05, 4.0)
+    rows.append(Rc)
+    lo.append(np.full(H * K, -np.inf))
+    hi.append(cc)
+    A = np.vstack(rows)
+    l = np.concatenate(lo)
+    u = np.concatenate(hi)
+    # cost: track a straight reference at lane centre + control effort
+    y_ref = rng.uniform(-2, 2)
+    Pd = np.zeros(n)
+    q = np.zeros(n)
+    for k in range(H):
+        Pd[k * ns: (k + 1) * ns] = [0.1, 1.0, 0.5]
+        q[k * ns + 1] = -1.0 * y_ref
+        q[k * ns] = -0.1 * (v * dt * (k + 1) + 2.0)
+    Pd[H * ns:] = np.tile([0.1, 1.0], H)
+    q[H * ns::2] = -0.1 * v
+    return np.diag(Pd), q, A, l, u
+
+
+def perturb(rng, qp, scale=0.02):
+    P, q, A, l, u = qp
+    dq = scale * rng.normal(size=q.shape)
+    dl = scale * rng.normal(size=l.shape)
+    du = np.where(l == u, dl, scale * rng.normal(size=u.shape))
+    return P, q + dq, A, l + np.where(np.isfinite(l), dl, 0), u + np.where(np.isfinite(u), du, 0)
+
+
+def osqp_solve_all(qps, eps, warm_from=None):
+    """OSQP sequential: returns (solve-only seconds, setup+solve seconds, solutions)."""
+    import osqp
+    import scipy.sparse as sp
+
+    t_solve, t_total, xs = 0.0, 0.0, []
+    for i, (P, q, A, l, u) in enumerate(qps):
+        t0 = time.perf_counter()
+        prob = osqp.OSQP()
+        prob.setup(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(A), l, u, verbose=False,
+                   eps_abs=eps, eps_rel=eps, polishing=True, max_iter=4000)
+        if warm_from is not None:
+            prob.warm_start(x=warm_from[0][i], y=warm_from[1][i])
+        t1 = time.perf_counter()
+        r = prob.solve()
+        t2 = time.perf_counter()
+        t_solve += t2 - t1
+        t_total += t2 - t0
+        xs.append((r.x, r.y))
+    return t_solve, t_total, xs
+
+
+def cvxpy_time(qps, eps):
+    import cvxpy as cp
+
+    t0 = time.perf_counter()
+    for P, q, A, l, u in qps:
+        x = cp.Variable(len(q))
+        fin_u, fin_l = np.isfinite(u), np.isfinite(l)
+        cons = [A[fin_u] @ x <= u[fin_u], A[fin_l] @ x >= l[fin_l]]
+        cp.Problem(cp.Minimize(0.5 * cp.quad_form(x, cp.psd_wrap(P)) + q @ x), cons).solve(
+            solver=cp.OSQP, eps_abs=eps, eps_rel=eps)
+    return (time.perf_counter() - t0) / len(qps)
+
+
+def timeit(f, *args, reps=3):
+    jax.block_until_ready(f(*args))
+    best = np.inf
+    out = None
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = f(*args)
+        jax.block_until_ready(out)
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def rel_err(x, xr):
+    return float(np.max(np.abs(x - xr)) / max(1.0, np.max(np.abs(xr))))
+
+
+def bench_family(name, make, rng, B, eps, dtype):
+    settings = ADMMSettings(eps_abs=eps, eps_rel=eps)
+    qps = [make(rng) for _ in range(B)]
+    batch = [jnp.asarray(np.stack(a), dtype) for a in zip(*qps)]
+    one = jax.jit(functools.partial(solve_qp, settings=settings))
+    many = jax.jit(jax.vmap(functools.partial(solve_qp, settings=settings)))
+    many_warm = jax.jit(jax.vmap(lambda init, *a: solve_qp(*a, settings=settings, init=init)))
+
+    # single-QP latency (cold), median over a few problems
+    lat = []
+    for i in range(min(B, 20)):
+        t, _ = timeit(one, *[b[i] for b in batch], reps=3)
+        lat.append(t)
+    t_one = float(np.median(lat))
+    # batched cold
+    t_b, sol = timeit(many, *batch)
+    its = np.asarray(sol.iterations)
+    ok = float(np.mean(np.asarray(sol.status) == SOLVED))
+    # OSQP reference (cold, sequential)
+    os_solve, os_total, os_x = osqp_solve_all(qps, eps)
+    err = max(rel_err(np.asarray(sol.x[i], np.float64), os_x[i][0]) for i in range(B))
+    emit(f"admm_qp/{name}/single_latency_cold", t_one * 1e3, "ms", "osqp solve-only per QP",
+         os_solve / B * 1e3, goal="<= 1 ms", met=bool(t_one <= 1e-3), dtype=str(dtype.__name__ if hasattr(dtype, '__name__') else dtype))
+    emit(f"admm_qp/{name}/batched_cold", B / t_b, "QP/s", "osqp sequential solve-only", B / os_solve,
+         goal=">= osqp", met=bool(B / t_b >= B / os_solve), batch=B, iterations_median=float(np.median(its)),
+         iterations_max=int(its.max()), solved_fraction=ok, max_rel_x_err_vs_osqp=err)
+    # warm start: next MPC step = perturbed problem, from the previous solution
+    qps2 = [perturb(rng, qp) for qp in qps]
+    batch2 = [jnp.asarray(np.stack(a), dtype) for a in zip(*qps2)]
+    init = QPInit(sol.x, sol.z, sol.y, sol.rho)
+    t_w, sol_w = timeit(many_warm, init, *batch2)
+    its_w = np.asarray(sol_w.iterations)
+    os_solve_w, os_total_w, os_x_w = osqp_solve_all(qps2, eps, warm_from=([x for x, _ in os_x], [y for _, y in os_x]))
+    err_w = max(rel_err(np.asarray(sol_w.x[i], np.float64), os_x_w[i][0]) for i in range(B))
+    emit(f"admm_qp/{name}/batched_warm", B / t_w, "QP/s", "osqp sequential warm solve-only", B / os_solve_w,
+         goal=">= osqp", met=bool(B / t_w >= B / os_solve_w), batch=B, iterations_median=float(np.median(its_w)),
+         iterations_max=int(its_w.max()), solved_fraction=float(np.mean(np.asarray(sol_w.status) == SOLVED)),
+         max_rel_x_err_vs_osqp=err_w)
+    return qps, t_w
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--eps", type=float, default=1e-4)
+    ap.add_argument("--float64", action="store_true")
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    if args.float64:
+        jax.config.update("jax_enable_x64", True)
+    dtype = jnp.float64 if args.float64 else jnp.float32
+    B = 32 if args.quick else args.batch
+    rng = np.random.default_rng(0)
+    bench_family("random_n40_m60", random_qp, rng, B, args.eps, dtype)
+    qps, t_w = bench_family("planner_n50_m150", planner_qp, rng, B, args.eps, dtype)
+    try:
+        n_cv = min(len(qps), 20)
+        t_cv = cvxpy_time(qps[:n_cv], args.eps)
+        emit("admm_qp/planner_n50_m150/vs_cvxpy_osqp", B / t_w, "QP/s", "cvxpy+osqp per QP (setup included)",
+             1.0 / t_cv, goal=">= 20x", met=bool((B / t_w) * t_cv >= 20))
+    except Exception as e:  # cvxpy optional
+        emit("admm_qp/planner_n50_m150/vs_cvxpy_osqp", None, "QP/s", f"cvxpy unavailable: {e}", None)
+
+
+if __name__ == "__main__":
+    main()
