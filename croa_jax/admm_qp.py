@@ -125,10 +125,12 @@ class ADMMSettings:
             ``None`` → 1e-7 in float64, 1e-4 in float32.
         polish_refine_iter: iterative-refinement steps of those solves.
         differentiation: ``"implicit"`` or ``"unroll"`` (see module doc).
-        linear_solver: ``"inverse"``: form ``K⁻¹`` from the
-            Cholesky factor once per segment, so an iteration is matrix-vector
-            products only (fast on CPU and GPU, batched); ``"cholesky"``: two
-            triangular solves per iteration (default; backward stable).
+        linear_solver: ``"cholesky"`` (default): two triangular solves per
+            iteration with the segment's Cholesky factor (backward stable);
+            ``"inverse"``: form ``K⁻¹`` once per segment so an iteration is
+            matrix-vector products only (faster for one QP on CPU, but less
+            accurate in float32 and slow under ``vmap`` on XLA:CPU, where
+            batched matrix-vector products are poorly lowered).
     """
 
     eps_abs: float = 1e-5

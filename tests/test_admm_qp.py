@@ -39,7 +39,29 @@ def clarabel_solve(P, q, A, l, u):
         bm = np.ones(1)
         cones = [clarabel.NonnegativeConeT(1)]
     sol = clarabel.DefaultSolver(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(Am), bm, cones, s).solve()
-    return np.asarray(sol.x), sol.obj_val, str(sol.status)
+    x = np.asarray(sol.x)
+    if str(sol.status) == "Solved":
+        x = _refine_on_active_set(P, q, A, l, u, x)
+    return x, 0.5 * x @ P @ x + q @ x, str(sol.status)
+
+
+def _refine_on_active_set(P, q, A, l, u, x, tol=1e-7):
+    """Interior-point x is accurate to ~sqrt(gap); re-solve the KKT system on the
+    active set Clarabel found (numpy lstsq) and keep it if feasible and no worse."""
+    z = A @ x
+    up = np.isfinite(u) & (np.abs(z - u) <= tol * np.maximum(1, np.abs(u)))
+    lo = np.isfinite(l) & (np.abs(z - l) <= tol * np.maximum(1, np.abs(l))) & ~up
+    act = up | lo
+    b = np.where(up, u, l)[act]
+    As = A[act]
+    n, k = len(q), int(act.sum())
+    K = np.block([[P, As.T], [As, np.zeros((k, k))]])
+    sol = np.linalg.lstsq(K, np.concatenate([-q, b]), rcond=None)[0]
+    xr = sol[:n]
+    zr = A @ xr
+    feas = np.all(zr <= u + 1e-10 * np.maximum(1, np.abs(u))) and np.all(zr >= l - 1e-10 * np.maximum(1, np.abs(l)))
+    better = 0.5 * xr @ P @ xr + q @ xr <= 0.5 * x @ P @ x + q @ x + 1e-12 * max(1.0, abs(q @ x))
+    return xr if (feas and better and np.all(np.isfinite(xr))) else x
 
 
 def random_qp(rng, n, m, *, singular=False, eq_frac=0.15, inf_frac=0.2):
