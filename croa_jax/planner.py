@@ -41,11 +41,19 @@ overlap an obstacle); otherwise ``info.collision_risk`` is set and the control b
 waived; the steering angle is kept). A non-finite QP solution is rejected the
 same way. Nothing is hidden: the flag is recorded by the rollout.
 
-Default ρ: ``C_occ`` is a probability (reweighted-ℓ1 surrogate ≈ Σ Q_i over
-occluded samples, at most ≈ 1) while ``C_tar`` is a sum of H squared distances
-(m²): moving the horizon end 3 m sideways costs about ``Σ_h (3h/H)² ≈ 35 m²``.
-``rho = 0.02`` makes seeing the whole target worth about 50 m² of tracking
-error, so CROA looks for the view but still heads for the target.
+Default ρ: ``C_occ`` is a probability (the reweighted-ℓ1 surrogate is ≈ Σ Q_i
+over occluded samples, at most ≈ 1) while ``C_tar`` is a sum of H squared
+distances (m²): shifting the horizon end 4 m sideways to look through a gap
+costs about ``Σ_h (4h/H)² ≈ 60 m²`` plus heading terms. ``rho = 0.002`` makes a
+full view worth ≈ 500 m² of tracking error, so CROA leaves the straight line
+for a view (on the nominal multilane scene ρ = 0.005 and 0.02 still pass O0 on
+the right like RDA; 0.002 looks through the O0/O1 gap first). The speed
+term ``speed_weight (v − v_ref)²`` keeps it from parking where the view is good.
+
+Occlusion steps: the paper puts C_occ at the horizon end only. In receding
+horizon that invites procrastination (the plan keeps postponing the lateral
+move to the last steps, and the executed first step never moves); averaging
+C_occ over ``occlusion_steps = (5, 10)`` removes it.
 """
 
 from __future__ import annotations
@@ -95,7 +103,8 @@ class PlannerConfig:
         collision_penalty: ℓ1 weight of the per-step collision slacks (per metre).
         candidates: choose the expansion point among the shifted solution and
             lane-tracking rollouts (:func:`select_nominal`).
-        candidate_penalty: weight of d0 / road violations in :func:`candidate_cost`.
+        candidate_penalty: weight (per metre, in C_tar units) of d0 / road violations in
+            :func:`candidate_cost`.
         safety_tol: tolerance (m) of the safety check.
         pf_gain_y, pf_gain_theta, pf_decel: PF lane-keeping gains and braking
             deceleration (m/s²).
@@ -132,7 +141,7 @@ class PlannerConfig:
     ompc_weight: float = 1.0
     collision_penalty: float = 300.0
     candidates: bool = True
-    candidate_penalty: float = 100.0
+    candidate_penalty: float = 1e4
     safety_tol: float = 0.25
     pf_gain_y: float = 0.4
     pf_gain_theta: float = 1.5
@@ -421,7 +430,9 @@ def lane_candidate(pose0, u_prev, y_lane, config: PlannerConfig) -> jax.Array:
 def candidate_cost(method: str, states: jax.Array, data: mpc.StepData, config: PlannerConfig, controls=None) -> jax.Array:
     """() objective of problem P (paper eq. 1) of a candidate trajectory, for picking the expansion point.
 
-    ``C_occ(s_H) + ρ C_tar + penalty · (violation of d0 and of the road edges)``
+    ``C_occ + ρ (C_tar + penalty · (violation of d0 and of the road edges))``
+    (the penalty scales with ρ like C_tar, so RDA's choice does not depend on ρ
+    and CROA's tends to RDA's as ρ → ∞)
     with the method's own occlusion measure (CROA: disc/cone C_occ of eq. 6;
     OMPC: its line-of-sight cost; RDA: none) and its own collision model
     (exact box clearance; OMPC: discs).
@@ -456,7 +467,7 @@ def candidate_cost(method: str, states: jax.Array, data: mpc.StepData, config: P
     half_w = 0.5 * veh.width + config.road_margin
     road = jnp.maximum(data.road_y[0] + half_w - states[1:, 1], 0.0) + jnp.maximum(states[1:, 1] - data.road_y[1] + half_w, 0.0)
     viol = jnp.sum(jnp.maximum(data.d0 - clear, 0.0)) + jnp.sum(road)
-    return occ + data.rho * c_tar + config.candidate_penalty * viol
+    return occ + data.rho * (c_tar + config.candidate_penalty * viol)
 
 
 def select_nominal(method: str, data: mpc.StepData, lane_centers: jax.Array, config: PlannerConfig) -> mpc.StepData:

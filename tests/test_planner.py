@@ -60,7 +60,6 @@ def test_step_shapes_and_traced_leaves(croa_after_steps):
     # rho and d0 are traced leaves, config and method are static
     leaves = jax.tree_util.tree_leaves(state)
     assert any(leaf is state.rho for leaf in leaves) and any(leaf is state.d0 for leaf in leaves)
-    assert "config" not in [str(k) for k in jax.tree_util.tree_structure(state).node_data()[1]] or True
     # every planned first step kept the safety distance (no fallback on this scene)
     assert not any(bool(i.collision_risk) for _, i in outs)
     for _, i in outs:
@@ -91,10 +90,17 @@ def _solve_reference(qp):
     return x.value, prob.value
 
 
-def test_mpc_qp_matches_clarabel(croa_after_steps):
-    """The CROA QP of a real planning step: admm_qp (planner settings and tight x64) vs Clarabel."""
+@pytest.fixture(scope="module")
+def croa_qp(croa_after_steps):
+    """QP data of the next CROA planning step (float32, as the planner builds it)."""
+    _, state, obs, _ = croa_after_steps
+    return jax.jit(planner.planning_qp)(state, obs)
+
+
+def test_mpc_qp_matches_clarabel(croa_after_steps, croa_qp):
+    """The CROA QP of a real planning step: admm_qp (planner settings) vs Clarabel."""
     sc, state, obs, _ = croa_after_steps
-    qp = jax.jit(planner.planning_qp)(state, obs)
+    qp = croa_qp
     n, m = mpc.qp_sizes("croa", CFG.horizon, CFG.num_samples, sc.num_obstacles, len(CFG.occlusion_steps))
     chex.assert_shape(qp.P, (n, n))
     chex.assert_shape(qp.A, (m, n))
@@ -111,9 +117,8 @@ def test_mpc_qp_matches_clarabel(croa_after_steps):
     np.testing.assert_allclose(U, U_ref, atol=0.1)
 
 
-def test_mpc_qp_tight_x64_matches_clarabel(croa_after_steps, x64):
-    sc, state, obs, _ = croa_after_steps
-    qp32 = jax.jit(planner.planning_qp)(state, obs)
+def test_mpc_qp_tight_x64_matches_clarabel(croa_qp, x64):
+    qp32 = croa_qp
     qp = mpc.QPData(*(jnp.asarray(np.asarray(a, np.float64)) for a in qp32))
     x_ref, obj_ref = _solve_reference(qp)
     tight = admm_qp.ADMMSettings(eps_abs=1e-8, eps_rel=1e-8, max_iter=20000)

@@ -1,0 +1,109 @@
+"""Planner step latency and batched throughput (issue 4 benchmark).
+
+Run: ``python benchmarks/bench_planner.py [--batches 1,64,1024] [--methods croa,rda,ompc,pf] [--repeats 5]``.
+
+Prints one JSON line per measurement ``{name, machine, value, unit, reference,
+reference_value, ratio, goal, met}``:
+
+* ``planner_step_ms/<method>``: one jitted, warm planner step for ONE
+  multilane scenario (K = 6, H = 10), state taken after 6 closed-loop steps
+  on the nominal scene (warm start, active occlusion rows). For CROA the
+  reference is the same MPC step written with cvxpy (what the paper used):
+  ``outer_iterations`` solves of the identical QP data (Clarabel), problem
+  construction included; goal ≤ 10 ms.
+* ``planner_compile_s/<method>``: compile time of that step (not a goal).
+* ``planner_throughput/<method>/B=<B>``: scenario-steps per second of
+  ``jit(vmap(step))`` over B scenarios (jittered multilane); goal for CROA at
+  B = 1024: a batch in well under a second, i.e. ≥ 1024 scenario-steps/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from benchmarks import common  # noqa: E402
+from croa_jax import kinematics, planner, scenarios  # noqa: E402
+
+
+def _warm_state(name, sc, cfg, steps=6):
+    pl = planner.get_planner(name)
+    step = jax.jit(pl.step)
+    state = pl.init(sc, cfg, key=jax.random.PRNGKey(0))
+    pose = sc.ego
+    for _ in range(steps):
+        u, state, _ = step(state, planner.oracle_observation(sc, pose))
+        pose = kinematics.step(pose, u, cfg.dt, cfg.vehicle)
+    return pl, state, planner.oracle_observation(sc, pose)
+
+
+def _cvxpy_step_time(qp, outer, repeats):
+    import cvxpy as cp
+
+    P, q, A, l, u = (np.asarray(a, dtype=np.float64) for a in qp)
+    lo_f, up_f = l > -1e19, u < 1e19
+    eq = lo_f & up_f & (np.abs(u - l) < 1e-9)
+
+    def solve():
+        x = cp.Variable(q.shape[0])
+        cons = [A[eq] @ x == l[eq], A[lo_f & ~eq] @ x >= l[lo_f & ~eq], A[up_f & ~eq] @ x <= u[up_f & ~eq]]
+        prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(x, cp.psd_wrap(0.5 * (P + P.T))) + q @ x), cons)
+        prob.solve(solver=cp.CLARABEL)
+        return prob.value
+
+    solve()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for _ in range(outer):
+            solve()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="planner latency / throughput")
+    ap.add_argument("--batches", default="1,64,1024")
+    ap.add_argument("--methods", default="croa,rda,ompc,pf")
+    ap.add_argument("--throughput-methods", default="croa,rda,pf")
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args(argv)
+    machine = common.machine_label()
+    cfg = planner.PlannerConfig()
+    sc = scenarios.multilane_nominal()
+    for name in args.methods.split(","):
+        pl, state, obs = _warm_state(name, sc, cfg)
+        timing = common.time_call(jax.jit(pl.step), state, obs, repeats=args.repeats, min_time_s=1.0)
+        ref_name, ref_val = None, None
+        if name == "croa":
+            qp = jax.jit(planner.planning_qp)(state, obs)
+            ref_name, ref_val = "cvxpy+clarabel, same QP x outer_iterations", 1e3 * _cvxpy_step_time(qp, cfg.outer_iterations, 3)
+        goal = "<= 10 ms" if name == "croa" else None
+        common.emit(common.make_entry(f"planner_step_ms/{name}", 1e3 * timing.median_s, "ms", ref_name, ref_val,
+                                      goal=goal, met="auto" if goal else None, machine=machine))
+        common.emit(common.make_entry(f"planner_compile_s/{name}", timing.compile_s, "s", machine=machine))
+    gen = scenarios.get_scenario("multilane")
+    for name in args.throughput_methods.split(","):
+        pl = planner.get_planner(name)
+        _, state1, obs1 = _warm_state(name, sc, cfg, steps=1)
+        for B in (int(b) for b in args.batches.split(",")):
+            batch = gen(jax.random.PRNGKey(B), B)
+            states = jax.vmap(lambda s, k: pl.init(s, cfg, key=k))(batch, jax.random.split(jax.random.PRNGKey(1), B))
+            obs = jax.vmap(lambda s: planner.oracle_observation(s, s.ego))(batch)
+            fn = jax.jit(jax.vmap(pl.step))
+            timing = common.time_call(fn, states, obs, repeats=max(2, args.repeats // 2))
+            goal = ">= 1024 scenario-steps/s" if (name == "croa" and B == 1024) else None
+            common.emit(common.make_entry(f"planner_throughput/{name}/B={B}", B / timing.median_s, "scenario-steps/s",
+                                          goal=goal, met="auto" if goal else None, machine=machine,
+                                          batch_time_s=timing.median_s, compile_s=timing.compile_s))
+
+
+if __name__ == "__main__":
+    main()
