@@ -81,23 +81,32 @@ def timed(fn, *args, repeats: int) -> float:
 
 
 def random_scenarios(num_boxes: int, batch: int, seed: int = 0) -> types.Scenario:
-    """B random scenes with ``num_boxes`` box geoms (ego + target + obstacles)."""
+    """B random scenes with ``num_boxes`` box geoms (ego + target + obstacles).
+
+    The draws are made per scene in the same order as before, but the batch is
+    built with one ``make_box`` call per field (NumPy), not B eager JAX calls:
+    building 4,096 scenes one by one took over a minute of host time on the GPU
+    machine (benchmark runner fix, issue 9).
+    """
     k = num_boxes - 2
     rng = np.random.default_rng(seed)
-    items = []
+    ego, t_xy, t_yaw, o_xy, o_yaw = [], [], [], [], []
     for _ in range(batch):
         xy = np.stack([rng.uniform(5, 95, k), rng.uniform(-10, 10, k)], -1)
-        items.append(
-            types.Scenario(
-                ego=jnp.asarray([0.0, 0.0, rng.uniform(-0.2, 0.2)], dtype=jnp.float32),
-                target=types.make_box([rng.uniform(30, 60), rng.uniform(-4, 4)], [3.8, 1.7, 1.5], rng.uniform(-3, 3)),
-                obstacles=types.make_box(xy, np.tile([5.1, 2.0, 1.9], (k, 1)), rng.uniform(-np.pi, np.pi, k)),
-                target_mean=jnp.zeros(2),
-                target_cov=jnp.eye(2),
-                road=types.Road(lane_centers=jnp.array([0.0]), y_min=jnp.array(-10.0), y_max=jnp.array(10.0)),
-            )
-        )
-    return types.stack(items)
+        ego.append([0.0, 0.0, rng.uniform(-0.2, 0.2)])
+        t_xy.append([rng.uniform(30, 60), rng.uniform(-4, 4)])
+        t_yaw.append(rng.uniform(-3, 3))
+        o_xy.append(xy)
+        o_yaw.append(rng.uniform(-np.pi, np.pi, k))
+    return types.Scenario(
+        ego=jnp.asarray(np.asarray(ego), dtype=jnp.float32),
+        target=types.make_box(np.asarray(t_xy), np.tile([3.8, 1.7, 1.5], (batch, 1)), np.asarray(t_yaw)),
+        obstacles=types.make_box(np.asarray(o_xy), np.tile([5.1, 2.0, 1.9], (batch, k, 1)), np.asarray(o_yaw)),
+        target_mean=jnp.zeros((batch, 2)),
+        target_cov=jnp.tile(jnp.eye(2), (batch, 1, 1)),
+        road=types.Road(lane_centers=jnp.zeros((batch, 1)), y_min=jnp.full((batch,), -10.0),
+                        y_max=jnp.full((batch,), 10.0)),
+    )
 
 
 def bench_multilane(repeats: int) -> None:
