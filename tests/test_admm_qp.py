@@ -45,7 +45,7 @@ def clarabel_solve(P, q, A, l, u):
     return x, 0.5 * x @ P @ x + q @ x, str(sol.status)
 
 
-def _refine_on_active_set(P, q, A, l, u, x, tol=1e-7):
+def _refine_on_active_set(P, q, A, l, u, x, tol=1e-5):
     """Interior-point x is accurate to ~sqrt(gap); re-solve the KKT system on the
     active set Clarabel found (numpy lstsq) and keep it if feasible and no worse."""
     z = A @ x
