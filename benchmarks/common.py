@@ -287,12 +287,35 @@ def normalize_entry(raw: dict, machine: str, module: str | None = None) -> dict:
     if entry.get("met") is not None:
         entry["met"] = bool(entry["met"])
     if entry.get("met") is False:
-        goal = entry["goal"]
-        if isinstance(goal, str) and goal.strip().lower().startswith("ratio"):  # "ratio >= 1": judged on ratio
-            entry["shortfall"] = shortfall(entry["ratio"], goal.strip()[5:], None)
-        else:
-            entry["shortfall"] = shortfall(entry["value"], goal, entry["unit"])
+        entry["shortfall"] = entry_shortfall(entry)
     return entry
+
+
+def entry_shortfall(entry: dict):
+    """:func:`shortfall` of an entry against its goal text, judged on the right quantity.
+
+    * ``"ratio >= 1"`` — on ``ratio``;
+    * ``">= 20x"`` on an entry whose unit is not ``x`` — a speed-up over the reference, on ``ratio``;
+    * ``">= osqp"`` (a comparison with a name, not a number) — on ``ratio`` against 1;
+    * otherwise on ``value`` (time units converted).
+    """
+    goal = entry.get("goal")
+    if not isinstance(goal, str):
+        return None
+    g = goal.strip()
+    if g.lower().startswith("ratio"):
+        return shortfall(entry.get("ratio"), g[5:], None)
+    parsed = parse_goal(g)
+    if parsed is not None:
+        op, thr, rest = parsed
+        first = rest.split()[0] if rest.split() else ""
+        if first in ("x", "×") and entry.get("unit") != "x":
+            return shortfall(entry.get("ratio"), f"{op} {thr}", None)
+        return shortfall(entry.get("value"), g, entry.get("unit"))
+    m = re.match(r"^\s*(>=|≥|>)\s*[A-Za-z]", g)
+    if m:
+        return shortfall(entry.get("ratio"), ">= 1", None)
+    return None
 
 
 def _plain(x):

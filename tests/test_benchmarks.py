@@ -95,6 +95,13 @@ def test_normalize_entry_relabels_and_adds_shortfall():
     raw2 = {"name": "tuning_value_and_grad_s", "value": 8.0, "unit": "s", "reference_value": 4.0,
             "goal": "ratio >= 1", "met": False}
     assert common.normalize_entry(raw2, MACHINE_CPU)["shortfall"] == pytest.approx(2.0)
+    # a speed-up goal on a rate entry ("≥ 20x") and a goal naming the reference ("≥ osqp") use the ratio
+    raw3 = {"name": "qp_vs_cvxpy", "value": 355.0, "unit": "QP/s", "reference_value": 62.6, "goal": ">= 20x",
+            "met": False}
+    assert common.normalize_entry(raw3, MACHINE_CPU)["shortfall"] == pytest.approx(20 / (355 / 62.6))
+    raw4 = {"name": "qp_warm", "value": 355.0, "unit": "QP/s", "reference_value": 2406.0, "goal": ">= osqp",
+            "met": False}
+    assert common.normalize_entry(raw4, MACHINE_CPU)["shortfall"] == pytest.approx(2406 / 355)
 
 
 def test_parse_lines_separates_entries_from_other_json():
