@@ -754,11 +754,13 @@ def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Det
             t_index = jnp.asarray(-1, jnp.int32)
         else:
             world = perception.boxes_to_world(d_boxes, pose)
-            usable = d_valid & (d_scores >= tcfg.score_threshold)
+            ego_now = geometry.ego_box(pose, veh)
+            usable = d_valid & (d_scores >= tcfg.score_threshold) & ~perception.overlaps_ego(world, ego_now)
             track = perception.predict_track(carry.track, jnp.where(carry.tick > 0, cfg.tick_dt, 0.0), tcfg)
             track, t_index = perception.update_track(track, world.center[:, :2], usable, tcfg)
             not_target = jnp.arange(d_scores.shape[0]) != t_index
             memory = perception.update_memory(carry.memory, world, usable & not_target, d_scores, t, tcfg)
+            memory = perception.forget_under_ego(memory, ego_now)
             obstacles, conf_mask = perception.planner_obstacles(memory, pose, tcfg)
             confirmed = jnp.sum(conf_mask, dtype=jnp.int32)
         obs = Observation(ego=pose, obstacles=obstacles, target_mean=track.mean, target_cov=track.cov,
@@ -1265,45 +1267,53 @@ CSV_COLUMNS = (
 
 
 def write_frames_csv(path, result: dict) -> int:
-    """Per-frame records of every method (active frames only) as CSV; returns the row count."""
+    """Per-frame records of every method (active frames only) as CSV; returns the row count.
+
+    Columns: :data:`CSV_COLUMNS`; the associated target detection (``target_det_*``)
+    is in the world frame and empty where the tracker associated none.
+    """
+    def col(a, fmt):
+        return np.char.mod(fmt, np.asarray(a))
+
     n = 0
     with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(CSV_COLUMNS)
+        fh.write(",".join(CSV_COLUMNS) + "\n")
+        sc = result["scenario"]
         for m, r in result["methods"].items():
             fr = r["frames"]
             act = np.asarray(fr["active"], bool)
-            B, T = act.shape
-            valid = np.asarray(fr["det_valid"], bool)
-            tdi = np.asarray(fr["target_det_index"])
-            sc = result["scenario"]
-            for b in range(B):
-                for t in np.nonzero(act[b])[0]:
-                    pose, ctrl = fr["pose"][b, t], fr["control"][b, t]
-                    j = int(tdi[b, t])
-                    if j >= 0:  # associated detection, ego frame -> world
-                        c = fr["det_boxes_center"][b, t, j]
-                        th = pose[2]
-                        tx = pose[0] + np.cos(th) * c[0] - np.sin(th) * c[1]
-                        ty = pose[1] + np.sin(th) * c[0] + np.cos(th) * c[1]
-                        tsc = float(fr["det_scores"][b, t, j])
-                    else:
-                        tx = ty = tsc = ""
-                    cov = fr["track_cov"][b, t]
-                    w.writerow([
-                        m, b, int(t), f"{fr['time'][t]:.2f}", f"{pose[0]:.3f}", f"{pose[1]:.3f}", f"{pose[2]:.4f}",
-                        f"{ctrl[0]:.3f}", f"{ctrl[1]:.4f}", int(fr["target_points"][b, t]),
-                        int(fr["target_points_alone"][b, t]), int(bool(fr["detectable"][b, t])),
-                        int(bool(fr["occluded"][b, t])), int(valid[b, t].sum()), j,
-                        tx if tx == "" else f"{tx:.3f}", ty if ty == "" else f"{ty:.3f}",
-                        tsc if tsc == "" else f"{tsc:.3f}", int(fr["target_level"][b, t]),
-                        f"{sc['target_center'][b, 0]:.3f}", f"{sc['target_center'][b, 1]:.3f}",
-                        f"{sc['target_yaw'][b]:.4f}", f"{fr['track_mean'][b, t, 0]:.3f}",
-                        f"{fr['track_mean'][b, t, 1]:.3f}", f"{np.sqrt(max(np.trace(cov) / 2, 0)):.3f}",
-                        int(fr["confirmed_obstacles"][b, t]), f"{fr['clearance'][b, t]:.3f}",
-                        int(bool(fr["collision"][b, t])), int(bool(fr["collision_risk"][b, t])),
-                    ])
-                    n += 1
+            b, t = np.nonzero(act)
+            if b.size == 0:
+                continue
+            pose, ctrl = fr["pose"][b, t], fr["control"][b, t]
+            j = np.asarray(fr["target_det_index"])[b, t]
+            c = fr["det_boxes_center"][b, t, np.maximum(j, 0)]
+            th = pose[:, 2]
+            tx = pose[:, 0] + np.cos(th) * c[:, 0] - np.sin(th) * c[:, 1]
+            ty = pose[:, 1] + np.sin(th) * c[:, 0] + np.cos(th) * c[:, 1]
+            tsc = fr["det_scores"][b, t, np.maximum(j, 0)]
+            has = j >= 0
+            empty = lambda a: np.where(has, a, "")  # noqa: E731
+            cov = fr["track_cov"][b, t]
+            std = np.sqrt(np.maximum(0.5 * (cov[:, 0, 0] + cov[:, 1, 1]), 0.0))
+            cols = [
+                np.full(b.shape, m), col(b, "%d"), col(t, "%d"), col(np.asarray(fr["time"])[t], "%.2f"),
+                col(pose[:, 0], "%.3f"), col(pose[:, 1], "%.3f"), col(pose[:, 2], "%.4f"),
+                col(ctrl[:, 0], "%.3f"), col(ctrl[:, 1], "%.4f"),
+                col(fr["target_points"][b, t], "%d"), col(fr["target_points_alone"][b, t], "%d"),
+                col(np.asarray(fr["detectable"][b, t], int), "%d"), col(np.asarray(fr["occluded"][b, t], int), "%d"),
+                col(np.asarray(fr["det_valid"][b, t], bool).sum(-1), "%d"), col(j, "%d"),
+                empty(col(tx, "%.3f")), empty(col(ty, "%.3f")), empty(col(tsc, "%.3f")),
+                col(fr["target_level"][b, t], "%d"),
+                col(sc["target_center"][b, 0], "%.3f"), col(sc["target_center"][b, 1], "%.3f"),
+                col(sc["target_yaw"][b], "%.4f"),
+                col(fr["track_mean"][b, t, 0], "%.3f"), col(fr["track_mean"][b, t, 1], "%.3f"), col(std, "%.3f"),
+                col(fr["confirmed_obstacles"][b, t], "%d"), col(fr["clearance"][b, t], "%.3f"),
+                col(np.asarray(fr["collision"][b, t], int), "%d"), col(np.asarray(fr["collision_risk"][b, t], int), "%d"),
+            ]
+            rows = np.stack(cols, axis=1)
+            fh.write("\n".join(",".join(row) for row in rows.tolist()) + "\n")
+            n += rows.shape[0]
     return n
 
 

@@ -23,8 +23,12 @@ turns that list into what the planner needs (paper Sec. II: the detector output
   becomes the detection's box and its hit count grows); otherwise it takes the
   first free slot; if none is free it evicts the unconfirmed slot with the
   fewest hits (ties: the one seen least recently); if every slot is confirmed
-  the detection is dropped. Slots are never cleared, so an obstacle hidden
-  behind another one is not forgotten (obstacles are parked). A slot is
+  the detection is dropped. Slots are not cleared when their obstacle is out
+  of view, so an obstacle hidden behind another one is not forgotten
+  (obstacles are parked); the only exception is a slot that the ego's own
+  footprint overlaps (:func:`forget_under_ego`: nothing can stand where the
+  ego is). Detections that overlap the ego's footprint are discarded for the
+  same reason (:func:`overlaps_ego`). A slot is
   *confirmed* — handed to the planner — once it has ``min_hits`` hits, which
   filters one-frame false positives. Unconfirmed slots are handed to the
   planner as a small placeholder box far behind the ego
@@ -356,3 +360,30 @@ def boxes_to_ego(boxes: Box, ego_pose: jax.Array) -> Box:
         size=boxes.size,
         yaw=boxes.yaw - ego_pose[2],
     )
+
+
+def overlaps_ego(boxes: Box, ego_box: Box) -> jax.Array:
+    """(D,) bool: which boxes overlap the ego's own footprint (touching counts).
+
+    Nothing but the ego can be where the ego is, so such a detection is a
+    false positive (or a badly placed box of a neighbour), and a memory slot
+    that the ego's footprint covers holds no obstacle.
+
+    Args:
+        boxes: Box with leading D (world frame).
+        ego_box: the ego body at the current pose (no leading dimension).
+    """
+    from croa_jax.geometry import boxes_overlap
+
+    return jax.vmap(lambda b: boxes_overlap(ego_box, b))(boxes)
+
+
+def forget_under_ego(memory: ObstacleMemory, ego_box: Box) -> ObstacleMemory:
+    """Free the slots whose box the ego's footprint overlaps (see :func:`overlaps_ego`).
+
+    This is the only way a slot is ever cleared: the ego standing on it proves
+    that the remembered box was wrong.
+    """
+    under = overlaps_ego(memory.boxes, ego_box) & (memory.hits > 0)
+    return memory.replace(hits=jnp.where(under, 0, memory.hits),
+                          last_seen=jnp.where(under, -jnp.inf, memory.last_seen))

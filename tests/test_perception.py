@@ -190,3 +190,21 @@ def test_bad_tracker_config():
         TrackerConfig(score_threshold=1.5)
     with pytest.raises(ValueError, match="num_slots"):
         perception.init_memory(0)
+
+
+def test_detections_and_slots_under_the_ego_are_dropped():
+    from croa_jax.geometry import ego_box
+    from croa_jax.types import VehicleParams
+
+    ego = ego_box(jnp.array([10.0, 0.0, 0.0]), VehicleParams())
+    boxes = _boxes([[10.5, 0.5], [20.0, 0.0], [10.0 + 4.89, 0.0], [10.0 + 4.91, 0.0]])
+    over = jax.jit(perception.overlaps_ego)(boxes, ego)
+    chex.assert_shape(over, (4,))
+    # half lengths 2.345 (ego) + 2.55 (obstacle) = 4.895: the third box overlaps, the fourth does not
+    np.testing.assert_array_equal(np.asarray(over), [True, False, True, False])
+    mem = perception.init_memory(3)
+    for t in range(3):
+        mem = perception.update_memory(mem, boxes[:2], jnp.array([True, True]), jnp.array([0.9, 0.8]),
+                                       jnp.float32(t), CFG)
+    cleared = jax.jit(perception.forget_under_ego)(mem, ego)
+    np.testing.assert_array_equal(np.asarray(cleared.hits), [0, 3, 0])
