@@ -71,9 +71,9 @@ PLANS: dict[str, Plan] = {
     "admm_qp": Plan("bench_admm_qp", ["--quick"], [], [["--batch", "256"], ["--batch", "4096"]],
                     timeout_quick=150, timeout_device=80,
                     doc="ADMM QP vs OSQP / Clarabel / cvxpy+OSQP (issue 3)"),
-    "collision": Plan("bench_collision", ["--quick"], [], ["--device"],
-                      timeout_quick=60, timeout_device=45,
-                      doc="box-distance duals (issue 3/4)"),
+    "collision": Plan("bench_collision", ["--pairs", "2000"], [], None,
+                      timeout_quick=90, timeout_device=45,
+                      doc="box-distance duals vs shapely (issue 3/4); not on the GPU machine (no shapely there)"),
     "lidar": Plan("bench_lidar", ["--quick", "--repeats", "10"], [],
                   ["--scenes", *GPU_BATCHES, "--boxes", "16", "--mjx-max-scenes", "16", "--repeats", "10"],
                   timeout_quick=90, timeout_device=75,
@@ -119,10 +119,17 @@ def default_extra_args(mode: str) -> dict:
     return {"detector": ["--random-weights"], "evaluation": ["--perception", "oracle"]}
 
 
+# --quick (< 10 min on the 2-core CPU): the evaluation's wall-time goal first, so that it always gets its full
+# limit; then the other issue-9 CPU goals; the secondary figures last, cut by the budget if time runs out.
+QUICK_ORDER = ("evaluation", "planner", "admm_qp", "lidar", "detector", "collision", "tuning")
+QUICK_BUDGET_S = 570.0
+
+
 def ordered_plans(mode: str) -> list:
     """(key, Plan) pairs in the order the runner calls them in ``mode``."""
-    if mode == "device":
-        keys = [k for k in DEVICE_ORDER if k in PLANS] + [k for k in PLANS if k not in DEVICE_ORDER]
+    order = {"device": DEVICE_ORDER, "quick": QUICK_ORDER}.get(mode)
+    if order:
+        keys = [k for k in order if k in PLANS] + [k for k in PLANS if k not in order]
         return [(k, PLANS[k]) for k in keys]
     return list(PLANS.items())
 
@@ -468,7 +475,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plots", type=Path, default=BENCH_DIR / "plots", help="folder for the scaling-curve PNGs")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--logs", type=Path, default=None, help="folder for each module's stdout/stderr")
-    p.add_argument("--budget-s", type=float, default=None, help="stop starting modules after this many seconds")
+    p.add_argument("--budget-s", type=float, default=None,
+                   help=f"stop starting modules after this many seconds (default {QUICK_BUDGET_S:.0f} with --quick)")
     p.add_argument("--profile", default="", metavar="SPEC[,SPEC]",
                    help="after the modules, profile stages with jax.profiler; SPEC = stage[:B[:solver[:notrace]]] "
                         "(stage planner|evaluation, solver cholesky|inverse); output to --profile-out")
@@ -510,7 +518,8 @@ def run(args) -> int:
     machine = detect_machine(args.device)
     print(f"[bench] machine: {machine}; load average {load_start}", flush=True)
     profiles = [x.strip() for x in args.profile.split(",") if x.strip()]
-    entries, metas = run_all(mode, only, machine, args.logs, args.budget_s,
+    budget = args.budget_s if args.budget_s is not None else (QUICK_BUDGET_S if mode == "quick" else None)
+    entries, metas = run_all(mode, only, machine, args.logs, budget,
                              extra=default_extra_args(mode), progress=lambda s: print(s, flush=True),
                              profiles=profiles, profile_out=args.profile_out or out.parent)
     meta = {"mode": mode, "machine": machine, "started_utc": started, "load_start": load_start,
