@@ -26,7 +26,7 @@ method, so comparisons are paired), a closed loop runs in ticks of
 
 A run ends when the ego centre comes within ``reach_distance`` (10 m, as
 :class:`croa_jax.rollout.SimConfig`) of the target centre, when it has stood
-still for ``stuck_time`` (3 s: a standing ego in a static scene only repeats
+still for ``stuck_time`` (5 s: a standing ego in a static scene only repeats
 its last frame, so the time limit would merely multiply that frame), or at
 ``time_limit`` (20 s); frames after the end are *inactive* and excluded from
 every metric. Runs that do not reach the target are ``stuck_runs``.
@@ -425,7 +425,7 @@ class EvaluationConfig:
     plan_every: int = 3
     time_limit: float = 20.0
     reach_distance: float = 10.0
-    stuck_time: float = 3.0
+    stuck_time: float = 5.0
     stuck_speed: float = 0.1
     lidar: Any = dataclasses.field(default_factory=_default_lidar)
     tracker: TrackerConfig = TrackerConfig()
@@ -1403,6 +1403,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(ground-truth boxes, scenario prior); default: detector")
     parser.add_argument("--out", default="results", help="output folder (default: results/)")
     parser.add_argument("--time-limit", type=float, default=20.0, help="seconds per run (default: 20)")
+    parser.add_argument("--stuck-time", type=float, default=5.0,
+                        help="end a run once the ego has stood still this long, s (default: 5; 0: never)")
     parser.add_argument("--points-per-ring", type=int, default=None,
                         help="lidar azimuth resolution (default: 1024; the sensor default is 2048)")
     parser.add_argument("--max-batch", type=int, default=100, help="most runs in one batched call (default: 100)")
@@ -1424,10 +1426,13 @@ def config_from_args(args) -> EvaluationConfig:
         raise ValueError(f"--perception must be one of {', '.join(PERCEPTION_MODES)}, got {args.perception!r}")
     if not (math.isfinite(args.time_limit) and args.time_limit > 0):
         raise ValueError(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
+    stuck = getattr(args, "stuck_time", 5.0)
+    if not (math.isfinite(stuck) and stuck >= 0):
+        raise ValueError(f"--stuck-time must be a non-negative number of seconds, got {stuck}")
     if args.max_batch <= 0:
         raise ValueError(f"--max-batch must be positive, got {args.max_batch}")
     return EvaluationConfig(perception=args.perception, time_limit=float(args.time_limit), lidar=lidar,
-                            max_batch=int(args.max_batch))
+                            max_batch=int(args.max_batch), stuck_time=float(stuck))
 
 
 def run(args) -> int:
