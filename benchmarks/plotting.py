@@ -20,17 +20,17 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-_B_RE = re.compile(r"(?:^|[/_ (,])(?:B|batch|scenes)=(\d+)")
+_B_RE = re.compile(r"(?:^|[/_ (,])(?:B|batch|scenes)=(\d+)|_B(\d+)$")
 
 
 def _batch_of(name: str):
     m = _B_RE.search(name)
-    return int(m.group(1)) if m else None
+    return int(m.group(1) or m.group(2)) if m else None
 
 
 def _series_name(name: str) -> str:
     """The entry name with its batch field removed (``a/B=64/b`` → ``a/b``)."""
-    s = re.sub(r"(?:[/_ ,])?(?:B|batch|scenes)=\d+", "", name)
+    s = re.sub(r"(?:[/_ ,])?(?:B|batch|scenes)=\d+|_B\d+$", "", name)
     return s.strip("/_ ,")
 
 
@@ -61,7 +61,7 @@ def curves(entries: list) -> dict:
             b = e["batch"]
         if name.startswith("lidar_rays_per_s/") and b is not None:
             out["lidar"].setdefault((mach, _series_name(name)), []).append((b, v))
-        elif name.startswith("planner") and b is not None:
+        elif (name.startswith("planner") or name.startswith("profile/planner")) and b is not None:
             if unit == "ms":
                 y = v
             elif unit.endswith("/s"):
@@ -69,7 +69,7 @@ def curves(entries: list) -> dict:
             else:
                 continue
             out["planner"].setdefault((mach, _series_name(name)), []).append((b, y))
-        elif name.startswith("admm_qp") and b is not None and unit.endswith("/s"):
+        elif (name.startswith("admm_qp") or name.startswith("profile/qp")) and b is not None and unit.endswith("/s"):
             out["qp"].setdefault((mach, _series_name(name)), []).append((b, v))
         elif name.startswith("evaluate_wall_s (") and unit == "s":
             m = re.search(r"(\d+) methods x (\d+) runs", name)
