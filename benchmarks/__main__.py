@@ -80,7 +80,7 @@ PLANS: dict[str, Plan] = {
                   doc="lidar backends (issue 5)"),
     "detector": Plan("bench_detector", ["--quick"], ["--batch", "1", "8"],
                      ["--batch", "1", "64", "256", "--repeats", "5"],
-                     timeout_quick=90, timeout_device=60,
+                     timeout_quick=150, timeout_device=60,
                      doc="SECOND detector inference / training (issue 6)"),
     "planner": Plan("bench_planner",
                     ["--methods", "croa", "--throughput-methods", "croa", "--batches", "1,64", "--repeats", "3"], [],
