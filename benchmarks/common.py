@@ -106,7 +106,8 @@ def block(x):
     return jax.block_until_ready(x)
 
 
-def time_call(fn, *args, repeats: int = 5, min_time_s: float = 0.0, max_repeats: int = 1000) -> Timing:
+def time_call(fn, *args, repeats: int = 5, min_time_s: float = 0.0, max_repeats: int = 1000,
+              fresh_compile: bool = True) -> Timing:
     """Time ``fn(*args)``: compile separately, then the median of ``repeats`` blocked calls.
 
     If ``fn`` is a ``jax.jit`` function, it is lowered and compiled explicitly
@@ -114,6 +115,10 @@ def time_call(fn, *args, repeats: int = 5, min_time_s: float = 0.0, max_repeats:
     timed; otherwise the first call is the warm-up and ``compile_s`` is its
     time minus the median run. With ``min_time_s`` > 0, calls continue past
     ``repeats`` until that much time was spent timing (at most ``max_repeats``).
+    With ``fresh_compile`` (default) JAX's in-memory caches are cleared first
+    (``jax.clear_caches()``), so that ``compile_s`` is a real compilation even
+    if the same function was compiled earlier in the process (a warm-up
+    elsewhere would otherwise make it a cache hit of ~0 s).
 
     Args:
         fn: callable; a ``jax.jit``-wrapped function gets the explicit compile.
@@ -128,6 +133,10 @@ def time_call(fn, *args, repeats: int = 5, min_time_s: float = 0.0, max_repeats:
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     target = fn
+    if fresh_compile:
+        import jax
+
+        jax.clear_caches()
     t0 = time.perf_counter()
     compiled = None
     if hasattr(fn, "lower"):

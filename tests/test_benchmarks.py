@@ -122,6 +122,10 @@ def test_time_call_separates_compile_and_reports_median():
     fn = jax.jit(lambda x: jnp.sin(x) * 2.0)
     t = common.time_call(fn, jnp.ones(8), repeats=5)
     assert t.repeats == 5 and t.compile_s > 0 and 0 < t.min_s <= t.median_s
+    # a function compiled before still reports a real compile (caches cleared), unless asked not to
+    again = common.time_call(fn, jnp.ones(8), repeats=2)
+    cached = common.time_call(fn, jnp.ones(8), repeats=2, fresh_compile=False)
+    assert again.compile_s > 5 * cached.compile_s
     calls = []
     t2 = common.time_call(lambda: calls.append(1), repeats=3)  # plain callable: first call is the warm-up
     assert len(calls) == 4 and t2.repeats == 3
