@@ -82,11 +82,17 @@ class CollisionSettings:
         touch_tol: distances below this (m) use the SAT direction for the
             duals, and only overlaps deeper than this count as penetrating
             duals (the direction ``(x − y)/d`` is ill-conditioned there).
+        dual_gradient: if True, :func:`collision_halfspaces` lets gradients
+            flow through the duals λ (the half-space's dependence on the
+            nominal pose: the exact derivative of the planner's computation,
+            needed by ``croa_jax.tuning``); False (default) treats them as
+            constants (``stop_gradient``), like the paper's fixed λ̂.
     """
 
     method: str = "qp"
     qp: Optional[admm_qp.ADMMSettings] = None
     touch_tol: float = 1e-6
+    dual_gradient: bool = False
 
     def qp_for(self, dtype) -> admm_qp.ADMMSettings:
         """QP settings: ``qp`` or, if ``None``, tolerances fitted to the dtype."""
@@ -258,7 +264,8 @@ def box_distance(box_a: Box, box_b: Box, settings: Optional[CollisionSettings] =
     G, g = box_polytope(box_a)
     H, h = box_polytope(box_b)
     diff = xa - yb
-    d_pts = jnp.sqrt(jnp.sum(diff**2))
+    ss = jnp.sum(diff**2)
+    d_pts = jnp.where(ss > 0, jnp.sqrt(jnp.where(ss > 0, ss, 1.0)), 0.0)  # NaN-free gradient at 0
     use_pts = qp_ok & (d_pts > settings.touch_tol)
     n = jnp.where(use_pts, diff / jnp.where(use_pts, d_pts, 1.0), n_sat)
     lam = _face_duals(H, n)
@@ -432,10 +439,11 @@ def collision_halfspaces(
 
     Returns:
         a: (H, K, 3), c: (H, K), dist: :class:`BoxDistance` with leading (H, K)
-        (duals are treated as constants: ``jax.lax.stop_gradient``).
+        (duals are constants, ``jax.lax.stop_gradient``, unless ``settings.dual_gradient``).
     """
+    settings = CollisionSettings() if settings is None else settings
     dist = pairwise_distances(ego_poses, obstacles, vehicle, settings)
-    lam = jax.lax.stop_gradient(dist.lam)
+    lam = dist.lam if settings.dual_gradient else jax.lax.stop_gradient(dist.lam)
 
     def one(pose, lam_k):
         return jax.vmap(lambda o, lk: collision_halfspace(pose, o, lk, vehicle, d0))(obstacles, lam_k)

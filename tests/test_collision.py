@@ -263,3 +263,16 @@ def test_bad_inputs():
         box_distance(Box(center=jnp.zeros((2, 3)), size=jnp.ones((2, 3)), yaw=jnp.zeros(2)), good)
     with pytest.raises(ValueError):
         CollisionSettings(method="gjk")
+
+
+def test_dual_gradient_option(x64):
+    """dual_gradient=True differentiates through the duals (finite, matches central differences)."""
+    obst = Box(center=jnp.array([[0.0, 0.0, 0.7]]), size=jnp.array([[4.5, 1.9, 1.4]]), yaw=jnp.array([0.3]))
+    st = CollisionSettings(dual_gradient=True)
+    f = jax.jit(lambda p: jnp.sum(collision.collision_halfspaces(p[None], obst, VEHICLE, 1.0, st)[1]))
+    pose = jnp.array([1.0, 5.0, 0.7])
+    g = np.asarray(jax.grad(f)(pose))
+    assert np.all(np.isfinite(g))
+    h = 1e-6
+    fd = np.array([(f(pose.at[j].add(h)) - f(pose.at[j].add(-h))) / (2 * h) for j in range(3)])
+    np.testing.assert_allclose(g, fd, atol=1e-5)
