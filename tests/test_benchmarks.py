@@ -284,3 +284,19 @@ def test_plots_and_report(tmp_path):
     assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
         "evaluation_runs_vs_devices.png", "lidar_rays_vs_scenes.png", "planner_latency_vs_batch.png",
         "qp_solves_vs_batch.png"]
+
+
+def test_cli_wrapper_parses_and_lists(capsys):
+    """``croa-jax bench`` (croa_jax.bench) exposes the runner's options and runs it."""
+    import argparse
+
+    from croa_jax import bench
+
+    p = argparse.ArgumentParser()
+    bench.add_arguments(p)
+    args = p.parse_args(["--quick", "--list"])
+    assert bench.run(args) == 0
+    out = capsys.readouterr().out
+    assert "bench_evaluation" in out and out.index("bench_evaluation") < out.index("bench_lidar")  # quick order
+    with pytest.raises(ValueError, match="bad --profile"):
+        bench.run(p.parse_args(["--profile", "nope", "--list"]))
