@@ -52,7 +52,15 @@ Pipeline (after OpenPCDet's ``second.yaml``, scaled for CPU inference):
 Interfaces: :func:`load_pretrained` returns ``(SecondConfig, params)`` of the
 shipped weights (``croa_jax/weights/second_small.msgpack`` and its JSON
 record); :func:`detect` runs one scan (``jax.vmap`` it for batches) and
-returns :class:`Detections` with fixed shapes.
+returns :class:`Detections` with fixed shapes, in the ego frame.
+:func:`detect_batch` runs a batch in one compiled :func:`jax.lax.map` (the
+fastest form on a CPU: ~15 ms a scan on the loaded 2-core machine, against
+~45 ms a scan for a wide ``vmap``; ``benchmarks/bench_detector.py``).
+
+Input: ``points, valid = lidar_mjx.to_point_cloud(scan)`` ((R, 4), (R,)),
+then ``detect(params, points, config, valid)``. Detection scores come from
+a focal-loss classifier and are therefore modest (a clearly visible car
+scores ~0.4–0.9); use them for ranking (AP), not as probabilities.
 """
 
 from __future__ import annotations

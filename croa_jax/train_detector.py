@@ -27,7 +27,15 @@ another key, so the two never share a layout. A checkpoint
 (``checkpoint.msgpack``: parameters, optimiser state, step, loss history;
 flax serialization) is written every epoch and a run resumes from it.
 :func:`evaluate` scores a parameter set with :func:`croa_jax.metrics.ap_r40`
-on validation scans; :func:`main` is the CLI ``croa-jax train-detector``.
+on held-out scans; :func:`main` is the CLI ``croa-jax train-detector``.
+
+Budgeted training: ``--time-budget S`` anneals the one-cycle learning rate by
+elapsed time (``progress = max(step / total, time / S)``), so a run of a
+fixed wall time ends annealed; ``--crop CX CY`` trains on random BEV windows
+(a 64 × 64-cell window makes a CPU step ~6× cheaper than the full
+160 × 80 grid; the network is fully convolutional). The shipped weights'
+JSON (``croa_jax/weights/second_small.json``) records the command, data
+size, steps, wall time, machine and the held-out AP.
 """
 
 from __future__ import annotations
@@ -79,7 +87,7 @@ class TrainConfig:
     num_val: int = 200
     epochs: int = 20
     batch_size: int = 8
-    lr: float = 3e-3
+    lr: float = 1.5e-3
     weight_decay: float = 0.01
     seed: int = 0
     lidar_channels: int = 64
@@ -197,7 +205,7 @@ def detection_loss(outputs, targets):
     dirs = dirs.reshape(b, -1, 2)
     pos = (labels == 1).astype(logit.dtype)
     care = (labels >= 0).astype(logit.dtype)
-    num_pos = jnp.maximum(jnp.sum(pos), 1.0)
+    num_pos = jnp.maximum(jnp.sum(pos), float(b))  # ≥ 1 per scan: few-positive batches cannot blow up
     p = jax.nn.sigmoid(logit)
     alpha, gamma = 0.25, 2.0
     ce = optax.sigmoid_binary_cross_entropy(logit, pos)
@@ -354,6 +362,20 @@ def save_checkpoint(out_dir, state: dict) -> None:
     os.replace(tmp, _ckpt_path(out_dir))
 
 
+def _save_if_best(out_dir, params, hist, best_loss):
+    """Keep ``best_params.msgpack``: the parameters at the lowest 100-step mean training loss so far
+    (a safety net against a late divergence)."""
+    recent = hist["train_loss"][-100:]
+    if len(recent) < 20:
+        return best_loss
+    m = float(np.mean(recent))
+    if m < best_loss:
+        with open(os.path.join(out_dir, "best_params.msgpack"), "wb") as f:
+            f.write(serialization.to_bytes(jax.device_get(params)))
+        return m
+    return best_loss
+
+
 def load_checkpoint(out_dir, template: dict):
     """The saved state restored into ``template``'s structure, or None."""
     path = _ckpt_path(out_dir)
@@ -363,7 +385,12 @@ def load_checkpoint(out_dir, template: dict):
         raw = serialization.msgpack_restore(f.read())
     hist = raw.pop("history", {})
     state = serialization.from_state_dict({k: v for k, v in template.items() if k != "history"}, raw)
-    state["history"] = {k: [float(x) for x in (v.values() if isinstance(v, dict) else v)] for k, v in hist.items()}
+    def as_list(v):  # a list is stored as a dict with keys "0", "1", …: restore numeric order
+        if isinstance(v, dict):
+            return [float(v[k]) for k in sorted(v, key=int)]
+        return [float(x) for x in v]
+
+    state["history"] = {k: as_list(v) for k, v in hist.items()}
     return state
 
 
@@ -527,6 +554,7 @@ def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = 
     hist = state["history"]
     prev_time = float(np.sum(hist["epoch_time"]))
     t_ckpt = time.time()
+    best_loss = np.inf
     bar = tqdm(total=total, initial=step, disable=not progress, desc="train", dynamic_ncols=True)
     stopped = False
     while step < total:
@@ -552,6 +580,7 @@ def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = 
             if checkpoint_every_s is not None and time.time() - t_ckpt > checkpoint_every_s:
                 hist["epoch_time"].append(time.time() - t_ep)  # time so far, so a resume keeps the budget
                 save_checkpoint(out_dir, {"params": params, "opt_state": opt_state, "step": step, "history": hist})
+                best_loss = _save_if_best(out_dir, params, hist, best_loss)
                 t_ep = t_ckpt = time.time()
             bar.set_postfix(loss=f"{float(loss):.3f}", cls=f"{float(parts['cls']):.3f}",
                             loc=f"{float(parts['loc']):.3f}")
@@ -561,6 +590,7 @@ def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = 
             hist["val_loss"].append(float(np.mean(vl)))
         hist["epoch_time"].append(time.time() - t_ep)
         save_checkpoint(out_dir, {"params": params, "opt_state": opt_state, "step": step, "history": hist})
+        best_loss = _save_if_best(out_dir, params, hist, best_loss)
         log(f"epoch {epoch + 1}/{cfg.epochs} step {step} train {np.mean(hist['train_loss'][-spe:]):.4f}"
             + (f" val {hist['val_loss'][-1]:.4f}" if cfg.num_val else ""))
         if time_budget_s is not None and prev_time + time.time() - t0 >= time_budget_s:
@@ -614,7 +644,7 @@ def main(argv=None) -> int:
     p.add_argument("--num-val", type=int, default=200)
     p.add_argument("--epochs", type=int, default=20)
     p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--lr", type=float, default=3e-3)
+    p.add_argument("--lr", type=float, default=1.5e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--crop", type=int, nargs=2, default=None, metavar=("CX", "CY"),
                    help="train on random CX × CY-cell BEV windows (cheaper steps on a CPU)")

@@ -151,6 +151,7 @@ def test_training_overfits_tiny_dataset_and_resumes(tmp_path):
     out2 = T.train(_tiny_cfg(steps + 5), str(tmp_path), progress=False, log=msgs.append)
     assert any("resumed from step 150" in m for m in msgs)
     assert len(out2["history"]["train_loss"]) == steps + 5
+    np.testing.assert_allclose(out2["history"]["train_loss"][:steps], hist, rtol=1e-6)  # restored in order
     assert np.mean(out2["history"]["train_loss"][-5:]) < 2 * last
 
 
