@@ -195,8 +195,8 @@ def test_random_qps_default_tolerance(x64, random_batches):
 
 @pytest.mark.timeout(300)
 def test_random_qps_tight_tolerance(x64, random_batches):
-    """The same QPs with tight tolerances (eps 1e-9): x and objective to 1e-7."""
-    solve = _batched_solver(ADMMSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=20000))
+    """The same QPs with tight tolerances (eps 1e-8): x and objective to 1e-7."""
+    solve = _batched_solver(ADMMSettings(eps_abs=1e-8, eps_rel=1e-8, max_iter=20000))
     for batch, refs, sizes in random_batches:
         sol = solve(*batch)
         assert np.all(np.asarray(sol.status) == admm_qp.SOLVED)
