@@ -141,7 +141,7 @@ class PlannerConfig:
     ompc_weight: float = 1.0
     collision_penalty: float = 300.0
     candidates: bool = True
-    candidate_penalty: float = 1e4
+    candidate_penalty: float = 5e4
     safety_tol: float = 0.25
     pf_gain_y: float = 0.4
     pf_gain_theta: float = 1.5
