@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from croa_jax.admm_qp import ADMMSettings, QPInit, SOLVED, solve_qp
+from croa_jax.admm_qp import ADMMSettings, QPInit, SOLVED, solve_qp, solve_qp_batch
 
 
 def machine() -> str:
@@ -196,6 +196,8 @@ def bench_family(name, make, rng, B, eps, dtype):
     one = jax.jit(functools.partial(solve_qp, settings=settings))
     many = jax.jit(jax.vmap(functools.partial(solve_qp, settings=settings)))
     many_warm = jax.jit(jax.vmap(lambda init, *a: solve_qp(*a, settings=settings, init=init)))
+    map_cold = jax.jit(lambda *a: solve_qp_batch(*a, settings=settings, strategy="map"))
+    map_warm = jax.jit(lambda init, *a: solve_qp_batch(*a, settings=settings, init=init, strategy="map"))
 
     # single-QP latency (cold), median over a few problems
     lat = []
@@ -210,6 +212,11 @@ def bench_family(name, make, rng, B, eps, dtype):
     # OSQP reference (cold, sequential)
     os_solve, os_total, os_x = osqp_solve_all(qps, eps)
     err = max(rel_err(np.asarray(sol.x[i], np.float64), os_x[i][0]) for i in range(B))
+    t_m, sol_m = timeit(map_cold, *batch)
+    emit(f"admm_qp/{name}/batched_cold_lax_map", B / t_m, "QP/s", "osqp sequential solve-only", B / os_solve,
+         goal=">= osqp", met=bool(B / t_m >= B / os_solve), batch=B,
+         solved_fraction=float(np.mean(np.asarray(sol_m.status) == SOLVED)),
+         max_rel_x_err_vs_osqp=max(rel_err(np.asarray(sol_m.x[i], np.float64), os_x[i][0]) for i in range(B)))
     emit(f"admm_qp/{name}/single_latency_cold", t_one * 1e3, "ms", "osqp solve-only per QP",
          os_solve / B * 1e3, goal="<= 1 ms", met=bool(t_one <= 1e-3), dtype=str(dtype.__name__ if hasattr(dtype, '__name__') else dtype))
     emit(f"admm_qp/{name}/batched_cold", B / t_b, "QP/s", "osqp sequential solve-only", B / os_solve,
@@ -223,11 +230,18 @@ def bench_family(name, make, rng, B, eps, dtype):
     its_w = np.asarray(sol_w.iterations)
     os_solve_w, os_total_w, os_x_w = osqp_solve_all(qps2, eps, warm_from=([x for x, _ in os_x], [y for _, y in os_x]))
     err_w = max(rel_err(np.asarray(sol_w.x[i], np.float64), os_x_w[i][0]) for i in range(B))
+    t_mw, sol_mw = timeit(map_warm, init, *batch2)
+    emit(f"admm_qp/{name}/batched_warm_lax_map", B / t_mw, "QP/s", "osqp sequential warm solve-only", B / os_solve_w,
+         goal=">= osqp", met=bool(B / t_mw >= B / os_solve_w), batch=B,
+         iterations_median=float(np.median(np.asarray(sol_mw.iterations))),
+         solved_fraction=float(np.mean(np.asarray(sol_mw.status) == SOLVED)),
+         max_rel_x_err_vs_osqp=max(rel_err(np.asarray(sol_mw.x[i], np.float64), os_x_w[i][0]) for i in range(B)))
+    t_best_w = min(t_w, t_mw)
     emit(f"admm_qp/{name}/batched_warm", B / t_w, "QP/s", "osqp sequential warm solve-only", B / os_solve_w,
          goal=">= osqp", met=bool(B / t_w >= B / os_solve_w), batch=B, iterations_median=float(np.median(its_w)),
          iterations_max=int(its_w.max()), solved_fraction=float(np.mean(np.asarray(sol_w.status) == SOLVED)),
          max_rel_x_err_vs_osqp=err_w)
-    return qps, t_w
+    return qps, t_best_w
 
 
 def main(argv=None):

@@ -823,6 +823,40 @@ def solve_qp(P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optio
     )
 
 
+def solve_qp_batch(
+    P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optional[QPInit] = None, strategy: str = "auto"
+) -> QPSolution:
+    """Solve a batch of same-shaped QPs (leading axis B on every argument).
+
+    Args:
+        P: (B, n, n), q: (B, n), A: (B, m, n), l: (B, m), u: (B, m).
+        settings: shared :class:`ADMMSettings`.
+        init: optional :class:`QPInit` with leading B.
+        strategy: ``"vmap"`` (one batched loop: every QP runs as many
+            iterations as the slowest; best on GPU), ``"map"`` (``lax.map``,
+            one QP after the other inside one compiled call; best on XLA:CPU,
+            where batched small linear algebra is poorly lowered), or
+            ``"auto"`` (``"map"`` on CPU, ``"vmap"`` otherwise).
+
+    Returns:
+        :class:`QPSolution` with leading B. Differentiable like
+        :func:`solve_qp`.
+    """
+    if strategy == "auto":
+        strategy = "map" if jax.default_backend() == "cpu" else "vmap"
+    if strategy not in ("vmap", "map"):
+        raise ValueError(f"strategy must be 'auto', 'vmap' or 'map', got {strategy!r}")
+    validate_qp(P, q, A, l, u)
+
+    def one(args):
+        Pi, qi, Ai, li, ui, ii = args
+        return solve_qp(Pi, qi, Ai, li, ui, settings=settings, init=ii)
+
+    if strategy == "vmap":
+        return jax.vmap(one)((P, q, A, l, u, init))
+    return lax.map(one, (P, q, A, l, u, init))
+
+
 def make_solver(settings: Optional[ADMMSettings] = None):
     """A jitted ``solve(P, q, A, l, u, init=None)`` with ``settings`` fixed.
 
