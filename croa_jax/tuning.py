@@ -57,8 +57,15 @@ How the gradient gets through (reverse mode, ``jax.grad``):
   only the step inputs and recomputes the step (memory O(steps) instead of
   O(steps × QP data)).
 * Inside a step, the CROA planner's penalty-alternating iterations are a
-  ``lax.scan`` (differentiated as such). Each MPC QP and each box-distance
-  QP is solved by :func:`croa_jax.admm_qp.solve_qp` with
+  ``lax.scan`` (differentiated as such). The collision half-spaces depend on
+  the nominal trajectory through the box-distance duals λ; the planner's
+  default treats λ as constants (``stop_gradient``, the paper's fixed λ̂),
+  which is *not* the derivative of what the planner computes (measured: the
+  adjoint of the heading sensitivity was off by ~400× against finite
+  differences). The tuning planner therefore uses
+  ``CollisionSettings(method="exact", dual_gradient=True)``: the same duals
+  from the closed-form closest points, differentiated.
+* Each MPC QP is solved by :func:`croa_jax.admm_qp.solve_qp` with
   ``differentiation="implicit"``: the ADMM loop (a ``lax.while_loop``,
   which has no reverse mode) runs on stop-gradient data and the solution is
   attached to the QP data by a ``jax.custom_vjp`` that solves the KKT system
@@ -119,10 +126,17 @@ from croa_jax import ccp, mpc, rollout, sampling
 from croa_jax.types import Scenario
 
 
+def _differentiable_collision():
+    from croa_jax.collision import CollisionSettings
+
+    return CollisionSettings(method="exact", dual_gradient=True)
+
+
 def _default_planner():
+    """The planner's defaults, with gradients through the collision duals (see module docstring)."""
     from croa_jax.planner import PlannerConfig
 
-    return PlannerConfig()
+    return PlannerConfig(collision=_differentiable_collision())
 
 
 def _is_traced(x) -> bool:
@@ -140,7 +154,8 @@ class TuningConfig:
     Attributes:
         scenario: registered scenario name used by :func:`tune` to draw scenarios.
         planner: the CROA ``planner.PlannerConfig`` (its ``rho``/``d0`` are
-            ignored: they are the traced arguments).
+            ignored: they are the traced arguments). Default: the planner's
+            defaults with differentiated collision duals (module docstring).
         time_limit: rollout length in seconds (short: gradients through long
             closed loops get expensive and, with many kinks, noisy).
         sim_dt: simulation tick (s); ``planner.dt`` must be a multiple.
@@ -250,7 +265,7 @@ def tiny_config(**overrides) -> TuningConfig:
 
     admm = admm_qp.ADMMSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=4000, check_every=25, polish=True)
     planner = PlannerConfig(horizon=4, num_samples=4, occlusion_steps=(2, 4), outer_iterations=2, admm=admm,
-                            candidates=False)
+                            candidates=False, collision=_differentiable_collision())
     kw = dict(scenario="one_obstacle", planner=planner, time_limit=1.2, num_target_points=8, remat=False)
     kw.update(overrides)
     return TuningConfig(**kw)
@@ -460,7 +475,8 @@ def make_value_and_grad(config: TuningConfig, key: Optional[jax.Array] = None):
     """A jitted ``f(params, scenarios) -> ((loss, terms), grads)`` on the unconstrained parameters.
 
     ``params = {"log_rho", "d0_raw"}`` (:func:`constrain`); ``terms`` holds the
-    batch means of the objective terms and (ρ, d0). Compiled once per batch
+    batch means of the objective terms, (ρ, d0) and ``per_run`` (the (B,)
+    arrays of :func:`objective_terms`). Compiled once per batch
     shape and dtype; ρ and d0 are traced. With the default key the function is
     cached per ``config``, so repeated :func:`tune` calls share the compilation.
     """
@@ -473,7 +489,7 @@ def make_value_and_grad(config: TuningConfig, key: Optional[jax.Array] = None):
         rho, d0 = constrain(params, config)
         t = objective_terms(key, rho, d0, scenarios, config)
         means = {k: jnp.mean(t[k].astype(rho.dtype)) for k in ("objective", "occlusion", "progress", "clearance")}
-        means.update(rho=rho, d0=d0)
+        means.update(rho=rho, d0=d0, per_run=t)
         return means["objective"], means
 
     return jax.jit(jax.value_and_grad(loss, has_aux=True))

@@ -48,8 +48,11 @@ def _eval(setup, rho, d0):
 
 
 def test_objective_shapes_and_terms(setup):
-    cfg, sc, _ = setup
-    terms = jax.jit(lambda r, d: tuning.objective_terms(tuning.sample_key(cfg), r, d, sc, cfg))(0.02, 1.0)
+    cfg, sc, vg = setup
+    (loss, aux), grads = vg(tuning.unconstrain(0.02, 1.0, cfg), sc)
+    chex.assert_shape(loss, ())
+    chex.assert_shape([grads["log_rho"], grads["d0_raw"]], [(), ()])
+    terms = aux["per_run"]
     for k in ("objective", "occlusion", "progress", "clearance", "exact_occlusion", "min_clearance"):
         chex.assert_shape(terms[k], (2,))
         assert np.all(np.isfinite(np.asarray(terms[k]))), k
@@ -59,23 +62,31 @@ def test_objective_shapes_and_terms(setup):
         cfg.occlusion_weight * t["occlusion"] + cfg.progress_weight * t["progress"] + cfg.clearance_weight * t["clearance"],
         rtol=1e-12,
     )
+    np.testing.assert_allclose(float(loss), t["objective"].mean(), rtol=1e-12)
     assert np.all((t["occlusion"] >= 0) & (t["occlusion"] <= 1))
     assert np.all((t["progress"] > 0) & (t["progress"] <= 1))
     assert not np.any(t["collision"])
-    J = tuning.closed_loop_objective(0.02, 1.0, sc, cfg)
+    # the public objective (its own jit) gives the same value
+    J = jax.jit(tuning.closed_loop_objective, static_argnums=3)(0.02, 1.0, sc, cfg)
     chex.assert_shape(J, ())
-    np.testing.assert_allclose(float(J), t["objective"].mean(), rtol=1e-12)
+    np.testing.assert_allclose(float(J), float(loss), rtol=1e-9)
 
 
-POINTS = [(0.02, 1.0), (0.1, 0.6), (0.005, 1.4)]
+POINTS = [(0.02, 1.0), (0.1, 0.6), (0.04, 1.2)]
+
+
+_OBJ = jax.jit(tuning.closed_loop_objective, static_argnums=3)
 
 
 @pytest.mark.parametrize("rho,d0", POINTS)
 def test_gradient_matches_central_finite_differences(setup, rho, d0):
+    """Adjoint gradient vs central FD of the public objective (float64, tight polished QPs)."""
+    cfg, sc, _ = setup
     _, g_rho, g_d0, _ = _eval(setup, rho, d0)
+    J = lambda r, d: float(_OBJ(r, d, sc, cfg))  # noqa: E731
     hr, hd = 1e-4 * rho, 1e-4
-    fd_rho = (_eval(setup, rho + hr, d0)[0] - _eval(setup, rho - hr, d0)[0]) / (2 * hr)
-    fd_d0 = (_eval(setup, rho, d0 + hd)[0] - _eval(setup, rho, d0 - hd)[0]) / (2 * hd)
+    fd_rho = (J(rho + hr, d0) - J(rho - hr, d0)) / (2 * hr)
+    fd_d0 = (J(rho, d0 + hd) - J(rho, d0 - hd)) / (2 * hd)
     for name, g, fd in (("rho", g_rho, fd_rho), ("d0", g_d0, fd_d0)):
         assert math.isfinite(g), name
         assert abs(g - fd) <= 0.05 * abs(fd) + 1e-6, f"d/d{name}: adjoint {g:.6g} vs central FD {fd:.6g}"
@@ -161,3 +172,31 @@ def test_cli_writes_tuning_json(setup, monkeypatch, tmp_path, capsys):
         lo, hi = h["objective_ci95"]
         assert lo <= h["objective"] + 1e-12 and h["objective"] <= hi + 1e-12
     assert "objective" in rep["heldout_change"] and "occlusion_ratio" in rep["heldout_change"]
+
+
+def test_collision_dual_gradient_option(x64_module):
+    """collision.CollisionSettings(dual_gradient=True): same half-spaces, gradient through the duals matches FD."""
+    from croa_jax import collision
+    from croa_jax.types import Box, VehicleParams
+
+    veh = VehicleParams()
+    obs = Box(center=jnp.array([[25.0, 0.5, 0.95], [30.0, 4.0, 0.95]]), size=jnp.array([[5.1, 2.0, 1.9]] * 2),
+              yaw=jnp.array([0.1, -0.2]))
+    poses = jnp.array([[15.0, 0.3, 0.05], [18.0, 1.0, 0.2], [21.0, -1.5, -0.1]])
+    on = collision.CollisionSettings(method="exact", dual_gradient=True)
+    off = collision.CollisionSettings(method="exact")
+
+    def f(p, st):
+        a, c, _ = collision.collision_halfspaces(p, obs, veh, 1.0, st)
+        return jnp.concatenate([a.ravel(), c.ravel()])
+
+    f_on = jax.jit(lambda p: f(p, on))
+    np.testing.assert_array_equal(np.asarray(f_on(poses)), np.asarray(f(poses, off)))
+    J = np.asarray(jax.jit(jax.jacrev(lambda p: f(p, on)))(poses)).reshape(-1, poses.size)
+    h = 1e-6
+    fd = np.stack([(np.asarray(f_on(poses.ravel().at[j].add(h).reshape(poses.shape)))
+                    - np.asarray(f_on(poses.ravel().at[j].add(-h).reshape(poses.shape)))) / (2 * h)
+                   for j in range(poses.size)], 1)
+    np.testing.assert_allclose(J, fd, atol=1e-6)
+    J_off = np.asarray(jax.jacrev(lambda p: f(p, off))(poses)).reshape(-1, poses.size)
+    assert np.abs(J_off - fd).max() > 1e-3  # the default (constant duals) is not the derivative
