@@ -286,6 +286,13 @@ def test_vmap_equals_loop_and_compiles_once(x64):
         assert int(sol_b.status[i]) == int(s.status)
         assert int(sol_b.iterations[i]) == int(s.iterations)
     np.testing.assert_array_equal(np.asarray(sol_b.x), np.asarray(sol_b2.x))
+    # solve_qp_batch with lax.map (the CPU strategy) gives the same solutions
+    sol_m = jax.jit(lambda *a: admm_qp.solve_qp_batch(*a, settings=settings, strategy="map"))(*batch)
+    chex.assert_shape(sol_m.x, (4, 8))
+    np.testing.assert_allclose(np.asarray(sol_m.x), np.asarray(sol_b.x), rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(np.asarray(sol_m.status), np.asarray(sol_b.status))
+    with pytest.raises(ValueError, match="strategy"):
+        admm_qp.solve_qp_batch(*batch, strategy="pmap")
     chex.clear_trace_counter()
 
 
