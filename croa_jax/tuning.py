@@ -79,6 +79,15 @@ How the gradient gets through (reverse mode, ``jax.grad``):
   derivative of the *exact* QP solution, whatever the warm start and
   iteration count were. The gradient is a generalised (one-sided) one where
   the active set is degenerate (admm_qp's docstring).
+* Accuracy: the implicit VJP is the derivative of the *exact* QP solutions.
+  It is the derivative of the computed closed loop where every QP converged
+  (and was polished): with :func:`tiny_config` the adjoint matched central
+  finite differences to ~1e-8 relative at such points, and missed only where
+  some QP hit ``max_iter`` (a truncated ADMM iterate is a different function
+  of the data). With the planner's default tolerances (eps 1e-3, no
+  polishing, float32), used by the default :class:`TuningConfig` for speed,
+  the gradient is that of the exact-solution closed loop evaluated along the
+  inexact one: a good descent direction, not an FD-exact derivative.
 * Warm starts (previous multipliers, ADMM step size) enter only the ADMM
   iterations, which are stop-gradient: the QP solution does not depend on
   them, so this is exact, not an approximation.
@@ -255,15 +264,22 @@ class TuningConfig:
 def tiny_config(**overrides) -> TuningConfig:
     """A CI-sized :class:`TuningConfig`: one obstacle, H = 4, M = 4, 4 plan steps, tight float64-ready QPs.
 
-    Used by the tests (gradient vs finite differences). The QP tolerances are
-    tight and the solutions polished, so that the forward objective is an
-    accurate (piecewise smooth) function of (ρ, d0) and a central finite
-    difference is itself a trustworthy reference.
+    Used by the tests (gradient vs finite differences). The QPs converge
+    (eps 1e-7, generous max_iter) and are polished, so that the forward
+    objective is the exact, piecewise smooth function of (ρ, d0) whose
+    derivative the implicit VJP computes, and a central finite difference is
+    itself a trustworthy reference. (With the planner's default tolerances,
+    eps 1e-3 and no polishing, the adjoint is the derivative of the exact QP
+    solutions, an approximation of the derivative of the inexact forward
+    pass — good enough for a descent direction, not for a 5 % FD check.)
     """
     from croa_jax import admm_qp
     from croa_jax.planner import PlannerConfig
 
-    admm = admm_qp.ADMMSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=4000, check_every=25, polish=True)
+    # eps 1e-7 converges well within max_iter (measured: at 1e-9 some QPs hit max_iter, and a truncated
+    # ADMM iterate is not the exact solution whose derivative the implicit VJP returns); polishing then
+    # makes the returned x the exact KKT solution on its active set.
+    admm = admm_qp.ADMMSettings(eps_abs=1e-7, eps_rel=1e-7, max_iter=10000, check_every=25, polish=True)
     planner = PlannerConfig(horizon=4, num_samples=4, occlusion_steps=(2, 4), outer_iterations=2, admm=admm,
                             candidates=False, collision=_differentiable_collision())
     kw = dict(scenario="one_obstacle", planner=planner, time_limit=1.2, num_target_points=8, remat=False)
