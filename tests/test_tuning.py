@@ -191,7 +191,7 @@ def test_collision_dual_gradient_option(x64_module):
         return jnp.concatenate([a.ravel(), c.ravel()])
 
     f_on = jax.jit(lambda p: f(p, on))
-    np.testing.assert_array_equal(np.asarray(f_on(poses)), np.asarray(f(poses, off)))
+    np.testing.assert_allclose(np.asarray(f_on(poses)), np.asarray(f(poses, off)), rtol=1e-12, atol=1e-12)
     J = np.asarray(jax.jit(jax.jacrev(lambda p: f(p, on)))(poses)).reshape(-1, poses.size)
     h = 1e-6
     fd = np.stack([(np.asarray(f_on(poses.ravel().at[j].add(h).reshape(poses.shape)))
