@@ -71,6 +71,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from croa_jax.types import Tracer
+
 # ----------------------------------------------------------------------------
 # Status codes
 # ----------------------------------------------------------------------------
@@ -288,7 +290,7 @@ class _State(NamedTuple):
 # Validation
 # ----------------------------------------------------------------------------
 def _is_traced(*arrays) -> bool:
-    return any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(arrays))
+    return any(isinstance(a, Tracer) for a in jax.tree_util.tree_leaves(arrays))
 
 
 def validate_qp(P, q, A, l, u, *, psd_tol: float = 1e-9) -> None:

@@ -75,6 +75,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from croa_jax.types import Tracer
+
 XI_MAX = 1e6
 
 
@@ -176,7 +178,7 @@ def _check_shapes(p, samples, centers, radii) -> None:
     K = cs[-2]
     if np.shape(radii) not in ((K,), (M, K)):
         raise ValueError(f"radii must have shape (K,) = ({K},) or (M, K) = ({M}, {K}), got {np.shape(radii)}")
-    if not isinstance(radii, jax.core.Tracer) and np.any(np.asarray(radii) <= 0):
+    if not isinstance(radii, Tracer) and np.any(np.asarray(radii) <= 0):
         raise ValueError("obstacle radii must be positive")
 
 
@@ -333,6 +335,6 @@ def reweighted_cost(weights: jax.Array, omega_star: jax.Array, eps: float) -> ja
         omega_star: (M,) ω at the expansion point.
         eps: > 0 reweighting floor.
     """
-    if not isinstance(eps, jax.core.Tracer) and not eps > 0:
+    if not isinstance(eps, Tracer) and not eps > 0:
         raise ValueError(f"eps must be positive, got {eps}")
     return weights / (omega_star + eps)

@@ -67,7 +67,7 @@ import numpy as np
 
 from croa_jax import admm_qp
 from croa_jax.geometry import box_polytope, box_vertices, ego_box, rotation
-from croa_jax.types import Box, VehicleParams, validate_box
+from croa_jax.types import Box, VehicleParams, validate_box, Tracer
 
 
 @dataclasses.dataclass(frozen=True)
@@ -234,7 +234,7 @@ def box_distance(box_a: Box, box_b: Box, settings: Optional[CollisionSettings] =
     settings = CollisionSettings() if settings is None else settings
     for b in (box_a, box_b):
         validate_box(b)
-        if not isinstance(b.yaw, jax.core.Tracer) and np.ndim(b.yaw) != 0:
+        if not isinstance(b.yaw, Tracer) and np.ndim(b.yaw) != 0:
             raise ValueError(f"box_distance takes one box per argument (vmap for batches), got yaw shape {np.shape(b.yaw)}")
     dtype = jnp.result_type(box_a.center, box_b.center)
     if not jnp.issubdtype(dtype, jnp.floating):

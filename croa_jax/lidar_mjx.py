@@ -75,7 +75,7 @@ from flax import struct
 from mujoco import mjx
 
 from croa_jax import geometry
-from croa_jax.types import Box, Scenario, VehicleParams, validate_box
+from croa_jax.types import Box, Scenario, VehicleParams, validate_box, Tracer
 
 __all__ = [
     "BACKENDS",
@@ -330,7 +330,7 @@ def _check_scenario(scenario: Scenario, num_obstacles: int | None = None) -> Non
 def _check_pose(ego_pose) -> None:
     if tuple(np.shape(ego_pose)) != (3,):
         raise ValueError(f"ego_pose must have shape (3,), got {np.shape(ego_pose)}")
-    if not isinstance(ego_pose, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(ego_pose))):
+    if not isinstance(ego_pose, Tracer) and not np.all(np.isfinite(np.asarray(ego_pose))):
         raise ValueError("ego_pose must be finite")
 
 
@@ -403,7 +403,7 @@ def build_scene(scenario: Scenario, vehicle: VehicleParams = VehicleParams()) ->
     Raises:
         ValueError: on a batched or malformed scenario.
     """
-    if any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(scenario)):
+    if any(isinstance(a, Tracer) for a in jax.tree_util.tree_leaves(scenario)):
         raise ValueError("build_scene needs a concrete scenario (call it outside jit)")
     _check_scenario(scenario)
     _check_pose(np.asarray(scenario.ego))

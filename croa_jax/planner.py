@@ -67,7 +67,7 @@ import numpy as np
 from flax import struct
 
 from croa_jax import admm_qp, ccp, collision, geometry, kinematics, mpc, sampling
-from croa_jax.types import Box, Road, Scenario, VehicleParams
+from croa_jax.types import Box, Road, Scenario, VehicleParams, Tracer
 
 PLANNER_NAMES = ("croa", "rda", "ompc", "pf")
 
@@ -282,7 +282,7 @@ def validate_scenario(scenario: Scenario, vehicle: VehicleParams = VehicleParams
     Traced scenarios are skipped (use the ``collision_risk`` flags then).
     """
     leaves = jax.tree_util.tree_leaves(scenario)
-    if any(isinstance(a, jax.core.Tracer) for a in leaves):
+    if any(isinstance(a, Tracer) for a in leaves):
         return
     ego = np.asarray(scenario.ego)
     if ego.shape[-1:] != (3,):
@@ -314,11 +314,11 @@ def _init_state(method: str, scenario: Scenario, config: PlannerConfig, key, rho
     rho = jnp.asarray(config.rho if rho is None else rho, dtype)
     d0 = jnp.asarray(config.d0 if d0 is None else d0, dtype)
     for name, v in (("rho", rho), ("d0", d0)):
-        if not isinstance(v, jax.core.Tracer) and not np.isfinite(np.asarray(v)):
+        if not isinstance(v, Tracer) and not np.isfinite(np.asarray(v)):
             raise ValueError(f"{name} must be finite")
-    if not isinstance(rho, jax.core.Tracer) and not np.asarray(rho) > 0:
+    if not isinstance(rho, Tracer) and not np.asarray(rho) > 0:
         raise ValueError(f"rho must be positive, got {rho}")
-    if not isinstance(d0, jax.core.Tracer) and not np.asarray(d0) >= 0:
+    if not isinstance(d0, Tracer) and not np.asarray(d0) >= 0:
         raise ValueError(f"d0 must be ≥ 0, got {d0}")
     H, M = config.horizon, config.num_samples
     K = scenario.obstacles.yaw.shape[-1]

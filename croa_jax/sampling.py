@@ -47,14 +47,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from croa_jax import geometry
-from croa_jax.types import Box, validate_box
+from croa_jax.types import Box, validate_box, Tracer
 
 _MODELS = ("disc", "exact")
 _WEIGHTINGS = ("pdf", "uniform")
 
 
 def _concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+    return not any(isinstance(x, Tracer) for x in xs)
 
 
 def _check_shape(name: str, x, shape: tuple) -> None:

@@ -66,7 +66,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from croa_jax import geometry
-from croa_jax.types import Box, Road, Scenario, VehicleParams
+from croa_jax.types import Box, Road, Scenario, VehicleParams, Tracer
 
 Generator = Callable[[jax.Array, int], Scenario]
 
@@ -181,7 +181,7 @@ def _assemble(xy: jax.Array, sizes: jax.Array, target_cov: jax.Array) -> Scenari
 
 
 def _check_batch_size(batch_size) -> None:
-    if isinstance(batch_size, jax.core.Tracer):
+    if isinstance(batch_size, Tracer):
         raise ValueError("batch_size must be a static Python int (use static_argnums with jax.jit)")
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size <= 0:
         raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
@@ -194,7 +194,7 @@ def _check_key(key) -> None:
 
 
 def _target_cov(target_var, dtype) -> jax.Array:
-    if isinstance(target_var, jax.core.Tracer):  # traced: no value checks
+    if isinstance(target_var, Tracer):  # traced: no value checks
         return jnp.diag(jnp.broadcast_to(jnp.asarray(target_var, dtype=dtype), (2,)))
     var = np.asarray(target_var, dtype=float)
     if var.shape == ():

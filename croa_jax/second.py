@@ -79,7 +79,7 @@ import numpy as np
 from flax import serialization, struct
 
 from croa_jax import metrics
-from croa_jax.types import Box
+from croa_jax.types import Box, Tracer
 
 WEIGHTS_DIR = os.path.join(os.path.dirname(__file__), "weights")
 DEFAULT_WEIGHTS = "second_small"
@@ -441,12 +441,12 @@ def decode(cls: jax.Array, box: jax.Array, dirs: jax.Array, config: SecondConfig
 
 
 def _check_points(points, valid) -> None:
-    if isinstance(points, jax.core.Tracer):
+    if isinstance(points, Tracer):
         return
     shape = np.shape(points)
     if len(shape) != 2 or shape[1] != 4:
         raise ValueError(f"points must have shape (N, 4) (x, y, z, intensity), got {shape}; vmap for batches")
-    if valid is not None and not isinstance(valid, jax.core.Tracer) and np.shape(valid) != shape[:1]:
+    if valid is not None and not isinstance(valid, Tracer) and np.shape(valid) != shape[:1]:
         raise ValueError(f"valid must have shape ({shape[0]},), got {np.shape(valid)}")
 
 
@@ -513,7 +513,7 @@ def detect_batch(params, points: jax.Array, config: SecondConfig, valid: jax.Arr
     """
     if not isinstance(config, SecondConfig):
         raise ValueError(f"config must be a SecondConfig, got {type(config).__name__}")
-    if not isinstance(points, jax.core.Tracer):
+    if not isinstance(points, Tracer):
         shape = np.shape(points)
         if len(shape) != 3 or shape[2] != 4:
             raise ValueError(f"points must have shape (B, N, 4), got {shape}")

@@ -18,6 +18,16 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+try:  # ``jax.core.Tracer`` is deprecated in JAX 0.10 and gone from later releases
+    from jax.core import Tracer
+except ImportError:  # pragma: no cover - depends on the installed JAX
+    from jax._src.core import Tracer
+
+
+def is_traced(*trees) -> bool:
+    """Whether any leaf of the given pytrees is a JAX tracer (so its value is unknown)."""
+    return any(isinstance(leaf, Tracer) for leaf in jax.tree_util.tree_leaves(trees))
+
 
 @struct.dataclass
 class Box:
@@ -89,7 +99,7 @@ def validate_box(box: Box) -> None:
     Called eagerly (outside ``jit``) by the public entry points. Traced boxes
     are skipped, since their values are unknown at trace time.
     """
-    if any(isinstance(a, jax.core.Tracer) for a in (box.center, box.size, box.yaw)):
+    if is_traced(box):
         return
     center, size, yaw = (np.asarray(a) for a in (box.center, box.size, box.yaw))
     if center.shape[-1:] != (3,) or size.shape[-1:] != (3,):
