@@ -10,7 +10,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+# XLA:CPU's multi-threaded Eigen pool can wedge on the batched while-loop programmes of the
+# planner (every thread waiting; seen with JAX 0.10.2). The console script runs with
+# single-threaded Eigen unless the user set XLA_FLAGS; it only affects the CPU backend.
+_EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 
 # subcommand name -> (module implementing add_arguments/run, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -55,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``croa-jax`` console script."""
+    if "XLA_FLAGS" not in os.environ:
+        os.environ["XLA_FLAGS"] = _EIGEN_FLAG
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in PASSTHROUGH:
         module = importlib.import_module(PASSTHROUGH[argv[0]][0])

@@ -1,6 +1,18 @@
-"""Shared test settings: strict numerics, x64 where a test asks for it."""
+"""Shared test settings: strict numerics, x64 where a test asks for it.
 
-import jax
+XLA:CPU's multi-threaded Eigen pool can wedge on batched (vmap) while-loop
+programmes with every thread waiting (seen with JAX 0.10.2 on 2 cores; see
+the README's troubleshooting note), so the suite runs with single-threaded
+Eigen. The flag must be set before JAX creates its CPU backend.
+"""
+
+import os
+
+_FLAG = "--xla_cpu_multi_thread_eigen=false"
+if _FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
+
+import jax  # noqa: E402
 import pytest
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
