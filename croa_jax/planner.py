@@ -38,7 +38,8 @@ Safety check (all planners): the planned first step ``f(s_0, u_0)`` must keep
 the exact box clearance (:func:`croa_jax.mpc.box_clearance`) to every obstacle
 ``≥ min(d0 − safety_tol, current clearance)`` (and the ego must not already
 overlap an obstacle); otherwise ``info.collision_risk`` is set and the control becomes an emergency stop ``v = 0`` (speed rate limit
-waived; the steering angle is kept). A non-finite QP solution is rejected the
+waived; the steering follows the plan, which moves nothing at v = 0 but lets
+the next plan start away from the box instead of deadlocking). A non-finite QP solution is rejected the
 same way. Nothing is hidden: the flag is recorded by the rollout.
 
 Default ρ: ``C_occ`` is a probability (the reweighted-ℓ1 surrogate is ≈ Σ Q_i
@@ -350,7 +351,10 @@ def _safety(pose0, u0, u_prev, obs: Observation, d0, config: PlannerConfig):
     clear_now = mpc.ego_clearances(pose0, obs.obstacles, veh)
     bound = jnp.minimum(d0 - config.safety_tol, clear_now - 1e-3)
     risk = jnp.any(clear_next < bound) | jnp.any(clear_now <= 0.0) | ~jnp.all(jnp.isfinite(u0))
-    u_safe = jnp.stack([jnp.zeros_like(u0[0]), jnp.where(jnp.isfinite(u_prev[1]), u_prev[1], 0.0)])
+    # Emergency stop: speed 0, but the steering still follows the plan (steering in place does not move
+    # the car, θ' = v tan ψ / L), so that the next plan can start away from the box instead of deadlocking.
+    steer = jnp.where(jnp.isfinite(u0[1]), u0[1], jnp.where(jnp.isfinite(u_prev[1]), u_prev[1], 0.0))
+    u_safe = jnp.stack([jnp.zeros_like(u0[0]), steer])
     control = jnp.where(risk, u_safe, jnp.nan_to_num(u0))
     return control, risk, jnp.min(clear_next)
 
