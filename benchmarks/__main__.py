@@ -226,8 +226,10 @@ def goals_table(entries: list, note_unmeasured: dict | None = None) -> str:
     lines = ["| goal | status | best value | entry | machine |", "| --- | --- | ---: | --- | --- |"]
     for g in ISSUE9_GOALS:
         r = check_goal(g, entries)
+        lower = any(e.get("lower_bound") for e in entries if e.get("name") == r["entry"])
         if r["status"] == "missed" and r["shortfall"] is not None:
-            status = f"**missed** ({r['shortfall']:.2f}× off)"
+            status = f"**missed** ({'≥ ' if lower else ''}{r['shortfall']:.2f}× off" + (
+                ", lower bound: cut off at the runner's limit)" if lower else ")")
         elif r["status"] == "not measured":
             status = "not measured" + (f": {note_unmeasured[g.key]}" if g.key in note_unmeasured else "")
         else:

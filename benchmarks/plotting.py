@@ -53,8 +53,8 @@ def curves(entries: list) -> dict:
     out = {"planner": {}, "lidar": {}, "qp": {}, "evaluation": {}}
     for e in entries:
         name, v, unit = str(e.get("name", "")), e.get("value"), e.get("unit") or ""
-        if e.get("error") or not isinstance(v, (int, float)) or v <= 0:
-            continue
+        if e.get("error") or e.get("lower_bound") or not isinstance(v, (int, float)) or v <= 0:
+            continue  # a run cut off at its limit gives no point
         mach = _short_machine(e.get("machine", ""))
         b = _batch_of(name)
         if b is None and isinstance(e.get("batch"), int):
