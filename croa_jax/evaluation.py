@@ -91,6 +91,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from croa_jax import types
 from croa_jax import geometry, kinematics, perception
 from croa_jax.perception import TrackerConfig
 from croa_jax.types import Box, Scenario, VehicleParams
@@ -508,16 +509,7 @@ class EvaluationConfig:
 
     def to_dict(self) -> dict:
         """JSON-friendly description (nested configs as dicts)."""
-        def conv(x):
-            if dataclasses.is_dataclass(x) and not isinstance(x, type):
-                return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
-            if isinstance(x, (list, tuple)):
-                return [conv(v) for v in x]
-            if isinstance(x, (np.floating, np.integer)):
-                return x.item()
-            return x
-
-        return conv(self)
+        return types.to_jsonable(self)
 
 
 # =============================================================================== closed loop

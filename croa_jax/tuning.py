@@ -131,6 +131,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from croa_jax import types
 from croa_jax import ccp, mpc, rollout, sampling
 from croa_jax.types import Scenario
 
@@ -245,20 +246,7 @@ class TuningConfig:
 
     def to_dict(self) -> dict:
         """JSON-friendly description (nested dataclasses as dicts)."""
-        def conv(x):
-            if dataclasses.is_dataclass(x) and not isinstance(x, type):
-                return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
-            if isinstance(x, (list, tuple)):
-                return [conv(v) for v in x]
-            if isinstance(x, (np.floating, np.integer)):
-                return x.item()
-            if isinstance(x, np.ndarray):
-                return x.tolist()
-            if hasattr(x, "tolist"):
-                return np.asarray(x).tolist()
-            return x
-
-        return conv(self)
+        return types.to_jsonable(self)
 
 
 def tiny_config(**overrides) -> TuningConfig:

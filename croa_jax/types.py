@@ -13,6 +13,8 @@ traced (and get a leading ``B`` when scenarios are batched), static fields
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -204,6 +206,20 @@ class Scenario:
     def __getitem__(self, idx) -> "Scenario":
         """Index the leading batch dimension of a batched scenario."""
         return jax.tree_util.tree_map(lambda a: a[idx], self)
+
+
+def to_jsonable(x):
+    """A JSON-friendly copy of a (nested) config: dataclasses become dicts, tuples lists,
+    NumPy / JAX scalars and arrays Python numbers and lists."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return {f.name: to_jsonable(getattr(x, f.name)) for f in dataclasses.fields(x)}
+    if isinstance(x, (list, tuple)):
+        return [to_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if hasattr(x, "tolist"):
+        return np.asarray(x).tolist()
+    return x
 
 
 def stack(items: list) -> object:

@@ -95,3 +95,28 @@ def test_scenario_pytree_and_stack():
         stack([])
     leaves = jax.tree_util.tree_leaves(Box(center=jnp.zeros(3), size=jnp.ones(3), yaw=jnp.zeros(())))
     assert len(leaves) == 3
+
+
+def test_to_jsonable_nested_config_round_trips_through_json():
+    import dataclasses
+    import json
+
+    import jax.numpy as jnp
+
+    from croa_jax.types import to_jsonable
+
+    @dataclasses.dataclass(frozen=True)
+    class Inner:
+        a: float = 1.5
+        b: tuple = (1, 2)
+
+    @dataclasses.dataclass(frozen=True)
+    class Outer:
+        inner: Inner = Inner()
+        n: np.int64 = np.int64(3)
+        arr: object = dataclasses.field(default_factory=lambda: jnp.array([0.5, 2.0]))
+
+    out = to_jsonable(Outer())
+    assert out == {"inner": {"a": 1.5, "b": [1, 2]}, "n": 3, "arr": [0.5, 2.0]}
+    assert isinstance(out["n"], int)
+    assert json.loads(json.dumps(out)) == out
