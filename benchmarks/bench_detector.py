@@ -32,42 +32,28 @@ with ``block_until_ready``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
-import time
+import sys
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from croa_jax import detector_data, lidar_mjx, second
-from croa_jax import train_detector as T
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
-
-def machine() -> str:
-    dev = jax.devices()[0]
-    kind = dev.device_kind if dev.platform != "cpu" else (platform.processor() or platform.machine())
-    return f"{dev.platform}:{kind} x{jax.device_count()}, {os.cpu_count()} CPU cores, jax {jax.__version__}"
+from benchmarks import common  # noqa: E402
+from croa_jax import detector_data, lidar_mjx, second  # noqa: E402
+from croa_jax import train_detector as T  # noqa: E402
 
 
-def emit(name, value, unit, reference=None, reference_value=None, goal=None, met=None):
-    ratio = None
-    if reference_value is not None and value:
-        ratio = reference_value / value if unit in ("ms", "s") else value / reference_value
-    print(json.dumps(dict(name=name, machine=machine(), value=value, unit=unit, reference=reference,
-                          reference_value=reference_value, ratio=ratio, goal=goal, met=met)), flush=True)
+def _emit(name, value, unit, reference=None, reference_value=None, goal=None, met=None):
+    """One JSON line in the runner's format (``benchmarks.common``)."""
+    common.emit(common.make_entry(name, value, unit, reference, reference_value, goal, met))
 
 
-def timed(fn, *args, repeats: int) -> float:
+def _timed(fn, *args, repeats: int) -> float:
     """Seconds per call: the minimum over ``repeats`` calls after one warm-up."""
-    jax.block_until_ready(fn(*args))
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
+    return common.time_call(fn, *args, repeats=repeats, fresh_compile=False).min_s
 
 
 def main(argv=None) -> int:
@@ -90,28 +76,28 @@ def main(argv=None) -> int:
     sample = jax.jit(lambda k: detector_data.make_sample(k, lidar, cfg))
     pts, valid = sample(jax.random.PRNGKey(3))[:2]
 
-    t = timed(lambda p, v: second.detect(params, p, cfg, v), pts, valid, repeats=repeats)
+    t = _timed(lambda p, v: second.detect(params, p, cfg, v), pts, valid, repeats=repeats)
     goal = 50.0 if on_cpu else None
-    emit(f"detector_single_ms/{args.model}", 1e3 * t, "ms", "issue 6 goal (2-core CPU)" if on_cpu else None,
+    _emit(f"detector_single_ms/{args.model}", 1e3 * t, "ms", "issue 6 goal (2-core CPU)" if on_cpu else None,
          goal, "≤ 50 ms per scan on the 2-core CPU (small)", (1e3 * t <= 50.0) if on_cpu else None)
 
     batched = jax.jit(jax.vmap(lambda p, v: second._detect_jit.__wrapped__(params, p, v, cfg)))
     for b in args.batch:
         keys = jax.random.split(jax.random.PRNGKey(4), b)
         pb, vb = jax.jit(jax.vmap(sample))(keys)[:2]
-        t = timed(batched, pb, vb, repeats=repeats)
+        t = _timed(batched, pb, vb, repeats=repeats)
         ms = 1e3 * t / b
-        emit(f"detector_batched_ms_per_scan/{args.model}/B={b}", ms, "ms",
+        _emit(f"detector_batched_ms_per_scan/{args.model}/B={b}", ms, "ms",
              "evaluation budget (2-core CPU)" if on_cpu else None, 20.0 if on_cpu else None,
              "≤ 20 ms per scan batched on the 2-core CPU", (ms <= 20.0) if on_cpu else None)
         if on_cpu:
-            t_map = timed(lambda p, v: second.detect_batch(params, p, cfg, v), pb, vb, repeats=repeats)
+            t_map = _timed(lambda p, v: second.detect_batch(params, p, cfg, v), pb, vb, repeats=repeats)
             ms_map = 1e3 * t_map / b
-            emit(f"detector_detect_batch_ms_per_scan/{args.model}/B={b}", ms_map, "ms",
+            _emit(f"detector_detect_batch_ms_per_scan/{args.model}/B={b}", ms_map, "ms",
                  "evaluation budget (2-core CPU)", 20.0, "≤ 20 ms per scan batched on the 2-core CPU (lax.map)",
                  ms_map <= 20.0)
         rate = b / t
-        emit(f"detector_batched_scans_per_s/{args.model}/B={b}", rate, "scans/s",
+        _emit(f"detector_batched_scans_per_s/{args.model}/B={b}", rate, "scans/s",
              None if on_cpu else "issue 6 goal (H100)", None if on_cpu else 1000.0,
              "≥ 1000 scans/s on an H100", None if on_cpu else rate >= 1000.0)
 
@@ -122,9 +108,9 @@ def main(argv=None) -> int:
         p0 = second.init_params(jax.random.PRNGKey(0), tc.model_config)
         st = opt.init(p0)
         keys = T.split_keys(tc)[0]
-        t = timed(lambda p, s, k: step(p, s, k)[2], p0, st, keys, repeats=max(repeats // 2, 2))
+        t = _timed(lambda p, s, k: step(p, s, k)[2], p0, st, keys, repeats=max(repeats // 2, 2))
         rate = args.train_batch / t
-        emit(f"detector_train_samples_per_s/{args.model}/B={args.train_batch}", rate, "samples/s",
+        _emit(f"detector_train_samples_per_s/{args.model}/B={args.train_batch}", rate, "samples/s",
              None if on_cpu else "issue 6 goal (H100)", None if on_cpu else 1000.0,
              "≥ 1000 training samples/s on an H100 (scan generation included)",
              None if on_cpu else rate >= 1000.0)

@@ -28,56 +28,28 @@ call, with ``block_until_ready``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
-import time
+import sys
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from croa_jax import lidar_mjx as L
-from croa_jax import scenarios, types
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
-
-def machine() -> str:
-    dev = jax.devices()[0]
-    kind = dev.device_kind if dev.platform != "cpu" else (platform.processor() or platform.machine())
-    return f"{dev.platform}:{kind} x{jax.device_count()}, {os.cpu_count()} CPU cores, jax {jax.__version__}"
+from benchmarks import common  # noqa: E402
+from croa_jax import lidar_mjx as L  # noqa: E402
+from croa_jax import scenarios, types  # noqa: E402
 
 
-def emit(name, value, unit, reference=None, reference_value=None, goal=None, met=None):
-    ratio = None
-    if reference_value is not None and value:
-        ratio = reference_value / value if unit in ("ms", "s") else value / reference_value
-    print(
-        json.dumps(
-            dict(
-                name=name,
-                machine=machine(),
-                value=value,
-                unit=unit,
-                reference=reference,
-                reference_value=reference_value,
-                ratio=ratio,
-                goal=goal,
-                met=met,
-            )
-        ),
-        flush=True,
-    )
+def _emit(name, value, unit, reference=None, reference_value=None, goal=None, met=None):
+    """One JSON line in the runner's format (``benchmarks.common``)."""
+    common.emit(common.make_entry(name, value, unit, reference, reference_value, goal, met))
 
 
-def timed(fn, *args, repeats: int) -> float:
+def _timed(fn, *args, repeats: int) -> float:
     """Seconds per call: the minimum over ``repeats`` calls after one warm-up."""
-    jax.block_until_ready(fn(*args))
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
+    return common.time_call(fn, *args, repeats=repeats, fresh_compile=False).min_s
 
 
 def random_scenarios(num_boxes: int, batch: int, seed: int = 0) -> types.Scenario:
@@ -117,18 +89,18 @@ def bench_multilane(repeats: int) -> None:
     times = {}
     for backend in L.BACKENDS:
         fn = jax.jit(lambda s, p, k, b=backend: L.scan(scene, s, p, cfg, k, backend=b))
-        times[backend] = timed(fn, sc, sc.ego, key, repeats=repeats if backend == "boxes" else max(2, repeats // 5))
+        times[backend] = _timed(fn, sc, sc.ego, key, repeats=repeats if backend == "boxes" else max(2, repeats // 5))
     # the public (eager) entry point: validation + dispatch to the cached jit
-    public = timed(lambda s, p, k: L.scan(scene, s, p, cfg, k), sc, sc.ego, key, repeats=repeats)
+    public = _timed(lambda s, p, k: L.scan(scene, s, p, cfg, k), sc, sc.ego, key, repeats=repeats)
     boxes_ms, mjx_ms = 1e3 * times["boxes"], 1e3 * times["mjx"]
-    emit("lidar_multilane_scan_ms", boxes_ms, "ms", "mjx backend, same scan", mjx_ms, "<= 5 ms", boxes_ms <= 5.0)
-    emit("lidar_multilane_scan_public_call_ms", 1e3 * public, "ms", "jitted boxes scan", boxes_ms, None, None)
-    emit(
+    _emit("lidar_multilane_scan_ms", boxes_ms, "ms", "mjx backend, same scan", mjx_ms, "<= 5 ms", boxes_ms <= 5.0)
+    _emit("lidar_multilane_scan_public_call_ms", 1e3 * public, "ms", "jitted boxes scan", boxes_ms, None, None)
+    _emit(
         "lidar_multilane_rays_per_s/boxes", cfg.num_rays / times["boxes"], "rays/s",
         "mjx backend", cfg.num_rays / times["mjx"], ">= 2.5e7 rays/s", cfg.num_rays / times["boxes"] >= 2.5e7,
     )
     speedup = times["mjx"] / times["boxes"]
-    emit("lidar_multilane_speedup_vs_mjx", speedup, "x", None, None, ">= 10", speedup >= 10)
+    _emit("lidar_multilane_speedup_vs_mjx", speedup, "x", None, None, ">= 10", speedup >= 10)
 
 
 def bench_throughput(scene_counts, box_counts, mjx_channels: int, repeats: int, backends, mjx_max_scenes: int) -> None:
@@ -150,8 +122,8 @@ def bench_throughput(scene_counts, box_counts, mjx_channels: int, repeats: int, 
 
                 fn = jax.jit(jax.vmap(one))
                 rep = repeats if backend == "boxes" else max(2, repeats // 5)
-                t = timed(fn, batch, batch.ego, keys, repeats=rep)
-                emit(f"lidar_rays_per_s/{backend}/scenes={b}/boxes={nb}", b * cfg.num_rays / t, "rays/s")
+                t = _timed(fn, batch, batch.ego, keys, repeats=rep)
+                _emit(f"lidar_rays_per_s/{backend}/scenes={b}/boxes={nb}", b * cfg.num_rays / t, "rays/s")
 
 
 def main(argv=None) -> None:
