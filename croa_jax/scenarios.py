@@ -43,17 +43,57 @@ the exact (box) occlusion model and for discs up to R ≈ 1.5 m; the enclosing
 discs of ``geometry.disc_radius`` (R ≈ 2.74 m) overlap and close it (see
 ``sampling.obstacle_radii``).
 
-Randomisation: each vehicle's x and y (ego, target, obstacles) get an
-independent uniform offset in [−j, j] (j = 2 m for "multilane"). The y offset
-is drawn uniformly from the part of [−j, j] that keeps the box on the road
-(a truncation that only matters for cars in the outer lanes). Draws with two
-overlapping boxes (``geometry.boxes_overlap``, touching counts) are rejected
-with a fixed-shape scheme: ``num_candidates`` whole-scene candidates are drawn
-per scenario and the first valid one is kept, so the result is distributed as
-the jitter conditioned on no overlap. If every candidate fails (probability
-far below 1e-9 for the defaults) the nominal layout, which is collision-free,
-is used. The target prior mean is the target box centre (no extra noise) and
-the covariance is ``diag(σ_x², σ_y²)`` with ``σ² = 1 m²`` by default.
+Randomisation (SPEC §9: "each vehicle's position varies by ±2 m in x and y
+per run"). Every vehicle's x gets an independent uniform offset in [−j, j]
+(j = 2 m for "multilane"); the y offsets are uniform too, in ranges that stay
+inside [−j, j] but are narrower for three vehicles, and draws are rejected
+under two conditions. The departures from a plain independent ±2 m jitter
+and their reasons:
+
+* **Target hidden behind O0 from the ego lane.** With independent ±2 m y
+  offsets the target (1.7 m wide) and O0 (2.0 m wide) are laterally
+  misaligned by up to 4 m, and O0 is often not on the ego lane centre line
+  at all: over 1,000 draws of the plain jitter the target was visible
+  (exact test, ≥ 20 % of its outline, :func:`croa_jax.rollout.visible_fraction`)
+  from the lane-1 centre line at the ego's start x in 76 % of the draws, and
+  from somewhere on the centre line before O0 in 84 %. A car that follows
+  its lane then sees the target, whereas the paper's scene hides it (PF:
+  97.1 % occlusion, "PF brakes behind the obstacle"). The fix keeps the
+  premise exactly: O0's y offset is drawn in [−W_O/2, W_O/2] = [−1, 1] m, so
+  O0's footprint always covers the lane-1 centre line y = 0, and the
+  target's y is O0's y plus an offset in [−(W_O − W_T)/2, (W_O − W_T)/2] =
+  [−0.15, 0.15] m, so the target's footprint lies laterally within O0's.
+  Then every segment from a point of the lane centre line behind O0 to any
+  point of the target stays within O0's y-range (both ends do; convexity)
+  and must cross O0's x-extent: the target is hidden from the whole lane
+  centre line up to O0 (exact, not a probabilistic statement; tested with
+  shapely). Only the lane *centre line* is guaranteed: an ego that starts
+  off-centre, or moves sideways, can see the target, as in the paper ("under
+  random variations of scenarios, the PF scheme may partially observe the
+  target").
+* **The ego starts in its lane.** The ego's y offset is truncated to
+  ±(lane_width/2 − 0.05) = ±1.7 m, so that the nearest lane centre at the
+  start is lane 1's (PF and the candidate lanes follow the nearest lane; with
+  ±2 m the ego started nearer lane 0's or lane 2's centre in 12 % of draws).
+* **The road stays passable.** O2 (lane 0) and O3 (lane 2) stand side by
+  side at x ≈ 12–18; with ±2 m y offsets they left less than the ego width
+  plus 2·d0 (1.85 + 2 m) between them in 40 % of draws and less than the
+  ego width in 4 % (the road closed for every planner). Draws whose lane-1
+  corridor between O2's top edge and O3's bottom edge is narrower than
+  ``CORRIDOR_MIN_WIDTH`` = W_ego + 2·d0 = 3.85 m (d0 = 1 m, the paper's
+  safety distance) are rejected, whenever the two cars' x-ranges are less
+  than L_ego + 2·d0 apart (always, for this layout's jitter).
+
+The other y offsets are drawn uniformly from the part of [−j, j] that keeps
+the box on the road (a truncation that only matters for cars in the outer
+lanes). Draws with two overlapping boxes (``geometry.boxes_overlap``, touching
+counts) or a closed corridor are rejected with a fixed-shape scheme:
+``num_candidates`` whole-scene candidates are drawn per scenario and the first
+valid one is kept, so the result is distributed as the jitter conditioned on
+validity. If every candidate fails (probability below 1e-12 for the defaults: a single candidate is valid with probability ≈ 0.47)
+the nominal layout, which is valid, is used. The target prior mean is the
+target box centre (no extra noise) and the covariance is
+``diag(σ_x², σ_y²)`` with ``σ² = 1 m²`` by default.
 """
 
 from __future__ import annotations
@@ -90,11 +130,22 @@ MULTILANE_OBSTACLES_XY = (
     (28.0, -3.5),  # O5: clutter, lane 0
 )
 MULTILANE_JITTER = 2.0
+SAFETY_DISTANCE = 1.0  # d0 of the paper (m), for the corridor rule
+CORRIDOR_MIN_WIDTH = EGO_SIZE[1] + 2.0 * SAFETY_DISTANCE  # 3.85 m
+EGO_LANE_MARGIN = 0.05  # the ego's centre stays this far inside its lane
+# y-jitter half widths that differ from MULTILANE_JITTER (vehicle row -> metres; rows: 0 ego, 1 target, 2.. obstacles)
+MULTILANE_Y_JITTER = {
+    0: 0.5 * LANE_WIDTH - EGO_LANE_MARGIN,  # ego centre stays in lane 1
+    2: 0.5 * OBSTACLE_SIZE[1],  # O0 covers the lane-1 centre line
+}
+MULTILANE_TARGET_ANCHOR = 0  # the target's y follows O0's ...
+MULTILANE_TARGET_REL_Y = 0.5 * (OBSTACLE_SIZE[1] - TARGET_SIZE[1])  # ... within ±0.15 m: laterally inside O0
+MULTILANE_CORRIDORS = ((2, 3),)  # (lower, upper) obstacle pairs that must leave CORRIDOR_MIN_WIDTH: O2 / O3
 ONE_OBSTACLE_EGO_XY = (0.0, 0.0)
 ONE_OBSTACLE_TARGET_XY = (50.0, 0.0)
 ONE_OBSTACLE_OBSTACLES_XY = ((25.0, 0.0),)
 ONE_OBSTACLE_JITTER = 0.5
-DEFAULT_NUM_CANDIDATES = 32
+DEFAULT_NUM_CANDIDATES = 48
 
 _REGISTRY: dict[str, Generator] = {}
 
@@ -204,61 +255,116 @@ def _target_cov(target_var, dtype) -> jax.Array:
     return jnp.diag(jnp.asarray(var, dtype=dtype))
 
 
-def jitter_bounds(nominal_xy: np.ndarray, sizes: np.ndarray, jitter: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per-vehicle offset ranges: ±j in x, ±j in y truncated to keep the box on the road.
+def jitter_bounds(nominal_xy: np.ndarray, sizes: np.ndarray, jitter: float, y_jitter=None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-vehicle offset ranges: ±j in x, ±j_y in y truncated to keep the box on the road.
 
     Args:
         nominal_xy: (N, 2) nominal centres.
         sizes: (N, 3) box sizes (yaw 0, so the half width is the y extent).
         jitter: half width j of the uniform offset.
+        y_jitter: optional (N,) per-vehicle half widths of the y offset
+            (default: ``jitter`` for every vehicle).
 
     Returns:
         lo, hi: (N, 2) lower and upper offsets.
 
     Raises:
-        ValueError: if a nominal box is not on the road.
+        ValueError: if a nominal box is not on the road, or ``y_jitter`` has a
+            bad shape or a negative entry.
     """
     nominal_xy = np.asarray(nominal_xy, dtype=float)
+    n = nominal_xy.shape[0]
+    jy = np.full((n,), float(jitter)) if y_jitter is None else np.asarray(y_jitter, dtype=float)
+    if jy.shape != (n,) or np.any(~np.isfinite(jy)) or np.any(jy < 0):
+        raise ValueError(f"y_jitter must be ({n},) non-negative, got {y_jitter!r}")
     half_w = 0.5 * np.asarray(sizes, dtype=float)[:, 1]
     y_lo = ROAD_Y_MIN + half_w - nominal_xy[:, 1]
     y_hi = ROAD_Y_MAX - half_w - nominal_xy[:, 1]
     if np.any(y_lo > 0) or np.any(y_hi < 0):
         raise ValueError("a nominal vehicle is not on the road")
-    lo = np.stack([np.full_like(y_lo, -jitter), np.maximum(-jitter, y_lo)], axis=-1)
-    hi = np.stack([np.full_like(y_hi, jitter), np.minimum(jitter, y_hi)], axis=-1)
+    lo = np.stack([np.full_like(y_lo, -jitter), np.maximum(-jy, y_lo)], axis=-1)
+    hi = np.stack([np.full_like(y_hi, jitter), np.minimum(jy, y_hi)], axis=-1)
     return lo, hi
 
 
-def _jittered_scenario(key, nominal_xy, sizes, lo, hi, num_candidates, target_cov) -> Scenario:
-    """One scenario: first collision-free candidate among ``num_candidates`` jittered draws.
+def corridor_width(lower: Box, upper: Box) -> jax.Array:
+    """() free lateral width (m) between two parked (yaw 0) boxes: ``upper``'s bottom edge − ``lower``'s top edge."""
+    return (upper.center[1] - 0.5 * upper.size[1]) - (lower.center[1] + 0.5 * lower.size[1])
+
+
+def corridor_open(lower: Box, upper: Box, min_width: float = CORRIDOR_MIN_WIDTH, ego_length: float = EGO_SIZE[0], d0: float = SAFETY_DISTANCE) -> jax.Array:
+    """() bool: the corridor between two parked boxes is passable, or they are far apart along x.
+
+    Passable: :func:`corridor_width` ≥ ``min_width``. The rule only binds when
+    the boxes' x-ranges are less than ``ego_length + 2 d0`` apart (closer
+    than that, the ego cannot weave between them).
+    """
+    x_gap = jnp.abs(upper.center[0] - lower.center[0]) - 0.5 * (upper.size[0] + lower.size[0])
+    return (corridor_width(lower, upper) >= min_width) | (x_gap >= ego_length + 2.0 * d0)
+
+
+def _jittered_scenario(key, nominal_xy, sizes, lo, hi, num_candidates, target_cov, anchor=None, rel_y=0.0, corridors=()) -> Scenario:
+    """One scenario: first valid candidate among ``num_candidates`` jittered draws.
 
     Args:
         key: PRNG key.
-        nominal_xy: (N, 2) nominal centres (ego, target, obstacles); collision-free.
+        nominal_xy: (N, 2) nominal centres (ego, target, obstacles); valid.
         sizes: (N, 3) box sizes.
         lo, hi: (N, 2) offset ranges (see :func:`jitter_bounds`).
         num_candidates: C, static number of whole-scene candidates.
         target_cov: (2, 2) prior covariance.
+        anchor: static obstacle index whose y offset the target's follows
+            (the target's y offset is uniform in the part of its own range
+            within ``rel_y`` of the anchor's), or None (independent).
+        rel_y: static half width of the target's offset relative to the anchor's.
+        corridors: static (lower, upper) obstacle index pairs that must stay
+            passable (:func:`corridor_open`).
 
     Returns:
         A :class:`Scenario` (no batch dimension).
     """
     n = nominal_xy.shape[0]
     u = jax.random.uniform(key, (num_candidates, n, 2), dtype=nominal_xy.dtype)
-    offsets = lo[None] + (hi - lo)[None] * u
+    offsets = lo[None] + (hi - lo)[None] * u  # (C, N, 2)
+    if anchor is not None:
+        a = 2 + anchor
+        t_lo = jnp.maximum(lo[1, 1], offsets[:, a, 1] - rel_y)
+        t_hi = jnp.minimum(hi[1, 1], offsets[:, a, 1] + rel_y)
+        offsets = offsets.at[:, 1, 1].set(t_lo + (t_hi - t_lo) * u[:, 1, 1])
     candidates = nominal_xy[None] + offsets  # (C, N, 2)
-    valid = ~jax.vmap(lambda xy: _any_overlap(_boxes(xy, sizes)))(candidates)  # (C,)
-    first = jnp.argmax(valid)
-    xy = jnp.where(jnp.any(valid), candidates[first], nominal_xy)
+
+    def valid(xy):
+        boxes = _boxes(xy, sizes)
+        ok = ~_any_overlap(boxes)
+        for lower, upper in corridors:
+            ok = ok & corridor_open(boxes[2 + lower], boxes[2 + upper])
+        return ok
+
+    ok = jax.vmap(valid)(candidates)  # (C,)
+    first = jnp.argmax(ok)
+    xy = jnp.where(jnp.any(ok), candidates[first], nominal_xy)
     return _assemble(xy, sizes, target_cov)
 
 
-def _make_generator(ego_xy, target_xy, obstacles_xy, jitter: float) -> tuple[Callable, Callable]:
-    """Build the (nominal, batched generator) pair of one layout."""
+def _make_generator(ego_xy, target_xy, obstacles_xy, jitter: float, y_jitter=None, anchor=None, rel_y=0.0, corridors=()) -> tuple[Callable, Callable]:
+    """Build the (nominal, batched generator) pair of one layout.
+
+    ``y_jitter``: optional {vehicle row: half width} overrides of the y jitter
+    (rows: 0 ego, 1 target, 2 + k obstacle k); ``anchor``, ``rel_y``,
+    ``corridors`` as :func:`_jittered_scenario`.
+    """
     nominal_rows = np.asarray([ego_xy, target_xy, *obstacles_xy], dtype=float)
     k = len(obstacles_xy)
     sizes_np = np.asarray([EGO_SIZE, TARGET_SIZE] + [OBSTACLE_SIZE] * k, dtype=float)
-    lo_np, hi_np = jitter_bounds(nominal_rows, sizes_np, jitter)
+    jy = np.full((k + 2,), float(jitter))
+    for row, value in (y_jitter or {}).items():
+        jy[row] = value
+    lo_np, hi_np = jitter_bounds(nominal_rows, sizes_np, jitter, jy)
+    corridors = tuple(tuple(c) for c in corridors)
+    # the nominal layout must satisfy the rules it is the fallback for
+    nominal_boxes = _boxes(jnp.asarray(nominal_rows), jnp.asarray(sizes_np))
+    if bool(_any_overlap(nominal_boxes)) or not all(bool(corridor_open(nominal_boxes[2 + a], nominal_boxes[2 + b])) for a, b in corridors):
+        raise ValueError("the nominal layout must be collision-free with open corridors")
 
     def nominal(target_var=1.0) -> Scenario:
         dtype = jnp.asarray(0.0).dtype
@@ -282,13 +388,22 @@ def _make_generator(ego_xy, target_xy, obstacles_xy, jitter: float) -> tuple[Cal
         lo = jnp.asarray(lo_np, dtype=dtype)
         hi = jnp.asarray(hi_np, dtype=dtype)
         keys = jax.random.split(key, batch_size)
-        return jax.vmap(lambda kk: _jittered_scenario(kk, nominal_xy, sizes, lo, hi, num_candidates, cov))(keys)
+        return jax.vmap(
+            lambda kk: _jittered_scenario(kk, nominal_xy, sizes, lo, hi, num_candidates, cov, anchor, rel_y, corridors)
+        )(keys)
 
     return nominal, generator
 
 
 _multilane_nominal, _multilane = _make_generator(
-    MULTILANE_EGO_XY, MULTILANE_TARGET_XY, MULTILANE_OBSTACLES_XY, MULTILANE_JITTER
+    MULTILANE_EGO_XY,
+    MULTILANE_TARGET_XY,
+    MULTILANE_OBSTACLES_XY,
+    MULTILANE_JITTER,
+    y_jitter=MULTILANE_Y_JITTER,
+    anchor=MULTILANE_TARGET_ANCHOR,
+    rel_y=MULTILANE_TARGET_REL_Y,
+    corridors=MULTILANE_CORRIDORS,
 )
 _one_obstacle_nominal, _one_obstacle = _make_generator(
     ONE_OBSTACLE_EGO_XY, ONE_OBSTACLE_TARGET_XY, ONE_OBSTACLE_OBSTACLES_XY, ONE_OBSTACLE_JITTER

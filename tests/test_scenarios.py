@@ -100,20 +100,94 @@ def test_no_overlaps_in_batch(batch):
     assert not hits.any(), f"{hits.sum()} overlapping pairs"
 
 
+# y-offset half widths per row (ego, target, O0..O5) of the multilane rules (module docstring):
+# the ego stays in lane 1, O0 covers the lane-1 centre line, the target follows O0 within ±0.15 m
+Y_HALF = np.array([1.7, 1.15, 1.0, 2.0, 2.0, 2.0, 2.0, 2.0])
+
+
 def test_jitter_within_bounds_and_used(batch):
     nominal = _xy_all(scenarios.multilane_nominal())
     off = _xy_all(batch) - nominal[None]
-    assert np.all(np.abs(off) <= 2.0 + 1e-5)
-    # the jitter is really used: offsets fill most of [-2, 2] in x, and in y the part of
-    # [-2, 2] that keeps the box on the road (outer-lane cars are truncated at the edge)
+    assert np.all(np.abs(off) <= 2.0 + 1e-5)  # SPEC §9: at most ±2 m per vehicle
+    # the jitter is really used: x offsets fill most of [-2, 2]; in y each vehicle's range
+    # (narrower for ego, target, O0; for the others the part of [-2, 2] that keeps the box
+    # on the road: outer-lane cars are truncated at the edge)
     half_w = np.array([0.5 * 1.85, 0.5 * 1.7] + [1.0] * K)
-    y_hi = np.minimum(2.0, 8.75 - half_w - nominal[:, 1])
-    y_lo = np.maximum(-2.0, -5.25 + half_w - nominal[:, 1])
+    y_hi = np.minimum(Y_HALF, 8.75 - half_w - nominal[:, 1])
+    y_lo = np.maximum(-Y_HALF, -5.25 + half_w - nominal[:, 1])
     assert np.all(off[..., 1] <= y_hi + 1e-5) and np.all(off[..., 1] >= y_lo - 1e-5)
-    assert np.sum(y_hi < 2.0) + np.sum(y_lo > -2.0) >= 1  # some truncation happens in this layout
+    assert np.sum(y_hi < Y_HALF) + np.sum(y_lo > -Y_HALF) >= 1  # some truncation happens in this layout
     assert np.all(off[..., 0].max(axis=0) > 1.5) and np.all(off[..., 0].min(axis=0) < -1.5)
-    assert np.all(off[..., 1].max(axis=0) > y_hi - 0.5) and np.all(off[..., 1].min(axis=0) < y_lo + 0.5)
+    span = y_hi - y_lo
+    assert np.all(off[..., 1].max(axis=0) > y_hi - 0.25 * span) and np.all(off[..., 1].min(axis=0) < y_lo + 0.25 * span)
     assert np.all(off[..., 0].std(axis=0) > 0.7)
+
+
+def test_target_follows_o0_and_ego_in_its_lane(batch):
+    y = _xy_all(batch)[..., 1]
+    rel = y[:, 1] - y[:, 2]  # target − O0
+    assert np.all(np.abs(rel) <= 0.15 + 1e-5) and rel.max() > 0.1 and rel.min() < -0.1
+    assert np.all(np.abs(y[:, 2]) <= 1.0 + 1e-5)  # O0's footprint covers y = 0
+    lanes = np.asarray(batch.road.lane_centers[0])
+    nearest = np.argmin(np.abs(y[:, 0:1] - lanes[None]), axis=1)
+    assert np.all(nearest == 1)  # the ego starts nearest to lane 1's centre
+
+
+def _shadow(p, box_corners, far=1e3):
+    """(..., 8, 2) points whose convex hull is the shadow of a box (corners (..., 4, 2)) seen from p (..., 2)."""
+    d = box_corners - p[..., None, :]
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    return np.concatenate([box_corners, box_corners + far * d], axis=-2)
+
+
+def test_target_hidden_behind_o0_along_the_lane_centreline(batch):
+    """In every draw, O0's shadow from every point of the lane-1 centre line behind O0 covers the whole target.
+
+    Independent check with shapely (convex hull of O0 and its far projection,
+    ``covers`` the target polygon): the target is fully hidden — no lidar ray
+    from the lane centre line reaches it — up to O0's rear face.
+    """
+    polys = _all_polygons(batch)
+    o0_corners = np.asarray(shapely.get_coordinates(polys[:, 2])).reshape(B, 5, 2)[:, :4]
+    x_ego = np.asarray(batch.ego[:, 0])
+    x_rear = np.asarray(batch.obstacles.center[:, 0, 0]) - 2.55
+    fracs = np.linspace(0.0, 1.0, 12)[None, :]
+    xs = x_ego[:, None] + fracs * (x_rear[:, None] - 0.05 - x_ego[:, None])  # (B, 12), start .. just behind O0
+    p = np.stack([xs, np.zeros_like(xs)], axis=-1)  # (B, 12, 2) on y = 0
+    pts = _shadow(p, np.broadcast_to(o0_corners[:, None], (B, 12, 4, 2)))
+    shadows = shapely.convex_hull(shapely.multipoints(pts))
+    covered = shapely.covers(shadows, np.broadcast_to(polys[:, 1:2], (B, 12)))
+    assert covered.all(), f"target not hidden in {np.sum(~covered.all(1))} of {B} draws"
+    # sanity of the check itself: from a point well to the side (lane 2), the target is not covered in most draws
+    side = _shadow(np.stack([x_ego, np.full_like(x_ego, 5.0)], -1), o0_corners)
+    assert np.mean(shapely.covers(shapely.convex_hull(shapely.multipoints(side)), polys[:, 1])) < 0.5
+
+
+def test_lane1_corridor_between_o2_and_o3_stays_open(batch):
+    polys = _all_polygons(batch)
+    b = shapely.bounds(polys)  # (B, K+2, 4): xmin, ymin, xmax, ymax
+    width = b[:, 2 + 3, 1] - b[:, 2 + 2, 3]  # O3's bottom edge − O2's top edge
+    assert np.all(width >= scenarios.CORRIDOR_MIN_WIDTH - 1e-4), width.min()
+    np.testing.assert_allclose(scenarios.CORRIDOR_MIN_WIDTH, 1.85 + 2 * SAFETY)
+    assert width.min() < scenarios.CORRIDOR_MIN_WIDTH + 0.3  # the rule binds (it rejects draws)
+    # the two stand side by side: closer along x than an ego length + 2 d0 (no weaving between them)
+    x_gap = np.maximum(b[:, 2 + 2, 0], b[:, 2 + 3, 0]) - np.minimum(b[:, 2 + 2, 2], b[:, 2 + 3, 2])
+    assert np.all(x_gap < 4.69 + 2 * SAFETY)
+
+
+def test_corridor_rule_functions():
+    from croa_jax.types import make_box
+
+    low = make_box(jnp.array([16.0, -3.5, 0.95]), jnp.array([5.1, 2.0, 1.9]), 0.0)
+    for y_up, x_up, expect in ((3.5, 12.0, True), (1.0, 12.0, False), (1.0, 30.0, True)):
+        up = make_box(jnp.array([x_up, y_up, 0.95]), jnp.array([5.1, 2.0, 1.9]), 0.0)
+        got = bool(jax.jit(scenarios.corridor_open)(low, up))
+        assert got == expect, (y_up, x_up)
+    np.testing.assert_allclose(float(scenarios.corridor_width(low, make_box(jnp.array([12.0, 3.5, 0.95]), jnp.array([5.1, 2.0, 1.9]), 0.0))), 5.0)
+    with pytest.raises(ValueError):
+        scenarios.jitter_bounds(np.zeros((2, 2)), np.ones((2, 3)), 2.0, y_jitter=np.array([1.0]))
+    with pytest.raises(ValueError):
+        scenarios.jitter_bounds(np.zeros((2, 2)), np.ones((2, 3)), 2.0, y_jitter=np.array([1.0, -1.0]))
 
 
 def test_vehicles_on_road_parked_and_sized(batch):
