@@ -270,6 +270,7 @@ class _Scaled(NamedTuple):
     c: jax.Array  # () cost scaling
     rho_w: jax.Array  # (m,) per-row ρ weight (1 ineq, eq_scale eq, tiny free)
     M: jax.Array  # (n, n) Âᵀ diag(rho_w) Â
+    AT: jax.Array  # (n, m) Âᵀ, materialised once (XLA:CPU otherwise transposes Â in every iteration)
 
 
 class _State(NamedTuple):
@@ -284,6 +285,8 @@ class _State(NamedTuple):
     dy: jax.Array  # (m,) last δy (unscaled)
     prim_res: jax.Array  # () unscaled primal residual
     dual_res: jax.Array  # () unscaled dual residual
+    F: jax.Array  # (n, n) factor of K (Cholesky L or K⁻¹) made with ρ = F_rho
+    F_rho: jax.Array  # () ρ of the current factor (NaN: none yet)
 
 
 # ----------------------------------------------------------------------------
@@ -355,28 +358,37 @@ def _scale(P, q, A, l, u, settings: ADMMSettings) -> _Scaled:
         v = jnp.clip(v, _MIN_SCALING, _MAX_SCALING)
         return 1.0 / jnp.sqrt(v)
 
+    # Each pass works on |P|, |A| with the accumulated scalings (D, E, c) as a
+    # small loop carry; the scaled matrices are formed once at the end. Same
+    # scalings as rescaling the matrices in every pass, with a third of the
+    # operations per pass (XLA:CPU time here is dominated by per-op overhead).
+    absP, absA = jnp.abs(P), jnp.abs(A)
+
     def ruiz_pass(_, carry):
-        Ps, qs, As, D, E, c = carry
-        # column norms of the KKT matrix [[P, Aᵀ], [A, 0]]
-        col_x = jnp.maximum(jnp.max(jnp.abs(Ps), axis=0, initial=0.0), jnp.max(jnp.abs(As), axis=0, initial=0.0))
-        col_z = jnp.max(jnp.abs(As), axis=1, initial=0.0)
-        dD = safe_inv_sqrt(col_x)
-        dE = safe_inv_sqrt(col_z)
-        Ps = dD[:, None] * Ps * dD[None, :]
-        As = dE[:, None] * As * dD[None, :]
-        qs = dD * qs
-        D = D * dD
-        E = E * dE
+        D, E, c = carry
+        # column norms of the scaled KKT matrix [[c D P D, D Aᵀ E], [E A D, 0]]
+        SA = E[:, None] * absA * D[None, :]
+        col_p = c * D * jnp.max(absP * D[:, None], axis=0, initial=0.0)
+        col_x = jnp.maximum(col_p, jnp.max(SA, axis=0, initial=0.0))
+        col_z = jnp.max(SA, axis=1, initial=0.0)
+        D = D * safe_inv_sqrt(col_x)
+        E = E * safe_inv_sqrt(col_z)
         # cost scaling
-        pnorm = jnp.mean(jnp.max(jnp.abs(Ps), axis=0, initial=0.0)) if n > 0 else jnp.zeros((), dtype)
-        qnorm = jnp.max(jnp.abs(qs), initial=0.0)
+        if n > 0:
+            pnorm = c * jnp.mean(D * jnp.max(absP * D[:, None], axis=0, initial=0.0))
+        else:
+            pnorm = jnp.zeros((), dtype)
+        qnorm = c * jnp.max(jnp.abs(D * q), initial=0.0)
         g = jnp.maximum(pnorm, qnorm)
         g = jnp.where(g < _MIN_SCALING, 1.0, g)
         g = 1.0 / jnp.clip(g, _MIN_SCALING, _MAX_SCALING)
-        return g * Ps, g * qs, As, D, E, c * g
+        return D, E, c * g
 
     if int(settings.scaling) > 0:
-        Ps, qs, As, D, E, c = lax.fori_loop(0, int(settings.scaling), ruiz_pass, (Ps, qs, As, D, E, c))
+        D, E, c = lax.fori_loop(0, int(settings.scaling), ruiz_pass, (D, E, c))
+        Ps = c * (D[:, None] * P * D[None, :])
+        qs = c * D * q
+        As = E[:, None] * A * D[None, :]
 
     ls = jnp.where(l <= -_INF_BOUND, -jnp.inf, E * l)
     us = jnp.where(u >= _INF_BOUND, jnp.inf, E * u)
@@ -385,20 +397,48 @@ def _scale(P, q, A, l, u, settings: ADMMSettings) -> _Scaled:
     eq_scale = settings.rho_eq_scale_for(dtype)
     rho_w = jnp.where(free, settings.rho_min / settings.rho, jnp.where(eq, eq_scale, 1.0)).astype(dtype)
     M = As.T @ (rho_w[:, None] * As)
-    return _Scaled(P=Ps, q=qs, A=As, l=ls, u=us, D=D, E=E, c=c, rho_w=rho_w, M=M)
+    AT = lax.optimization_barrier(As.T)
+    return _Scaled(P=Ps, q=qs, A=As, l=ls, u=us, D=D, E=E, c=c, rho_w=rho_w, M=M, AT=AT)
 
 
 # ----------------------------------------------------------------------------
 # ADMM core
 # ----------------------------------------------------------------------------
+def _sweep_inverse(K):
+    """Inverse of a symmetric positive definite ``K`` (n, n) by the sweep operator.
+
+    Gauss–Jordan elimination on the diagonal pivots (no pivoting is needed for
+    an SPD matrix: every pivot is a positive Schur-complement diagonal), one
+    fused rank-1 update per pivot in a ``fori_loop``. On XLA:CPU this is
+    several times faster than inverting through triangular solves (which
+    lower to slow loops there) and it batches under ``vmap``.
+    """
+    n = K.shape[0]
+    idx = jnp.arange(n)
+
+    def sweep(k, A):
+        col = lax.dynamic_index_in_dim(A, k, axis=1, keepdims=False)
+        row = lax.dynamic_index_in_dim(A, k, axis=0, keepdims=False)
+        inv_d = 1.0 / lax.dynamic_index_in_dim(col, k, keepdims=False)
+        ek = idx == k
+        colm = jnp.where(ek, 0.0, col)
+        rowm = jnp.where(ek, 0.0, row)
+        A = A - (colm * inv_d)[:, None] * rowm[None, :]
+        A = jnp.where(ek[:, None], (rowm * inv_d)[None, :], A)
+        A = jnp.where(ek[None, :], (colm * inv_d)[:, None], A)
+        return jnp.where(ek[:, None] & ek[None, :], -inv_d, A)
+
+    Ki = -lax.fori_loop(0, n, sweep, K)
+    return 0.5 * (Ki + Ki.T)
+
+
 def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse"):
-    """Factor of K = P̂ + σI + ρ M: its Cholesky factor, or K⁻¹ (via Cholesky)."""
+    """Factor of K = P̂ + σI + ρ M: its Cholesky factor, or K⁻¹ (sweep operator)."""
     n = sc.q.shape[0]
     K = sc.P + sigma * jnp.eye(n, dtype=sc.q.dtype) + rho * sc.M
-    L = jnp.linalg.cholesky(K)
     if linear_solver == "inverse":
-        return _cho_solve(L, jnp.eye(n, dtype=K.dtype))
-    return L
+        return _sweep_inverse(K)
+    return jnp.linalg.cholesky(K)
 
 
 def _lin_solve(F, b, linear_solver):
@@ -416,7 +456,7 @@ def _admm_step(sc: _Scaled, L, rho_vec, sigma, alpha, x, z, y, linear_solver="ch
     """One iteration of OSQP Algorithm 1 (lines numbered as in the paper)."""
     # line 3: (x̃, ν) from the KKT system, here in its reduced (quasi-definite
     #         eliminated) form  (P + σI + Aᵀ diag(ρ) A) x̃ = σx − q + Aᵀ(ρz − y)
-    rhs = sigma * x - sc.q + sc.A.T @ (rho_vec * z - y)
+    rhs = sigma * x - sc.q + sc.AT @ (rho_vec * z - y)
     x_t = _lin_solve(L, rhs, linear_solver)
     # line 4: z̃ = z + ρ⁻¹(ν − y)  ==  A x̃ in the reduced form
     z_t = sc.A @ x_t
@@ -438,7 +478,7 @@ def _residuals(sc: _Scaled, settings: ADMMSettings, x, z, y):
     """Unscaled residuals and the termination test (OSQP eq. 24)."""
     Ax = sc.A @ x
     Px = sc.P @ x
-    Aty = sc.A.T @ y
+    Aty = sc.AT @ y
     inv_E = 1.0 / sc.E
     inv_cD = 1.0 / (sc.c * sc.D)
     r_prim_vec = inv_E * (Ax - z)
@@ -483,7 +523,7 @@ def _infeasibility(sc: _Scaled, settings: ADMMSettings, l, u, dx_s, dy_s):
     dy = sc.E * dy_s / sc.c
     dy = jnp.where(u_inf & l_inf, 0.0, jnp.where(u_inf, jnp.minimum(dy, 0.0), jnp.where(l_inf, jnp.maximum(dy, 0.0), dy)))
     ndy = jnp.max(jnp.abs(dy), initial=0.0)
-    Atdy = (sc.A.T @ (dy / sc.E)) / sc.D  # = Aᵀ δy unscaled
+    Atdy = (sc.AT @ (dy / sc.E)) / sc.D  # = Aᵀ δy unscaled
     u_fin = jnp.where(u_inf, 0.0, u)
     l_fin = jnp.where(l_inf, 0.0, l)
     support = jnp.sum(u_fin * jnp.maximum(dy, 0.0)) + jnp.sum(l_fin * jnp.minimum(dy, 0.0))
@@ -515,7 +555,12 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
     """``check_every`` ADMM iterations with one factorisation, then the checks."""
     alpha = settings.alpha
     ls = settings.linear_solver
-    L = _factor(sc, state.rho, sigma, ls)
+    # refactorise only when ρ changed since the last factorisation (lax.cond:
+    # skipped for one QP / under lax.map; under vmap it becomes a select, i.e.
+    # a factorisation per segment as before)
+    L = lax.cond(
+        state.rho != state.F_rho, lambda: _factor(sc, state.rho, sigma, ls).astype(state.F.dtype), lambda: state.F
+    )
     rho_vec = state.rho * sc.rho_w
 
     def body(_, c):
@@ -543,7 +588,9 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
         rho_new = jnp.clip(rho * ratio, settings.rho_min, settings.rho_max)
         change = (rho_new > settings.adaptive_rho_tolerance * rho) | (rho_new < rho / settings.adaptive_rho_tolerance)
         rho = jnp.where(change & jnp.isfinite(rho_new), rho_new, rho)
-    return _State(x=x1, z=z1, y=y1, rho=rho, it=it, status=status, dy=dy, prim_res=prim, dual_res=dual)
+    return _State(
+        x=x1, z=z1, y=y1, rho=rho, it=it, status=status, dy=dy, prim_res=prim, dual_res=dual, F=L, F_rho=state.rho
+    )
 
 
 # ----------------------------------------------------------------------------
@@ -568,13 +615,14 @@ def active_set(z, y, l, u):
     return lower, upper
 
 
-def _kkt_solve(P, A, mask, r1, r2, delta, refine):
+def _kkt_solve(P, A, mask, r1, r2, delta, refine, linear_solver="cholesky"):
     """Solve ``[[P, A_Sᵀ], [A_S, 0]] [w; v_S] = [r1; r2_S]`` on active rows S.
 
     Uses the regularised quasi-definite matrix ``[[P + δI, A_Sᵀ], [A_S, −δI]]``
-    reduced to ``(P + δI + A_Sᵀ A_S / δ)`` (one n×n Cholesky) and ``refine``
-    steps of iterative refinement against the unregularised system. Rows
-    outside S get ``v = 0``.
+    reduced to ``(P + δI + A_Sᵀ A_S / δ)`` (one n×n Cholesky, or its inverse by
+    the sweep operator with ``linear_solver="inverse"``) and ``refine`` steps
+    of iterative refinement against the unregularised system. Rows outside S
+    get ``v = 0``.
 
     Args:
         P: (n, n), A: (m, n), mask: (m,) float 0/1, r1: (n,), r2: (m,).
@@ -585,12 +633,12 @@ def _kkt_solve(P, A, mask, r1, r2, delta, refine):
     n = P.shape[0]
     Am = mask[:, None] * A
     K = P + delta * jnp.eye(n, dtype=P.dtype) + (Am.T @ Am) / delta
-    L = jnp.linalg.cholesky(K)
+    L = _sweep_inverse(K) if linear_solver == "inverse" else jnp.linalg.cholesky(K)
     r2 = mask * r2
 
     def reg_solve(s1, s2):
         # [[P+δI, A_Sᵀ], [A_S, −δI]] [a; b] = [s1; s2]  ⇒  b = (A_S a − s2)/δ
-        a = _cho_solve(L, s1 + Am.T @ s2 / delta)
+        a = _lin_solve(L, s1 + Am.T @ s2 / delta, linear_solver)
         b = mask * (Am @ a - s2) / delta
         return a, b
 
@@ -607,13 +655,13 @@ def _kkt_solve(P, A, mask, r1, r2, delta, refine):
     return w, v
 
 
-def _polish(P, q, A, l, u, x, z, y, delta, refine):
+def _polish(P, q, A, l, u, x, z, y, delta, refine, linear_solver="cholesky"):
     """Polished candidate on the active set guessed from (z, y) (OSQP §4)."""
     lower, upper = active_set(z, y, l, u)
     mask = (lower | upper).astype(q.dtype)
     b = jnp.where(upper, u, jnp.where(lower, l, 0.0))
     b = jnp.where(mask > 0, b, 0.0)
-    xp, yp = _kkt_solve(P, A, mask, -q, b, delta, refine)
+    xp, yp = _kkt_solve(P, A, mask, -q, b, delta, refine, linear_solver)
     zp = jnp.clip(A @ xp, l, u)
     return xp, zp, yp, lower, upper
 
@@ -648,6 +696,7 @@ def _init_state(sc: _Scaled, settings: ADMMSettings, init: Optional[QPInit], dty
     return _State(
         x=x0, z=z0, y=y0, rho=rho, it=jnp.zeros((), jnp.int32), status=jnp.asarray(RUNNING, jnp.int32),
         dy=jnp.zeros((m,), dtype), prim_res=jnp.asarray(jnp.inf, dtype), dual_res=jnp.asarray(jnp.inf, dtype),
+        F=jnp.zeros((n, n), dtype), F_rho=jnp.asarray(jnp.nan, dtype),
     )
 
 
@@ -701,7 +750,8 @@ def _run(P, q, A, l, u, init, settings: ADMMSettings, unroll: bool):
     if settings.polish and not unroll:
         delta = settings.polish_delta_for(dtype)
         xp, zp, yp, lower_s, upper_s = _polish(
-            sc.P, sc.q, sc.A, sc.l, sc.u, state.x, state.z, state.y, delta, settings.polish_refine_iter
+            sc.P, sc.q, sc.A, sc.l, sc.u, state.x, state.z, state.y, delta, settings.polish_refine_iter,
+            settings.linear_solver,
         )
         pp, dp, _, _ = _residuals(sc, settings, xp, zp, yp)
         # sign check: multipliers must lie in the normal cone of [l, u] at z
