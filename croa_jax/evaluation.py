@@ -539,6 +539,8 @@ class FrameRecord:
         collision: () bool, ego box overlaps a ground-truth box (obstacles or target).
         clearance: () exact min distance between the ego box and the ground-truth boxes.
         collision_risk: () bool, the planner's safety check fired at the latest plan.
+        memory_boxes: Box (S,) obstacle memory slots after this tick's update (world frame;
+            in oracle mode the unused memory); memory_hits: (S,) int32 their hit counts.
     """
 
     time: jax.Array
@@ -564,6 +566,8 @@ class FrameRecord:
     collision: jax.Array
     clearance: jax.Array
     collision_risk: jax.Array
+    memory_boxes: Box
+    memory_hits: jax.Array
 
 
 @struct.dataclass
@@ -574,7 +578,6 @@ class LoopCarry:
         tick: () int32 next tick index.
         pose: (3,) ego pose.
         control: (2,) control held since the last plan.
-        planner: the planner's state.
         track: the target track; memory: the obstacle memory.
         done: () bool run ended; reached: () bool target reached; reach_time: () seconds.
         still_time: () seconds the ego has been standing; stuck: () bool run ended as stuck.
@@ -585,7 +588,6 @@ class LoopCarry:
     tick: jax.Array
     pose: jax.Array
     control: jax.Array
-    planner: Any
     track: perception.TargetTrack
     memory: perception.ObstacleMemory
     done: jax.Array
@@ -600,8 +602,9 @@ class LoopCarry:
 class Detector(NamedTuple):
     """The detector in the loop, batched over runs.
 
-    ``fn(params, points (B, R, 4), valid (B, R)) -> (boxes Box (B, D), scores (B, D), valid (B, D))``
-    in the ego frame of each scan.
+    ``fn(params, points (B, R, 4), valid (B, R), active (B,) or None) -> (boxes Box (B, D),
+    scores (B, D), valid (B, D))`` in the ego frame of each scan; scans of
+    inactive runs may be skipped (their detections are then all invalid).
     """
 
     fn: Callable
@@ -612,21 +615,33 @@ class Detector(NamedTuple):
 def make_detector(model_config, params) -> Detector:
     """Wrap :mod:`croa_jax.second` weights as the loop's :class:`Detector`.
 
-    On a CPU the batch goes through :func:`croa_jax.second.detect_batch`
-    (``lax.map``, one scan at a time, which keeps each scan's feature maps in
-    cache: about 3× faster than a wide ``vmap`` on 2 cores); on an accelerator
-    through ``jax.vmap`` of :func:`croa_jax.second.detect`.
+    On a CPU the batch goes through ``lax.map`` of :func:`croa_jax.second.detect`,
+    one scan at a time (as :func:`croa_jax.second.detect_batch`, which keeps
+    each scan's feature maps in cache: about 3× faster than a wide ``vmap`` on
+    2 cores), and a ``lax.cond`` skips the scans of runs that have ended; on
+    an accelerator through ``jax.vmap`` of :func:`croa_jax.second.detect`.
     """
     from croa_jax import second
 
     on_cpu = jax.default_backend() == "cpu"
 
-    def fn(p, points, valid):
-        if on_cpu:
-            det = second.detect_batch(p, points, model_config, valid=valid)
-        else:
-            det = jax.vmap(lambda pt, v: second.detect(p, pt, model_config, valid=v))(points, valid)
+    def one(p, pt, v):
+        det = second.detect(p, pt.astype(jnp.float32), model_config, valid=v)
         return det.boxes, det.scores, det.valid
+
+    def fn(p, points, valid, active=None):
+        if not on_cpu:
+            return jax.vmap(lambda pt, v: one(p, pt, v))(points, valid)
+        if active is None:
+            active = jnp.ones(points.shape[:1], bool)
+        shapes = jax.eval_shape(one, p, points[0], valid[0])
+
+        def body(args):
+            pt, v, a = args
+            empty = lambda _: jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
+            return jax.lax.cond(a, lambda _: one(p, pt, v), empty, None)
+
+        return jax.lax.map(body, (points, valid, active))
 
     return Detector(fn=fn, params=params, max_detections=int(model_config.max_detections))
 
@@ -669,17 +684,38 @@ def _ego_clearance(pose, boxes: Box, vehicle: VehicleParams):
     return jnp.any(overlap), jnp.min(clear)
 
 
-def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Detector | None):
-    """Batched ``init(scenario, key)`` and ``segment(carry, scenario, det_params)`` of one method.
+def _free_space_rays(points, valid, lidar, stride: int):
+    """The rays of the free-space test: every ``stride``-th azimuth of the downward channels.
+
+    Args:
+        points: (B, R, 4) point clouds (ray r = i P + j, channel-major).
+        valid: (B, R) bool.
+        lidar: the ``LidarConfig`` of the scans.
+        stride: azimuth stride.
+
+    Returns:
+        (B, R', 3) points and (B, R') valid, R' = (downward channels) × ⌈P / stride⌉.
+    """
+    C, P = int(lidar.channels), int(lidar.points_per_ring)
+    down = np.nonzero(lidar.elevations < 0)[0]
+    down = down if down.size else np.arange(C)
+    B = points.shape[0]
+    pts = points.reshape(B, C, P, points.shape[-1])[:, down][:, :, ::stride, :3]
+    val = valid.reshape(B, C, P)[:, down][:, :, ::stride]
+    return pts.reshape(B, -1, 3), val.reshape(B, -1)
+
+
+def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None):
+    """Batched ``init(scenario, key)``, ``sense(carry, scenario, det_params)`` and
+    ``act(carry, rec, scenario, control, risk)``: everything but the planner, shared by every method.
 
     Every leaf of the carry and the scenario has a leading batch axis B. The
-    per-run pieces (scan, association, planner step, motion) are written for
-    one run and vmapped; the detector runs on the whole batch in between.
+    per-run pieces (scan, association, motion) are written for one run and
+    vmapped; the detector runs on the whole batch in between.
     """
     from croa_jax import lidar_mjx, metrics
-    from croa_jax.planner import Observation, get_planner
+    from croa_jax.planner import Observation
 
-    planner = get_planner(method)
     pcfg = cfg.planner
     veh = pcfg.vehicle
     tcfg = cfg.tracker
@@ -692,14 +728,12 @@ def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Det
     camera = metrics.VirtualCamera(position=(0.0, 0.0, float(cfg.lidar.mount_height)))
 
     def init(scenario: Scenario, key):
-        k_plan, k_sense = jax.random.split(key)
-        pstate = planner.init(scenario, pcfg, key=k_plan)
+        _, k_sense = jax.random.split(key)
         dtype = scenario.ego.dtype
         return LoopCarry(
             tick=jnp.zeros((), jnp.int32),
             pose=scenario.ego,
             control=jnp.zeros((2,), dtype),
-            planner=pstate,
             track=perception.init_track(scenario.target_mean, scenario.target_cov),
             memory=perception.init_memory(scenario.obstacles.yaw.shape[-1], dtype),
             done=jnp.zeros((), bool),
@@ -720,7 +754,8 @@ def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Det
         points, pvalid = lidar_mjx.to_point_cloud(scan)
         return points.astype(jnp.float32), pvalid, n_target, n_alone
 
-    def perceive_one(carry: LoopCarry, scenario: Scenario, n_target, n_alone, d_boxes, d_scores, d_valid):
+    def perceive_one(carry: LoopCarry, scenario: Scenario, n_target, n_alone, d_boxes, d_scores, d_valid,
+                     free_pts, free_valid):
         """One run's association, metrics bookkeeping and planner input; returns (carry, record, observation)."""
         pose = carry.pose
         dtype = pose.dtype
@@ -747,11 +782,20 @@ def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Det
         else:
             world = perception.boxes_to_world(d_boxes, pose)
             ego_now = geometry.ego_box(pose, veh)
-            usable = d_valid & (d_scores >= tcfg.score_threshold) & ~perception.overlaps_ego(world, ego_now)
+            sensor = jnp.asarray([0.0, 0.0, cfg.lidar.mount_height], dtype)
+            free_pts = free_pts.astype(dtype)
+            # free-space test of the best max_candidates detections (sorted by score); the rest are unused
+            n_cand = min(tcfg.max_candidates, d_scores.shape[0])
+            cand = jax.tree_util.tree_map(lambda a: a[:n_cand], d_boxes)
+            seen_through = perception.contradicted(cand, sensor, free_pts, free_valid, tcfg)
+            seen_through = jnp.concatenate([seen_through, jnp.ones((d_scores.shape[0] - n_cand,), bool)])
+            usable = (d_valid & (d_scores >= tcfg.score_threshold) & ~perception.overlaps_ego(world, ego_now)
+                      & perception.plausible_size(d_boxes, tcfg) & ~seen_through)
             track = perception.predict_track(carry.track, jnp.where(carry.tick > 0, cfg.tick_dt, 0.0), tcfg)
-            track, t_index = perception.update_track(track, world.center[:, :2], usable, tcfg)
+            track, t_index = perception.update_track(track, world.center[:, :2], usable, tcfg, d_scores)
             not_target = jnp.arange(d_scores.shape[0]) != t_index
-            memory = perception.update_memory(carry.memory, world, usable & not_target, d_scores, t, tcfg)
+            memory, _ = perception.carve_memory(carry.memory, pose, sensor, free_pts, free_valid, tcfg)
+            memory = perception.update_memory(memory, world, usable & not_target, d_scores, t, tcfg)
             memory = perception.forget_under_ego(memory, ego_now)
             obstacles, conf_mask = perception.planner_obstacles(memory, pose, tcfg)
             confirmed = jnp.sum(conf_mask, dtype=jnp.int32)
@@ -785,6 +829,8 @@ def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Det
             collision=collision,
             clearance=clearance,
             collision_risk=carry.risk,
+            memory_boxes=memory.boxes,
+            memory_hits=memory.hits,
         )
         return carry.replace(track=track, memory=memory), rec, obs
 
@@ -793,15 +839,18 @@ def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Det
         points, pvalid, n_target, n_alone = jax.vmap(scan_one)(carry, scenario)
         B = n_target.shape[0]
         if use_det:
-            d_boxes, d_scores, d_valid = detector.fn(det_params, points, pvalid)
+            active = ~carry.done & (carry.tick < num_ticks)
+            d_boxes, d_scores, d_valid = detector.fn(det_params, points, pvalid, active)
         else:
             d_boxes, d_scores, d_valid = jax.vmap(lambda _: _no_detections(max_det, carry.pose.dtype))(
                 jnp.arange(B))
-        return jax.vmap(perceive_one)(carry, scenario, n_target, n_alone, d_boxes, d_scores, d_valid)
+        free_pts, free_valid = _free_space_rays(points, pvalid, cfg.lidar, tcfg.free_ray_stride)
+        return jax.vmap(perceive_one)(carry, scenario, n_target, n_alone, d_boxes, d_scores, d_valid,
+                                      free_pts, free_valid)
 
-    def act(carry: LoopCarry, rec: FrameRecord, scenario: Scenario):
-        """Apply the held control over one tick and check the end of the run."""
-        control = jnp.where(carry.done, jnp.zeros_like(carry.control), carry.control)
+    def act_one(carry: LoopCarry, rec: FrameRecord, scenario: Scenario, control, risk):
+        """Apply the held control (of the latest plan) over one tick and check the end of the run."""
+        control = jnp.where(carry.done, jnp.zeros_like(carry.control), control.astype(carry.pose.dtype))
         new_pose = kinematics.step(carry.pose, control, cfg.tick_dt, veh)
         new_pose = jnp.where(carry.done, carry.pose, new_pose)
         tick = carry.tick + 1
@@ -812,41 +861,47 @@ def _make_run_functions(method: str, cfg: EvaluationConfig, scene, detector: Det
         still = jnp.where(standing, carry.still_time + cfg.tick_dt, 0.0)
         stuck_now = ~carry.done & ~reached_now & (cfg.stuck_time > 0) & (still >= cfg.stuck_time - 1e-6)
         done = carry.done | reached_now | stuck_now | (tick >= num_ticks)
-        carry = carry.replace(tick=tick, pose=new_pose, done=done, reached=carry.reached | reached_now,
-                              reach_time=reach_time, still_time=still, stuck=carry.stuck | stuck_now)
-        return carry, rec.replace(control=control)
+        carry = carry.replace(tick=tick, pose=new_pose, control=control, risk=risk, done=done,
+                              reached=carry.reached | reached_now, reach_time=reach_time, still_time=still,
+                              stuck=carry.stuck | stuck_now)
+        return carry, rec.replace(control=control, collision_risk=risk)
 
-    act_b = jax.vmap(act)
+    return jax.vmap(init), sense, jax.vmap(act_one)
 
-    def period(carry: LoopCarry, scenario: Scenario, det_params):
-        """One planning period for the batch: sense, plan, act, then plan_every − 1 × (sense, act)."""
-        carry, rec0, obs = sense(carry, scenario, det_params)
-        control, pstate, info = jax.vmap(planner.step)(carry.planner, obs)
-        control = control.astype(carry.pose.dtype)
-        carry = carry.replace(planner=pstate, control=control, risk=info.collision_risk)
-        rec0 = rec0.replace(collision_risk=info.collision_risk)
-        carry, rec0 = act_b(carry, rec0, scenario)
-        if cfg.plan_every == 1:
-            return carry, jax.tree_util.tree_map(lambda a: a[:, None], rec0)
 
-        def inner(c, _):
-            c, rec, _ = sense(c, scenario, det_params)
-            return act_b(c, rec, scenario)
+def _make_plan_functions(method: str, cfg: EvaluationConfig):
+    """Batched ``init(scenario, key)`` and ``plan(state, obs, done) -> (state, control, risk)`` of one method.
 
-        carry, recs = jax.lax.scan(inner, carry, None, length=cfg.plan_every - 1)
-        # rec0: (B, ...), recs: (P − 1, B, ...) -> (B, P, ...)
-        return carry, jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[:, None], jnp.moveaxis(b, 0, 1)], 1),
-                                             rec0, recs)
+    On a CPU the runs are planned one at a time (``lax.map``) and a
+    ``lax.cond`` skips the runs that have ended (faster than a wide ``vmap``
+    of the QP solver on XLA:CPU); on an accelerator ``jax.vmap``.
+    """
+    from croa_jax.planner import get_planner
 
-    def segment(carry: LoopCarry, scenario: Scenario, det_params):
-        """``periods_per_segment`` periods for the batch; records (B, S·P, ...)."""
-        carry, recs = jax.lax.scan(lambda c, _: period(c, scenario, det_params), carry, None,
-                                   length=cfg.periods_per_segment)
-        # (S, B, P, ...) -> (B, S·P, ...)
-        return carry, jax.tree_util.tree_map(
-            lambda a: jnp.moveaxis(a, 0, 1).reshape((a.shape[1], -1) + a.shape[3:]), recs)
+    planner = get_planner(method)
+    pcfg = cfg.planner
+    on_cpu = jax.default_backend() == "cpu"
 
-    return jax.vmap(init), segment
+    def init(scenario: Scenario, key):
+        k_plan, _ = jax.random.split(key)
+        return planner.init(scenario, pcfg, key=k_plan)
+
+    def step(state, obs):
+        control, state, info = planner.step(state, obs)
+        return state, control.astype(obs.ego.dtype), info.collision_risk
+
+    def plan(state, obs, done):
+        if not on_cpu:
+            return jax.vmap(step)(state, obs)
+
+        def body(args):
+            s, o, d = args
+            skip = lambda _: (s, jnp.zeros((2,), o.ego.dtype), jnp.zeros((), bool))  # noqa: E731
+            return jax.lax.cond(d, skip, lambda _: step(s, o), None)
+
+        return jax.lax.map(body, (state, obs, done))
+
+    return jax.vmap(init), plan
 
 
 # =============================================================================== batching / sharding
@@ -895,20 +950,52 @@ def chunk_sizes(num_runs: int, max_batch: int, num_devices: int) -> tuple[int, i
     return chunks, size
 
 
-class MethodRunner:
-    """The compiled, sharded closed loop of one method (built once, reused for every chunk)."""
+class LoopRunner:
+    """The compiled, sharded sensing / acting part of the closed loop, shared by every method.
 
-    def __init__(self, method: str, cfg: EvaluationConfig, scene, detector: Detector | None, mesh):
+    Built once per (settings, scene layout, detector, devices) and reused for
+    every method and chunk, so the lidar, the detector and the association
+    are compiled once per evaluation.
+    """
+
+    def __init__(self, cfg: EvaluationConfig, scene, detector: Detector | None, mesh):
         from jax.sharding import PartitionSpec as P
 
-        self.method, self.cfg, self.mesh, self.detector = method, cfg, mesh, detector
-        b_init, b_segment = _make_run_functions(method, cfg, scene, detector)
+        self.cfg, self.mesh, self.detector = cfg, mesh, detector
+        b_init, b_sense, b_act = _make_loop_functions(cfg, scene, detector)
         spec = P(BATCH_AXIS)
-        self.init = jax.jit(jax.shard_map(b_init, mesh=mesh, in_specs=(spec, spec), out_specs=spec,
-                                          check_vma=False))
-        self.segment = jax.jit(jax.shard_map(b_segment, mesh=mesh, in_specs=(spec, spec, P()), out_specs=spec,
-                                             check_vma=False), donate_argnums=(0,))
+        sm = lambda f, ins: jax.shard_map(f, mesh=mesh, in_specs=ins, out_specs=spec, check_vma=False)  # noqa: E731
+        self.init = jax.jit(sm(b_init, (spec, spec)))
+        self.sense = jax.jit(sm(b_sense, (spec, spec, P())), donate_argnums=(0,))
+        self.act = jax.jit(sm(b_act, (spec,) * 5), donate_argnums=(0, 1))
         self.det_params = replicate(detector.params, mesh) if detector is not None else replicate(jnp.zeros(()), mesh)
+
+
+class PlanRunner:
+    """The compiled, sharded planner of one method (built once, reused for every chunk)."""
+
+    def __init__(self, method: str, cfg: EvaluationConfig, mesh):
+        from jax.sharding import PartitionSpec as P
+
+        self.method, self.cfg, self.mesh = method, cfg, mesh
+        b_init, b_plan = _make_plan_functions(method, cfg)
+        spec = P(BATCH_AXIS)
+        sm = lambda f, ins: jax.shard_map(f, mesh=mesh, in_specs=ins, out_specs=spec, check_vma=False)  # noqa: E731
+        self.init = jax.jit(sm(b_init, (spec, spec)))
+        self.plan = jax.jit(sm(b_plan, (spec, spec, spec)), donate_argnums=(0,))
+
+
+class MethodRunner:
+    """One method's closed loop: the shared :class:`LoopRunner` plus the method's :class:`PlanRunner`.
+
+    The time loop runs on the host, one tick per call (sense → plan every
+    ``plan_every`` ticks → act); every ``ticks_per_segment`` ticks the progress
+    callback runs and the loop stops once every run has ended.
+    """
+
+    def __init__(self, loop: LoopRunner, plan: PlanRunner):
+        self.loop, self.planner, self.cfg, self.mesh = loop, plan, loop.cfg, loop.mesh
+        self.method = plan.method
 
     def run(self, scenario: Scenario, keys, progress=None) -> tuple[dict, dict]:
         """Roll out one (padded, sharded) batch.
@@ -922,22 +1009,27 @@ class MethodRunner:
             (frames, runs): NumPy dicts of the per-frame records (B, T, ...) and
             per-run results (B,).
         """
-        cfg = self.cfg
+        cfg, loop, plan = self.cfg, self.loop, self.planner
         scenario = shard_batch(scenario, self.mesh)
         keys = shard_batch(keys, self.mesh)
-        carry = self.init(scenario, keys)
-        chunks = []
+        carry = loop.init(scenario, keys)
+        pstate = plan.init(scenario, keys)
         B = int(np.shape(keys)[0])
-        for _ in range(cfg.num_segments):
-            carry, rec = self.segment(carry, scenario, self.det_params)
-            rec = jax.device_get(rec)
-            chunks.append(rec)
-            done = np.asarray(jax.device_get(carry.done))
-            if progress is not None:
-                progress(B * cfg.ticks_per_segment, int(done.sum()))
-            if done.all():
-                break
-        frames = _records_to_numpy(chunks)
+        recs = []
+        control = risk = None
+        for tick in range(cfg.num_segments * cfg.ticks_per_segment):
+            carry, rec, obs = loop.sense(carry, scenario, loop.det_params)
+            if tick % cfg.plan_every == 0:
+                pstate, control, risk = plan.plan(pstate, obs, carry.done)
+            carry, rec = loop.act(carry, rec, scenario, control, risk)
+            recs.append(rec)
+            if (tick + 1) % cfg.ticks_per_segment == 0:
+                done = np.asarray(jax.device_get(carry.done))
+                if progress is not None:
+                    progress(B * cfg.ticks_per_segment, int(done.sum()))
+                if done.all():
+                    break
+        frames = _records_to_numpy(jax.device_get(recs))
         runs = {
             "reached": np.asarray(jax.device_get(carry.reached)),
             "time_to_target": np.asarray(jax.device_get(carry.reach_time)),
@@ -946,32 +1038,39 @@ class MethodRunner:
         return frames, runs
 
 
-_RUNNERS: dict = {}
+_LOOPS: dict = {}
+_PLANS: dict = {}
 
 
 def get_runner(method: str, cfg: EvaluationConfig, scene, detector: Detector | None, mesh) -> MethodRunner:
-    """A cached :class:`MethodRunner`, so repeated evaluations with the same settings reuse its compilation.
+    """A :class:`MethodRunner` from cached parts, so that evaluations with the same settings reuse compilations.
 
-    The key is (method, config, scene layout, detector object, mesh devices); the
-    "boxes" lidar backend reads only the scene's static layout, so scenes of the
-    same layout share a runner.
+    The shared :class:`LoopRunner` is keyed by (config, scene layout, detector
+    object, mesh devices) — the "boxes" lidar backend reads only the scene's
+    static layout, so scenes of the same layout share it — and the
+    :class:`PlanRunner` by (method, config, mesh devices).
     """
     loop_cfg = dataclasses.replace(cfg, n_boot=1, n_boot_ap=0, ci_level=0.95, max_batch=1)  # host-only fields
-    key = (method, loop_cfg, scene.meta, id(detector) if detector is not None else None,
-           tuple(d.id for d in mesh.devices.reshape(-1)))
-    runner = _RUNNERS.get(key)
-    if runner is None or runner.detector is not detector:
-        runner = MethodRunner(method, cfg, scene, detector, mesh)
-        _RUNNERS[key] = runner
-    return runner
+    devs = tuple(d.id for d in mesh.devices.reshape(-1))
+    key = (loop_cfg, scene.meta, id(detector) if detector is not None else None, devs)
+    loop = _LOOPS.get(key)
+    if loop is None or loop.detector is not detector:
+        loop = LoopRunner(cfg, scene, detector, mesh)
+        _LOOPS[key] = loop
+    pkey = (method, loop_cfg, devs)
+    plan = _PLANS.get(pkey)
+    if plan is None:
+        plan = PlanRunner(method, cfg, mesh)
+        _PLANS[pkey] = plan
+    return MethodRunner(loop, plan)
 
 
-def _records_to_numpy(chunks: list) -> dict:
-    """Concatenate segment records along time into a flat dict of NumPy arrays (B, T, ...)."""
-    def cat(*xs):
-        return np.concatenate([np.asarray(x) for x in xs], axis=1)
+def _records_to_numpy(ticks: list) -> dict:
+    """Stack per-tick records (leading B) along time into a flat dict of NumPy arrays (B, T, ...)."""
+    def stack(*xs):
+        return np.stack([np.asarray(x) for x in xs], axis=1)
 
-    rec = jax.tree_util.tree_map(cat, *chunks)
+    rec = jax.tree_util.tree_map(stack, *ticks)
     out = {}
     for f in dataclasses.fields(FrameRecord):
         v = getattr(rec, f.name)

@@ -74,6 +74,21 @@ class TrackerConfig:
         score_threshold: detections below this score are ignored.
         match_radius: centre distance (m) under which a detection updates a slot.
         min_hits: hits after which an obstacle slot is handed to the planner.
+        average_window: a matched detection refreshes its slot's box by a running
+            mean with weight ``1 / min(hits + 1, average_window)`` (1: the slot
+            takes the latest box).
+        min_size, max_size: (l, w, h) bounds (m) of a plausible car box; detections
+            outside them are ignored.
+        free_core: fraction of a box's half sizes kept for the free-space test (its core).
+        free_margin: a ray's segment ends this far (m) before its returned point.
+        free_min_rays: a box is contradicted by the scan when at least this many
+            (subsampled) ray segments cross its core.
+        free_ray_stride: azimuth stride of the rays the free-space test uses (the
+            evaluation loop passes every ``free_ray_stride``-th azimuth of the
+            downward channels: a ray from the roof going up cannot cross a car's core).
+        max_candidates: only the ``max_candidates`` highest-scored detections of a
+            frame are used (the detector returns them sorted by score); this bounds
+            the cost of the free-space test.
     """
 
     meas_std: float = 0.3
@@ -84,6 +99,14 @@ class TrackerConfig:
     score_threshold: float = 0.3
     match_radius: float = 2.5
     min_hits: int = 2
+    average_window: int = 10
+    min_size: tuple = (2.5, 1.2, 0.8)
+    max_size: tuple = (7.0, 3.0, 3.0)
+    free_core: float = 0.5
+    free_margin: float = 0.3
+    free_min_rays: int = 3
+    free_ray_stride: int = 4
+    max_candidates: int = 12
 
     def __post_init__(self):
         for name in ("meas_std", "max_var", "gate_chi2", "gate_radius", "match_radius"):
@@ -94,8 +117,19 @@ class TrackerConfig:
             raise ValueError(f"TrackerConfig.growth_rate must be finite and >= 0, got {self.growth_rate}")
         if not 0.0 <= self.score_threshold <= 1.0:
             raise ValueError(f"TrackerConfig.score_threshold must lie in [0, 1], got {self.score_threshold}")
-        if int(self.min_hits) != self.min_hits or self.min_hits < 1:
-            raise ValueError(f"TrackerConfig.min_hits must be an integer >= 1, got {self.min_hits}")
+        for name in ("min_hits", "average_window", "free_min_rays", "free_ray_stride", "max_candidates"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < 1:
+                raise ValueError(f"TrackerConfig.{name} must be an integer >= 1, got {value}")
+        lo, hi = np.asarray(self.min_size, float), np.asarray(self.max_size, float)
+        if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) \
+                or np.any(lo < 0) or np.any(hi <= lo):
+            raise ValueError(f"TrackerConfig.min_size/max_size must be finite (l, w, h) triples with "
+                             f"0 <= min < max, got {self.min_size}, {self.max_size}")
+        if not (np.isfinite(self.free_core) and 0.0 < self.free_core <= 1.0):
+            raise ValueError(f"TrackerConfig.free_core must lie in (0, 1], got {self.free_core}")
+        if not (np.isfinite(self.free_margin) and self.free_margin >= 0):
+            raise ValueError(f"TrackerConfig.free_margin must be finite and >= 0, got {self.free_margin}")
 
 
 @struct.dataclass
@@ -108,6 +142,8 @@ class TargetTrack:
         seen: () bool, a target detection has been associated at least once.
         unseen_time: () seconds since the last associated detection (0 before the first).
         detected: () bool, associated in the latest update.
+        prior_mean: (2,) μ_0, the scenario prior (the association gate's centre).
+        prior_cov: (2, 2) Σ_0.
     """
 
     mean: jax.Array
@@ -115,6 +151,8 @@ class TargetTrack:
     seen: jax.Array
     unseen_time: jax.Array
     detected: jax.Array
+    prior_mean: jax.Array
+    prior_cov: jax.Array
 
 
 @struct.dataclass
@@ -143,12 +181,15 @@ def init_track(prior_mean: jax.Array, prior_cov: jax.Array) -> TargetTrack:
         A :class:`TargetTrack` with ``seen = False``.
     """
     prior_mean = jnp.asarray(prior_mean)
+    prior_cov = jnp.asarray(prior_cov, dtype=prior_mean.dtype)
     return TargetTrack(
         mean=prior_mean,
-        cov=jnp.asarray(prior_cov, dtype=prior_mean.dtype),
+        cov=prior_cov,
         seen=jnp.zeros((), bool),
         unseen_time=jnp.zeros((), prior_mean.dtype),
         detected=jnp.zeros((), bool),
+        prior_mean=prior_mean,
+        prior_cov=prior_cov,
     )
 
 
@@ -177,48 +218,62 @@ def predict_track(track: TargetTrack, dt, config: TrackerConfig) -> TargetTrack:
     return track.replace(cov=cov, unseen_time=tau, detected=jnp.zeros((), bool))
 
 
-def associate_target(track: TargetTrack, centers: jax.Array, valid: jax.Array, config: TrackerConfig):
-    """Gate detections around the target estimate and pick the closest one.
+def associate_target(track: TargetTrack, centers: jax.Array, valid: jax.Array, config: TrackerConfig,
+                     scores: jax.Array | None = None):
+    """Gate detections around the target prior and pick the best one.
+
+    The gate is fixed at the scenario prior (the target is parked): squared
+    Mahalanobis distance ``(c − μ_0)ᵀ (Σ_0 + R)⁻¹ (c − μ_0) ≤ gate_chi2`` and
+    ``‖c − μ_0‖ ≤ gate_radius``. Among the gated detections the highest score
+    wins, ties (or ``scores=None``) going to the one closest to the current
+    mean. Gating at the prior rather than at the current estimate means that
+    one wrong association cannot lock the track onto a wrong place.
 
     Args:
         track: current (predicted) track.
         centers: (D, 2) detection centres, world frame.
         valid: (D,) bool, usable detections (valid and above the score threshold).
         config: tracker settings.
+        scores: (D,) detection scores, or None.
 
     Returns:
         index: () int32 index of the associated detection, −1 if none.
-        d2: (D,) squared Mahalanobis distances (inf where not gated).
+        d2: (D,) squared Mahalanobis distances to the prior (inf where not gated).
     """
-    S = track.cov + _meas_cov(config, track.mean.dtype)
-    diff = centers - track.mean[None, :]
+    S = track.prior_cov + _meas_cov(config, track.mean.dtype)
+    diff = centers - track.prior_mean[None, :]
     sol = jnp.linalg.solve(S, diff.T).T  # (D, 2)
     d2 = jnp.sum(diff * sol, axis=-1)
     dist = jnp.linalg.norm(diff, axis=-1)
     ok = valid & (d2 <= config.gate_chi2) & (dist <= config.gate_radius)
     d2 = jnp.where(ok, d2, jnp.inf)
-    index = jnp.where(jnp.any(ok), jnp.argmin(d2), -1).astype(jnp.int32)
+    to_mean = jnp.linalg.norm(centers - track.mean[None, :], axis=-1)
+    score = jnp.zeros(centers.shape[:1], centers.dtype) if scores is None else jnp.asarray(scores, centers.dtype)
+    best = jnp.lexsort((to_mean, -score, ~ok))[0]
+    index = jnp.where(jnp.any(ok), best, -1).astype(jnp.int32)
     return index, d2
 
 
-def update_track(track: TargetTrack, centers: jax.Array, valid: jax.Array, config: TrackerConfig):
-    """Measurement update with the gated detection, if any.
+def update_track(track: TargetTrack, centers: jax.Array, valid: jax.Array, config: TrackerConfig,
+                 scores: jax.Array | None = None):
+    """Measurement update with the associated detection, if any (:func:`associate_target`).
 
     Args:
         track: current (predicted) track.
         centers: (D, 2) detection centres, world frame.
         valid: (D,) bool usable detections.
         config: tracker settings.
+        scores: (D,) detection scores, or None (closest to the current mean wins).
 
     Returns:
         (track, index): the updated track and the associated detection index (−1 if none).
     """
-    index, _ = associate_target(track, centers, valid, config)
+    index, _ = associate_target(track, centers, valid, config, scores)
     hit = index >= 0
     c = centers[jnp.maximum(index, 0)]
     dtype = track.mean.dtype
     return (
-        TargetTrack(
+        track.replace(
             mean=jnp.where(hit, c, track.mean),
             cov=jnp.where(hit, _meas_cov(config, dtype), track.cov),
             seen=track.seen | hit,
@@ -279,13 +334,22 @@ def update_memory(memory: ObstacleMemory, boxes: Box, usable: jax.Array, scores:
         slot = jnp.where(matched, nearest, jnp.where(jnp.any(free), first_free, evict))
         writable = ok & (matched | jnp.any(free) | jnp.any(unconfirmed))
         new_hits = jnp.where(matched, mem.hits[slot] + 1, 1)
+        # running mean of a matched slot (weight 1 / min(hits + 1, window)); yaw modulo π (a box is
+        # symmetric), and a detection whose yaw disagrees by more than π/4 leaves the box as it is
+        old_c, old_s, old_y = mem.boxes.center[slot], mem.boxes.size[slot], mem.boxes.yaw[slot]
+        dyaw = _wrap_half_pi(boxes.yaw[d] - old_y)
+        w = 1.0 / jnp.minimum(new_hits, config.average_window).astype(dtype)
+        w = jnp.where(matched & (jnp.abs(dyaw) > 0.25 * jnp.pi), 0.0, w)
+        new_c = old_c + w * (boxes.center[d] - old_c)
+        new_s = old_s + w * (boxes.size[d] - old_s)
+        new_y = old_y + w * dyaw
         onehot = (jnp.arange(mem.hits.shape[0]) == slot) & writable
         sel = lambda new, old: jnp.where(onehot.reshape(onehot.shape + (1,) * (old.ndim - 1)), new, old)
         return ObstacleMemory(
             boxes=Box(
-                center=sel(boxes.center[d][None, :], mem.boxes.center),
-                size=sel(boxes.size[d][None, :], mem.boxes.size),
-                yaw=sel(boxes.yaw[d], mem.boxes.yaw),
+                center=sel(new_c[None, :], mem.boxes.center),
+                size=sel(new_s[None, :], mem.boxes.size),
+                yaw=sel(new_y, mem.boxes.yaw),
             ),
             hits=sel(new_hits, mem.hits),
             last_seen=sel(time, mem.last_seen),
@@ -293,6 +357,131 @@ def update_memory(memory: ObstacleMemory, boxes: Box, usable: jax.Array, scores:
 
     memory, _ = jax.lax.scan(merge, memory, order)
     return memory
+
+
+def _wrap_half_pi(a):
+    """Angle difference wrapped to [−π/2, π/2) (boxes are symmetric under a half turn)."""
+    return jnp.mod(a + 0.5 * jnp.pi, jnp.pi) - 0.5 * jnp.pi
+
+
+def plausible_size(boxes: Box, config: TrackerConfig) -> jax.Array:
+    """(D,) bool: box sizes within ``[min_size, max_size]`` (a car, not a wall or a sliver).
+
+    Args:
+        boxes: Box with leading D.
+        config: tracker settings.
+    """
+    dtype = boxes.size.dtype
+    lo = jnp.asarray(config.min_size, dtype)[None, :]
+    hi = jnp.asarray(config.max_size, dtype)[None, :]
+    return jnp.all((boxes.size >= lo) & (boxes.size <= hi), axis=-1)
+
+
+def segment_crosses_box(start: jax.Array, end: jax.Array, center: jax.Array, half: jax.Array,
+                        yaw: jax.Array) -> jax.Array:
+    """() bool: the closed 3D segment start→end meets the yaw-rotated box (slab clipping).
+
+    Written per component (no stacking or reductions) so that XLA fuses the
+    boxes × rays double vmap of :func:`free_space_counts` into one elementwise kernel.
+
+    Args:
+        start: (3,) segment start.
+        end: (3,) segment end.
+        center: (3,) box centre.
+        half: (3,) half sizes (≥ 0).
+        yaw: () box yaw about +z.
+    """
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    rx, ry = start[0] - center[0], start[1] - center[1]
+    ex, ey = end[0] - center[0], end[1] - center[1]
+    ax, ay, az = c * rx + s * ry, c * ry - s * rx, start[2] - center[2]
+    dx, dy, dz = c * ex + s * ey - ax, c * ey - s * ex - ay, end[2] - start[2]
+    tiny = jnp.finfo(dx.dtype).tiny
+
+    def slab(a, d, h):
+        parallel = jnp.abs(d) <= tiny
+        inv = 1.0 / jnp.where(parallel, 1.0, d)
+        t1, t2 = (-h - a) * inv, (h - a) * inv
+        lo = jnp.where(parallel, jnp.where(jnp.abs(a) <= h, -jnp.inf, jnp.inf), jnp.minimum(t1, t2))
+        hi = jnp.where(parallel, jnp.inf, jnp.maximum(t1, t2))
+        return lo, hi
+
+    lx, hx = slab(ax, dx, half[0])
+    ly, hy = slab(ay, dy, half[1])
+    lz, hz = slab(az, dz, half[2])
+    t_in = jnp.maximum(jnp.maximum(jnp.maximum(lx, ly), lz), 0.0)
+    t_out = jnp.minimum(jnp.minimum(jnp.minimum(hx, hy), hz), 1.0)
+    return t_in <= t_out
+
+
+def ray_crosses_core(box: Box, sensor: jax.Array, point: jax.Array, valid: jax.Array,
+                     config: TrackerConfig) -> jax.Array:
+    """() bool: one lidar ray's free segment crosses one box's core (the free-space rule).
+
+    The ray went from ``sensor`` to its returned ``point``, so the space along
+    it is empty up to ``free_margin`` before the point. The box's *core* is
+    the box with its half sizes scaled by ``free_core`` (same centre and yaw),
+    so that a box a few decimetres off its object is not contradicted by rays
+    that graze the object.
+
+    Args:
+        box: one box (same frame as sensor and point).
+        sensor: (3,) ray origin.
+        point: (3,) returned point.
+        valid: () bool, the ray returned a point (missed rays are ignored).
+        config: tracker settings.
+    """
+    v = point - sensor
+    length = jnp.sqrt(jnp.sum(v * v))
+    keep = jnp.maximum(length - config.free_margin, 0.0) / jnp.maximum(length, 1e-9)
+    half = config.free_core * 0.5 * box.size
+    crosses = segment_crosses_box(sensor, sensor + keep * v, box.center, half, box.yaw)
+    return valid & (length > config.free_margin) & crosses
+
+
+def free_space_counts(boxes: Box, sensor: jax.Array, points: jax.Array, valid: jax.Array,
+                      config: TrackerConfig) -> jax.Array:
+    """(N,) int32: for each box, how many lidar rays' free segments cross its core.
+
+    Boxes × rays as a double ``jax.vmap`` of :func:`ray_crosses_core`. Pass
+    the (subsampled) rays of one scan, e.g. ``points[::config.free_ray_stride]``.
+
+    Args:
+        boxes: Box with leading N (same frame as the points, e.g. the ego frame).
+        sensor: (3,) the lidar origin in that frame.
+        points: (R, 3) returned points.
+        valid: (R,) bool returned-point mask.
+        config: tracker settings.
+    """
+    per_ray = lambda b: jax.vmap(lambda p, v: ray_crosses_core(b, sensor, p, v, config))(points, valid)  # noqa: E731
+    return jnp.sum(jax.vmap(per_ray)(boxes), axis=-1, dtype=jnp.int32)
+
+
+def contradicted(boxes: Box, sensor: jax.Array, points: jax.Array, valid: jax.Array,
+                 config: TrackerConfig) -> jax.Array:
+    """(N,) bool: the scan says these boxes' cores are empty (``free_space_counts ≥ free_min_rays``)."""
+    return free_space_counts(boxes, sensor, points, valid, config) >= config.free_min_rays
+
+
+def carve_memory(memory: ObstacleMemory, ego_pose: jax.Array, sensor: jax.Array, points: jax.Array,
+                 valid: jax.Array, config: TrackerConfig):
+    """Free the occupied slots whose remembered box the current scan sees through.
+
+    Args:
+        memory: memory with S slots (world frame).
+        ego_pose: (3,) ego pose of the scan.
+        sensor: (3,) lidar origin in the ego frame.
+        points: (R, 3) returned points in the ego frame (subsampled).
+        valid: (R,) bool.
+        config: tracker settings.
+
+    Returns:
+        (memory, freed): the carved memory and the (S,) bool slots freed now.
+    """
+    ego_boxes = boxes_to_ego(memory.boxes, ego_pose)
+    freed = (memory.hits > 0) & contradicted(ego_boxes, sensor, points, valid, config)
+    return memory.replace(hits=jnp.where(freed, 0, memory.hits),
+                          last_seen=jnp.where(freed, -jnp.inf, memory.last_seen)), freed
 
 
 def planner_obstacles(memory: ObstacleMemory, ego_pose: jax.Array, config: TrackerConfig):

@@ -104,16 +104,18 @@ def _reference_memory(slots, dets, cfg, time):
         near = min(dists) if dists else (np.inf, None)
         if near[0] <= cfg.match_radius:
             i = near[1]
-            slots[i].update(xy=d["xy"], hits=slots[i]["hits"] + 1, last=time)
+            hits = slots[i]["hits"] + 1
+            w = 1.0 / min(hits, cfg.average_window)  # running mean (all yaws 0 here)
+            slots[i].update(xy=slots[i]["xy"] + w * (np.asarray(d["xy"]) - slots[i]["xy"]), hits=hits, last=time)
             continue
         free = [i for i, s in enumerate(slots) if s["hits"] == 0]
         if free:
-            slots[free[0]].update(xy=d["xy"], hits=1, last=time)
+            slots[free[0]].update(xy=np.asarray(d["xy"], float), hits=1, last=time)
             continue
         unconf = [i for i, s in enumerate(slots) if s["hits"] < cfg.min_hits]
         if unconf:
             i = min(unconf, key=lambda i: (slots[i]["hits"], slots[i]["last"], i))
-            slots[i].update(xy=d["xy"], hits=1, last=time)
+            slots[i].update(xy=np.asarray(d["xy"], float), hits=1, last=time)
     return slots
 
 
@@ -137,7 +139,7 @@ def test_memory_matches_reference_on_random_sequences(jitted):
         np.testing.assert_array_equal(np.asarray(mem.hits), [s["hits"] for s in ref])
         occ = np.asarray(mem.hits) > 0
         np.testing.assert_allclose(np.asarray(mem.boxes.center[:, :2])[occ],
-                                   np.array([s["xy"] for s in ref])[occ], atol=1e-5)
+                                   np.array([s["xy"] for s in ref])[occ], atol=1e-4)
 
 
 def test_hidden_obstacle_is_not_forgotten_and_false_positive_not_confirmed(jitted):
@@ -208,3 +210,207 @@ def test_detections_and_slots_under_the_ego_are_dropped():
                                        jnp.float32(t), CFG)
     cleared = jax.jit(perception.forget_under_ego)(mem, ego)
     np.testing.assert_array_equal(np.asarray(cleared.hits), [0, 3, 0])
+
+
+# ----------------------------------------------------------------------------- target association at the prior
+
+
+def test_wrong_association_does_not_lock_the_track(jitted):
+    tr = _prior()  # μ_0 = (50, 0), Σ_0 = I
+    # a wrong detection inside the prior gate (2.7 m short of the target) is taken first ...
+    tr, idx = jitted["update"](tr, jnp.array([[47.3, 0.0]]), jnp.array([True]))
+    assert int(idx) == 0
+    np.testing.assert_allclose(tr.mean, [47.3, 0.0], rtol=1e-6)
+    # ... and the true target, 3.0 m from that mean (beyond a gate around the current mean), is taken later
+    tr = jitted["predict"](tr, DT)
+    tr, idx = jitted["update"](tr, jnp.array([[50.3, 0.2]]), jnp.array([True]))
+    assert int(idx) == 0
+    np.testing.assert_allclose(tr.mean, [50.3, 0.2], rtol=1e-6)
+    chex.assert_shape(tr.prior_mean, (2,))
+    np.testing.assert_allclose(tr.prior_mean, [50.0, 0.0])
+
+
+def test_highest_scored_gated_detection_wins():
+    tr = _prior()
+    upd = jax.jit(lambda tr, c, v, s: perception.update_track(tr, c, v, CFG, s))
+    centers = jnp.array([[50.1, 0.0], [48.5, 1.0], [60.0, 0.0]])
+    valid = jnp.array([True, True, True])
+    _, idx = upd(tr, centers, valid, jnp.array([0.4, 0.9, 1.0]))  # index 2 is outside the gate
+    assert int(idx) == 1
+    _, idx = upd(tr, centers, valid, jnp.array([0.9, 0.9, 1.0]))  # tie: closest to the current mean
+    assert int(idx) == 0
+    _, idx = upd(tr, centers, jnp.array([False, False, True]), jnp.array([0.9, 0.9, 1.0]))
+    assert int(idx) == -1
+
+
+# ----------------------------------------------------------------------------- running mean, sizes
+
+
+def test_running_mean_and_yaw_modulo_pi(jitted):
+    mem = perception.init_memory(2)
+    one = jnp.array([True])
+    mem = jitted["memory"](mem, _boxes([[20.0, 0.0]]), one, jnp.array([0.9]), jnp.float32(0))
+    mem = jitted["memory"](mem, _boxes([[21.0, 0.4]], yaw=np.pi + 0.1), one, jnp.array([0.9]), jnp.float32(1))
+    # second hit: weight 1/2; yaw π + 0.1 is the same box orientation as 0.1
+    np.testing.assert_allclose(mem.boxes.center[0, :2], [20.5, 0.2], atol=1e-5)
+    np.testing.assert_allclose(mem.boxes.yaw[0], 0.05, atol=1e-5)
+    # a 90°-confused detection counts as a hit but leaves the box as it is
+    before = mem
+    mem = jitted["memory"](mem, _boxes([[21.0, 0.0]], yaw=0.5 * np.pi), one, jnp.array([0.9]), jnp.float32(2))
+    assert int(mem.hits[0]) == 3
+    np.testing.assert_allclose(mem.boxes.center[0], before.boxes.center[0])
+    np.testing.assert_allclose(mem.boxes.yaw[0], before.boxes.yaw[0])
+    # the window caps the weight: after many hits a detection moves the box by 1/average_window
+    for t in range(3, 40):
+        mem = jitted["memory"](mem, _boxes([[20.5, 0.2]], yaw=0.05), one, jnp.array([0.9]), jnp.float32(t))
+    mem = jitted["memory"](mem, _boxes([[21.5, 0.2]], yaw=0.05), one, jnp.array([0.9]), jnp.float32(40))
+    np.testing.assert_allclose(mem.boxes.center[0, 0], 20.5 + 1.0 / CFG.average_window, atol=1e-4)
+
+
+def test_plausible_size():
+    sizes = np.array([[4.5, 1.8, 1.5], [0.5, 1.8, 1.5], [4.5, 1.8, 5.0], [12.0, 2.5, 2.0], [2.5, 1.2, 0.8]])
+    boxes = Box(center=jnp.zeros((5, 3)), size=jnp.asarray(sizes, jnp.float32), yaw=jnp.zeros(5))
+    ok = jax.jit(lambda b: perception.plausible_size(b, CFG))(boxes)
+    chex.assert_shape(ok, (5,))
+    ref = np.all((sizes >= np.array(CFG.min_size)) & (sizes <= np.array(CFG.max_size)), axis=1)
+    np.testing.assert_array_equal(np.asarray(ok), ref)
+    assert ref.tolist() == [True, False, False, False, True]
+
+
+def test_bad_new_tracker_fields():
+    with pytest.raises(ValueError, match="free_core"):
+        TrackerConfig(free_core=0.0)
+    with pytest.raises(ValueError, match="free_min_rays"):
+        TrackerConfig(free_min_rays=0)
+    with pytest.raises(ValueError, match="min_size"):
+        TrackerConfig(min_size=(5.0, 1.0, 1.0), max_size=(4.0, 3.0, 3.0))
+    with pytest.raises(ValueError, match="free_margin"):
+        TrackerConfig(free_margin=-1.0)
+
+
+# ----------------------------------------------------------------------------- free space
+
+
+def _brute_segment_box(start, end, center, half, yaw, n=4001):
+    """Dense sampling reference: max over the segment of the inside depth min_a(half_a − |q_a|).
+
+    Returns (crosses, ambiguous): the depth is 1-Lipschitz along the segment, so
+    the sampled max is within the sample spacing of the true max.
+    """
+    t = np.linspace(0.0, 1.0, n)[None, :, None]
+    p = start[:, None, :] + t * (end - start)[:, None, :]  # (N, n, 3)
+    r = p - center[:, None, :]
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    q = np.stack([c * r[..., 0] + s * r[..., 1], c * r[..., 1] - s * r[..., 0], r[..., 2]], axis=-1)
+    depth = np.min(half[:, None, :] - np.abs(q), axis=-1).max(axis=1)
+    spacing = np.linalg.norm(end - start, axis=-1) / (n - 1)
+    return depth >= 0, np.abs(depth) <= spacing + 1e-6
+
+
+def test_segment_crosses_box_vs_dense_sampling():
+    rng = np.random.default_rng(3)
+    N = 2000
+    start = rng.uniform(-5, 5, (N, 3))
+    end = rng.uniform(-5, 5, (N, 3))
+    center = rng.uniform(-1, 1, (N, 3))
+    half = rng.uniform(0.5, 2.5, (N, 3))
+    yaw = rng.uniform(-np.pi, np.pi, N)
+    # a few axis-parallel segments (zero direction components)
+    end[:200, 1:] = start[:200, 1:]
+    end[200:400, 2] = start[200:400, 2]
+    f = jax.jit(jax.vmap(perception.segment_crosses_box))
+    got = np.asarray(f(*(jnp.asarray(a, jnp.float32) for a in (start, end, center, half, yaw))))
+    chex.assert_shape(got, (N,))
+    ref, amb = _brute_segment_box(start, end, center, half, yaw, n=2001)
+    ok = ~amb
+    assert ok.sum() > 0.95 * N and 0.2 < ref[ok].mean() < 0.8
+    np.testing.assert_array_equal(got[ok], ref[ok])
+
+
+def test_free_space_counts_core_and_margin():
+    # a box straight ahead of a sensor at the origin, rays along +x at three heights
+    box = _boxes([[10.0, 0.0]], size=(4.0, 2.0, 2.0))  # x 8–12, core (free_core 0.5): x 9–11, z 0.5–1.5
+    z = np.array([1.0, 1.2, 3.0])
+    def rays(x_end):
+        return jnp.asarray(np.stack([np.full(3, x_end), np.zeros(3), z], axis=1), jnp.float32)
+    cnt = jax.jit(lambda b, s, p, v: perception.free_space_counts(b, s, p, v, CFG))
+    for x_end, expect in ((30.0, 2), (8.0, 0), (9.2, 0), (9.4, 2)):
+        # horizontal rays from (0, 0, z): the ones at z 1.0 and 1.2 cross the core (x ≥ 9) when their
+        # free segment, which ends free_margin = 0.3 m before the point, reaches it; z = 3 passes above
+        pts = rays(x_end)
+        n = 0
+        for i in range(3):
+            sensor = jnp.asarray([0.0, 0.0, z[i]], jnp.float32)
+            c = cnt(box, sensor, pts[i:i + 1], jnp.array([True]))
+            chex.assert_shape(c, (1,))
+            n += int(c[0])
+        assert n == expect, (x_end, n)
+    # invalid rays never count
+    sensor = jnp.asarray([0.0, 0.0, 1.0], jnp.float32)
+    assert int(cnt(box, sensor, rays(30.0)[:1], jnp.array([False]))[0]) == 0
+
+
+def _lidar_world():
+    """A hand-made scene (independent of the registered layouts): ego at the origin, three parked cars."""
+    from croa_jax.types import Road, Scenario, make_box
+
+    obstacles = make_box(np.array([[12.0, 3.5], [30.0, 0.0], [20.0, -3.5]]), np.tile([5.1, 2.0, 1.9], (3, 1)),
+                         np.zeros(3))
+    target = make_box(np.array([38.0, 0.0]), np.array([3.8, 1.7, 1.5]), np.array(0.0))
+    road = Road(lane_centers=jnp.array([-3.5, 0.0, 3.5, 7.0]), y_min=jnp.array(-5.25), y_max=jnp.array(8.75))
+    return Scenario(ego=jnp.zeros(3), target=target, obstacles=obstacles, target_mean=jnp.array([38.0, 0.0]),
+                    target_cov=jnp.eye(2), road=road)
+
+
+@pytest.mark.timeout(300)
+def test_scan_carves_a_stale_box_in_the_path_and_keeps_real_and_hidden_ones():
+    from croa_jax import lidar_mjx
+
+    sc = _lidar_world()
+    cfg = lidar_mjx.LidarConfig(points_per_ring=512)
+    scene = lidar_mjx.build_scene(sc)
+    pose = jnp.zeros(3)
+    scan = lidar_mjx.scan(scene, sc, pose, cfg, jax.random.PRNGKey(0))
+    pts, valid = lidar_mjx.to_point_cloud(scan)
+    down = np.nonzero(cfg.elevations < 0)[0]
+    pts = pts.reshape(cfg.channels, cfg.points_per_ring, 4)[down][:, ::2, :3].reshape(-1, 3)
+    valid = valid.reshape(cfg.channels, cfg.points_per_ring)[down][:, ::2].reshape(-1)
+    sensor = jnp.asarray([0.0, 0.0, cfg.mount_height])
+    # memory: the three real cars, the target hidden behind obstacle 1 (x 30), a stale box in the ego's path
+    # at x 20 (nothing there), and a mirrored box of obstacle 0 (on the ego's side of its visible face)
+    slots_xy = [[12.0, 3.5], [30.0, 0.0], [20.0, -3.5], [38.0, 0.0], [20.0, 0.0], [12.0, 1.6]]
+    sizes = [(5.1, 2.0, 1.9)] * 3 + [(3.8, 1.7, 1.5)] + [(4.5, 1.9, 1.8)] * 2
+    boxes = Box(center=jnp.asarray([[x, y, 0.5 * s[2]] for (x, y), s in zip(slots_xy, sizes)], jnp.float32),
+                size=jnp.asarray(sizes, jnp.float32), yaw=jnp.zeros(6, jnp.float32))
+    mem = perception.ObstacleMemory(boxes=boxes, hits=jnp.full((6,), 3, jnp.int32), last_seen=jnp.zeros(6))
+    carve = jax.jit(lambda m, p, s, x, v: perception.carve_memory(m, p, s, x, v, CFG))
+    carved, freed = carve(mem, pose, sensor, pts, valid)
+    chex.assert_shape(freed, (6,))
+    chex.assert_shape(carved.hits, (6,))
+    np.testing.assert_array_equal(np.asarray(freed), [False, False, False, False, True, True])
+    np.testing.assert_array_equal(np.asarray(carved.hits), [3, 3, 3, 3, 0, 0])
+    # the freed slots are no longer handed to the planner
+    _, confirmed = perception.planner_obstacles(carved, pose, CFG)
+    np.testing.assert_array_equal(np.asarray(confirmed), [True, True, True, True, False, False])
+    # same counts as an independent NumPy count over every ray against every slot core
+    ego_boxes = perception.boxes_to_ego(mem.boxes, pose)
+    p = np.asarray(pts, float)[np.asarray(valid)]
+    v = p - np.asarray(sensor)[None]
+    L = np.linalg.norm(v, axis=1)
+    ends = np.asarray(sensor)[None] + (np.maximum(L - CFG.free_margin, 0) / L)[:, None] * v
+    counts = []
+    s0 = np.asarray(sensor, float)
+    for k in range(6):
+        c = np.asarray(ego_boxes.center[k], float)
+        h = CFG.free_core * 0.5 * np.asarray(ego_boxes.size[k], float)
+        # segments farther from the centre than the core's half diagonal cannot cross it: sample the rest
+        u = np.clip(((c - s0)[None] * (ends - s0)).sum(1) / np.maximum(((ends - s0) ** 2).sum(1), 1e-12), 0, 1)
+        near = np.linalg.norm(s0 + u[:, None] * (ends - s0) - c, axis=1) <= np.linalg.norm(h) + 0.1
+        n = int(near.sum())
+        cross, amb = _brute_segment_box(np.repeat(s0[None], n, 0), ends[near], np.repeat(c[None], n, 0),
+                                        np.repeat(h[None], n, 0), np.repeat(float(ego_boxes.yaw[k]), n), n=2001)
+        counts.append((int(cross.sum()), int(amb.sum())))
+    got = np.asarray(perception.free_space_counts(ego_boxes, sensor, pts, valid, CFG))
+    for k, (ref, amb) in enumerate(counts):
+        assert abs(int(got[k]) - ref) <= amb, (k, got[k], ref, amb)
+    assert got[4] >= CFG.free_min_rays and got[5] >= CFG.free_min_rays and got[:4].max() < CFG.free_min_rays
