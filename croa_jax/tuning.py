@@ -111,7 +111,31 @@ Non-differentiable pieces, and why they do not produce NaN:
 
 Everything that varies between gradient steps (ρ, d0) is traced, so one
 compiled ``value_and_grad`` serves the whole optimisation
-(:func:`make_value_and_grad`).
+(:func:`make_value_and_grad`), and one compiled held-out rollout
+(:func:`make_heldout_function`) serves the evaluation at every (ρ, d0).
+
+Robust batch gradient (:func:`robust_mean_gradient`). The value-and-grad
+returns every run's own gradient (the parameters are broadcast to one copy
+per run, so one backward pass gives all B). The implicit QP gradient is exact
+where the active set read from the multipliers is right and non-degenerate;
+with the planner's inexact float32 QPs a few runs per batch return spikes
+(measured on 8 multilane runs: at ρ = 6e-4 one run gave d/dlog ρ = 2.5e4
+while the other seven were < 5 in magnitude; at ρ = 2e-4 most runs gave
+1e4–1e6; at 2e-5 NaN), which dominate the mean and, through Adam's second
+moment, freeze the optimiser. The step uses the mean of the per-run
+gradients after dropping non-finite ones and clipping each to
+``± min(gradient_clip · median |g_b|, gradient_cap)``.
+
+Landscape (why a start "ρ 100× too large" is hard, measured with
+``examples/tune_from_poor_start.py --scan``; see that script's docstring for
+the numbers). For ρ ≳ 0.02 the planner's plan no longer reacts to the view
+term (C_occ weighs 1/ρ in the MPC), so J and the occlusion ratio are flat
+there: a plateau on which the exact gradient is ~1e-3 per unit log ρ and
+the sign of the computed one is not reliable. Adam's steps do not shrink
+with the gradient's magnitude (lr per step in log ρ), so where the sign is
+right it crosses the plateau (the tiny float64 problem of the tests does,
+from ρ = 0.03); where noise wins it random-walks and early stopping keeps the
+start.
 """
 
 from __future__ import annotations
@@ -150,7 +174,24 @@ def _default_planner():
 
 
 def _is_traced(x) -> bool:
-    return any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(x))
+    return types.is_traced(x)
+
+
+def _validate_scenarios(scenarios: Scenario, vehicle) -> None:
+    """``planner.validate_scenario`` on a concrete batch, also when called while tracing a ``jax.jit``.
+
+    Under ``jit`` a scenario closed over as a constant is concrete, but every
+    ``jnp`` operation on it is staged out (omnistaging), so the planner's
+    NumPy checks would meet tracers (``TracerArrayConversionError``).
+    ``jax.ensure_compile_time_eval`` evaluates those operations eagerly on the
+    concrete values instead. Traced scenarios are skipped (as in the planner).
+    """
+    if _is_traced(scenarios):
+        return
+    from croa_jax.planner import validate_scenario
+
+    with jax.ensure_compile_time_eval():
+        validate_scenario(scenarios, vehicle)
 
 
 def _finite_number(x) -> bool:
@@ -185,6 +226,14 @@ class TuningConfig:
         patience: early stopping: stop after this many iterations without a
             relative improvement of ``min_improvement`` of the best loss.
         min_improvement: relative improvement that resets the patience.
+        gradient_clip: robust batch gradient (:func:`robust_mean_gradient`):
+            each run's own gradient is clipped to ± ``gradient_clip`` × the
+            median over runs of its magnitude before averaging, and
+            non-finite per-run gradients are dropped; 0 uses the plain mean.
+        gradient_cap: absolute bound on each run's gradient per parameter
+            (per unit of log ρ or d̃0; 0: none). A run's objective lies in
+            about [0, 3], so a slope beyond ~10 per unit is a kink's local
+            derivative, not the trend a step of ~0.2 in log ρ would follow.
     """
 
     scenario: str = "multilane"
@@ -206,6 +255,8 @@ class TuningConfig:
     iterations: int = 30
     patience: int = 6
     min_improvement: float = 1e-3
+    gradient_clip: float = 3.0
+    gradient_cap: float = 10.0
 
     def __post_init__(self):
         from croa_jax import scenarios
@@ -219,7 +270,7 @@ class TuningConfig:
             if not (_finite_number(v) and v > 0):
                 raise ValueError(f"{name} must be a finite positive number, got {v!r}")
         for name in ("occlusion_weight", "progress_weight", "clearance_weight", "safety_margin", "d0_min",
-                     "min_improvement"):
+                     "min_improvement", "gradient_clip", "gradient_cap"):
             v = getattr(self, name)
             if not (_finite_number(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number ≥ 0, got {v!r}")
@@ -351,24 +402,41 @@ def _planner(config: TuningConfig):
     return Planner(base.name, base.init, jax.checkpoint(base.step))
 
 
-def run_terms(key: jax.Array, rho, d0, scenario: Scenario, config: TuningConfig) -> dict:
-    """Objective terms of ONE closed-loop run (jit/vmap/grad-able in ρ and d0).
+def simulate_run(key: jax.Array, rho, d0, scenario: Scenario, config: TuningConfig, time_limit=None):
+    """Closed-loop :class:`~croa_jax.rollout.Records` of ONE run with traced ρ and d0 (oracle perception).
 
     Args:
         key: PRNG key of the planner's target samples.
         rho, d0: () traced ρ > 0 and d0 ≥ 0.
         scenario: one scenario (no batch dimension).
         config: static :class:`TuningConfig`.
+        time_limit: static run length (s); default ``config.time_limit``.
 
     Returns:
-        dict of () values: ``objective``, ``occlusion`` (J_occ), ``progress``
-        (J_prog), ``clearance`` (J_clear) — differentiable — and diagnostics
-        ``exact_occlusion`` (fraction of active ticks occluded by the
-        rollout's exact test), ``min_clearance`` (m), ``collision`` (bool),
-        ``safety_stops`` (count), ``reached`` (bool).
+        Records with ``T = ceil(time_limit / Δt) · Δt / sim_dt`` ticks. The
+        first ticks of a longer run equal those of a shorter one (same key),
+        which lets one held-out rollout serve both the objective and the
+        evaluation metrics (:func:`heldout_evaluation`).
     """
-    pcfg = config.planner
-    records, _ = rollout.simulate_one(_planner(config), scenario, pcfg, key, rho, d0, sim=config.sim)
+    sim = config.sim if time_limit is None else dataclasses.replace(config.sim, time_limit=float(time_limit))
+    records, _ = rollout.simulate_one(_planner(config), scenario, config.planner, key, rho, d0, sim=sim)
+    return records
+
+
+def terms_from_records(records, scenario: Scenario, config: TuningConfig, num_ticks=None) -> dict:
+    """Objective terms of ONE run from its records (first ``num_ticks`` ticks; default all).
+
+    Args:
+        records: :class:`~croa_jax.rollout.Records` of one run (leading T).
+        scenario: the run's scenario (no batch dimension).
+        config: static :class:`TuningConfig`.
+        num_ticks: static number of leading ticks the objective covers.
+
+    Returns:
+        dict of () values, keys as :func:`run_terms`.
+    """
+    if num_ticks is not None:
+        records = jax.tree_util.tree_map(lambda a: a[:num_ticks] if jnp.ndim(a) >= 1 else a, records)
     dtype = records.pose.dtype
     active = jax.lax.stop_gradient(records.active).astype(dtype)  # (T,)
     n_active = jnp.maximum(jnp.sum(active), 1.0)
@@ -408,6 +476,25 @@ def run_terms(key: jax.Array, rho, d0, scenario: Scenario, config: TuningConfig)
     }
 
 
+def run_terms(key: jax.Array, rho, d0, scenario: Scenario, config: TuningConfig) -> dict:
+    """Objective terms of ONE closed-loop run (jit/vmap/grad-able in ρ and d0).
+
+    Args:
+        key: PRNG key of the planner's target samples.
+        rho, d0: () traced ρ > 0 and d0 ≥ 0.
+        scenario: one scenario (no batch dimension).
+        config: static :class:`TuningConfig`.
+
+    Returns:
+        dict of () values: ``objective``, ``occlusion`` (J_occ), ``progress``
+        (J_prog), ``clearance`` (J_clear) — differentiable — and diagnostics
+        ``exact_occlusion`` (fraction of active ticks occluded by the
+        rollout's exact test), ``min_clearance`` (m), ``collision`` (bool),
+        ``safety_stops`` (count), ``reached`` (bool).
+    """
+    return terms_from_records(simulate_run(key, rho, d0, scenario, config), scenario, config)
+
+
 def _check_scenarios(scenarios: Scenario) -> int:
     if _is_traced(scenarios):
         return int(np.shape(scenarios.ego)[0])
@@ -421,7 +508,8 @@ def objective_terms(key: jax.Array, rho, d0, scenarios: Scenario, config: Option
 
     Args:
         key: PRNG key, split into B per-run planner keys.
-        rho, d0: () ρ > 0 and d0 ≥ 0 (traced or concrete; concrete values are validated).
+        rho, d0: () or (B,) ρ > 0 and d0 ≥ 0 (traced or concrete; concrete
+            values are validated); (B,) gives every run its own value.
         scenarios: batched scenario (leading B).
         config: :class:`TuningConfig` (default ``TuningConfig()``).
 
@@ -433,15 +521,12 @@ def objective_terms(key: jax.Array, rho, d0, scenarios: Scenario, config: Option
         raise ValueError(f"config must be a TuningConfig, got {type(config).__name__}")
     validate_parameters(rho, d0)
     B = _check_scenarios(scenarios)
-    if not _is_traced((rho, d0, scenarios)):  # eager call: check the scenarios too
-        from croa_jax.planner import validate_scenario
-
-        validate_scenario(scenarios, config.planner.vehicle)
+    _validate_scenarios(scenarios, config.planner.vehicle)  # concrete scenarios, eager or closed over in a jit
     dtype = jnp.asarray(scenarios.ego).dtype
-    rho = jnp.asarray(rho, dtype)
-    d0 = jnp.asarray(d0, dtype)
+    rho = jnp.broadcast_to(jnp.asarray(rho, dtype), (B,))
+    d0 = jnp.broadcast_to(jnp.asarray(d0, dtype), (B,))
     keys = jax.random.split(key, B)
-    return jax.vmap(lambda k, sc: run_terms(k, rho, d0, sc, config))(keys, scenarios)
+    return jax.vmap(lambda k, r, d, sc: run_terms(k, r, d, sc, config))(keys, rho, d0, scenarios)
 
 
 def sample_key(config: TuningConfig) -> jax.Array:
@@ -473,33 +558,91 @@ def closed_loop_objective(rho, d0, scenarios: Scenario, config: Optional[TuningC
 
 
 _VG_CACHE: dict = {}
+_OPTIMISER_FIELDS = ("learning_rate", "iterations", "patience", "min_improvement", "gradient_clip", "gradient_cap")
+
+
+def _objective_config(config: TuningConfig) -> TuningConfig:
+    """``config`` with the optimiser-only fields at their defaults: the cache key of compiled objectives."""
+    d = TuningConfig.__dataclass_fields__
+    return dataclasses.replace(config, **{k: d[k].default for k in _OPTIMISER_FIELDS})
 
 
 def make_value_and_grad(config: TuningConfig, key: Optional[jax.Array] = None):
     """A jitted ``f(params, scenarios) -> ((loss, terms), grads)`` on the unconstrained parameters.
 
     ``params = {"log_rho", "d0_raw"}`` (:func:`constrain`); ``terms`` holds the
-    batch means of the objective terms, (ρ, d0) and ``per_run`` (the (B,)
-    arrays of :func:`objective_terms`). Compiled once per batch
+    batch means of the objective terms, (ρ, d0), ``per_run`` (the (B,)
+    arrays of :func:`objective_terms`) and ``per_run_grads`` (each run's own
+    gradient, (B,) per parameter, from the same backward pass: the parameters
+    are broadcast to one copy per run; their mean is ``grads``). Compiled once per batch
     shape and dtype; ρ and d0 are traced. With the default key the function is
     cached per ``config``, so repeated :func:`tune` calls share the compilation.
     """
     if key is None:
-        if config not in _VG_CACHE:
-            _VG_CACHE[config] = make_value_and_grad(config, sample_key(config))
-        return _VG_CACHE[config]
+        ck = _objective_config(config)
+        if ck not in _VG_CACHE:
+            _VG_CACHE[ck] = make_value_and_grad(ck, sample_key(config))
+        return _VG_CACHE[ck]
 
-    def loss(params, scenarios):
-        rho, d0 = constrain(params, config)
+    def loss(pvec, scenarios):
+        rho, d0 = constrain(pvec, config)  # (B,) each: every run has its own copy of the parameters
         t = objective_terms(key, rho, d0, scenarios, config)
         means = {k: jnp.mean(t[k].astype(rho.dtype)) for k in ("objective", "occlusion", "progress", "clearance")}
-        means.update(rho=rho, d0=d0, per_run=t)
+        means.update(rho=rho[0], d0=d0[0], per_run=t)
         return means["objective"], means
 
-    return jax.jit(jax.value_and_grad(loss, has_aux=True))
+    def value_and_grad(params, scenarios):
+        B = np.shape(scenarios.ego)[0]
+        pvec = {k: jnp.broadcast_to(v, (B,)) for k, v in params.items()}
+        (value, aux), gvec = jax.value_and_grad(loss, has_aux=True)(pvec, scenarios)
+        # d(mean)/dθ = Σ_b ∂(mean)/∂θ_b; B·∂(mean)/∂θ_b is run b's own gradient
+        aux["per_run_grads"] = {k: g * B for k, g in gvec.items()}
+        return (value, aux), {k: jnp.sum(g) for k, g in gvec.items()}
+
+    return jax.jit(value_and_grad)
 
 
 # ----------------------------------------------------------------------------- optimisation
+
+
+def robust_mean_gradient(per_run: np.ndarray, clip: float, cap: float = 0.0) -> tuple[float, int]:
+    """Batch gradient of one parameter from the runs' own gradients, robust to single-run spikes.
+
+    The implicit QP gradient is the derivative on the active set read from
+    the (inexact) multipliers; where that set is degenerate or wrong — which
+    happens in a few runs per batch, more often at small ρ where the
+    occlusion rows weigh 1/ρ (measured on 8 multilane runs: at ρ = 6e-4 one
+    run's d/dlog ρ was 2.5e4 while the others were |g| < 5; at ρ = 2e-3 all
+    were |g| < 0.5) — a single run's value can exceed the others by orders
+    of magnitude, dominate the mean and, through Adam's second moment,
+    freeze the optimiser for many iterations. We therefore drop non-finite
+    per-run values and clip each to ``± min(clip · median_b |g_b|, cap)``
+    before the mean (``clip = 0`` / ``cap = 0``: that bound is off). The
+    result is ``Σ_b clip(g_b) / B`` (dropped runs count as 0).
+
+    Args:
+        per_run: (B,) each run's gradient (``per_run_grads`` of :func:`make_value_and_grad`).
+        clip: the relative clipping factor (≥ 0).
+        cap: the absolute bound (≥ 0).
+
+    Returns:
+        (gradient, number of per-run values that were dropped or clipped).
+    """
+    g = np.asarray(per_run, float).reshape(-1)
+    ok = np.isfinite(g)
+    if not ok.any():
+        return float("nan"), int(g.size)
+    g_ok = g[ok]
+    n_changed = int(g.size - g_ok.size)
+    c = math.inf
+    if clip > 0:
+        c = clip * float(np.median(np.abs(g_ok)))
+    if cap > 0:
+        c = min(c, float(cap))
+    if math.isfinite(c):
+        n_changed += int(np.sum(np.abs(g_ok) > c))
+        g_ok = np.clip(g_ok, -c, c)
+    return float(np.sum(g_ok) / g.size), n_changed
 
 
 def split_keys(seed: int) -> tuple[jax.Array, jax.Array]:
@@ -510,7 +653,7 @@ def split_keys(seed: int) -> tuple[jax.Array, jax.Array]:
 
 def tune(train_scenarios: Scenario, rho0: float, d00: float, config: Optional[TuningConfig] = None, *,
          iterations: Optional[int] = None, progress: bool = True, value_and_grad=None) -> dict:
-    """Adam on (log ρ, d̃0) over a fixed training batch, with early stopping.
+    """Adam on (log ρ, d̃0) over a fixed training batch (robust batch gradient), with early stopping.
 
     Args:
         train_scenarios: batched training scenarios (leading B).
@@ -522,7 +665,9 @@ def tune(train_scenarios: Scenario, rho0: float, d00: float, config: Optional[Tu
 
     Returns:
         ``{"history": [{iteration, loss, rho, d0, occlusion, progress, clearance,
-        grad_log_rho, grad_d0_raw, seconds}], "best": {iteration, loss, rho, d0},
+        grad_log_rho, grad_d0_raw (the exact batch-mean gradient), step_grad_log_rho,
+        step_grad_d0_raw (the robust gradient Adam used, :func:`robust_mean_gradient`),
+        runs_clipped, seconds}], "best": {iteration, loss, rho, d0},
         "start": {rho, d0}, "stopped_early": bool, "iterations_run": int}``.
         The history entry of iteration i holds the loss at the parameters
         *before* update i (so entry 0 is the start).
@@ -535,9 +680,7 @@ def tune(train_scenarios: Scenario, rho0: float, d00: float, config: Optional[Tu
     if n_iter < 1:
         raise ValueError(f"iterations must be a positive integer, got {iterations!r}")
     _check_scenarios(train_scenarios)
-    from croa_jax.planner import validate_scenario
-
-    validate_scenario(train_scenarios, config.planner.vehicle)
+    _validate_scenarios(train_scenarios, config.planner.vehicle)
     dtype = jnp.asarray(train_scenarios.ego).dtype
     params = {k: v.astype(dtype) for k, v in unconstrain(rho0, d00, config).items()}
     vg = make_value_and_grad(config) if value_and_grad is None else value_and_grad
@@ -554,12 +697,18 @@ def tune(train_scenarios: Scenario, rho0: float, d00: float, config: Optional[Tu
         (loss, aux), grads = vg(params, train_scenarios)
         loss = float(loss)
         g = {k: float(v) for k, v in grads.items()}
+        used, n_clipped = {}, 0
+        for k in params:
+            used[k], n = robust_mean_gradient(np.asarray(aux["per_run_grads"][k]), config.gradient_clip,
+                                              config.gradient_cap)
+            n_clipped = max(n_clipped, n)
         entry = {"iteration": it, "loss": loss, "rho": float(aux["rho"]), "d0": float(aux["d0"]),
                  "occlusion": float(aux["occlusion"]), "progress": float(aux["progress"]),
                  "clearance": float(aux["clearance"]), "grad_log_rho": g["log_rho"], "grad_d0_raw": g["d0_raw"],
-                 "seconds": time.perf_counter() - t0}
+                 "step_grad_log_rho": used["log_rho"], "step_grad_d0_raw": used["d0_raw"],
+                 "runs_clipped": n_clipped, "seconds": time.perf_counter() - t0}
         history.append(entry)
-        if not (math.isfinite(loss) and all(math.isfinite(v) for v in g.values())):
+        if not (math.isfinite(loss) and all(math.isfinite(v) for v in used.values())):
             stopped = True  # never step on a non-finite value; keep the best so far
             if bar is not None:
                 bar.set_postfix_str("non-finite loss/gradient: stopped")
@@ -576,7 +725,8 @@ def tune(train_scenarios: Scenario, rho0: float, d00: float, config: Optional[Tu
         if since_best >= config.patience:
             stopped = True
             break
-        updates, opt_state = opt.update(grads, opt_state, params)
+        step = {k: jnp.asarray(used[k], dtype) for k in params}
+        updates, opt_state = opt.update(step, opt_state, params)
         params = optax.apply_updates(params, updates)
     if bar is not None:
         bar.close()
@@ -587,80 +737,176 @@ def tune(train_scenarios: Scenario, rho0: float, d00: float, config: Optional[Tu
 # ----------------------------------------------------------------------------- held-out evaluation
 
 
-def heldout_evaluation(key: jax.Array, rho: float, d0: float, num_runs: int, config: TuningConfig, *,
-                       progress: bool = False, time_limit: float = 20.0, lidar=None) -> dict:
-    """The evaluation's metrics (oracle perception) and the tuning objective on held-out scenarios.
+def objective_ticks(config: TuningConfig) -> int:
+    """Number of simulation ticks the tuning objective covers (``ceil(time_limit / Δt)`` plan steps)."""
+    n_sub = int(round(config.planner.dt / config.sim_dt))
+    return int(np.ceil(config.time_limit / config.planner.dt - 1e-9)) * n_sub
 
-    Runs :func:`croa_jax.evaluation.evaluate` for CROA with the planner's ρ and
-    d0 set to the given values (oracle perception, no detector: lidar target
-    points decide occlusion, SPEC §8–9; full ``time_limit``), and
-    :func:`objective_terms` on the *same* scenarios (the evaluation draws them
-    from the first half of ``split(key)``).
+
+_HELDOUT_CACHE: dict = {}
+
+
+def make_heldout_function(config: TuningConfig, time_limit: float):
+    """A jitted ``f(key, rho, d0, scenarios) -> dict of (B,)`` per-run held-out results.
+
+    ρ and d0 are traced arguments, so one compilation (per batch shape,
+    dtype and ``time_limit``) serves the evaluation before and after tuning
+    and any other (ρ, d0). Cached per (objective settings, ``time_limit``).
+    The dict holds the objective terms of :func:`terms_from_records` over the
+    first :func:`objective_ticks` ticks (the tuning objective) and, over the
+    whole ``time_limit`` run, ``frames`` (active ticks), ``occluded_frames``,
+    ``collision`` (any active tick with clearance ≤ 0), ``reached``,
+    ``time_to_target`` and ``run_min_clearance``.
+    """
+    ck = (_objective_config(config), float(time_limit))
+    if ck in _HELDOUT_CACHE:
+        return _HELDOUT_CACHE[ck]
+    n_obj = objective_ticks(config)
+
+    def one(key, rho, d0, scenario):
+        rec = simulate_run(key, rho, d0, scenario, config, time_limit=max(float(time_limit), config.time_limit))
+        out = terms_from_records(rec, scenario, config, num_ticks=n_obj)
+        T = objective_ticks(dataclasses.replace(config, time_limit=float(time_limit)))
+        rec = jax.tree_util.tree_map(lambda a: a[:T] if jnp.ndim(a) >= 1 else a, rec)
+        active = rec.active
+        reached = rec.time_to_target < float(time_limit) - 0.5 * config.sim_dt  # as rollout.simulate_one
+        min_clear = jnp.min(jnp.where(active[:, None], rec.clearance, jnp.inf))
+        out.update(frames=jnp.sum(active), occluded_frames=jnp.sum(active & rec.occluded),
+                   collision=jnp.any(active[:, None] & (rec.clearance <= 0.0)),
+                   reached=reached, time_to_target=jnp.where(reached, rec.time_to_target, float(time_limit)),
+                   run_min_clearance=min_clear,
+                   run_safety_stops=jnp.sum(rec.collision_risk & active))
+        return out
+
+    def batch(key, rho, d0, scenarios):
+        keys = jax.random.split(key, np.shape(scenarios.ego)[0])
+        return jax.vmap(lambda k, sc: one(k, rho, d0, sc))(keys, scenarios)
+
+    fn = jax.jit(batch)
+    _HELDOUT_CACHE[ck] = fn
+    return fn
+
+
+class HeldoutStats:
+    """Per-run held-out counts, and every reported statistic for run weights (bootstrap by runs)."""
+
+    def __init__(self, per_run: dict, time_limit: float):
+        """Args:
+            per_run: NumPy dict of (B,) arrays from :func:`make_heldout_function`.
+            time_limit: run length (s), the time to target of a run that never reached it.
+        """
+        self.num_runs = int(np.shape(per_run["objective"])[0])
+        self.objective = np.asarray(per_run["objective"], float)
+        self.frames = np.asarray(per_run["frames"], float)
+        self.occluded = np.asarray(per_run["occluded_frames"], float)
+        self.collided = np.asarray(per_run["collision"], bool).astype(float)
+        self.reached = np.asarray(per_run["reached"], bool).astype(float)
+        self.ttt = np.where(self.reached > 0, np.asarray(per_run["time_to_target"], float), 0.0)
+        self.run_ratio = self.occluded / np.maximum(self.frames, 1.0)
+
+    def statistics(self, w: np.ndarray) -> dict:
+        """Statistics for run weights ``w``: (B,) ones for the estimate, (n, B) counts for the bootstrap."""
+        from croa_jax.evaluation import _safe_div
+
+        n = w.sum(-1)
+        return {
+            "objective": (w @ self.objective) / n,
+            "occlusion_ratio": _safe_div(w @ self.occluded, w @ self.frames),
+            "occlusion_ratio_run_mean": (w @ self.run_ratio) / n,
+            "time_to_target_mean": _safe_div(w @ (self.ttt * self.reached), w @ self.reached),
+            "collisions": w @ self.collided,
+            "stuck_runs": w @ (1.0 - self.reached),
+        }
+
+
+def heldout_evaluation(key: jax.Array, rho: float, d0: float, num_runs: int, config: TuningConfig, *,
+                       time_limit: float = 20.0, scenarios=None, n_boot: int = 2000, ci_level: float = 0.95) -> dict:
+    """Held-out evaluation with oracle perception: occlusion ratio, collisions and the tuning objective.
+
+    The CROA closed loop (:func:`croa_jax.rollout.simulate_one`, oracle
+    perception: true boxes and the scenario's target prior) runs ``time_limit``
+    seconds (the evaluation protocol's 20 s) on ``num_runs`` held-out
+    scenarios drawn with ``key``; a frame (tick) is *occluded* when fewer than
+    20 % of the target's boundary points are in view by the exact segment-box
+    test (:mod:`croa_jax.rollout`; the lidar needs ≥ 10 points on the body);
+    the occlusion ratio is occluded frames / frames, pooled over runs (as the
+    evaluation's Table 1). The *objective* is the tuning objective (same
+    definition and planner key as :func:`closed_loop_objective`) over the
+    first ``config.time_limit`` seconds of the same runs. ρ and d0 are traced
+    (:func:`make_heldout_function`): one compilation for every (ρ, d0).
+
+    Args:
+        key: PRNG key of the held-out scenarios (ignored when ``scenarios`` is given).
+        rho, d0: ρ > 0, d0 ≥ 0.
+        num_runs: B.
+        config: :class:`TuningConfig`.
+        time_limit: seconds per run.
+        scenarios: optional batched scenarios to use instead of drawing them.
+        n_boot, ci_level: bootstrap resamples (runs drawn with replacement) and CI level.
 
     Returns:
-        ``{"objective", "objective_ci95", "occlusion_ratio", "occlusion_ratio_ci95",
-        "collisions", "stuck_runs", "time_to_target", "detectable_frames", "frames",
-        "min_clearance", "safety_stops", "runs", "rho", "d0", "_stats"}`` where
-        ``_stats`` (removed before writing JSON) holds the
-        :class:`~croa_jax.evaluation.RunStats` and per-run objective for paired comparisons.
+        ``{"rho", "d0", "runs", "objective", "objective_ci95", "occlusion_ratio",
+        "occlusion_ratio_ci95", "occlusion_ratio_run_mean", "frames", "occluded_frames",
+        "collisions", "stuck_runs", "time_to_target", "time_to_target_ci95",
+        "min_clearance", "safety_stops", "_stats"}``; ``_stats`` (dropped from
+        JSON) holds the :class:`HeldoutStats` and bootstrap weights for paired comparisons.
     """
-    from croa_jax import evaluation, scenarios
+    from croa_jax import evaluation
+    from croa_jax import scenarios as scen
 
     validate_parameters(rho, d0)
-    # 6 significant digits: exp(log ρ) round trips give the same static config (one compilation)
-    rho, d0 = float(f"{float(rho):.6g}"), float(f"{float(d0):.6g}")
-    pcfg = dataclasses.replace(config.planner, rho=rho, d0=d0)
-    extra = {} if lidar is None else {"lidar": lidar}
-    ecfg = evaluation.EvaluationConfig(scenario=config.scenario, perception="oracle", run_detector=False,
-                                       planner=pcfg, time_limit=float(time_limit),
-                                       reach_distance=config.reach_distance, **extra)
-    result = evaluation.evaluate(key, ("croa",), int(num_runs), ecfg, progress=progress)
-    summary = evaluation.summarize(result, ecfg)["methods"]["croa"]
-    r = result["methods"]["croa"]
-    stats = evaluation.RunStats(r["frames"]["active"], r["frames"]["target_points"], r["runs"]["reached"],
-                                r["runs"]["time_to_target"], r["frames"]["collision"])
-    # the same scenarios for the tuning objective
-    k_scen, _ = jax.random.split(key)
-    sc = scenarios.get_scenario(config.scenario)(k_scen, int(num_runs))
-    if not np.allclose(np.asarray(sc.ego), result["scenario"]["ego_start"]):
-        raise RuntimeError("held-out scenarios differ from the evaluation's (key convention changed)")
-    terms = objective_terms(sample_key(config), float(rho), float(d0), sc, config)
-    obj = np.asarray(terms["objective"], float)
-    W = evaluation.bootstrap_weights(int(num_runs), ecfg.n_boot, 0)
-    obj_ci = evaluation.percentile_ci(W @ obj / num_runs, ecfg.ci_level)
+    if not (_finite_number(time_limit) and time_limit > 0):
+        raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
+    if scenarios is None:
+        scenarios = scen.get_scenario(config.scenario)(key, int(num_runs))
+    B = _check_scenarios(scenarios)
+    _validate_scenarios(scenarios, config.planner.vehicle)
+    dtype = jnp.asarray(scenarios.ego).dtype
+    fn = make_heldout_function(config, float(time_limit))
+    per_run = jax.device_get(fn(sample_key(config), jnp.asarray(rho, dtype), jnp.asarray(d0, dtype), scenarios))
+    per_run = {k: np.asarray(v) for k, v in per_run.items()}
+    st = HeldoutStats(per_run, float(time_limit))
+    W = evaluation.bootstrap_weights(B, int(n_boot), 0)
+    est, boot = st.statistics(np.ones(B)), st.statistics(W)
+    ci = {k: evaluation.percentile_ci(boot[k], ci_level) for k in est}
     return {
         "rho": float(rho),
         "d0": float(d0),
-        "runs": int(num_runs),
-        "objective": float(obj.mean()),
-        "objective_ci95": obj_ci,
-        "occlusion_ratio": summary["occlusion_ratio"],
-        "occlusion_ratio_ci95": summary["ci95"]["occlusion_ratio"],
-        "detectable_frames": summary["detectable_frames"],
-        "frames": summary["frames"],
-        "collisions": summary["collisions"],
-        "stuck_runs": summary["stuck_runs"],
-        "time_to_target": summary["time_to_target"]["mean"],
-        "time_to_target_ci95": summary["ci95"].get("time_to_target_mean"),
-        "min_clearance": summary["min_clearance"],
-        "safety_stops": summary["safety_stops"],
-        "_stats": {"run_stats": stats, "objective": obj, "weights": W, "level": ecfg.ci_level},
+        "runs": B,
+        "time_limit": float(time_limit),
+        "objective": float(est["objective"]),
+        "objective_ci95": ci["objective"],
+        "occlusion_ratio": float(est["occlusion_ratio"]),
+        "occlusion_ratio_ci95": ci["occlusion_ratio"],
+        "occlusion_ratio_run_mean": float(est["occlusion_ratio_run_mean"]),
+        "frames": int(st.frames.sum()),
+        "occluded_frames": int(st.occluded.sum()),
+        "collisions": int(st.collided.sum()),
+        "stuck_runs": int(round(float(est["stuck_runs"]))),
+        "time_to_target": None if not math.isfinite(est["time_to_target_mean"]) else float(est["time_to_target_mean"]),
+        "time_to_target_ci95": ci["time_to_target_mean"],
+        "min_clearance": float(np.min(per_run["run_min_clearance"])),
+        "safety_stops": int(np.sum(per_run["run_safety_stops"])),
+        "_stats": {"stats": st, "weights": W, "level": float(ci_level)},
     }
 
 
 def compare_heldout(before: dict, after: dict) -> dict:
-    """Paired (same scenarios) after − before differences with bootstrap CIs."""
+    """Paired (same scenarios, same bootstrap resamples) after − before differences with CIs."""
     from croa_jax import evaluation
 
-    sb, sa = before["_stats"], after["_stats"]
-    W = sb["weights"]
-    out = evaluation.paired_differences(sa["run_stats"], sb["run_stats"], W, sb["level"],
-                                        keys=("occlusion_ratio", "detectable_frames", "time_to_target_mean"))
-    n = len(sb["objective"])
-    diff = sa["objective"] - sb["objective"]
-    ci = evaluation.percentile_ci(W @ diff / n, sb["level"])
-    out["objective"] = {"difference": float(diff.mean()), "ci95": ci,
-                        "excludes_zero": bool(ci[0] is not None and (ci[0] > 0 or ci[1] < 0))}
+    sb, sa = before["_stats"]["stats"], after["_stats"]["stats"]
+    if sb.num_runs != sa.num_runs:
+        raise ValueError("paired differences need the same held-out runs before and after")
+    W, level = before["_stats"]["weights"], before["_stats"]["level"]
+    ones = np.ones(sb.num_runs)
+    eb, ea, bb, ba = sb.statistics(ones), sa.statistics(ones), sb.statistics(W), sa.statistics(W)
+    out = {}
+    for k in ("objective", "occlusion_ratio", "occlusion_ratio_run_mean", "time_to_target_mean"):
+        ci = evaluation.percentile_ci(ba[k] - bb[k], level)
+        d = float(ea[k] - eb[k])
+        out[k] = {"difference": d if math.isfinite(d) else None, "ci95": ci,
+                  "excludes_zero": bool(ci[0] is not None and (ci[0] > 0 or ci[1] < 0))}
     return out
 
 
@@ -699,7 +945,7 @@ def plot_report(path, report: dict) -> None:
             ax[1, 1].bar(j + off, v, 0.34, color=col, label=name if j == 0 else None,
                          yerr=[[v - lo], [hi - v]], capsize=4)
     ax[1, 1].set_xticks(range(len(labels)), labels)
-    ax[1, 1].set_title(f"held-out ({b['runs']} runs, oracle perception, 95 % CI)")
+    ax[1, 1].set_title(f"held-out ({b['runs']} runs × {b['time_limit']:g} s, oracle perception, 95 % CI)")
     ax[1, 1].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -713,9 +959,18 @@ def _machine() -> str:
 
 
 def run_tuning(seed: int, rho0: float, d00: float, batch: int, heldout_runs: int, config: TuningConfig, *,
-               iterations: Optional[int] = None, progress: bool = True, heldout_time_limit: float = 20.0,
-               lidar=None) -> dict:
+               iterations: Optional[int] = None, progress: bool = True, heldout_time_limit: float = 20.0) -> dict:
     """The whole protocol: train/held-out split, held-out before, tune, held-out after.
+
+    Args:
+        seed: seed of the scenario split (:func:`split_keys`).
+        rho0, d00: start ρ > 0 and d0 ≥ 0.
+        batch: training scenarios B.
+        heldout_runs: held-out scenarios.
+        config: :class:`TuningConfig`.
+        iterations: overrides ``config.iterations``.
+        progress: progress bar.
+        heldout_time_limit: seconds per held-out run (the protocol's 20 s).
 
     Returns:
         the report dict written to ``tuning.json`` (see :func:`run`).
@@ -729,12 +984,16 @@ def run_tuning(seed: int, rho0: float, d00: float, batch: int, heldout_runs: int
     t_start = time.perf_counter()
     k_train, k_held = split_keys(seed)
     train = scenarios.get_scenario(config.scenario)(k_train, int(batch))
-    before = heldout_evaluation(k_held, rho0, d00, heldout_runs, config, progress=progress,
-                                time_limit=heldout_time_limit, lidar=lidar)
+    held = scenarios.get_scenario(config.scenario)(k_held, int(heldout_runs))
+    t0 = time.perf_counter()
+    before = heldout_evaluation(k_held, rho0, d00, heldout_runs, config, time_limit=heldout_time_limit, scenarios=held)
+    t_before = time.perf_counter() - t0
     res = tune(train, rho0, d00, config, iterations=iterations, progress=progress)
     best = res["best"] if res["best"] is not None else {"rho": float(rho0), "d0": float(d00)}
-    after = heldout_evaluation(k_held, best["rho"], best["d0"], heldout_runs, config, progress=progress,
-                               time_limit=heldout_time_limit, lidar=lidar)
+    t0 = time.perf_counter()
+    after = heldout_evaluation(k_held, best["rho"], best["d0"], heldout_runs, config,
+                               time_limit=heldout_time_limit, scenarios=held)
+    t_after = time.perf_counter() - t0
     report = {
         "history": res["history"],
         "start": res["start"],
@@ -750,12 +1009,17 @@ def run_tuning(seed: int, rho0: float, d00: float, batch: int, heldout_runs: int
         "definitions": {
             "loss": "closed_loop_objective on the training batch: w_occ·J_occ + w_prog·J_prog + w_clear·J_clear "
                     f"over a {config.time_limit} s rollout (see croa_jax.tuning)",
-            "objective": "the same objective, per held-out scenario, mean and 95 % bootstrap CI",
-            "occlusion_ratio": "evaluation metric, oracle perception: frames with < 10 lidar points on the "
-                               f"target / frames, {heldout_time_limit} s runs",
-            "collisions": "held-out runs whose ego box overlapped a ground-truth box",
-            "heldout_change": "after − before on the same scenarios, paired 95 % bootstrap CI",
+            "objective": "the same objective on each held-out scenario (first "
+                         f"{config.time_limit} s of its run), mean and 95 % bootstrap CI over runs",
+            "occlusion_ratio": "oracle perception (true boxes, scenario prior), "
+                               f"{heldout_time_limit} s runs: occluded frames / frames pooled over runs; a frame "
+                               "is occluded when < 20 % of the target's boundary points are in view by the exact "
+                               "segment-box test (croa_jax.rollout); 95 % bootstrap CI over runs",
+            "collisions": "held-out runs with an active frame at exact box clearance ≤ 0 to any box",
+            "heldout_change": "after − before on the same scenarios, paired 95 % bootstrap CI (same resamples)",
         },
+        "timing_s": {"heldout_before": t_before, "heldout_after": t_after,
+                     "tuning": float(sum(e["seconds"] for e in res["history"]))},
         "config": config.to_dict(),
         "machine": _machine(),
         "wall_time_s": time.perf_counter() - t_start,

@@ -1,46 +1,76 @@
 """Tune ρ and d0 of CROA by gradient descent through the closed loop, from a deliberately poor start.
 
-The start ρ is 100× the planner's default: C_tar dominates the MPC objective,
-CROA behaves like RDA (shortest path, no view seeking) and the target stays
-hidden. Adam on (log ρ, d̃0) over a training batch of jittered multilane
-scenarios (gradients through the rollout, the MPC iterations and every QP
-solve: croa_jax.tuning) should bring ρ back down; the held-out evaluation
-(oracle perception, lidar target points, 20 s runs) is printed before and
-after, with 95 % bootstrap confidence intervals.
+The start ρ is ``--factor`` × the planner's default (100 by default): C_tar
+dominates the MPC objective, CROA behaves like RDA (shortest path, no view
+seeking) and the target stays hidden. Adam on (log ρ, d̃0) over a training
+batch of jittered multilane scenarios (gradients through the rollout, the MPC
+iterations and every QP solve, robust to single-run gradient spikes:
+croa_jax.tuning) brings ρ down; the held-out evaluation (oracle perception,
+exact visibility test, 20 s runs, 0 collisions required) is printed before and
+after, with 95 % bootstrap confidence intervals and the paired change.
 
-Run (minutes on a 2-core CPU; smaller --batch / --heldout / --iterations are faster)::
+``--scan`` first prints the held-out objective and occlusion ratio on a grid
+of log ρ at the start d0 (one compiled rollout serves every ρ: ρ and d0 are
+traced), i.e. the landscape the optimiser walks on.
 
-    python examples/tune_from_poor_start.py --out results/tune_poor_start
+Run (about half an hour on a loaded 2-core CPU with the defaults; smaller
+--batch / --heldout / --iterations are faster)::
+
+    python examples/tune_from_poor_start.py --out results/tune_poor_start [--scan]
 
 Writes ``tuning.json`` and ``tuning.png`` into ``--out`` (the same files as
-``croa-jax tune``).
+``croa-jax tune``; with ``--scan`` the grid is in ``tuning.json["landscape"]``).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 
-from croa_jax import tuning
-from croa_jax.planner import PlannerConfig
+if "XLA_FLAGS" not in os.environ:  # as the console script: single-threaded Eigen (README troubleshooting)
+    os.environ["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false"
+
+from croa_jax import scenarios, tuning  # noqa: E402
+from croa_jax.planner import PlannerConfig  # noqa: E402
+
+SCAN_RHOS = (2e-4, 6e-4, 2e-3, 6e-3, 2e-2, 6e-2, 0.2)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--factor", type=float, default=100.0, help="start ρ = factor × default ρ (default: 100)")
     parser.add_argument("--d0", type=float, default=PlannerConfig().d0, help="start d0 in metres (default: planner's)")
-    parser.add_argument("--batch", type=int, default=64, help="training scenarios (default: 64)")
-    parser.add_argument("--heldout", type=int, default=32, help="held-out scenarios (default: 32)")
+    parser.add_argument("--batch", type=int, default=16, help="training scenarios (default: 16)")
+    parser.add_argument("--heldout", type=int, default=48, help="held-out scenarios (default: 48)")
     parser.add_argument("--iterations", type=int, default=tuning.TuningConfig().iterations)
+    parser.add_argument("--lr", type=float, default=tuning.TuningConfig().learning_rate,
+                        help="Adam learning rate on (log ρ, d0_raw)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scan", action="store_true", help="print the held-out landscape along log ρ first")
     parser.add_argument("--out", default="results/tune_poor_start")
     args = parser.parse_args(argv)
     if not args.factor > 0:
         raise SystemExit("--factor must be positive")
     rho0 = args.factor * PlannerConfig().rho
-    config = tuning.TuningConfig(iterations=args.iterations)
+    config = tuning.TuningConfig(iterations=args.iterations, learning_rate=args.lr)
     print(f"poor start: rho = {rho0:.4g} ({args.factor:g} x the default {PlannerConfig().rho:g}), d0 = {args.d0} m")
+    landscape = None
+    if args.scan:
+        _, k_held = tuning.split_keys(args.seed)
+        held = scenarios.get_scenario(config.scenario)(k_held, args.heldout)
+        landscape = []
+        print(f"held-out landscape at d0 = {args.d0} m ({args.heldout} runs x 20 s, oracle perception):")
+        for r in SCAN_RHOS:
+            h = tuning.heldout_evaluation(None, r, args.d0, args.heldout, config, scenarios=held)
+            landscape.append({k: v for k, v in h.items() if not k.startswith("_")})
+            print(f"  rho {r:8.3g}  objective {h['objective']:.4f} [{h['objective_ci95'][0]:.4f}, "
+                  f"{h['objective_ci95'][1]:.4f}]  occlusion ratio {100 * h['occlusion_ratio']:5.1f}% "
+                  f"[{100 * h['occlusion_ratio_ci95'][0]:.1f}, {100 * h['occlusion_ratio_ci95'][1]:.1f}]  "
+                  f"collisions {h['collisions']}", flush=True)
     report = tuning.run_tuning(args.seed, rho0, args.d0, args.batch, args.heldout, config)
-    report["command"] = "examples/tune_from_poor_start.py"
+    report["command"] = "examples/tune_from_poor_start.py " + " ".join(argv if argv is not None else [])
+    if landscape is not None:
+        report["landscape"] = landscape
     tuning.write_report(args.out, report)
     print(tuning.format_summary(report))
     print(f"wrote tuning.json, tuning.png to {args.out}")

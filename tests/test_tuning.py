@@ -4,7 +4,9 @@ One compiled ``value_and_grad`` (float64, :func:`croa_jax.tuning.tiny_config`,
 B = 2 one-obstacle scenarios with the ego started 14 m further, so that the
 obstacle, the collision constraints (d0) and the occlusion term (ρ) all act
 within the 1.2 s rollout) is shared by every test through module-scoped
-fixtures; the CLI test reuses the same compilation (same config and batch).
+fixtures; the CLI test reuses the same compilations (same objective settings, batch
+size and held-out run length), so the file compiles three programmes: the
+value-and-grad, the forward objective and the held-out rollout.
 """
 
 import argparse
@@ -19,7 +21,9 @@ import pytest
 
 from croa_jax import cli, scenarios, tuning
 
-pytestmark = pytest.mark.timeout(900)
+pytestmark = pytest.mark.timeout(600)
+
+HELDOUT_T = 2.4  # held-out run length (s) shared by the held-out test and the CLI test (one compilation)
 
 
 @pytest.fixture(scope="module")
@@ -115,6 +119,23 @@ def test_parameterisation_round_trip_and_bounds():
             tuning.unconstrain(*bad, cfg)
 
 
+def test_robust_mean_gradient():
+    """Per-run spikes are clipped to clip·median|g| (and the absolute cap), NaN dropped; clip=cap=0 is the mean."""
+    g = np.array([0.1, -0.2, 0.3, 2.5e4, 0.2, np.nan, -0.1, 0.15])
+    ok = g[np.isfinite(g)]
+    plain, n = tuning.robust_mean_gradient(g, 0.0, 0.0)
+    np.testing.assert_allclose(plain, ok.sum() / g.size)
+    assert n == 1
+    c = 3.0 * np.median(np.abs(ok))
+    rob, n = tuning.robust_mean_gradient(g, 3.0, 0.0)
+    np.testing.assert_allclose(rob, np.clip(ok, -c, c).sum() / g.size)
+    assert n == 2 and abs(rob) < 0.2  # the spike no longer decides the step
+    capped, _ = tuning.robust_mean_gradient(np.array([50.0, -40.0, 30.0]), 0.0, 10.0)
+    np.testing.assert_allclose(capped, 10.0 / 3)
+    nan, n = tuning.robust_mean_gradient(np.array([np.nan, np.inf]), 3.0, 10.0)
+    assert math.isnan(nan) and n == 2
+
+
 def test_bad_config_and_inputs():
     with pytest.raises(ValueError):
         tuning.TuningConfig(time_limit=0.0)
@@ -127,6 +148,68 @@ def test_bad_config_and_inputs():
         tuning.closed_loop_objective(0.0, 1.0, sc, tuning.tiny_config())
     with pytest.raises(ValueError, match="d0"):
         tuning.closed_loop_objective(0.1, -0.1, sc, tuning.tiny_config())
+
+
+def test_objective_traces_with_closed_over_scenarios(setup):
+    """Scenarios closed over as jit constants (concrete while tracing): validation runs, no tracer error."""
+    cfg, sc, _ = setup
+    # ρ traced, scenarios constant; and everything constant (the planner's validation meets a concrete batch)
+    jax.jit(lambda r: tuning.closed_loop_objective(r, 1.0, sc, cfg)).lower(0.02)
+    jax.jit(lambda: tuning.closed_loop_objective(0.02, 1.0, sc, cfg)).lower()
+    bad = sc.replace(ego=sc.ego.at[0, :2].set(sc.obstacles.center[0, 0, :2]))  # ego inside the obstacle
+    with pytest.raises(ValueError, match="collision"):
+        jax.jit(lambda r: tuning.closed_loop_objective(r, 1.0, bad, cfg)).lower(0.02)
+    with pytest.raises(ValueError, match="collision"):
+        tuning.closed_loop_objective(0.02, 1.0, bad, cfg)
+
+
+def test_heldout_one_compilation_and_same_objective(setup):
+    """Held-out rollout: ρ, d0 traced (one compilation), its objective equals the tuning objective per run."""
+    cfg, sc, vg = setup
+    fn = tuning.make_heldout_function(cfg, HELDOUT_T)
+    n0 = fn._cache_size()
+    res = [tuning.heldout_evaluation(None, r, d, 2, cfg, time_limit=HELDOUT_T, scenarios=sc)
+           for r, d in ((0.02, 1.0), (0.1, 0.6))]
+    assert fn._cache_size() - n0 <= 1  # the second (ρ, d0) reused the first compilation
+    for (r, d), h in zip(((0.02, 1.0), (0.1, 0.6)), res):
+        (_, aux), _ = vg(tuning.unconstrain(r, d, cfg), sc)
+        # the held-out runs are 2.4 s, the objective covers their first 1.2 s: same ticks, same planner key
+        np.testing.assert_allclose(h["_stats"]["stats"].objective, np.asarray(aux["per_run"]["objective"]),
+                                   rtol=1e-9)
+        chex.assert_shape(h["_stats"]["stats"].objective, (2,))
+        assert h["collisions"] == 0 and 0.0 <= h["occlusion_ratio"] <= 1.0
+        assert h["frames"] == 2 * round(HELDOUT_T / cfg.sim_dt)  # no run reaches the target in 2.4 s
+        lo, hi = h["objective_ci95"]
+        assert lo <= h["objective"] <= hi
+    ch = tuning.compare_heldout(res[0], res[1])
+    np.testing.assert_allclose(ch["objective"]["difference"], res[1]["objective"] - res[0]["objective"], rtol=1e-9)
+    np.testing.assert_allclose(ch["occlusion_ratio"]["difference"],
+                               res[1]["occlusion_ratio"] - res[0]["occlusion_ratio"], atol=1e-12)
+
+
+def test_tuning_from_poor_start_improves_heldout(setup):
+    """Must show: from a poor start (ρ 15× the tiny planner's best, on the flat part of J where the planner
+    ignores the view), Adam lowers the held-out objective and occlusion ratio with 0 collisions."""
+    import dataclasses
+
+    cfg, sc, vg = setup
+    held = scenarios.get_scenario(cfg.scenario)(jax.random.PRNGKey(1), 2)  # disjoint from the training seed 0
+    held = held.replace(ego=held.ego.at[:, 0].add(14.0))
+    rho0, d00 = 0.03, 1.0
+    before = tuning.heldout_evaluation(None, rho0, d00, 2, cfg, time_limit=HELDOUT_T, scenarios=held)
+    run = dataclasses.replace(cfg, learning_rate=0.5, iterations=6, patience=6)
+    res = tuning.tune(sc, rho0, d00, run, progress=False, value_and_grad=vg)
+    assert len(res["history"]) == 6 and res["history"][0]["rho"] == pytest.approx(rho0, rel=1e-6)
+    best = res["best"]
+    assert best["loss"] < res["history"][0]["loss"] - 0.02  # training objective went down
+    assert best["rho"] < rho0 / 2  # by lowering ρ (raising the weight of the view)
+    after = tuning.heldout_evaluation(None, best["rho"], best["d0"], 2, cfg, time_limit=HELDOUT_T, scenarios=held)
+    assert after["objective"] < before["objective"] - 0.02, (before["objective"], after["objective"])
+    assert after["occlusion_ratio"] < before["occlusion_ratio"] - 0.1, (before["occlusion_ratio"],
+                                                                         after["occlusion_ratio"])
+    assert before["collisions"] == 0 and after["collisions"] == 0
+    ch = tuning.compare_heldout(before, after)
+    assert ch["objective"]["difference"] < 0 and ch["occlusion_ratio"]["difference"] < 0
 
 
 def _tune_cli(monkeypatch):
@@ -147,13 +230,13 @@ def test_cli_bad_input_exits_2(monkeypatch, tmp_path, capsys, argv):
         tuning.run(parser.parse_args([*argv, "--out", str(tmp_path / "o")]))
 
 
-@pytest.mark.timeout(900)
+@pytest.mark.timeout(600)
 def test_cli_writes_tuning_json(setup, monkeypatch, tmp_path, capsys):
     """End to end through the CLI (tiny preset, the fixture's compilation): schema of tuning.json + PNG."""
     _tune_cli(monkeypatch)
     out = tmp_path / "tune"
     code = cli.main(["tune", "--preset", "tiny", "--iterations", "1", "--batch", "2", "--heldout", "2",
-                     "--heldout-time-limit", "0.6", "--seed", "3", "--rho", "0.05", "--d0", "0.8",
+                     "--heldout-time-limit", str(HELDOUT_T), "--seed", "3", "--rho", "0.05", "--d0", "0.8",
                      "--no-progress", "--out", str(out)])
     assert code == 0, capsys.readouterr().err
     rep = json.loads((out / "tuning.json").read_text())
