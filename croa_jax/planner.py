@@ -51,6 +51,17 @@ for a view (on the nominal multilane scene ρ = 0.005 and 0.02 still pass O0 on
 the right like RDA; 0.002 looks through the O0/O1 gap first). The speed
 term ``speed_weight (v − v_ref)²`` keeps it from parking where the view is good.
 
+Outer iterations: ``outer_iterations = 1`` by default, a real-time
+iteration: each MPC step solves one QP around the chosen expansion point and
+then does the closed-form {ω} update; the alternation continues across MPC
+steps through the warm start (the next step re-linearises dynamics,
+collision duals and CCP rows around the shifted solution). Each QP costs
+about the same (≈ 400 ADMM iterations, the cap), so 1 instead of 3 cuts the
+step's time by ≈ 3×. Over 100 jittered multilane runs (oracle perception,
+paired, same scenarios) CROA's per-run occlusion ratio changed by +0.000
+[95 % CI −0.033, +0.033] and its detectable frames by −197 [−759, +354]
+(of ≈ 5,200) from 3 to 1 iteration, with 0 collisions either way.
+
 Occlusion steps: the paper puts C_occ at the horizon end only. In receding
 horizon that invites procrastination (the plan keeps postponing the lateral
 move to the last steps, and the executed first step never moves); averaging
@@ -87,7 +98,8 @@ class PlannerConfig:
             cost, averaged (the paper uses only h = H; adding a mid-horizon
             step removes the receding-horizon procrastination of a
             terminal-only view cost, see module docstring).
-        outer_iterations: penalty-alternating iterations per MPC step.
+        outer_iterations: penalty-alternating iterations per MPC step
+            (default 1: a real-time iteration, see module docstring).
         admm: settings of the QP solver.
         ref_speed: reference speed of the straight-line waypoints (m/s).
         initial_speed: speed of the ego at t = 0 (the first u_{-1}).
@@ -122,7 +134,7 @@ class PlannerConfig:
     d0: float = 1.0
     num_samples: int = 16
     occlusion_steps: tuple = (5, 10)
-    outer_iterations: int = 3
+    outer_iterations: int = 1
     admm: admm_qp.ADMMSettings = admm_qp.ADMMSettings(
         eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5
     )
@@ -555,11 +567,19 @@ def _make_mpc_step(method: str):
 
 
 def planning_qp(state: PlannerState, obs: Observation) -> mpc.QPData:
-    """The first QP that ``step(state, obs)`` would solve (for inspection and reference tests)."""
+    """The first QP that ``step(state, obs)`` would solve (for inspection and reference tests).
+
+    Same samples, same expansion point (:func:`select_nominal` when
+    ``config.candidates``) as the step.
+    """
     if state.method not in mpc.METHODS_MPC:
         raise ValueError(f"planner {state.method!r} does not solve a QP")
+    cfg = state.config
     _, samples, weights = _draw(state, obs)
-    return mpc.build_qp(state.method, mpc_step_data(state, obs, samples, weights), state.config)
+    data = mpc_step_data(state, obs, samples, weights)
+    if cfg.candidates:
+        data = select_nominal(state.method, data, obs.road.lane_centers.astype(obs.ego.dtype), cfg)
+    return mpc.build_qp(state.method, data, cfg)
 
 
 # ----------------------------------------------------------------------------- PF

@@ -1,5 +1,7 @@
 """Planner interface, MPC QP vs a reference solver, shapes under jit, bad input (issue 4)."""
 
+import dataclasses
+
 import chex
 import cvxpy as cp
 import jax
@@ -108,13 +110,20 @@ def test_mpc_qp_matches_clarabel(croa_after_steps, croa_qp):
     # the QP has active occlusion rows (finite upper bounds in the CCP block)
     assert np.isfinite(np.asarray(qp.u)).sum() > 5 * CFG.horizon + 3 * CFG.horizon
     x_ref, obj_ref = _solve_reference(qp)
-    # planner settings (float32, loose tolerance): objective within 1 %, controls within 0.1
+    _, U_ref, _, _ = mpc.split_solution(x_ref, CFG.horizon)
+    # planner settings (float32, loose tolerance, iteration cap; the planner uses the result
+    # whether or not the cap was hit): objective within 1 %, controls within 0.1
     sol = jax.jit(lambda *a: admm_qp.solve_qp(*a, settings=CFG.admm))(*qp)
-    assert int(sol.status) == admm_qp.SOLVED
+    assert int(sol.status) in (admm_qp.SOLVED, admm_qp.MAX_ITER)
     assert float(sol.objective) == pytest.approx(obj_ref, rel=1e-2, abs=1e-2)
     _, U, _, _ = mpc.split_solution(np.asarray(sol.x), CFG.horizon)
-    _, U_ref, _, _ = mpc.split_solution(x_ref, CFG.horizon)
     np.testing.assert_allclose(U, U_ref, atol=0.1)
+    # the same tolerances without the cap: the solver reports convergence, to the same solution
+    uncapped = dataclasses.replace(CFG.admm, max_iter=4000)
+    sol = jax.jit(lambda *a: admm_qp.solve_qp(*a, settings=uncapped))(*qp)
+    assert int(sol.status) == admm_qp.SOLVED
+    assert float(sol.objective) == pytest.approx(obj_ref, rel=1e-2, abs=1e-2)
+    np.testing.assert_allclose(mpc.split_solution(np.asarray(sol.x), CFG.horizon)[1], U_ref, atol=0.1)
 
 
 def test_mpc_qp_tight_x64_matches_clarabel(croa_qp, x64):
