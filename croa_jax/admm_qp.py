@@ -127,12 +127,16 @@ class ADMMSettings:
             ``None`` → 1e-7 in float64, 1e-4 in float32.
         polish_refine_iter: iterative-refinement steps of those solves.
         differentiation: ``"implicit"`` or ``"unroll"`` (see module doc).
-        linear_solver: ``"cholesky"`` (default): two triangular solves per
-            iteration with the segment's Cholesky factor (backward stable);
-            ``"inverse"``: form ``K⁻¹`` once per segment so an iteration is
-            matrix-vector products only (faster for one QP on CPU, but less
-            accurate in float32 and slow under ``vmap`` on XLA:CPU, where
-            batched matrix-vector products are poorly lowered).
+        linear_solver: ``"inverse"`` (default): form ``K⁻¹`` once per
+            factorisation (sweep operator on CPU, Cholesky + triangular solves
+            on GPU) so an iteration is matrix-vector products only; measured
+            faster than ``"cholesky"`` on this 2-core CPU (one QP, ``lax.map``
+            and ``vmap``: XLA:CPU lowers triangular solves to slow loops) and
+            on an H100 (+30 %, see benchmarks/REPORT.md). ``"cholesky"``: two
+            triangular solves per iteration with the Cholesky factor
+            (backward stable; for badly conditioned float32 problems). The
+            factor is recomputed only when the adaptive ρ changes (under
+            ``vmap`` the ``lax.cond`` becomes a select: once per segment).
     """
 
     eps_abs: float = 1e-5
@@ -154,7 +158,7 @@ class ADMMSettings:
     polish_delta: Optional[float] = None
     polish_refine_iter: int = 3
     differentiation: str = "implicit"
-    linear_solver: str = "cholesky"
+    linear_solver: str = "inverse"
 
     def __post_init__(self):
         if self.linear_solver not in ("inverse", "cholesky"):
@@ -432,12 +436,22 @@ def _sweep_inverse(K):
     return 0.5 * (Ki + Ki.T)
 
 
+def _spd_inverse(K):
+    """K⁻¹ of an SPD (n, n) matrix: the sweep operator on XLA:CPU, Cholesky and
+    two triangular solves elsewhere (batched cuBLAS/cuSOLVER kernels on GPU,
+    where n sequential sweep kernels would be slower). Resolved at trace time."""
+    if jax.default_backend() == "cpu":
+        return _sweep_inverse(K)
+    L = jnp.linalg.cholesky(K)
+    return _cho_solve(L, jnp.eye(K.shape[0], dtype=K.dtype))
+
+
 def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse"):
-    """Factor of K = P̂ + σI + ρ M: its Cholesky factor, or K⁻¹ (sweep operator)."""
+    """Factor of K = P̂ + σI + ρ M: its Cholesky factor, or K⁻¹."""
     n = sc.q.shape[0]
     K = sc.P + sigma * jnp.eye(n, dtype=sc.q.dtype) + rho * sc.M
     if linear_solver == "inverse":
-        return _sweep_inverse(K)
+        return _spd_inverse(K)
     return jnp.linalg.cholesky(K)
 
 
@@ -633,7 +647,7 @@ def _kkt_solve(P, A, mask, r1, r2, delta, refine, linear_solver="cholesky"):
     n = P.shape[0]
     Am = mask[:, None] * A
     K = P + delta * jnp.eye(n, dtype=P.dtype) + (Am.T @ Am) / delta
-    L = _sweep_inverse(K) if linear_solver == "inverse" else jnp.linalg.cholesky(K)
+    L = _spd_inverse(K) if linear_solver == "inverse" else jnp.linalg.cholesky(K)
     r2 = mask * r2
 
     def reg_solve(s1, s2):
