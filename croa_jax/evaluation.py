@@ -11,11 +11,13 @@ method, so comparisons are paired), a closed loop runs in ticks of
    ``≥ 10`` and *occluded* otherwise;
 2. **detect** — the shipped SECOND detector (:mod:`croa_jax.second`) turns the
    (R, 4) point cloud into scored boxes (ego frame);
-3. **perceive** — :mod:`croa_jax.perception` associates the detections:
-   the target Gaussian (gated association, mean = latest target detection,
-   covariance growing while unseen, scenario prior before the first
-   detection) and the persistent obstacle memory (fixed ``K`` slots, see that
-   module's docstring for how detections become the planner's obstacles);
+3. **perceive** — :mod:`croa_jax.perception` screens the detections (score,
+   size, ego overlap, free space of the scan) and associates them: the
+   target Gaussian (association gated at the prior, mean = latest target
+   detection, covariance growing while unseen, scenario prior before the
+   first detection) and the persistent obstacle memory (fixed ``K`` slots,
+   carved by the scan's free space, running-mean boxes; see that module's
+   docstring for how detections become the planner's obstacles);
    in ``oracle`` mode the planner instead gets the ground-truth obstacle boxes
    and the scenario prior of the target (ablation), while the lidar and the
    detector still run so that the frame metrics are the same;
@@ -55,15 +57,20 @@ Matching happens inside the jitted loop (:func:`croa_jax.metrics.match_frame`);
 the precision/recall aggregation is :func:`croa_jax.metrics.precision_recall_points`,
 which reproduces :func:`croa_jax.metrics.ap_r40` exactly (tested).
 
-Batching and devices. The loop is written for one run and batched with
-``jax.vmap``; the batch is sharded over all devices on a 1-D mesh with axis
-``"batch"`` (``jax.sharding.NamedSharding``; the per-device programme is a
-``shard_map`` of the vmapped loop, so it is the same code on 1 CPU, on 8 fake
-CPU devices and on several GPUs). The time loop is one ``jax.jit``-compiled
-function of ``segment_periods`` planning periods (``lax.scan``), called
-repeatedly from the host: between calls the progress bar advances and the
-loop stops early once every run has ended. Host round trips happen only
-between these calls.
+Batching, compilation and devices. The loop is written for one run and
+batched with ``jax.vmap``; the batch is sharded over all devices on a 1-D mesh
+with axis ``"batch"`` (``jax.sharding.NamedSharding``; each compiled piece is
+a ``shard_map`` of the vmapped functions, so it is the same code on 1 CPU, on
+8 fake CPU devices and on several GPUs). The time loop runs on the host, one
+tick per call: ``sense`` (lidar, detector, perception, frame metrics) and
+``act`` (motion, end of run) are compiled once per evaluation and shared by
+every method; only the planner's ``plan`` (every ``plan_every`` ticks) is
+compiled per method. Every ``segment_periods`` planning periods the progress
+bar advances and the loop stops once every run has ended. On a CPU the
+detector and the planner go through the batch one run at a time
+(``lax.map``) and a ``lax.cond`` skips the runs that have already ended, so
+a batch costs about what its active runs cost; on accelerators both are
+``vmap``-ed.
 
 Confidence intervals: 95 % cluster bootstrap over runs (see
 :func:`summarize_runs`).
@@ -413,7 +420,7 @@ class EvaluationConfig:
             mode it only feeds the AP metrics, False skips it and AP is null).
         ap_mode: "bev" (Table 1's AP_R40 here) or "3d" for the headline AP; both are reported.
         iou_threshold: IoU a detection must exceed to match (0.7, cars).
-        segment_periods: planning periods per jitted call (progress granularity).
+        segment_periods: planning periods between progress updates and end-of-batch checks.
         max_batch: most runs in one batched call; more runs are split into equal chunks.
         n_boot: bootstrap resamples for the CIs of the frame metrics.
         n_boot_ap: bootstrap resamples for the CIs of AP_R40 (0: no AP CI).

@@ -1,34 +1,63 @@
 """Perception for the tightly-coupled loop: detections → target Gaussian + obstacle boxes.
 
-SPEC §1, §8–9 and issue 7. Every tick (0.1 s) the lidar scans and the detector
-returns a fixed-size list of scored car boxes in the ego frame. This module
+SPEC §1, §8–9 and issue 7 (the screening and free-space rules are ours, not
+the paper's). Every tick (0.1 s) the lidar scans and the detector returns a
+fixed-size list of scored car boxes in the ego frame. This module
 turns that list into what the planner needs (paper Sec. II: the detector output
 ``B_t = {T_t} ∪ {O_1,t … O_K,t}`` is split into the target and the obstacles):
 
 * **Target track** (:class:`TargetTrack`): the planner's Gaussian
   ``N(μ, Σ)`` of the target point. Before the first target detection it is the
   scenario prior ``(μ_0, Σ_0)``. A detection is associated with the target when
-  its centre ``c`` passes a gate around the current estimate: the squared
-  Mahalanobis distance ``(c − μ)ᵀ (Σ + R)⁻¹ (c − μ) ≤ gate_chi2`` *and*
-  ``‖c − μ‖ ≤ gate_radius`` (the Euclidean cap keeps a wide prior from
-  grabbing an obstacle); the closest gated detection wins. On association
-  ``μ ← c`` (the mean is the latest target detection; the target is parked)
+  its centre ``c`` passes a gate around the *prior* (the target is parked, so
+  it is where the scenario says, up to Σ_0): the squared Mahalanobis distance
+  ``(c − μ_0)ᵀ (Σ_0 + R)⁻¹ (c − μ_0) ≤ gate_chi2`` *and*
+  ``‖c − μ_0‖ ≤ gate_radius`` (the Euclidean cap keeps a wide prior from
+  grabbing an obstacle); the highest-scored gated detection wins (ties: the
+  one closest to the current mean). Gating at the prior rather than at the
+  latest estimate means that one wrong association (a box placed on the near
+  side of the target's visible face, say) cannot lock the track onto a wrong
+  place. On association ``μ ← c`` (the mean is the latest target detection)
   and ``Σ ← R = meas_std² I``. While the target is unseen after having been
   seen, ``Σ = R + min(q τ, max_var) I`` grows linearly with the unseen time
   ``τ`` at rate ``q = growth_rate`` (m²/s), capped at ``max_var``.
+* **Detection screening**: a detection is used (for the target or the
+  obstacles) only when it is valid, scores ≥ ``score_threshold``, is among
+  the ``max_candidates`` best of its frame, has a plausible car size
+  (:func:`plausible_size`, ``min_size ≤ (l, w, h) ≤ max_size``), does not
+  overlap the ego (:func:`overlaps_ego`: nothing but the ego can be where the
+  ego is) and is not contradicted by the scan's free space (below).
+* **Free space** (:func:`free_space_counts`, :func:`contradicted`): a lidar
+  ray that returned a point at range ``L`` proves the space along it empty up
+  to the point; we use the segment from the sensor to ``free_margin`` metres
+  before the point. A box's *core* is the box with its half sizes scaled by
+  ``free_core`` (same centre and yaw). A box is *contradicted* by a scan when
+  at least ``free_min_rays`` ray segments cross its core (exact 3D
+  segment–box slab clipping, :func:`segment_crosses_box`; boxes × rays as a
+  double ``vmap``). A box on a real car is never contradicted: rays stop at
+  the car's surface, and the core stays inside the car as long as the box is
+  less than ``(1 − free_core)`` half sizes off. A phantom — a box on the
+  near side of a car's visible face (the detector's typical error from a
+  side view), a false positive on the road, a stale box — is crossed by the
+  rays that reach the surfaces behind it. A box hidden behind another car
+  gets no rays and is not contradicted (occluded obstacles are remembered).
+  Only rays that return a point count, and the evaluation loop passes every
+  ``free_ray_stride``-th azimuth of the downward channels (a ray from the
+  roof going up cannot cross a car's core) for cost.
 * **Obstacle memory** (:class:`ObstacleMemory`): a fixed number of slots (the
-  planner needs a fixed-size obstacle set). Each non-target detection with
-  score ≥ ``score_threshold`` (taken in descending score order) updates the
-  nearest occupied slot whose centre is within ``match_radius`` (the slot's box
-  becomes the detection's box and its hit count grows); otherwise it takes the
-  first free slot; if none is free it evicts the unconfirmed slot with the
-  fewest hits (ties: the one seen least recently); if every slot is confirmed
-  the detection is dropped. Slots are not cleared when their obstacle is out
-  of view, so an obstacle hidden behind another one is not forgotten
-  (obstacles are parked); the only exception is a slot that the ego's own
-  footprint overlaps (:func:`forget_under_ego`: nothing can stand where the
-  ego is). Detections that overlap the ego's footprint are discarded for the
-  same reason (:func:`overlaps_ego`). A slot is
+  planner needs a fixed-size obstacle set). Every scan first frees the
+  occupied slots it contradicts (:func:`carve_memory`) and the slots the
+  ego's footprint overlaps (:func:`forget_under_ego`). Then each screened
+  non-target detection (taken in descending score order) updates the nearest
+  occupied slot whose centre is within ``match_radius``: the slot's hit count
+  grows and its box is refreshed by a running mean with weight
+  ``1 / min(hits, average_window)`` (centre, size, and yaw modulo π; a
+  detection whose yaw disagrees by more than π/4 — a box turned by 90° —
+  counts as a hit but leaves the box as it is). Otherwise the detection takes
+  the first free slot; if none is free it evicts the unconfirmed slot with
+  the fewest hits (ties: the one seen least recently); if every slot is
+  confirmed the detection is dropped. Slots are never cleared merely because
+  their obstacle is out of view (obstacles are parked). A slot is
   *confirmed* — handed to the planner — once it has ``min_hits`` hits, which
   filters one-frame false positives. Unconfirmed slots are handed to the
   planner as a small placeholder box far behind the ego
@@ -106,7 +135,7 @@ class TrackerConfig:
     free_margin: float = 0.3
     free_min_rays: int = 3
     free_ray_stride: int = 4
-    max_candidates: int = 12
+    max_candidates: int = 10
 
     def __post_init__(self):
         for name in ("meas_std", "max_var", "gate_chi2", "gate_radius", "match_radius"):
