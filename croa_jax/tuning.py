@@ -224,7 +224,10 @@ class TuningConfig:
         learning_rate: Adam step on (log ρ, d̃0).
         iterations: maximum optimiser iterations.
         patience: early stopping: stop after this many iterations without a
-            relative improvement of ``min_improvement`` of the best loss.
+            relative improvement of ``min_improvement`` of the best loss. It
+            must outlast a plateau: from ρ = 0.2 on multilane the loss stayed
+            within 0.1 % for 12 iterations before it fell (a patience of 6
+            stopped there).
         min_improvement: relative improvement that resets the patience.
         gradient_clip: robust batch gradient (:func:`robust_mean_gradient`):
             each run's own gradient is clipped to ± ``gradient_clip`` × the
@@ -251,9 +254,9 @@ class TuningConfig:
     d0_min: float = 0.25
     remat: bool = True
     sample_seed: int = 0
-    learning_rate: float = 0.2
-    iterations: int = 30
-    patience: int = 6
+    learning_rate: float = 0.3
+    iterations: int = 40
+    patience: int = 12
     min_improvement: float = 1e-3
     gradient_clip: float = 3.0
     gradient_cap: float = 10.0
@@ -1037,8 +1040,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = TuningConfig.__dataclass_fields__
     parser.add_argument("--iterations", type=int, default=d["iterations"].default,
                         help=f"maximum Adam iterations (default: {d['iterations'].default})")
-    parser.add_argument("--batch", type=int, default=64, help="training scenarios (default: 64)")
-    parser.add_argument("--heldout", type=int, default=32, help="held-out scenarios for before/after (default: 32)")
+    parser.add_argument("--batch", type=int, default=16, help="training scenarios (default: 16)")
+    parser.add_argument("--heldout", type=int, default=48, help="held-out scenarios for before/after (default: 48)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the train/held-out scenario split (default: 0)")
     parser.add_argument("--rho", type=float, default=PlannerConfig().rho,
                         help=f"start ρ > 0 (default: the planner's {PlannerConfig().rho})")
@@ -1118,7 +1121,11 @@ def format_summary(report: dict) -> str:
         f"    {100 * a['occlusion_ratio']:.1f}%{ci(a['occlusion_ratio_ci95'], True)}",
         f"  collisions       {b['collisions']}                          {a['collisions']}",
         f"  stuck runs       {b['stuck_runs']}                          {a['stuck_runs']}",
+        f"  min clearance    {b['min_clearance']:.3f} m                    {a['min_clearance']:.3f} m",
     ]
+    if b.get("time_to_target") is not None and a.get("time_to_target") is not None:
+        lines.append(f"  time to target   {b['time_to_target']:.2f} s{ci(b['time_to_target_ci95'])}   "
+                     f"{a['time_to_target']:.2f} s{ci(a['time_to_target_ci95'])}  (runs that reached it)")
     ch = report["heldout_change"]
     lines.append(f"  paired change: objective {ch['objective']['difference']:+.4f}{ci(ch['objective']['ci95'])}, "
                  f"occlusion ratio {100 * ch['occlusion_ratio']['difference']:+.1f} pts"

@@ -13,6 +13,31 @@ after, with 95 % bootstrap confidence intervals and the paired change.
 of log ρ at the start d0 (one compiled rollout serves every ρ: ρ and d0 are
 traced), i.e. the landscape the optimiser walks on.
 
+The landscape (``--scan --heldout 32``, seed 0, d0 = 1 m, multilane layout of
+2026-12-14 03:35 UTC; objective over the first 6 s, occlusion ratio over 20 s,
+95 % bootstrap CIs over runs)::
+
+    rho      objective              occlusion ratio       stuck runs (of 32)
+    0.2      1.636 [1.618, 1.658]   82.8 % [77.8, 86.7]   5
+    0.02     1.631 [1.611, 1.654]   78.4 % [72.8, 83.4]   5
+    0.006    1.609 [1.587, 1.635]   72.4 % [66.5, 78.1]   5
+    0.002    1.537 [1.502, 1.574]   60.0 % [52.8, 67.4]   6   (planner default)
+    6e-4     1.445 [1.399, 1.494]   47.6 % [38.5, 57.2]  15
+    2e-4     1.387 [1.335, 1.444]   40.3 % [30.5, 52.4]  23
+
+For ρ ≳ 0.02 the plan hardly reacts to the view term (it weighs 1/ρ in the
+MPC): J changes by 0.3 % between ρ = 0.2 and 0.02 and the exact gradient there
+is ~5e-4 per unit log ρ (measured +5.6e-4 on 8 training runs at ρ = 0.2).
+That plateau is why the first version never moved from the poor start: its
+early stopping (patience 6, 0.1 % improvement) ended on the plateau, and
+single-run gradient spikes (up to 1e6, and NaN at ρ = 2e-5) reached Adam
+through the batch mean. Adam's step is ~lr in log ρ whatever the gradient's
+size, so with the robust batch gradient (croa_jax.tuning.robust_mean_gradient),
+lr 0.3 and patience 12 it crosses the plateau in ~12 iterations (loss flat)
+and then descends. Lower ρ also leaves more runs short of the target after
+20 s ("stuck": the ego waits where the view is good); the 6 s objective does
+not see that, so it is reported beside the objective, not hidden.
+
 Run (about half an hour on a loaded 2-core CPU with the defaults; smaller
 --batch / --heldout / --iterations are faster)::
 

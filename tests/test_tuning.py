@@ -277,9 +277,8 @@ def test_collision_dual_gradient_option(x64_module):
     np.testing.assert_allclose(np.asarray(f_on(poses)), np.asarray(f(poses, off)), rtol=1e-12, atol=1e-12)
     J = np.asarray(jax.jit(jax.jacrev(lambda p: f(p, on)))(poses)).reshape(-1, poses.size)
     h = 1e-6
-    fd = np.stack([(np.asarray(f_on(poses.ravel().at[j].add(h).reshape(poses.shape)))
-                    - np.asarray(f_on(poses.ravel().at[j].add(-h).reshape(poses.shape)))) / (2 * h)
-                   for j in range(poses.size)], 1)
+    steps = h * jnp.eye(poses.size, dtype=poses.dtype).reshape((poses.size,) + poses.shape)
+    fd = np.asarray((jax.vmap(f_on)(poses[None] + steps) - jax.vmap(f_on)(poses[None] - steps)) / (2 * h)).T
     np.testing.assert_allclose(J, fd, atol=1e-6)
-    J_off = np.asarray(jax.jacrev(lambda p: f(p, off))(poses)).reshape(-1, poses.size)
+    J_off = np.asarray(jax.jit(jax.jacrev(lambda p: f(p, off)))(poses)).reshape(-1, poses.size)
     assert np.abs(J_off - fd).max() > 1e-3  # the default (constant duals) is not the derivative
