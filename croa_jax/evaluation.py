@@ -66,11 +66,11 @@ tick per call: ``sense`` (lidar, detector, perception, frame metrics) and
 ``act`` (motion, end of run) are compiled once per evaluation and shared by
 every method; only the planner's ``plan`` (every ``plan_every`` ticks) is
 compiled per method. Every ``segment_periods`` planning periods the progress
-bar advances and the loop stops once every run has ended. On a CPU the
-detector and the planner go through the batch one run at a time
-(``lax.map``) and a ``lax.cond`` skips the runs that have already ended, so
-a batch costs about what its active runs cost; on accelerators both are
-``vmap``-ed.
+bar advances and the loop stops once every run has ended. The detector and
+the planner are batched by ``EvaluationConfig.strategy``: on a CPU
+("map") they go through the batch one run at a time (``lax.map``) and a
+``lax.cond`` skips the runs that have already ended, so a batch costs about
+what its active runs cost; on accelerators ("vmap") both are ``vmap``-ed.
 
 Confidence intervals: 95 % cluster bootstrap over runs (see
 :func:`summarize_runs`).
@@ -418,6 +418,9 @@ class EvaluationConfig:
         planner: the planners' shared ``planner.PlannerConfig``.
         run_detector: run the detector (always in "detector" mode; in "oracle"
             mode it only feeds the AP metrics, False skips it and AP is null).
+        strategy: how the detector and the planner are batched over runs:
+            "map" (one run at a time, ended runs skipped), "vmap", or "auto"
+            ("map" on a CPU, "vmap" on accelerators); see :func:`batch_over_runs`.
         ap_mode: "bev" (Table 1's AP_R40 here) or "3d" for the headline AP; both are reported.
         iou_threshold: IoU a detection must exceed to match (0.7, cars).
         segment_periods: planning periods between progress updates and end-of-batch checks.
@@ -439,6 +442,7 @@ class EvaluationConfig:
     tracker: TrackerConfig = TrackerConfig()
     planner: Any = dataclasses.field(default_factory=_default_planner)
     run_detector: bool = True
+    strategy: str = "auto"
     ap_mode: str = "bev"
     iou_threshold: float = 0.7
     segment_periods: int = 10
@@ -478,6 +482,8 @@ class EvaluationConfig:
             raise ValueError("n_boot must be >= 1")
         if not 0.0 < self.ci_level < 1.0:
             raise ValueError(f"ci_level must lie in (0, 1), got {self.ci_level}")
+        if self.strategy not in ("auto", "map", "vmap"):
+            raise ValueError(f"strategy must be 'auto', 'map' or 'vmap', got {self.strategy!r}")
         if self.ap_mode not in ("bev", "3d"):
             raise ValueError(f"ap_mode must be 'bev' or '3d', got {self.ap_mode!r}")
         if not 0.0 <= self.iou_threshold < 1.0:
@@ -607,11 +613,10 @@ class LoopCarry:
 
 
 class Detector(NamedTuple):
-    """The detector in the loop, batched over runs.
+    """The detector in the loop, for one scan (the loop batches it, see :func:`batch_over_runs`).
 
-    ``fn(params, points (B, R, 4), valid (B, R), active (B,) or None) -> (boxes Box (B, D),
-    scores (B, D), valid (B, D))`` in the ego frame of each scan; scans of
-    inactive runs may be skipped (their detections are then all invalid).
+    ``fn(params, points (R, 4), valid (R,)) -> (boxes Box (D,), scores (D,), valid (D,))``
+    in the ego frame of the scan.
     """
 
     fn: Callable
@@ -620,37 +625,49 @@ class Detector(NamedTuple):
 
 
 def make_detector(model_config, params) -> Detector:
-    """Wrap :mod:`croa_jax.second` weights as the loop's :class:`Detector`.
-
-    On a CPU the batch goes through ``lax.map`` of :func:`croa_jax.second.detect`,
-    one scan at a time (as :func:`croa_jax.second.detect_batch`, which keeps
-    each scan's feature maps in cache: about 3× faster than a wide ``vmap`` on
-    2 cores), and a ``lax.cond`` skips the scans of runs that have ended; on
-    an accelerator through ``jax.vmap`` of :func:`croa_jax.second.detect`.
-    """
+    """Wrap :mod:`croa_jax.second` weights as the loop's :class:`Detector` (:func:`croa_jax.second.detect`)."""
     from croa_jax import second
 
-    on_cpu = jax.default_backend() == "cpu"
-
-    def one(p, pt, v):
-        det = second.detect(p, pt.astype(jnp.float32), model_config, valid=v)
+    def fn(p, points, valid):
+        det = second.detect(p, points.astype(jnp.float32), model_config, valid=valid)
         return det.boxes, det.scores, det.valid
 
-    def fn(p, points, valid, active=None):
-        if not on_cpu:
-            return jax.vmap(lambda pt, v: one(p, pt, v))(points, valid)
-        if active is None:
-            active = jnp.ones(points.shape[:1], bool)
-        shapes = jax.eval_shape(one, p, points[0], valid[0])
-
-        def body(args):
-            pt, v, a = args
-            empty = lambda _: jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
-            return jax.lax.cond(a, lambda _: one(p, pt, v), empty, None)
-
-        return jax.lax.map(body, (points, valid, active))
-
     return Detector(fn=fn, params=params, max_detections=int(model_config.max_detections))
+
+
+def resolve_strategy(strategy: str) -> str:
+    """``"auto"`` → ``"map"`` on a CPU backend, ``"vmap"`` elsewhere; other values pass through."""
+    if strategy == "auto":
+        return "map" if jax.default_backend() == "cpu" else "vmap"
+    return strategy
+
+
+def batch_over_runs(fn: Callable, skip: Callable, strategy: str) -> Callable:
+    """Batch a one-run function over the leading axis of its arguments.
+
+    Args:
+        fn: ``fn(*args) -> out`` for one run.
+        skip: ``skip(*args) -> out`` of the same structure, used for ended runs.
+        strategy: "vmap" (``jax.vmap(fn)``; ended runs are computed anyway) or
+            "map" (``lax.map`` one run at a time with a ``lax.cond`` on the
+            run's ``active`` flag, so ended runs cost nothing; on XLA:CPU this
+            also keeps each run's working set in cache and is faster than a
+            wide ``vmap`` of the detector or of the QP solver).
+
+    Returns:
+        ``batched(active (B,), *args with leading B) -> out with leading B``.
+    """
+    if strategy == "vmap":
+        return lambda active, *args: jax.vmap(fn)(*args)
+
+    def batched(active, *args):
+        def body(xs):
+            a, rest = xs[0], xs[1:]
+            return jax.lax.cond(a, lambda r: fn(*r), lambda r: skip(*r), rest)
+
+        return jax.lax.map(body, (active,) + tuple(args))
+
+    return batched
 
 
 @functools.lru_cache(maxsize=1)
@@ -731,6 +748,7 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
     max_det = detector.max_detections if use_det else 1
     num_ticks = cfg.num_ticks
     reach_dist = cfg.reach_distance
+    strategy = resolve_strategy(cfg.strategy)
     # KITTI's virtual camera for the difficulty levels, at the lidar, looking along ego +x
     camera = metrics.VirtualCamera(position=(0.0, 0.0, float(cfg.lidar.mount_height)))
 
@@ -847,7 +865,9 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
         B = n_target.shape[0]
         if use_det:
             active = ~carry.done & (carry.tick < num_ticks)
-            d_boxes, d_scores, d_valid = detector.fn(det_params, points, pvalid, active)
+            one = lambda pt, v: detector.fn(det_params, pt, v)  # noqa: E731
+            none = lambda pt, v: _no_detections(max_det, jnp.float32)  # noqa: E731
+            d_boxes, d_scores, d_valid = batch_over_runs(one, none, strategy)(active, points, pvalid)
         else:
             d_boxes, d_scores, d_valid = jax.vmap(lambda _: _no_detections(max_det, carry.pose.dtype))(
                 jnp.arange(B))
@@ -879,15 +899,14 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
 def _make_plan_functions(method: str, cfg: EvaluationConfig):
     """Batched ``init(scenario, key)`` and ``plan(state, obs, done) -> (state, control, risk)`` of one method.
 
-    On a CPU the runs are planned one at a time (``lax.map``) and a
-    ``lax.cond`` skips the runs that have ended (faster than a wide ``vmap``
-    of the QP solver on XLA:CPU); on an accelerator ``jax.vmap``.
+    The runs are batched by :func:`batch_over_runs` with ``cfg.strategy``
+    ("map" skips the runs that have ended).
     """
     from croa_jax.planner import get_planner
 
     planner = get_planner(method)
     pcfg = cfg.planner
-    on_cpu = jax.default_backend() == "cpu"
+    strategy = resolve_strategy(cfg.strategy)
 
     def init(scenario: Scenario, key):
         k_plan, _ = jax.random.split(key)
@@ -897,16 +916,13 @@ def _make_plan_functions(method: str, cfg: EvaluationConfig):
         control, state, info = planner.step(state, obs)
         return state, control.astype(obs.ego.dtype), info.collision_risk
 
+    def hold(state, obs):
+        return state, jnp.zeros((2,), obs.ego.dtype), jnp.zeros((), bool)
+
+    batched = batch_over_runs(step, hold, strategy)
+
     def plan(state, obs, done):
-        if not on_cpu:
-            return jax.vmap(step)(state, obs)
-
-        def body(args):
-            s, o, d = args
-            skip = lambda _: (s, jnp.zeros((2,), o.ego.dtype), jnp.zeros((), bool))  # noqa: E731
-            return jax.lax.cond(d, skip, lambda _: step(s, o), None)
-
-        return jax.lax.map(body, (state, obs, done))
+        return batched(~done, state, obs)
 
     return jax.vmap(init), plan
 

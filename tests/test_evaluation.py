@@ -322,3 +322,64 @@ def test_cli_writes_results_schema(tiny, tmp_path, monkeypatch, capsys):
     rows = (out / "frames.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + pf["frames"]
     assert rows[0].split(",") == list(evaluation.CSV_COLUMNS)
+
+
+def test_free_space_rays_are_the_downward_channels_at_the_azimuth_stride():
+    from croa_jax.lidar_mjx import LidarConfig
+
+    lidar = LidarConfig(channels=8, points_per_ring=12)
+    R = lidar.num_rays
+    pts = jnp.arange(2 * R * 4, dtype=jnp.float32).reshape(2, R, 4)
+    valid = jnp.asarray(np.random.default_rng(0).uniform(size=(2, R)) < 0.7)
+    got_p, got_v = jax.jit(lambda p, v: evaluation._free_space_rays(p, v, lidar, 5))(pts, valid)
+    # reference: ray r = i P + j is kept when channel i points down and j is a multiple of the stride
+    keep = [i * 12 + j for i in range(8) for j in range(12) if lidar.elevations[i] < 0 and j % 5 == 0]
+    chex.assert_shape(got_p, (2, len(keep), 3))
+    chex.assert_shape(got_v, (2, len(keep)))
+    assert len(keep) == 4 * 3
+    np.testing.assert_array_equal(np.asarray(got_p), np.asarray(pts)[:, keep, :3])
+    np.testing.assert_array_equal(np.asarray(got_v), np.asarray(valid)[:, keep])
+
+
+@pytest.mark.timeout(300)
+def test_memory_records_and_detection_screening(tiny):
+    tc = tiny["cfg_det"].tracker
+    fd = tiny["det"]["methods"]["pf"]["frames"]
+    S = tiny["det"]["scenario"]["obstacle_center"].shape[1]
+    B, T = fd["pose"].shape[:2]
+    chex.assert_shape(fd["memory_hits"], (B, T, S))
+    chex.assert_shape(fd["memory_boxes_center"], (B, T, S, 3))
+    # the planner gets exactly the confirmed slots
+    np.testing.assert_array_equal(fd["confirmed_obstacles"], (fd["memory_hits"] >= tc.min_hits).sum(-1))
+    assert fd["memory_hits"].max() > tc.min_hits  # obstacles are seen and remembered within 0.9 s
+    # every occupied slot's box has a plausible size (a running mean of screened detections)
+    occ = fd["memory_hits"] > 0
+    size = fd["memory_boxes_size"][occ]
+    assert ((size >= np.array(tc.min_size) - 1e-5) & (size <= np.array(tc.max_size) + 1e-5)).all()
+    # a detection associated with the target (if any in these 0.9 s: it is mostly hidden) passed the screening
+    j = fd["target_det_index"]
+    b, t = np.nonzero(j >= 0)
+    assert (fd["det_scores"][b, t, j[b, t]] >= tc.score_threshold).all()
+    assert (j[b, t] < tc.max_candidates).all()
+    # oracle mode: the memory is unused
+    fo = tiny["orc"]["methods"]["pf"]["frames"]
+    assert (fo["memory_hits"] == 0).all()
+
+
+@pytest.mark.timeout(400)
+def test_vmap_strategy_equals_map_strategy(tiny):
+    """The accelerator path (vmap over runs) gives the CPU path's (lax.map + cond) results."""
+    import dataclasses
+
+    cfg = dataclasses.replace(tiny["cfg_det"], strategy="vmap")
+    assert evaluation.resolve_strategy(tiny["cfg_det"].strategy) == "map"  # the fixture ran on the CPU path
+    got = evaluation.evaluate(jax.random.PRNGKey(0), ("pf",), 2, cfg)["methods"]["pf"]["frames"]
+    ref = tiny["det"]["methods"]["pf"]["frames"]
+    for k in ("active", "target_points", "det_valid", "det_match_bev", "confirmed_obstacles", "target_det_index",
+              "memory_hits"):
+        np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
+    for k in ("pose", "control", "det_scores", "track_mean", "memory_boxes_center", "clearance"):
+        v = ref["det_valid"] if k == "det_scores" else np.ones(ref[k].shape, bool)
+        np.testing.assert_allclose(np.where(v, got[k], 0), np.where(v, ref[k], 0), atol=1e-3, err_msg=k)
+    with pytest.raises(ValueError, match="strategy"):
+        evaluation.EvaluationConfig(strategy="pmap")
