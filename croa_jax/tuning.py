@@ -356,7 +356,9 @@ def unconstrain(rho: float, d0: float, config: TuningConfig) -> dict:
     """
     validate_parameters(rho, d0)
     excess = max(float(d0) - config.d0_min, 1e-2)
-    return {"log_rho": jnp.asarray(math.log(float(rho))), "d0_raw": jnp.asarray(_inverse_softplus(excess))}
+    # strongly typed (not weak) default-float arrays: the same jit signature as tune()'s parameters
+    dtype = jnp.result_type(float)
+    return {"log_rho": jnp.asarray(math.log(float(rho)), dtype), "d0_raw": jnp.asarray(_inverse_softplus(excess), dtype)}
 
 
 def constrain(params: dict, config: TuningConfig) -> tuple[jax.Array, jax.Array]:
