@@ -12,6 +12,13 @@ reference_value, ratio, goal, met}``:
   ``outer_iterations`` solves of the identical QP data (Clarabel), problem
   construction included; goal ≤ 10 ms.
 * ``planner_compile_s/<method>``: compile time of that step (not a goal).
+* ``planner_step_non_qp_ms/croa``: the part of that step outside the ADMM
+  solves (target samples, shifted nominal, candidate selection, the QP
+  assembly with its collision duals and CCP rows, safety check), jitted
+  alone; the rest of the step is ``outer_iterations`` QP solves.
+* ``planner_step_ms/croa[linear_solver=inverse]``: the same step with the
+  QP solver's ``linear_solver="inverse"`` (faster for one QP on XLA:CPU,
+  slower under ``vmap``, see ``admm_qp.ADMMSettings``), for information.
 * ``planner_throughput/<method>/B=<B>``: scenario-steps per second of
   ``jit(vmap(step))`` over B scenarios (jittered multilane); goal for CROA at
   B = 1024: a batch in well under a second, i.e. ≥ 1024 scenario-steps/s.
@@ -30,7 +37,9 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks import common  # noqa: E402
-from croa_jax import kinematics, planner, scenarios  # noqa: E402
+import dataclasses  # noqa: E402
+
+from croa_jax import kinematics, mpc, planner, scenarios  # noqa: E402
 
 
 def _warm_state(name, sc, cfg, steps=6):
@@ -42,6 +51,20 @@ def _warm_state(name, sc, cfg, steps=6):
         u, state, _ = step(state, planner.oracle_observation(sc, pose))
         pose = kinematics.step(pose, u, cfg.dt, cfg.vehicle)
     return pl, state, planner.oracle_observation(sc, pose)
+
+
+def _non_qp_part(state, obs):
+    """Everything a CROA/RDA/OMPC step computes besides the ADMM solves (first outer iteration)."""
+    cfg = state.config
+    _, samples, weights = planner._draw(state, obs)
+    data = planner.mpc_step_data(state, obs, samples, weights)
+    if cfg.candidates:
+        data = planner.select_nominal(state.method, data, obs.road.lane_centers.astype(obs.ego.dtype), cfg)
+    qp = mpc.build_qp(state.method, data, cfg)
+    u0 = data.nominal_controls[0]
+    control, risk, clear = planner._safety(obs.ego, u0, state.u_prev, obs, state.d0, cfg)
+    occ, _ = planner._predicted_occlusion(data.nominal_states[-1, :2], samples, weights, obs.obstacles)
+    return qp, control, risk, clear, occ
 
 
 def _cvxpy_step_time(qp, outer, repeats):
@@ -89,6 +112,15 @@ def main(argv=None):
         common.emit(common.make_entry(f"planner_step_ms/{name}", 1e3 * timing.median_s, "ms", ref_name, ref_val,
                                       goal=goal, met="auto" if goal else None, machine=machine))
         common.emit(common.make_entry(f"planner_compile_s/{name}", timing.compile_s, "s", machine=machine))
+        if name == "croa":
+            part = common.time_call(jax.jit(_non_qp_part), state, obs, repeats=args.repeats, min_time_s=1.0)
+            common.emit(common.make_entry("planner_step_non_qp_ms/croa", 1e3 * part.median_s, "ms", machine=machine,
+                                          step_ms=1e3 * timing.median_s, outer_iterations=cfg.outer_iterations))
+            inv = dataclasses.replace(cfg, admm=dataclasses.replace(cfg.admm, linear_solver="inverse"))
+            pl_i, state_i, obs_i = _warm_state(name, sc, inv)
+            t_inv = common.time_call(jax.jit(pl_i.step), state_i, obs_i, repeats=args.repeats, min_time_s=1.0)
+            common.emit(common.make_entry("planner_step_ms/croa[linear_solver=inverse]", 1e3 * t_inv.median_s, "ms",
+                                          machine=machine))
     gen = scenarios.get_scenario("multilane")
     for name in args.throughput_methods.split(","):
         pl = planner.get_planner(name)

@@ -23,6 +23,10 @@ A run also ends when the ego has stood still for ``stuck_time`` (3 s). A run
 is *stuck* when it never reaches the target (stood still, or the time limit);
 a *collision* is any active tick with clearance ≤ 0 to any box.
 
+Batching: :func:`simulate` runs B scenarios in one ``jax.jit``, either as
+``jax.vmap(simulate_one)`` or as ``jax.lax.map`` over the runs (the default
+on XLA:CPU, where it is several times faster; see its ``batch`` argument).
+
 Perception is pluggable: ``perceive(key, scenario, pose) -> Observation``;
 :func:`oracle_perception` returns the ground-truth boxes and the scenario's
 prior (the lidar + detector pipeline plugs in behind the same type).
@@ -238,8 +242,9 @@ def simulate(
     perceive: Callable = oracle_perception,
     sim: SimConfig = SimConfig(),
     validate: bool = True,
+    batch: str = "auto",
 ) -> tuple[Records, StepInfo]:
-    """Closed loop for a batch of B scenarios: one ``jax.jit`` of ``jax.vmap(simulate_one)``.
+    """Closed loop for a batch of B scenarios: one ``jax.jit`` of a batched :func:`simulate_one`.
 
     Args:
         planner: a :class:`~croa_jax.planner.Planner`.
@@ -251,6 +256,17 @@ def simulate(
         sim: static :class:`SimConfig`.
         validate: check the scenarios eagerly (ego in collision / target behind
             → ``ValueError``).
+        batch: how the B runs are batched inside the jit: ``"vmap"``
+            (``jax.vmap(simulate_one)``), ``"map"`` (``jax.lax.map``: one run
+            after the other) or ``"auto"`` (default: ``"map"`` on the CPU
+            backend, ``"vmap"`` on accelerators). On XLA:CPU ``"map"`` is much
+            faster for the MPC planners (CROA, B = 8, 20 s runs on the 2-core
+            CPU: 3.0 s instead of 13.4 s per call, compile 32 s instead of
+            52 s): a vmapped ADMM ``while_loop`` runs every problem until the
+            slowest one has converged, and batched small matrix products lower
+            poorly there. Each run's result does not depend on the other runs
+            of its batch with either strategy; the two strategies agree to
+            float rounding, which a closed loop can amplify over many steps.
 
     Returns:
         (:class:`Records`, :class:`StepInfo`) with a leading B.
@@ -264,18 +280,26 @@ def simulate(
     rho = jnp.broadcast_to(jnp.asarray(config.rho if rho is None else rho, dtype), (B,))
     d0 = jnp.broadcast_to(jnp.asarray(config.d0 if d0 is None else d0, dtype), (B,))
     keys = key if np.shape(key) == (B, 2) else jax.random.split(key, B)
-    return _simulate_batch(planner, config, perceive, sim)(scenarios, keys, rho, d0)
+    if batch not in BATCH_STRATEGIES:
+        raise ValueError(f"batch must be one of {', '.join(BATCH_STRATEGIES)}, got {batch!r}")
+    if batch == "auto":
+        batch = "map" if jax.default_backend() == "cpu" else "vmap"
+    return _simulate_batch(planner, config, perceive, sim, batch)(scenarios, keys, rho, d0)
 
 
+BATCH_STRATEGIES = ("auto", "vmap", "map")
 _CACHE: dict = {}
 
 
-def _simulate_batch(planner, config, perceive, sim):
-    """Cached ``jit(vmap(simulate_one))`` for one static setting."""
-    k = (planner.name, config, perceive, sim)
+def _simulate_batch(planner, config, perceive, sim, batch="vmap"):
+    """Cached ``jit(vmap(simulate_one))`` or ``jit(lax.map(simulate_one))`` for one static setting."""
+    k = (planner.name, config, perceive, sim, batch)
     if k not in _CACHE:
         fn = lambda sc, key, rho, d0: simulate_one(planner, sc, config, key, rho, d0, perceive, sim)  # noqa: E731
-        _CACHE[k] = jax.jit(jax.vmap(fn))
+        if batch == "vmap":
+            _CACHE[k] = jax.jit(jax.vmap(fn))
+        else:
+            _CACHE[k] = jax.jit(lambda sc, key, rho, d0: jax.lax.map(lambda a: fn(*a), (sc, key, rho, d0)))
     return _CACHE[k]
 
 

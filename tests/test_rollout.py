@@ -1,7 +1,9 @@
 """Closed-loop rollouts over jittered multilane scenarios (issue 4 "Must show", CI-sized).
 
-The ≥ 100-run figures are produced by ``examples/compare_planners.py --runs 128``
-(outside the test suite); here a batch of B = 8 checks the same properties.
+The ≥ 100-run figures are produced by ``examples/compare_planners.py --runs 100``
+(outside the test suite); here a batch of B = 8 checks the same properties. The
+rollouts use ``simulate``'s default batching ("map" on the CPU backend); the
+batch-invariance test also runs the "vmap" strategy.
 """
 
 import chex
@@ -56,18 +58,19 @@ def test_records_shapes_and_no_collisions(runs, batch):
 
 
 def test_croa_less_occluded_than_rda_and_pf(runs):
-    """Nominal scene: CROA < RDA < PF (paper Fig. 3 / 4a). Batch: CROA < PF, and not worse than RDA.
+    """Nominal scene: CROA < RDA < PF (paper Fig. 3 / 4a). Jittered batch: CROA < RDA and CROA < PF on average.
 
-    B = 8 is too small to resolve the CROA − RDA gap on jittered scenes (many
-    of them leave the target visible, or blocked, for every planner); the
-    100-run figure with its CI comes from ``examples/compare_planners.py``.
+    The jittered multilane layout keeps the target hidden behind O0 from the
+    ego lane (``scenarios`` module docstring), so the ordering holds on the
+    batch too; B = 8 cannot give a tight CI for the gap — the ≥ 100-run
+    figures with CIs come from ``examples/compare_planners.py --runs 100``
+    (or ``croa-jax evaluate --perception oracle``).
     """
     occ = {name: m["occlusion_ratio"] for name, (_, _, m) in runs.items()}
     assert occ["croa"][0] < occ["rda"][0] < occ["pf"][0] + 1e-9, {k: float(v[0]) for k, v in occ.items()}
     assert not runs["croa"][2]["stuck"][0] and not runs["rda"][2]["stuck"][0]
     means = {k: float(v.mean()) for k, v in occ.items()}
-    assert means["croa"] < means["pf"], means
-    assert means["croa"] < means["rda"] + 0.05, means
+    assert means["croa"] < means["rda"] < means["pf"], means
     lo, hi = rollout.bootstrap_ci(jax.random.PRNGKey(2), occ["rda"], paired_with=occ["croa"])
     assert lo <= means["rda"] - means["croa"] <= hi
 
@@ -101,10 +104,16 @@ def test_batch_invariance(runs, batch):
     rec = runs["croa"][0]
     for field in ("pose", "control", "visible_fraction", "clearance"):
         np.testing.assert_allclose(np.asarray(getattr(rec_mixed, field))[keep], np.asarray(getattr(rec, field))[keep], atol=1e-4)
-    # and the single-scenario function (B = 1 through the same vmap) agrees on one run
+    # and a single rollout (B = 1) equals its run in the batch, with both batching strategies
     one = jax.tree_util.tree_map(lambda a: a[keep[1] : keep[1] + 1], batch)
-    rec_one, _ = rollout.simulate(planner.get_planner("pf"), one, CFG, keys[keep[1] : keep[1] + 1])
-    np.testing.assert_allclose(np.asarray(rec_one.pose[0]), np.asarray(runs["pf"][0].pose[keep[1]]), atol=1e-4)
+    pf = planner.get_planner("pf")
+    default = "map" if jax.default_backend() == "cpu" else "vmap"
+    for strategy in ("map", "vmap"):
+        rec_b = runs["pf"][0] if strategy == default else rollout.simulate(pf, batch, CFG, keys, batch=strategy)[0]
+        rec_one, _ = rollout.simulate(pf, one, CFG, keys[keep[1] : keep[1] + 1], batch=strategy)
+        np.testing.assert_allclose(np.asarray(rec_one.pose[0]), np.asarray(rec_b.pose[keep[1]]), atol=1e-4)
+        # the two strategies agree (PF: no iterative solver whose rounding a closed loop could amplify)
+        np.testing.assert_allclose(np.asarray(rec_b.pose), np.asarray(runs["pf"][0].pose), atol=1e-3)
 
 
 def test_bad_input_and_summary(batch):
@@ -118,6 +127,8 @@ def test_bad_input_and_summary(batch):
         rollout.simulate(planner.get_planner("pf"), batch[0], CFG, jax.random.PRNGKey(0))
     with pytest.raises(ValueError):
         rollout.SimConfig(visibility_threshold=0.0)
+    with pytest.raises(ValueError, match="batch"):
+        rollout.simulate(planner.get_planner("pf"), batch, CFG, jax.random.PRNGKey(0), batch="pmap")
 
 
 def test_bootstrap_ci_matches_scipy():
