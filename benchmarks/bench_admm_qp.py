@@ -149,8 +149,8 @@ def osqp_solve_all(qps, eps, warm_from=None):
         prob = osqp.OSQP()
         prob.setup(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(A), l, u, verbose=False,
                    eps_abs=eps, eps_rel=eps, polishing=True, max_iter=4000)
-        if warm_from is not None:
-            prob.warm_start(x=warm_from[0][i], y=warm_from[1][i])
+        if warm_from is not None:  # (a failed OSQP solve returns NaN, which warm_start rejects)
+            prob.warm_start(x=np.nan_to_num(warm_from[0][i]), y=np.nan_to_num(warm_from[1][i]))
         t1 = time.perf_counter()
         r = prob.solve()
         t2 = time.perf_counter()
@@ -194,11 +194,12 @@ def bench_family(name, make, rng, B, eps, dtype):
     qps = [make(rng) for _ in range(B)]
     batch = [jnp.asarray(np.stack(a), dtype) for a in zip(*qps)]
     one = jax.jit(functools.partial(solve_qp, settings=settings))
-    many = jax.jit(jax.vmap(functools.partial(solve_qp, settings=settings)))
-    many_warm = jax.jit(jax.vmap(lambda init, *a: solve_qp(*a, settings=settings, init=init)))
+    many = jax.jit(lambda *a: solve_qp_batch(*a, settings=settings, strategy="vmap"))
+    many_warm = jax.jit(lambda init, *a: solve_qp_batch(*a, settings=settings, init=init, strategy="vmap"))
     map_cold = jax.jit(lambda *a: solve_qp_batch(*a, settings=settings, strategy="map"))
     map_warm = jax.jit(lambda init, *a: solve_qp_batch(*a, settings=settings, init=init, strategy="map"))
 
+    on_cpu = jax.default_backend() == "cpu"
     # single-QP latency (cold), median over a few problems
     lat = []
     for i in range(min(B, 20)):
@@ -212,11 +213,12 @@ def bench_family(name, make, rng, B, eps, dtype):
     # OSQP reference (cold, sequential)
     os_solve, os_total, os_x = osqp_solve_all(qps, eps)
     err = max(rel_err(np.asarray(sol.x[i], np.float64), os_x[i][0]) for i in range(B))
-    t_m, sol_m = timeit(map_cold, *batch)
-    emit(f"admm_qp/{name}/batched_cold_lax_map", B / t_m, "QP/s", "osqp sequential solve-only", B / os_solve,
-         goal=">= osqp", met=bool(B / t_m >= B / os_solve), batch=B,
-         solved_fraction=float(np.mean(np.asarray(sol_m.status) == SOLVED)),
-         max_rel_x_err_vs_osqp=max(rel_err(np.asarray(sol_m.x[i], np.float64), os_x[i][0]) for i in range(B)))
+    if on_cpu:  # lax.map runs the QPs one after the other: the CPU strategy, not the GPU's
+        t_m, sol_m = timeit(map_cold, *batch)
+        emit(f"admm_qp/{name}/batched_cold_lax_map", B / t_m, "QP/s", "osqp sequential solve-only", B / os_solve,
+             goal=">= osqp", met=bool(B / t_m >= B / os_solve), batch=B,
+             solved_fraction=float(np.mean(np.asarray(sol_m.status) == SOLVED)),
+             max_rel_x_err_vs_osqp=max(rel_err(np.asarray(sol_m.x[i], np.float64), os_x[i][0]) for i in range(B)))
     emit(f"admm_qp/{name}/single_latency_cold", t_one * 1e3, "ms", "osqp solve-only per QP",
          os_solve / B * 1e3, goal="<= 1 ms", met=bool(t_one <= 1e-3), dtype=str(dtype.__name__ if hasattr(dtype, '__name__') else dtype))
     emit(f"admm_qp/{name}/batched_cold", B / t_b, "QP/s", "osqp sequential solve-only", B / os_solve,
@@ -230,12 +232,14 @@ def bench_family(name, make, rng, B, eps, dtype):
     its_w = np.asarray(sol_w.iterations)
     os_solve_w, os_total_w, os_x_w = osqp_solve_all(qps2, eps, warm_from=([x for x, _ in os_x], [y for _, y in os_x]))
     err_w = max(rel_err(np.asarray(sol_w.x[i], np.float64), os_x_w[i][0]) for i in range(B))
-    t_mw, sol_mw = timeit(map_warm, init, *batch2)
-    emit(f"admm_qp/{name}/batched_warm_lax_map", B / t_mw, "QP/s", "osqp sequential warm solve-only", B / os_solve_w,
-         goal=">= osqp", met=bool(B / t_mw >= B / os_solve_w), batch=B,
-         iterations_median=float(np.median(np.asarray(sol_mw.iterations))),
-         solved_fraction=float(np.mean(np.asarray(sol_mw.status) == SOLVED)),
-         max_rel_x_err_vs_osqp=max(rel_err(np.asarray(sol_mw.x[i], np.float64), os_x_w[i][0]) for i in range(B)))
+    t_mw = np.inf
+    if on_cpu:
+        t_mw, sol_mw = timeit(map_warm, init, *batch2)
+        emit(f"admm_qp/{name}/batched_warm_lax_map", B / t_mw, "QP/s", "osqp sequential warm solve-only",
+             B / os_solve_w, goal=">= osqp", met=bool(B / t_mw >= B / os_solve_w), batch=B,
+             iterations_median=float(np.median(np.asarray(sol_mw.iterations))),
+             solved_fraction=float(np.mean(np.asarray(sol_mw.status) == SOLVED)),
+             max_rel_x_err_vs_osqp=max(rel_err(np.asarray(sol_mw.x[i], np.float64), os_x_w[i][0]) for i in range(B)))
     t_best_w = min(t_w, t_mw)
     emit(f"admm_qp/{name}/batched_warm", B / t_w, "QP/s", "osqp sequential warm solve-only", B / os_solve_w,
          goal=">= osqp", met=bool(B / t_w >= B / os_solve_w), batch=B, iterations_median=float(np.median(its_w)),

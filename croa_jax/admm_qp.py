@@ -127,16 +127,21 @@ class ADMMSettings:
             ``None`` → 1e-7 in float64, 1e-4 in float32.
         polish_refine_iter: iterative-refinement steps of those solves.
         differentiation: ``"implicit"`` or ``"unroll"`` (see module doc).
-        linear_solver: ``"inverse"`` (default): form ``K⁻¹`` once per
-            factorisation (sweep operator on CPU, Cholesky + triangular solves
-            on GPU) so an iteration is matrix-vector products only; measured
-            faster than ``"cholesky"`` on this 2-core CPU (one QP, ``lax.map``
-            and ``vmap``: XLA:CPU lowers triangular solves to slow loops) and
-            on an H100 (+30 %, see benchmarks/REPORT.md). ``"cholesky"``: two
+        linear_solver: ``"inverse"``: form ``K⁻¹`` once per factorisation
+            (sweep operator on CPU, Cholesky + triangular solves on GPU) so an
+            iteration is matrix-vector products plus one step of iterative
+            refinement (which keeps the solve accurate in float32); measured
+            faster than ``"cholesky"`` for one QP and under ``lax.map`` on
+            the 2-core CPU (XLA:CPU lowers triangular solves to slow loops)
+            and on an H100 (+30 %, benchmarks/REPORT.md). ``"cholesky"``: two
             triangular solves per iteration with the Cholesky factor
-            (backward stable; for badly conditioned float32 problems). The
-            factor is recomputed only when the adaptive ρ changes (under
-            ``vmap`` the ``lax.cond`` becomes a select: once per segment).
+            (backward stable); faster under ``vmap`` on XLA:CPU, where the
+            factorisation runs every segment (below) and the sweep does not
+            batch well. ``"auto"`` (default): ``"cholesky"`` for
+            :func:`solve_qp_batch` with ``strategy="vmap"`` on CPU, else
+            ``"inverse"``. The factor is recomputed only when the adaptive ρ
+            changes (under ``vmap`` the ``lax.cond`` becomes a select: once
+            per segment).
     """
 
     eps_abs: float = 1e-5
@@ -158,11 +163,11 @@ class ADMMSettings:
     polish_delta: Optional[float] = None
     polish_refine_iter: int = 3
     differentiation: str = "implicit"
-    linear_solver: str = "inverse"
+    linear_solver: str = "auto"
 
     def __post_init__(self):
-        if self.linear_solver not in ("inverse", "cholesky"):
-            raise ValueError(f"linear_solver must be 'inverse' or 'cholesky', got {self.linear_solver!r}")
+        if self.linear_solver not in ("auto", "inverse", "cholesky"):
+            raise ValueError(f"linear_solver must be 'auto', 'inverse' or 'cholesky', got {self.linear_solver!r}")
         for name in ("eps_abs", "eps_rel"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"{name} must be a finite number ≥ 0, got {getattr(self, name)}")
@@ -289,7 +294,7 @@ class _State(NamedTuple):
     dy: jax.Array  # (m,) last δy (unscaled)
     prim_res: jax.Array  # () unscaled primal residual
     dual_res: jax.Array  # () unscaled dual residual
-    F: jax.Array  # (n, n) factor of K (Cholesky L or K⁻¹) made with ρ = F_rho
+    F: jax.Array  # (2, n, n) [factor of K (Cholesky L or K⁻¹), K] made with ρ = F_rho
     F_rho: jax.Array  # () ρ of the current factor (NaN: none yet)
 
 
@@ -447,12 +452,12 @@ def _spd_inverse(K):
 
 
 def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse"):
-    """Factor of K = P̂ + σI + ρ M: its Cholesky factor, or K⁻¹."""
+    """(2, n, n): [factor of K = P̂ + σI + ρ M (Cholesky L, or K⁻¹), K]."""
     n = sc.q.shape[0]
     K = sc.P + sigma * jnp.eye(n, dtype=sc.q.dtype) + rho * sc.M
     if linear_solver == "inverse":
-        return _spd_inverse(K)
-    return jnp.linalg.cholesky(K)
+        return jnp.stack([_spd_inverse(K), K])
+    return jnp.stack([jnp.linalg.cholesky(K), K])
 
 
 def _lin_solve(F, b, linear_solver):
@@ -471,7 +476,11 @@ def _admm_step(sc: _Scaled, L, rho_vec, sigma, alpha, x, z, y, linear_solver="ch
     # line 3: (x̃, ν) from the KKT system, here in its reduced (quasi-definite
     #         eliminated) form  (P + σI + Aᵀ diag(ρ) A) x̃ = σx − q + Aᵀ(ρz − y)
     rhs = sigma * x - sc.q + sc.AT @ (rho_vec * z - y)
-    x_t = _lin_solve(L, rhs, linear_solver)
+    x_t = _lin_solve(L[0], rhs, linear_solver)
+    if linear_solver == "inverse":
+        # one step of iterative refinement: an explicit float32 inverse of a
+        # badly conditioned K is not backward stable, the refined solve is
+        x_t = x_t + L[0] @ (rhs - L[1] @ x_t)
     # line 4: z̃ = z + ρ⁻¹(ν − y)  ==  A x̃ in the reduced form
     z_t = sc.A @ x_t
     # line 5: x ← α x̃ + (1 − α) x
@@ -568,7 +577,7 @@ def _infeasibility(sc: _Scaled, settings: ADMMSettings, l, u, dx_s, dy_s):
 def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, early_exit: bool) -> _State:
     """``check_every`` ADMM iterations with one factorisation, then the checks."""
     alpha = settings.alpha
-    ls = settings.linear_solver
+    ls = "inverse" if settings.linear_solver == "auto" else settings.linear_solver
     # refactorise only when ρ changed since the last factorisation (lax.cond:
     # skipped for one QP / under lax.map; under vmap it becomes a select, i.e.
     # a factorisation per segment as before)
@@ -710,7 +719,7 @@ def _init_state(sc: _Scaled, settings: ADMMSettings, init: Optional[QPInit], dty
     return _State(
         x=x0, z=z0, y=y0, rho=rho, it=jnp.zeros((), jnp.int32), status=jnp.asarray(RUNNING, jnp.int32),
         dy=jnp.zeros((m,), dtype), prim_res=jnp.asarray(jnp.inf, dtype), dual_res=jnp.asarray(jnp.inf, dtype),
-        F=jnp.zeros((n, n), dtype), F_rho=jnp.asarray(jnp.nan, dtype),
+        F=jnp.zeros((2, n, n), dtype), F_rho=jnp.asarray(jnp.nan, dtype),
     )
 
 
@@ -765,7 +774,7 @@ def _run(P, q, A, l, u, init, settings: ADMMSettings, unroll: bool):
         delta = settings.polish_delta_for(dtype)
         xp, zp, yp, lower_s, upper_s = _polish(
             sc.P, sc.q, sc.A, sc.l, sc.u, state.x, state.z, state.y, delta, settings.polish_refine_iter,
-            settings.linear_solver,
+            "cholesky",  # the regularised active-set KKT matrix is too badly conditioned for an explicit inverse in float32
         )
         pp, dp, _, _ = _residuals(sc, settings, xp, zp, yp)
         # sign check: multipliers must lie in the normal cone of [l, u] at z
@@ -810,7 +819,8 @@ def _attach_bwd(res, cts):
     xb, yb = cts
     mask = jnp.maximum(lower, upper)
     # J_s w = [x̄; ȳ] with J_s = [[P, Aᵀ D], [D A, −(I − D)]] (symmetric)
-    wx, wy = _kkt_solve(P, A, mask, xb, yb, delta, 3)
+    with jax.default_matmul_precision("highest"):
+        wx, wy = _kkt_solve(P, A, mask, xb, yb, delta, 3)
     wy = mask * wy
     Pb = -0.5 * (jnp.outer(wx, x) + jnp.outer(x, wx))
     qb = -wx
@@ -861,18 +871,21 @@ def solve_qp(P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optio
                 f"init shapes must be x ({n},), z ({m},), y ({m},), got "
                 f"{np.shape(init.x)}, {np.shape(init.z)}, {np.shape(init.y)}"
             )
-    unroll = settings.differentiation == "unroll"
-    if unroll:
-        x, z, y, status, state, prim, dual, polished, lower, upper = _run(P, q, A, l, u, init, settings, True)
-    else:
-        sg = jax.lax.stop_gradient
-        x, z, y, status, state, prim, dual, polished, lower, upper = _run(
-            sg(P), sg(q), sg(A), sg(l), sg(u), None if init is None else jax.tree_util.tree_map(sg, init), settings, False
-        )
-        delta = jnp.asarray(settings.polish_delta_for(dtype), dtype)
-        x, y = _attach(x, y, P, q, A, l, u, lower.astype(dtype), upper.astype(dtype), delta)
-        Ax = A @ x
-        z = z + (Ax - jax.lax.stop_gradient(Ax))
+    # full float32 products: GPUs otherwise run float32 matmuls in TF32 (10-bit mantissa), too coarse for
+    # the ADMM fixed point (no effect on CPU)
+    with jax.default_matmul_precision("highest"):
+        unroll = settings.differentiation == "unroll"
+        if unroll:
+            x, z, y, status, state, prim, dual, polished, lower, upper = _run(P, q, A, l, u, init, settings, True)
+        else:
+            sg = jax.lax.stop_gradient
+            x, z, y, status, state, prim, dual, polished, lower, upper = _run(
+                sg(P), sg(q), sg(A), sg(l), sg(u), None if init is None else jax.tree_util.tree_map(sg, init), settings, False
+            )
+            delta = jnp.asarray(settings.polish_delta_for(dtype), dtype)
+            x, y = _attach(x, y, P, q, A, l, u, lower.astype(dtype), upper.astype(dtype), delta)
+            Ax = A @ x
+            z = z + (Ax - jax.lax.stop_gradient(Ax))
     objective = 0.5 * x @ (P @ x) + q @ x
     return QPSolution(
         x=x,
@@ -913,6 +926,9 @@ def solve_qp_batch(
     if strategy not in ("vmap", "map"):
         raise ValueError(f"strategy must be 'auto', 'vmap' or 'map', got {strategy!r}")
     validate_qp(P, q, A, l, u)
+    settings = ADMMSettings() if settings is None else settings
+    if strategy == "vmap" and settings.linear_solver == "auto" and jax.default_backend() == "cpu":
+        settings = dataclasses.replace(settings, linear_solver="cholesky")
 
     def one(args):
         Pi, qi, Ai, li, ui, ii = args

@@ -142,7 +142,8 @@ def random_batches():
 
 
 def _batched_solver(settings):
-    return jax.jit(jax.vmap(functools.partial(solve_qp, settings=settings)))
+    # solve_qp_batch(strategy="vmap") = jax.vmap(solve_qp) with the CPU's vmap linear solver (linear_solver="auto")
+    return jax.jit(lambda *a: admm_qp.solve_qp_batch(*a, settings=settings, strategy="vmap"))
 
 
 def _check_kkt(batch, sol):
@@ -201,6 +202,35 @@ def test_random_qps_tight_tolerance(x64, random_batches):
         sol = solve(*batch)
         assert np.all(np.asarray(sol.status) == admm_qp.SOLVED)
         _check_against_reference(sol, refs, sizes, 1e-7)
+
+
+@pytest.mark.timeout(300)
+def test_linear_solvers_agree_with_reference(x64, random_batches):
+    """Both linear solvers ("inverse": sweep-operator K⁻¹ + one refinement step; "cholesky"), under
+    lax.map (vmap = loop is tested below), in float64 (1e-4 vs Clarabel) and float32 at eps 1e-4 (≥ 95 % solved, 1e-2 vs Clarabel)."""
+    batch, refs, sizes = random_batches[0]
+    k = 32
+    batch = tuple(a[:k] for a in batch)
+    refs, sizes = refs[:k], sizes[:k]
+    for ls in ("inverse", "cholesky"):
+        settings = ADMMSettings(linear_solver=ls)
+        sol = jax.jit(lambda *a, s=settings: admm_qp.solve_qp_batch(*a, settings=s, strategy="map"))(*batch)
+        chex.assert_shape(sol.x, batch[1].shape)
+        assert np.all(np.asarray(sol.status) == admm_qp.SOLVED), ls
+        _check_against_reference(sol, refs, sizes, 1e-4)
+        s32 = ADMMSettings(eps_abs=1e-4, eps_rel=1e-4, linear_solver=ls)
+        sol32 = jax.jit(lambda *a, s=s32: admm_qp.solve_qp_batch(*a, settings=s, strategy="map"))(
+            *(jnp.asarray(a, jnp.float32) for a in batch)
+        )
+        assert sol32.x.dtype == jnp.float32
+        assert np.mean(np.asarray(sol32.status) == admm_qp.SOLVED) >= 0.95, ls
+        ok = np.asarray(sol32.status) == admm_qp.SOLVED
+        x32 = np.asarray(sol32.x, np.float64)
+        for i in np.nonzero(ok)[0]:
+            xr, n = refs[i][0], sizes[i]
+            assert np.abs(x32[i, :n] - xr).max() / max(1.0, np.abs(xr).max()) <= 1e-2, (ls, i)
+    with pytest.raises(ValueError, match="linear_solver"):
+        ADMMSettings(linear_solver="lu")
 
 
 # ----------------------------------------------------------------------------
