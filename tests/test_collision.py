@@ -15,6 +15,11 @@ from croa_jax.geometry import box_polytope, box_vertices, ego_box
 from croa_jax.types import Box, VehicleParams
 
 VEHICLE = VehicleParams()
+# The planner's route (closed-form closest points). The distance-QP route ("qp", solved by
+# admm_qp) is checked against shapely in test_box_distance_vs_shapely_and_duals; the tests of
+# what is built on the duals use the planner's route, whose duals are the same (that test) and
+# which compiles in a fraction of the time.
+EXACT = CollisionSettings(method="exact")
 
 
 def random_pairs(rng, n):
@@ -150,7 +155,7 @@ def test_collision_halfspace_is_safe_up_to_linearisation(x64):
     pose_nom[: K // 4, 2] = np.asarray(obst.yaw[: K // 4])
     d0 = jnp.asarray(1.0)
     ego_boxes = jax.vmap(lambda p: ego_box(p, VEHICLE))(jnp.asarray(pose_nom))
-    dist = jax.jit(jax.vmap(box_distance))(ego_boxes, obst)
+    dist = jax.jit(jax.vmap(functools.partial(box_distance, settings=EXACT)))(ego_boxes, obst)
     keep = np.asarray(dist.distance) > 0.2
     hs = jax.jit(jax.vmap(lambda p, o, lam: collision_halfspace(p, o, lam, VEHICLE, d0)))
     a, c = hs(jnp.asarray(pose_nom), obst, dist.lam)
@@ -202,7 +207,7 @@ def test_collision_halfspace_gradients(x64):
     rng = np.random.default_rng(3)
     obst = Box(center=jnp.array([0.0, 0.0, 0.7]), size=jnp.array([4.5, 1.9, 1.4]), yaw=jnp.array(0.3))
     pose = jnp.array([1.0, 5.0, 0.7])
-    hs = jax.jit(lambda d0: collision.collision_halfspaces(pose[None], obst[None], VEHICLE, d0))
+    hs = jax.jit(lambda d0: collision.collision_halfspaces(pose[None], obst[None], VEHICLE, d0, EXACT))
     f = lambda d0: hs(d0)[1][0, 0]
     np.testing.assert_allclose(jax.grad(f)(1.0), -1.0)
     np.testing.assert_allclose(f(2.0) - f(1.0), -1.0)
@@ -239,7 +244,7 @@ def test_pairwise_batches(x64):
         size=jnp.tile(jnp.array([4.5, 1.9, 1.4]), (K, 1)),
         yaw=jnp.asarray(rng.uniform(-0.2, 0.2, K)),
     )
-    a, c, d = jax.jit(lambda p, o, d0: collision.collision_halfspaces(p, o, VEHICLE, d0))(poses, obst, 1.0)
+    a, c, d = jax.jit(lambda p, o, d0: collision.collision_halfspaces(p, o, VEHICLE, d0, EXACT))(poses, obst, 1.0)
     chex.assert_shape(d.distance, (Hh, K))
     chex.assert_shape(d.lam, (Hh, K, 4))
     chex.assert_shape(a, (Hh, K, 3))
@@ -268,7 +273,7 @@ def test_bad_inputs():
 def test_dual_gradient_option(x64):
     """dual_gradient=True differentiates through the duals (finite, matches central differences)."""
     obst = Box(center=jnp.array([[0.0, 0.0, 0.7]]), size=jnp.array([[4.5, 1.9, 1.4]]), yaw=jnp.array([0.3]))
-    st = CollisionSettings(dual_gradient=True)
+    st = CollisionSettings(method="exact", dual_gradient=True)  # what tuning.py differentiates
     f = jax.jit(lambda p: jnp.sum(collision.collision_halfspaces(p[None], obst, VEHICLE, 1.0, st)[1]))
     pose = jnp.array([1.0, 5.0, 0.7])
     g = np.asarray(jax.grad(f)(pose))
