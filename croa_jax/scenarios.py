@@ -90,7 +90,8 @@ lanes). Draws with two overlapping boxes (``geometry.boxes_overlap``, touching
 counts) or a closed corridor are rejected with a fixed-shape scheme:
 ``num_candidates`` whole-scene candidates are drawn per scenario and the first
 valid one is kept, so the result is distributed as the jitter conditioned on
-validity. If every candidate fails (probability below 1e-12 for the defaults: a single candidate is valid with probability ≈ 0.47)
+validity. A single candidate is valid with probability ≈ 0.47, so with the
+default 48 candidates every one fails with probability below 1e-12; then
 the nominal layout, which is valid, is used. The target prior mean is the
 target box centre (no extra noise) and the covariance is
 ``diag(σ_x², σ_y²)`` with ``σ² = 1 m²`` by default.
