@@ -859,21 +859,32 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
         )
         return carry.replace(track=track, memory=memory), rec, obs
 
-    def sense(carry: LoopCarry, scenario: Scenario, det_params):
-        """Batched sensing of every run: scans (vmap), detector (batched), association (vmap)."""
-        points, pvalid, n_target, n_alone = jax.vmap(scan_one)(carry, scenario)
-        B = n_target.shape[0]
+    def sense_one(carry: LoopCarry, scenario: Scenario, det_params):
+        """One run's tick of sensing: scan, detector, free-space rays, association; (carry, record, obs)."""
+        points, pvalid, n_target, n_alone = scan_one(carry, scenario)
         if use_det:
-            active = ~carry.done & (carry.tick < num_ticks)
-            one = lambda pt, v: detector.fn(det_params, pt, v)  # noqa: E731
-            none = lambda pt, v: _no_detections(max_det, jnp.float32)  # noqa: E731
-            d_boxes, d_scores, d_valid = batch_over_runs(one, none, strategy)(active, points, pvalid)
+            d_boxes, d_scores, d_valid = detector.fn(det_params, points, pvalid)
         else:
-            d_boxes, d_scores, d_valid = jax.vmap(lambda _: _no_detections(max_det, carry.pose.dtype))(
-                jnp.arange(B))
-        free_pts, free_valid = _free_space_rays(points, pvalid, cfg.lidar, tcfg.free_ray_stride)
-        return jax.vmap(perceive_one)(carry, scenario, n_target, n_alone, d_boxes, d_scores, d_valid,
-                                      free_pts, free_valid)
+            d_boxes, d_scores, d_valid = _no_detections(max_det, carry.pose.dtype)
+        free_pts, free_valid = _free_space_rays(points[None], pvalid[None], cfg.lidar, tcfg.free_ray_stride)
+        return perceive_one(carry, scenario, n_target, n_alone, d_boxes, d_scores, d_valid, free_pts[0],
+                            free_valid[0])
+
+    def skip_one(carry: LoopCarry, scenario: Scenario, det_params):
+        """An ended run's tick: nothing is computed; an inactive record (zeros, the standing pose)."""
+        _, rec, obs = jax.eval_shape(sense_one, carry, scenario, det_params)
+        zeros = lambda tree: jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), tree)  # noqa: E731
+        rec, obs = zeros(rec), zeros(obs)
+        t = carry.tick.astype(carry.pose.dtype) * cfg.tick_dt
+        rec = rec.replace(time=t, pose=carry.pose, active=jnp.zeros((), bool), collision_risk=carry.risk)
+        return carry, rec, obs.replace(ego=carry.pose)
+
+    def sense(carry: LoopCarry, scenario: Scenario, det_params):
+        """Batched sensing of every run (:func:`batch_over_runs`: "map" skips the runs that have ended)."""
+        active = ~carry.done & (carry.tick < num_ticks)
+        run = lambda c, sc: sense_one(c, sc, det_params)  # noqa: E731
+        skip = lambda c, sc: skip_one(c, sc, det_params)  # noqa: E731
+        return batch_over_runs(run, skip, strategy)(active, carry, scenario)
 
     def act_one(carry: LoopCarry, rec: FrameRecord, scenario: Scenario, control, risk):
         """Apply the held control (of the latest plan) over one tick and check the end of the run."""
@@ -1040,11 +1051,26 @@ class MethodRunner:
         B = int(np.shape(keys)[0])
         recs = []
         control = risk = None
+        timing = {"sense_s": 0.0, "plan_s": 0.0, "act_s": 0.0, "first_sense_s": 0.0, "first_plan_s": 0.0,
+                  "ticks": 0, "plans": 0}
+        clock = time.perf_counter
+
+        def timed(name, fn, *args):
+            t0 = clock()
+            out = jax.block_until_ready(fn(*args))
+            timing[name] += clock() - t0
+            return out
+
         for tick in range(cfg.num_segments * cfg.ticks_per_segment):
-            carry, rec, obs = loop.sense(carry, scenario, loop.det_params)
+            first = tick == 0
+            carry, rec, obs = timed("first_sense_s" if first else "sense_s", loop.sense, carry, scenario,
+                                    loop.det_params)
             if tick % cfg.plan_every == 0:
-                pstate, control, risk = plan.plan(pstate, obs, carry.done)
-            carry, rec = loop.act(carry, rec, scenario, control, risk)
+                pstate, control, risk = timed("first_plan_s" if first else "plan_s", plan.plan, pstate, obs,
+                                              carry.done)
+                timing["plans"] += 1
+            carry, rec = timed("act_s", loop.act, carry, rec, scenario, control, risk)
+            timing["ticks"] += 1
             recs.append(rec)
             if (tick + 1) % cfg.ticks_per_segment == 0:
                 done = np.asarray(jax.device_get(carry.done))
@@ -1058,6 +1084,7 @@ class MethodRunner:
             "time_to_target": np.asarray(jax.device_get(carry.reach_time)),
             "stuck_stop": np.asarray(jax.device_get(carry.stuck)),
         }
+        self.last_timing = timing
         return frames, runs
 
 
@@ -1160,8 +1187,10 @@ def evaluate(key, methods, num_runs: int, config: EvaluationConfig | None = None
         progress: show a tqdm bar per method (frames; runs done in the postfix).
 
     Returns:
-        ``{"methods": {m: {"frames": {...(B, T, ...)}, "runs": {...(B,)}, "wall_time_s": s}},
-        "scenario": per-run arrays, "num_runs": B, "devices": [...]}``.
+        ``{"methods": {m: {"frames": {...(B, T, ...)}, "runs": {...(B,)}, "wall_time_s": s, "timing": {...}}},
+        "scenario": per-run arrays, "num_runs": B, "devices": [...]}``; ``timing`` holds the seconds
+        spent in the sense / plan / act calls (``first_*``: the first call of each chunk, which
+        includes compilation when it is not cached) and the numbers of ticks and plans.
 
     Raises:
         ValueError: unknown methods, ``num_runs ≤ 0``, or scenarios the planners cannot start from.
@@ -1201,6 +1230,7 @@ def evaluate(key, methods, num_runs: int, config: EvaluationConfig | None = None
             bar = tqdm(total=int(num_runs) * config.num_ticks, desc=f"{m:>4}", unit="frame", file=sys.stderr,
                        dynamic_ncols=True, leave=True)
         frame_parts, run_parts = [], []
+        timing: dict = {}
         runs_done = 0
         for c in range(n_chunks):
             lo, hi = c * per, min((c + 1) * per, int(num_runs))
@@ -1214,6 +1244,8 @@ def evaluate(key, methods, num_runs: int, config: EvaluationConfig | None = None
                     bar.set_postfix_str(f"runs done {base + min(done, n)}/{num_runs}")
 
             frames, runs = runner.run(sc, ks, progress=cb)
+            for k_t, v_t in runner.last_timing.items():
+                timing[k_t] = timing.get(k_t, 0) + v_t
             frame_parts.append({k: (v if k == "time" else v[:n]) for k, v in frames.items()})
             run_parts.append({k: v[:n] for k, v in runs.items()})
             runs_done += n
@@ -1237,7 +1269,8 @@ def evaluate(key, methods, num_runs: int, config: EvaluationConfig | None = None
                 parts.append(v)
             frames[k] = np.concatenate(parts, axis=0)
         runs = {k: np.concatenate([p[k] for p in run_parts]) for k in run_parts[0]}
-        out["methods"][m] = {"frames": frames, "runs": runs, "wall_time_s": time.perf_counter() - t0}
+        out["methods"][m] = {"frames": frames, "runs": runs, "wall_time_s": time.perf_counter() - t0,
+                             "timing": timing}
     return out
 
 
@@ -1294,6 +1327,8 @@ def summarize(result: dict, config: EvaluationConfig, seed: int = 0) -> dict:
         res["target_detected_frames"] = int(((np.asarray(fr["target_det_index"]) >= 0) & act).sum())
         res["ci95"] = ci
         res["wall_time_s"] = float(r["wall_time_s"])
+        if "timing" in r:
+            res["timing"] = {k: (int(v) if k in ("ticks", "plans") else float(v)) for k, v in r["timing"].items()}
         summary[m] = res
     comparisons = {}
     ref = "croa" if "croa" in stats else None

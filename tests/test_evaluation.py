@@ -367,19 +367,38 @@ def test_memory_records_and_detection_screening(tiny):
 
 
 @pytest.mark.timeout(400)
-def test_vmap_strategy_equals_map_strategy(tiny):
-    """The accelerator path (vmap over runs) gives the CPU path's (lax.map + cond) results."""
+def test_vmap_strategy_equals_map_strategy_with_ended_runs(tiny):
+    """The accelerator path (vmap over runs) gives the CPU path's (lax.map + cond, ended runs skipped) results."""
     import dataclasses
 
-    cfg = dataclasses.replace(tiny["cfg_det"], strategy="vmap")
-    assert evaluation.resolve_strategy(tiny["cfg_det"].strategy) == "map"  # the fixture ran on the CPU path
-    got = evaluation.evaluate(jax.random.PRNGKey(0), ("pf",), 2, cfg)["methods"]["pf"]["frames"]
-    ref = tiny["det"]["methods"]["pf"]["frames"]
-    for k in ("active", "target_points", "det_valid", "det_match_bev", "confirmed_obstacles", "target_det_index",
+    from croa_jax import scenarios
+
+    key = jax.random.PRNGKey(0)
+    sc = scenarios.get_scenario("multilane")(jax.random.split(key)[0], 2)
+    d0 = np.linalg.norm(np.asarray(sc.target.center[:, :2]) - np.asarray(sc.ego[:, :2]), axis=1)
+    # the closer run reaches the target after a few ticks, so later ticks of that run are skipped by "map"
+    base = dataclasses.replace(tiny["cfg_det"], reach_distance=float(d0.min() - 1.0))
+    assert evaluation.resolve_strategy(base.strategy) == "map"  # the CPU path
+    res = {s: evaluation.evaluate(key, ("pf",), 2, dataclasses.replace(base, strategy=s))["methods"]["pf"]
+           for s in ("map", "vmap")}
+    ref, got = res["map"]["frames"], res["vmap"]["frames"]
+    act = ref["active"]
+    assert not act.all() and act[:, 0].all()  # a run ended within the 0.9 s
+    np.testing.assert_array_equal(got["active"], act)
+    for k in ("reached", "time_to_target", "stuck_stop"):
+        np.testing.assert_array_equal(res["vmap"]["runs"][k], res["map"]["runs"][k], err_msg=k)
+    assert res["map"]["runs"]["reached"].any()
+    for k in ("target_points", "det_valid", "det_match_bev", "confirmed_obstacles", "target_det_index",
               "memory_hits"):
-        np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
-    for k in ("pose", "control", "det_scores", "track_mean", "memory_boxes_center", "clearance"):
-        v = ref["det_valid"] if k == "det_scores" else np.ones(ref[k].shape, bool)
-        np.testing.assert_allclose(np.where(v, got[k], 0), np.where(v, ref[k], 0), atol=1e-3, err_msg=k)
+        np.testing.assert_array_equal(got[k][act], ref[k][act], err_msg=k)
+    for k in ("pose", "control", "track_mean", "memory_boxes_center", "clearance"):
+        np.testing.assert_allclose(got[k][act], ref[k][act], atol=1e-3, err_msg=k)
+    v = ref["det_valid"] & act[..., None]
+    np.testing.assert_allclose(got["det_scores"][v], ref["det_scores"][v], atol=1e-4)
+    # skipped ticks record the pose where the run ended, the same on both paths
+    for b in range(2):
+        idle = ref["pose"][b][~act[b]]
+        np.testing.assert_allclose(idle, np.broadcast_to(idle[:1], idle.shape), atol=1e-6)
+        np.testing.assert_allclose(got["pose"][b][~act[b]], idle, atol=1e-3)
     with pytest.raises(ValueError, match="strategy"):
         evaluation.EvaluationConfig(strategy="pmap")
