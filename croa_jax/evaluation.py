@@ -42,8 +42,8 @@ Per-frame record (:class:`FrameRecord`): ego pose, control, target points
 removed (for KITTI's occlusion level), detectable / occluded flags, the
 detections (ego frame) and their KITTI levels, their greedy matches to the
 ground truth cars (BEV and 3D IoU), the ground-truth target box (ego frame)
-and its KITTI level, the planner's target Gaussian, the number of confirmed
-obstacle slots, collision and clearance.
+and its KITTI level, the planner's target Gaussian, the obstacle memory's
+slots and the number of confirmed ones, collision and clearance.
 
 AP_R40 (Table 1) is computed over the *detectable* active frames at IoU 0.7 in
 **BEV** (3D reported too). Each frame's ground truth is every car of the
@@ -58,19 +58,20 @@ the precision/recall aggregation is :func:`croa_jax.metrics.precision_recall_poi
 which reproduces :func:`croa_jax.metrics.ap_r40` exactly (tested).
 
 Batching, compilation and devices. The loop is written for one run and
-batched with ``jax.vmap``; the batch is sharded over all devices on a 1-D mesh
+batched over runs (see ``strategy`` below); the batch is sharded over all devices on a 1-D mesh
 with axis ``"batch"`` (``jax.sharding.NamedSharding``; each compiled piece is
-a ``shard_map`` of the vmapped functions, so it is the same code on 1 CPU, on
+a ``shard_map`` of the batched functions, so it is the same code on 1 CPU, on
 8 fake CPU devices and on several GPUs). The time loop runs on the host, one
 tick per call: ``sense`` (lidar, detector, perception, frame metrics) and
 ``act`` (motion, end of run) are compiled once per evaluation and shared by
 every method; only the planner's ``plan`` (every ``plan_every`` ticks) is
 compiled per method. Every ``segment_periods`` planning periods the progress
-bar advances and the loop stops once every run has ended. The detector and
-the planner are batched by ``EvaluationConfig.strategy``: on a CPU
-("map") they go through the batch one run at a time (``lax.map``) and a
-``lax.cond`` skips the runs that have already ended, so a batch costs about
-what its active runs cost; on accelerators ("vmap") both are ``vmap``-ed.
+bar advances and the loop stops once every run has ended. The sensing tick
+(scan, detector, perception) and the planner are batched by
+``EvaluationConfig.strategy`` (:func:`batch_over_runs`): on a CPU ("map")
+they go through the batch one run at a time (``lax.map``) and a ``lax.cond``
+skips the runs that have already ended, so a batch costs about what its
+active runs cost; on accelerators ("vmap") they are ``vmap``-ed.
 
 Confidence intervals: 95 % cluster bootstrap over runs (see
 :func:`summarize_runs`).
