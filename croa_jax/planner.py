@@ -57,10 +57,14 @@ then does the closed-form {ω} update; the alternation continues across MPC
 steps through the warm start (the next step re-linearises dynamics,
 collision duals and CCP rows around the shifted solution). Each QP costs
 about the same (≈ 400 ADMM iterations, the cap), so 1 instead of 3 cuts the
-step's time by ≈ 3×. Over 100 jittered multilane runs (oracle perception,
-paired, same scenarios) CROA's per-run occlusion ratio changed by +0.000
-[95 % CI −0.033, +0.033] and its detectable frames by −197 [−759, +354]
-(of ≈ 5,200) from 3 to 1 iteration, with 0 collisions either way.
+step's time by ≈ 3× (14.2 → 5.9 ms median on the 2-core CPU). Over 100
+jittered multilane runs (oracle perception, paired, same scenarios), from 3
+to 1 iteration, CROA's per-run occlusion ratio changed by +0.012 [95 % CI
+−0.020, +0.045] on the CPU and +0.000 [−0.033, +0.033] on an H100, its
+detectable frames by −259 [−759, +220] and −197 [−759, +354] (of ≈ 5,000),
+0 collisions either way; runs that never reached the target went from 17 to
+26 on the CPU (exact McNemar p = 0.035) but from 26 to 27 on the H100
+(p = 1.0), so a small loss of reach is possible.
 
 Occlusion steps: the paper puts C_occ at the horizon end only. In receding
 horizon that invites procrastination (the plan keeps postponing the lateral
