@@ -127,15 +127,18 @@ gradients after dropping non-finite ones and clipping each to
 ``± min(gradient_clip · median |g_b|, gradient_cap)``.
 
 Landscape (why a start "ρ 100× too large" is hard, measured with
-``examples/tune_from_poor_start.py --scan``; see that script's docstring for
-the numbers). For ρ ≳ 0.02 the planner's plan no longer reacts to the view
-term (C_occ weighs 1/ρ in the MPC), so J and the occlusion ratio are flat
-there: a plateau on which the exact gradient is ~1e-3 per unit log ρ and
-the sign of the computed one is not reliable. Adam's steps do not shrink
-with the gradient's magnitude (lr per step in log ρ), so where the sign is
-right it crosses the plateau (the tiny float64 problem of the tests does,
-from ρ = 0.03); where noise wins it random-walks and early stopping keeps the
-start.
+``examples/tune_from_poor_start.py --scan``; that script's docstring has the
+numbers). For ρ ≳ 0.02 the plan hardly reacts to the view term (C_occ weighs
+1/ρ in the MPC): J changes by 0.3 % between ρ = 0.02 and 0.2 and the batch
+gradient there is ~5e-4 per unit log ρ. The smooth occlusion's temperature
+is not what makes it flat (the closed-loop trajectories themselves barely
+move; on an earlier layout the exact occlusion of 8 runs was identical for
+every ρ in [0.02, 2]). Adam's steps do not shrink with the gradient's
+magnitude (≈ lr per step in log ρ while the sign holds), so with the robust
+batch gradient the loss stays flat for ~12 iterations while ρ falls 10×,
+then drops; early stopping must outlast that (``patience`` 20; 6 and 12
+stopped on the plateau) and the iteration budget must cover ~6 units of
+log ρ at lr 0.3.
 """
 
 from __future__ import annotations
@@ -226,8 +229,9 @@ class TuningConfig:
         patience: early stopping: stop after this many iterations without a
             relative improvement of ``min_improvement`` of the best loss. It
             must outlast a plateau: from ρ = 0.2 on multilane the loss stayed
-            within 0.1 % for 12 iterations before it fell (a patience of 6
-            stopped there).
+            within 0.1 % of the start for 12 iterations before it fell with
+            one training seed (a patience of 6 stopped there) and for more
+            than 12 with another (a patience of 12 stopped there).
         min_improvement: relative improvement that resets the patience.
         gradient_clip: robust batch gradient (:func:`robust_mean_gradient`):
             each run's own gradient is clipped to ± ``gradient_clip`` × the
@@ -255,8 +259,8 @@ class TuningConfig:
     remat: bool = True
     sample_seed: int = 0
     learning_rate: float = 0.3
-    iterations: int = 40
-    patience: int = 12
+    iterations: int = 50
+    patience: int = 20
     min_improvement: float = 1e-3
     gradient_clip: float = 3.0
     gradient_cap: float = 10.0
