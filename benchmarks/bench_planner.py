@@ -16,9 +16,6 @@ reference_value, ratio, goal, met}``:
   solves (target samples, shifted nominal, candidate selection, the QP
   assembly with its collision duals and CCP rows, safety check), jitted
   alone; the rest of the step is ``outer_iterations`` QP solves.
-* ``planner_step_ms/croa[linear_solver=inverse]``: the same step with the
-  QP solver's ``linear_solver="inverse"`` (faster for one QP on XLA:CPU,
-  slower under ``vmap``, see ``admm_qp.ADMMSettings``), for information.
 * ``planner_throughput/<method>/B=<B>``: scenario-steps per second of
   ``jit(vmap(step))`` over B scenarios (jittered multilane); goal for CROA at
   B = 1024: a batch in well under a second, i.e. ≥ 1024 scenario-steps/s.
@@ -37,8 +34,6 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks import common  # noqa: E402
-import dataclasses  # noqa: E402
-
 from croa_jax import kinematics, mpc, planner, scenarios  # noqa: E402
 
 
@@ -116,11 +111,6 @@ def main(argv=None):
             part = common.time_call(jax.jit(_non_qp_part), state, obs, repeats=args.repeats, min_time_s=1.0)
             common.emit(common.make_entry("planner_step_non_qp_ms/croa", 1e3 * part.median_s, "ms", machine=machine,
                                           step_ms=1e3 * timing.median_s, outer_iterations=cfg.outer_iterations))
-            inv = dataclasses.replace(cfg, admm=dataclasses.replace(cfg.admm, linear_solver="inverse"))
-            pl_i, state_i, obs_i = _warm_state(name, sc, inv)
-            t_inv = common.time_call(jax.jit(pl_i.step), state_i, obs_i, repeats=args.repeats, min_time_s=1.0)
-            common.emit(common.make_entry("planner_step_ms/croa[linear_solver=inverse]", 1e3 * t_inv.median_s, "ms",
-                                          machine=machine))
     gen = scenarios.get_scenario("multilane")
     for name in args.throughput_methods.split(","):
         pl = planner.get_planner(name)
