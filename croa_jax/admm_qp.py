@@ -135,13 +135,13 @@ class ADMMSettings:
             the 2-core CPU (XLA:CPU lowers triangular solves to slow loops)
             and on an H100 (+30 %, benchmarks/REPORT.md). ``"cholesky"``: two
             triangular solves per iteration with the Cholesky factor
-            (backward stable); faster under ``vmap`` on XLA:CPU, where the
-            factorisation runs every segment (below) and the sweep does not
-            batch well. ``"auto"`` (default): ``"cholesky"`` for
-            :func:`solve_qp_batch` with ``strategy="vmap"`` on CPU, else
-            ``"inverse"``. The factor is recomputed only when the adaptive ρ
-            changes (under ``vmap`` the ``lax.cond`` becomes a select: once
-            per segment).
+            (backward stable); ~1.25× faster under ``vmap`` on XLA:CPU, where
+            the factorisation runs every segment (below) and the sweep does
+            not batch well, but the batched LAPACK Cholesky inside the loop
+            is where XLA:CPU was seen to deadlock (all threads waiting in
+            ``ParallelBatchMap``). ``"auto"`` (default) = ``"inverse"``. The
+            factor is recomputed only when the adaptive ρ changes (under
+            ``vmap`` the ``lax.cond`` becomes a select: once per segment).
     """
 
     eps_abs: float = 1e-5
@@ -476,11 +476,12 @@ def _admm_step(sc: _Scaled, L, rho_vec, sigma, alpha, x, z, y, linear_solver="ch
     # line 3: (x̃, ν) from the KKT system, here in its reduced (quasi-definite
     #         eliminated) form  (P + σI + Aᵀ diag(ρ) A) x̃ = σx − q + Aᵀ(ρz − y)
     rhs = sigma * x - sc.q + sc.AT @ (rho_vec * z - y)
-    x_t = _lin_solve(L[0], rhs, linear_solver)
+    F, K = L  # (factor, K), split outside the iteration loop
+    x_t = _lin_solve(F, rhs, linear_solver)
     if linear_solver == "inverse":
         # one step of iterative refinement: an explicit float32 inverse of a
         # badly conditioned K is not backward stable, the refined solve is
-        x_t = x_t + L[0] @ (rhs - L[1] @ x_t)
+        x_t = x_t + F @ (rhs - K @ x_t)
     # line 4: z̃ = z + ρ⁻¹(ν − y)  ==  A x̃ in the reduced form
     z_t = sc.A @ x_t
     # line 5: x ← α x̃ + (1 − α) x
@@ -585,10 +586,11 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
         state.rho != state.F_rho, lambda: _factor(sc, state.rho, sigma, ls).astype(state.F.dtype), lambda: state.F
     )
     rho_vec = state.rho * sc.rho_w
+    FK = (L[0], L[1])
 
     def body(_, c):
         x, z, y, _, _ = c
-        x1, z1, y1 = _admm_step(sc, L, rho_vec, sigma, alpha, x, z, y, linear_solver=ls)
+        x1, z1, y1 = _admm_step(sc, FK, rho_vec, sigma, alpha, x, z, y, linear_solver=ls)
         return x1, z1, y1, x, y
 
     x1, z1, y1, x, y = lax.fori_loop(
@@ -926,9 +928,6 @@ def solve_qp_batch(
     if strategy not in ("vmap", "map"):
         raise ValueError(f"strategy must be 'auto', 'vmap' or 'map', got {strategy!r}")
     validate_qp(P, q, A, l, u)
-    settings = ADMMSettings() if settings is None else settings
-    if strategy == "vmap" and settings.linear_solver == "auto" and jax.default_backend() == "cpu":
-        settings = dataclasses.replace(settings, linear_solver="cholesky")
 
     def one(args):
         Pi, qi, Ai, li, ui, ii = args

@@ -142,8 +142,8 @@ def random_batches():
 
 
 def _batched_solver(settings):
-    # solve_qp_batch(strategy="vmap") = jax.vmap(solve_qp) with the CPU's vmap linear solver (linear_solver="auto")
-    return jax.jit(lambda *a: admm_qp.solve_qp_batch(*a, settings=settings, strategy="vmap"))
+    # the package's batch API (lax.map on CPU, vmap on GPU); vmap == loop is tested separately
+    return jax.jit(lambda *a: admm_qp.solve_qp_batch(*a, settings=settings))
 
 
 def _check_kkt(batch, sol):
