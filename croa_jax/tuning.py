@@ -237,6 +237,10 @@ class TuningConfig:
             each run's own gradient is clipped to ± ``gradient_clip`` × the
             median over runs of its magnitude before averaging, and
             non-finite per-run gradients are dropped; 0 uses the plain mean.
+        d0_step_scale: Adam's step on d̃0 is this fraction of its step on
+            log ρ. Measured: with equal steps, a run from ρ = 0.2 moved d0
+            from 1.0 to 2.3 m within 8 iterations on a consistently wrong-signed
+            d0 gradient (the loss rose 11 %) before ρ had left the plateau.
         gradient_cap: absolute bound on each run's gradient per parameter
             (per unit of log ρ or d̃0; 0: none). A run's objective lies in
             about [0, 3], so a slope beyond ~10 per unit is a kink's local
@@ -264,6 +268,7 @@ class TuningConfig:
     min_improvement: float = 1e-3
     gradient_clip: float = 3.0
     gradient_cap: float = 10.0
+    d0_step_scale: float = 0.3
 
     def __post_init__(self):
         from croa_jax import scenarios
@@ -277,7 +282,7 @@ class TuningConfig:
             if not (_finite_number(v) and v > 0):
                 raise ValueError(f"{name} must be a finite positive number, got {v!r}")
         for name in ("occlusion_weight", "progress_weight", "clearance_weight", "safety_margin", "d0_min",
-                     "min_improvement", "gradient_clip", "gradient_cap"):
+                     "min_improvement", "gradient_clip", "gradient_cap", "d0_step_scale"):
             v = getattr(self, name)
             if not (_finite_number(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number ≥ 0, got {v!r}")
@@ -567,7 +572,8 @@ def closed_loop_objective(rho, d0, scenarios: Scenario, config: Optional[TuningC
 
 
 _VG_CACHE: dict = {}
-_OPTIMISER_FIELDS = ("learning_rate", "iterations", "patience", "min_improvement", "gradient_clip", "gradient_cap")
+_OPTIMISER_FIELDS = ("learning_rate", "iterations", "patience", "min_improvement", "gradient_clip", "gradient_cap",
+                     "d0_step_scale")
 
 
 def _objective_config(config: TuningConfig) -> TuningConfig:
@@ -736,6 +742,7 @@ def tune(train_scenarios: Scenario, rho0: float, d00: float, config: Optional[Tu
             break
         step = {k: jnp.asarray(used[k], dtype) for k in params}
         updates, opt_state = opt.update(step, opt_state, params)
+        updates = {**updates, "d0_raw": updates["d0_raw"] * config.d0_step_scale}
         params = optax.apply_updates(params, updates)
     if bar is not None:
         bar.close()
