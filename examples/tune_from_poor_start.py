@@ -38,7 +38,27 @@ and then descends. Lower ρ also leaves more runs short of the target after
 20 s ("stuck": the ego waits where the view is good); the 6 s objective does
 not see that, so it is reported beside the objective, not hidden.
 
-Run (about half an hour on a loaded 2-core CPU with the defaults; smaller
+Result (defaults: ρ 0.2 → tuned, d0 1 m start, 16 training runs, 48 held-out
+runs × 20 s, oracle perception; shared 2-core CPU, load average 3–12, 05:12 UTC
+2026-12-14, ~9.5 min wall)::
+
+    seed 0: tuned rho 3.65e-4, d0 0.80 m (best of 44 iterations, at 25)
+                      before                 after
+      objective       1.619 [1.606, 1.632]   1.453 [1.424, 1.486]
+      occlusion ratio 77.7 % [73.7, 81.3]    48.9 % [42.7, 56.1]
+      collisions      0                      0
+      stuck runs      3                      12
+      min clearance   0.80 m                 0.47 m
+      paired change: objective −0.166 [−0.193, −0.138], occlusion ratio −28.8 pts [−34.8, −22.6]
+    seed 1 (d0 step scale 1.0, before that default was set):
+      tuned rho 5.1e-4, d0 0.71 m; objective 1.621 → 1.451 (paired −0.170 [−0.195, −0.144]),
+      occlusion ratio 75.3 % → 42.9 % (−32.4 pts [−38.0, −26.8]), collisions 0 → 0, stuck 5 → 11
+
+With equal Adam steps on log ρ and d̃0 the seed-0 run failed (d0 rose to
+2.3 m on a wrong-signed d0 gradient while ρ crossed the plateau, the loss never
+beat the start, held-out unchanged): hence ``d0_step_scale`` = 0.3.
+
+Run (about 10 minutes on a loaded 2-core CPU with the defaults; smaller
 --batch / --heldout / --iterations are faster)::
 
     python examples/tune_from_poor_start.py --out results/tune_poor_start [--scan]
