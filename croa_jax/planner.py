@@ -301,6 +301,12 @@ def validate_scenario(scenario: Scenario, vehicle: VehicleParams = VehicleParams
     leaves = jax.tree_util.tree_leaves(scenario)
     if any(isinstance(a, Tracer) for a in leaves):
         return
+    # a concrete scenario closed over inside a jitted function: compute eagerly
+    with jax.ensure_compile_time_eval():
+        _validate_concrete(scenario, vehicle)
+
+
+def _validate_concrete(scenario: Scenario, vehicle: VehicleParams) -> None:
     ego = np.asarray(scenario.ego)
     if ego.shape[-1:] != (3,):
         raise ValueError(f"scenario.ego must have a trailing dimension 3, got {ego.shape}")

@@ -181,6 +181,23 @@ def test_bad_input_clear_errors_and_traced_status():
     assert float(u[0]) == 0.0 and np.all(np.isfinite(np.asarray(u)))
 
 
+def test_validation_of_a_closed_over_scenario_under_jit():
+    """A concrete scenario closed over by a jitted function is still validated eagerly (no tracer error)."""
+    sc = scenarios.multilane_nominal()
+    pf = planner.get_planner("pf")
+
+    def first_control(scn):
+        st = pf.init(scn, CFG, key=jax.random.PRNGKey(0))
+        return pf.step(st, planner.oracle_observation(scn, scn.ego))[0]
+
+    u = jax.jit(lambda: first_control(sc))()
+    chex.assert_shape(u, (2,))
+    np.testing.assert_allclose(np.asarray(u), np.asarray(first_control(sc)), rtol=1e-5, atol=1e-6)
+    bad = _shift_obstacle_onto_ego(sc)
+    with pytest.raises(ValueError, match="collision"):
+        jax.jit(lambda: first_control(bad))()
+
+
 def test_box_clearance_matches_shapely():
     shapely = pytest.importorskip("shapely.geometry")
     rng = np.random.default_rng(3)
