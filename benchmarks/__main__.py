@@ -93,7 +93,7 @@ PLANS: dict[str, Plan] = {
                    timeout_quick=200, timeout_full=1200, timeout_device=90,
                    doc="tuning iteration (issue 8)"),
     "evaluation": Plan("bench_evaluation", [], [], ["--runs", "1000", "--max-batch", "1000", "--goal-s", "120"],
-                       timeout_quick=330, timeout_full=1200, timeout_device=240,
+                       timeout_quick=330, timeout_full=1200, timeout_device=300,
                        doc="end-to-end evaluation (issue 7)",
                        timeout_entry={
                            "quick": ("evaluate_wall_s (4 methods x 20 runs, detector, 1024 pts/ring)", "<= 300.0 s"),

@@ -49,7 +49,12 @@ turns that list into what the planner needs (paper Sec. II: the detector output
   occupied slots it contradicts (:func:`carve_memory`) and the slots the
   ego's footprint overlaps (:func:`forget_under_ego`). Then each screened
   non-target detection (taken in descending score order) updates the nearest
-  occupied slot whose centre is within ``match_radius``: the slot's hit count
+  occupied slot whose centre is within ``match_radius`` *and* which contains
+  the detection's centre in its footprint or whose centre lies in the
+  detection's footprint (so two distinct cars parked side by side, centres
+  about a car width apart, are never merged into one slot); a slot takes at
+  most one detection per frame (a second box on a slot already refreshed in
+  this frame is a duplicate and is dropped). The slot's hit count
   grows and its box is refreshed by a running mean with weight
   ``1 / min(hits, average_window)`` (centre, size, and yaw modulo π; a
   detection whose yaw disagrees by more than π/4 — a box turned by 90° —
@@ -80,7 +85,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from croa_jax.geometry import rotation
+from croa_jax.geometry import point_in_box, rotation
 from croa_jax.types import Box
 
 # Placeholder for an empty / unconfirmed obstacle slot: a 0.1 m cube this far
@@ -347,13 +352,21 @@ def update_memory(memory: ObstacleMemory, boxes: Box, usable: jax.Array, scores:
     dtype = memory.boxes.center.dtype
     time = jnp.asarray(time, dtype)
 
-    def merge(mem: ObstacleMemory, d):
-        ok = usable[d]
-        c = boxes.center[d, :2]
+    def merge(carry, d):
+        mem, used = carry
+        det = jax.tree_util.tree_map(lambda a: a[d], boxes)
+        c = det.center[:2]
         occupied = mem.hits > 0
-        dist = jnp.where(occupied, jnp.linalg.norm(mem.boxes.center[:, :2] - c[None, :], axis=-1), jnp.inf)
+        # a slot is a candidate when the centres are within match_radius and one box's centre lies in the
+        # other's footprint: two distinct cars parked side by side (centres ~2 m apart) never match
+        inside = (jax.vmap(point_in_box, in_axes=(None, 0))(c, mem.boxes)
+                  | jax.vmap(point_in_box, in_axes=(0, None))(mem.boxes.center[:, :2], det))
+        dist = jnp.linalg.norm(mem.boxes.center[:, :2] - c[None, :], axis=-1)
+        dist = jnp.where(occupied & inside & (dist <= config.match_radius), dist, jnp.inf)
         nearest = jnp.argmin(dist)
-        matched = dist[nearest] <= config.match_radius
+        matched = jnp.isfinite(dist[nearest])
+        # one detection per slot and frame: a second box on a slot already refreshed now is a duplicate
+        ok = usable[d] & ~(matched & used[nearest])
         free = ~occupied
         first_free = jnp.argmax(free)
         # eviction candidate: unconfirmed slot with the fewest hits, then the oldest
@@ -374,7 +387,7 @@ def update_memory(memory: ObstacleMemory, boxes: Box, usable: jax.Array, scores:
         new_y = old_y + w * dyaw
         onehot = (jnp.arange(mem.hits.shape[0]) == slot) & writable
         sel = lambda new, old: jnp.where(onehot.reshape(onehot.shape + (1,) * (old.ndim - 1)), new, old)
-        return ObstacleMemory(
+        mem = ObstacleMemory(
             boxes=Box(
                 center=sel(new_c[None, :], mem.boxes.center),
                 size=sel(new_s[None, :], mem.boxes.size),
@@ -382,9 +395,10 @@ def update_memory(memory: ObstacleMemory, boxes: Box, usable: jax.Array, scores:
             ),
             hits=sel(new_hits, mem.hits),
             last_seen=sel(time, mem.last_seen),
-        ), None
+        )
+        return (mem, used | onehot), None
 
-    memory, _ = jax.lax.scan(merge, memory, order)
+    (memory, _), _ = jax.lax.scan(merge, (memory, jnp.zeros(memory.hits.shape, bool)), order)
     return memory
 
 

@@ -98,12 +98,18 @@ def _reference_memory(slots, dets, cfg, time):
     """Independent Python re-statement of the slot rules (module docstring)."""
     slots = [dict(s) for s in slots]
     order = sorted([d for d in dets if d["usable"]], key=lambda d: -d["score"])
+    half = np.array([2.55, 1.0])  # all boxes here are 5.1 x 2.0 at yaw 0
+    used = set()
     for d in order:
         occupied = [i for i, s in enumerate(slots) if s["hits"] > 0]
-        dists = [(np.hypot(*(np.array(slots[i]["xy"]) - d["xy"])), i) for i in occupied]
+        dists = [(np.hypot(*(np.array(slots[i]["xy"]) - d["xy"])), i) for i in occupied
+                 if np.all(np.abs(np.array(slots[i]["xy"]) - d["xy"]) <= half)]
         near = min(dists) if dists else (np.inf, None)
         if near[0] <= cfg.match_radius:
             i = near[1]
+            if i in used:  # a second detection on a slot refreshed in this frame: dropped
+                continue
+            used.add(i)
             hits = slots[i]["hits"] + 1
             w = 1.0 / min(hits, cfg.average_window)  # running mean (all yaws 0 here)
             slots[i].update(xy=slots[i]["xy"] + w * (np.asarray(d["xy"]) - slots[i]["xy"]), hits=hits, last=time)
@@ -111,11 +117,13 @@ def _reference_memory(slots, dets, cfg, time):
         free = [i for i, s in enumerate(slots) if s["hits"] == 0]
         if free:
             slots[free[0]].update(xy=np.asarray(d["xy"], float), hits=1, last=time)
+            used.add(free[0])
             continue
         unconf = [i for i, s in enumerate(slots) if s["hits"] < cfg.min_hits]
         if unconf:
             i = min(unconf, key=lambda i: (slots[i]["hits"], slots[i]["last"], i))
             slots[i].update(xy=np.asarray(d["xy"], float), hits=1, last=time)
+            used.add(i)
     return slots
 
 
@@ -140,6 +148,29 @@ def test_memory_matches_reference_on_random_sequences(jitted):
         occ = np.asarray(mem.hits) > 0
         np.testing.assert_allclose(np.asarray(mem.boxes.center[:, :2])[occ],
                                    np.array([s["xy"] for s in ref])[occ], atol=1e-4)
+
+
+def test_side_by_side_cars_keep_separate_slots_and_duplicates_are_dropped(jitted):
+    # evaluation seed 0, run 150: O1 (42.65, 1.76) and O0 (42.05, -0.32), 0.08 m apart, were merged into one
+    # slot at y = 1.34 by the old centre-radius rule, and CROA drove into O0
+    o0, o1 = np.array([42.05, -0.32]), np.array([42.65, 1.76])
+    mem = perception.init_memory(3)
+    for t in range(5):  # O1 seen alone first (O0 hidden)
+        mem = jitted["memory"](mem, _boxes([o1, [0.0, 0.0]]), jnp.array([True, False]), jnp.array([0.9, 0.1]),
+                               jnp.float32(t * DT))
+    for t in range(5, 15):  # then O0 alone, then both
+        both = t >= 10
+        mem = jitted["memory"](mem, _boxes([o0, o1]), jnp.array([True, both]), jnp.array([0.8, 0.9]),
+                               jnp.float32(t * DT))
+    hits = np.asarray(mem.hits)
+    np.testing.assert_array_equal(hits, [10, 10, 0])
+    np.testing.assert_allclose(np.asarray(mem.boxes.center[:2, :2]), [o1, o0], atol=1e-5)
+    # two boxes on the same car in one frame refresh its slot once; the duplicate takes no slot
+    dup = jitted["memory"](mem, _boxes([o0 + [0.3, 0.1], o0]), jnp.array([True, True]), jnp.array([0.9, 0.8]),
+                           jnp.float32(2.0))
+    np.testing.assert_array_equal(np.asarray(dup.hits), [10, 11, 0])
+    w = 1.0 / CFG.average_window
+    np.testing.assert_allclose(np.asarray(dup.boxes.center[1, :2]), o0 + w * np.array([0.3, 0.1]), atol=1e-5)
 
 
 def test_hidden_obstacle_is_not_forgotten_and_false_positive_not_confirmed(jitted):
