@@ -135,7 +135,12 @@ def perturb(rng, qp, scale=0.02):
     dq = scale * rng.normal(size=q.shape)
     dl = scale * rng.normal(size=l.shape)
     du = np.where(l == u, dl, scale * rng.normal(size=u.shape))
-    return P, q + dq, A, l + np.where(np.isfinite(l), dl, 0), u + np.where(np.isfinite(u), du, 0)
+    l2 = l + np.where(np.isfinite(l), dl, 0)
+    u2 = u + np.where(np.isfinite(u), du, 0)
+    # narrow two-sided rows can cross under the perturbation (seen on a 256 batch): keep l <= u
+    mid = 0.5 * (l2 + u2)
+    crossed = l2 > u2
+    return P, q + dq, A, np.where(crossed, mid, l2), np.where(crossed, mid, u2)
 
 
 def osqp_solve_all(qps, eps, warm_from=None):
