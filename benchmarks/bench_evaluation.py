@@ -74,6 +74,35 @@ def main(argv=None) -> None:
         print(json.dumps({"method": m, "detectable_frames": s["detectable_frames"], "frames": s["frames"],
                           "occlusion_ratio": s["occlusion_ratio"], "ap_r40_moderate": s["ap_r40_moderate"],
                           "collisions": s["collisions"], "stuck_runs": s["stuck_runs"]}), flush=True)
+        for detail in collision_details(result, m):
+            print(json.dumps(detail), flush=True)
+
+
+def collision_details(result: dict, method: str) -> list:
+    """One dict per run of ``method`` that collided: run index, first collision tick and what the planner
+    was given there (ego pose, confirmed memory slots) beside the ground-truth obstacles, so that a
+    collision seen only in a large (GPU) evaluation can be diagnosed and replayed on the CPU."""
+    fr = result["methods"][method]["frames"]
+    col = np.asarray(fr["collision"]) & np.asarray(fr["active"])
+    sc = result["scenario"]
+    out = []
+    for b in np.nonzero(col.any(axis=1))[0]:
+        t = int(np.argmax(col[b]))
+        hits = np.asarray(fr["memory_hits"][b, t])
+        out.append({
+            "collision_run": int(b), "method": method, "tick": t, "frames": int(col[b].sum()),
+            "pose": np.round(fr["pose"][b, t], 3).tolist(),
+            "clearance_before": np.round(fr["clearance"][b, max(t - 3, 0):t + 1], 3).tolist(),
+            "collision_risk": bool(fr["collision_risk"][b, t]),
+            "confirmed_obstacles": int(fr["confirmed_obstacles"][b, t]),
+            "memory": [np.round(np.r_[fr["memory_boxes_center"][b, t, k, :2], fr["memory_boxes_size"][b, t, k, :2],
+                                      fr["memory_boxes_yaw"][b, t, k], hits[k]], 2).tolist()
+                       for k in range(hits.shape[0]) if hits[k] > 0],
+            "obstacles": np.round(np.c_[sc["obstacle_center"][b][:, :2], sc["obstacle_size"][b][:, :2],
+                                        sc["obstacle_yaw"][b]], 2).tolist(),
+            "target": np.round(sc["target_center"][b][:2], 2).tolist(),
+        })
+    return out
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -300,3 +301,27 @@ def test_cli_wrapper_parses_and_lists(capsys):
     assert "bench_evaluation" in out and out.index("bench_evaluation") < out.index("bench_lidar")  # quick order
     with pytest.raises(ValueError, match="bad --profile"):
         bench.run(p.parse_args(["--profile", "nope", "--list"]))
+
+
+def test_collision_details_name_the_runs_and_what_the_planner_had():
+    from benchmarks import bench_evaluation
+
+    B, T, S, K = 3, 5, 2, 2
+    col = np.zeros((B, T), bool)
+    col[1, 3:] = True
+    col[2, 4] = True
+    active = np.ones((B, T), bool)
+    active[2, 4] = False  # a frame after the run ended does not count
+    frames = {"collision": col, "active": active, "pose": np.arange(B * T * 3, dtype=float).reshape(B, T, 3),
+              "clearance": np.ones((B, T)), "collision_risk": np.zeros((B, T), bool),
+              "confirmed_obstacles": np.full((B, T), 1), "memory_hits": np.tile([[5, 0]], (B, T, 1)),
+              "memory_boxes_center": np.ones((B, T, S, 3)), "memory_boxes_size": np.ones((B, T, S, 3)),
+              "memory_boxes_yaw": np.zeros((B, T, S))}
+    scen = {"obstacle_center": np.zeros((B, K, 3)), "obstacle_size": np.ones((B, K, 3)),
+            "obstacle_yaw": np.zeros((B, K)), "target_center": np.zeros((B, 3))}
+    out = bench_evaluation.collision_details({"methods": {"pf": {"frames": frames}}, "scenario": scen}, "pf")
+    assert [d["collision_run"] for d in out] == [1]
+    assert out[0]["tick"] == 3 and out[0]["frames"] == 2
+    assert out[0]["pose"] == frames["pose"][1, 3].tolist()
+    assert len(out[0]["memory"]) == 1 and len(out[0]["obstacles"]) == K
+    json.dumps(out)
