@@ -24,9 +24,10 @@ turns that list into what the planner needs (paper Sec. II: the detector output
 * **Detection screening**: a detection is used (for the target or the
   obstacles) only when it is valid, scores ≥ ``score_threshold``, is among
   the ``max_candidates`` best of its frame, has a plausible car size
-  (:func:`plausible_size`, ``min_size ≤ (l, w, h) ≤ max_size``), does not
-  overlap the ego (:func:`overlaps_ego`: nothing but the ego can be where the
-  ego is) and is not contradicted by the scan's free space (below).
+  (:func:`plausible_size`, ``min_size ≤ (l, w, h) ≤ max_size``), is not
+  centred on the ego's footprint (:func:`overlaps_ego`: nothing but the ego
+  can be where the ego is; a box that only touches the ego is kept) and is
+  not contradicted by the scan's free space (below).
 * **Free space** (:func:`free_space_counts`, :func:`contradicted`): a lidar
   ray that returned a point at range ``L`` proves the space along it empty up
   to the point; we use the segment from the sensor to ``free_margin`` metres
@@ -46,8 +47,8 @@ turns that list into what the planner needs (paper Sec. II: the detector output
   roof going up cannot cross a car's core) for cost.
 * **Obstacle memory** (:class:`ObstacleMemory`): a fixed number of slots (the
   planner needs a fixed-size obstacle set). Every scan first frees the
-  occupied slots it contradicts (:func:`carve_memory`) and the slots the
-  ego's footprint overlaps (:func:`forget_under_ego`). Then each screened
+  occupied slots it contradicts (:func:`carve_memory`) and the slots whose
+  centre the ego's footprint covers (:func:`forget_under_ego`). Then each screened
   non-target detection (taken in descending score order) updates the nearest
   occupied slot whose centre is within ``match_radius`` *and* which contains
   the detection's centre in its footprint or whose centre lies in the
@@ -595,23 +596,26 @@ def boxes_to_ego(boxes: Box, ego_pose: jax.Array) -> Box:
 
 
 def overlaps_ego(boxes: Box, ego_box: Box) -> jax.Array:
-    """(D,) bool: which boxes overlap the ego's own footprint (touching counts).
+    """(D,) bool: which boxes are centred on the ego's own footprint (boundary included).
 
-    Nothing but the ego can be where the ego is, so such a detection is a
-    false positive (or a badly placed box of a neighbour), and a memory slot
-    that the ego's footprint covers holds no obstacle.
+    Nothing but the ego can be where the ego is: a box whose centre lies in the
+    ego's footprint is a false positive (or a badly placed box of a
+    neighbour), and a memory slot whose centre the ego's footprint covers holds
+    no obstacle. A box that merely *touches* the ego is kept: that is what a
+    real car does when the ego is about to hit it (or is hitting it), and
+    dropping it then would hide the car from the planner exactly when it
+    matters (an earlier touch-based rule let the ego drive on into cars whose
+    box it had grazed).
 
     Args:
         boxes: Box with leading D (world frame).
         ego_box: the ego body at the current pose (no leading dimension).
     """
-    from croa_jax.geometry import boxes_overlap
-
-    return jax.vmap(lambda b: boxes_overlap(ego_box, b))(boxes)
+    return jax.vmap(lambda c: point_in_box(c, ego_box))(boxes.center[..., :2])
 
 
 def forget_under_ego(memory: ObstacleMemory, ego_box: Box) -> ObstacleMemory:
-    """Free the slots whose box the ego's footprint overlaps (see :func:`overlaps_ego`).
+    """Free the slots whose box centre the ego's footprint covers (see :func:`overlaps_ego`).
 
     This is the only way a slot is ever cleared: the ego standing on it proves
     that the remembered box was wrong.

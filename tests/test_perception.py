@@ -230,17 +230,23 @@ def test_detections_and_slots_under_the_ego_are_dropped():
     from croa_jax.types import VehicleParams
 
     ego = ego_box(jnp.array([10.0, 0.0, 0.0]), VehicleParams())
-    boxes = _boxes([[10.5, 0.5], [20.0, 0.0], [10.0 + 4.89, 0.0], [10.0 + 4.91, 0.0]])
+    # ego half sizes (2.345, 0.925): centres (12.34, 0.9) and (10.5, 0.5) lie in its footprint; (12.36, 0) and
+    # (10, 0.93) do not although their boxes overlap the ego deeply; (14.89, 0) only touches it (a car being hit)
+    boxes = _boxes([[10.5, 0.5], [20.0, 0.0], [12.34, 0.9], [12.36, 0.0], [10.0, 0.93], [10.0 + 4.89, 0.0]])
     over = jax.jit(perception.overlaps_ego)(boxes, ego)
-    chex.assert_shape(over, (4,))
-    # half lengths 2.345 (ego) + 2.55 (obstacle) = 4.895: the third box overlaps, the fourth does not
-    np.testing.assert_array_equal(np.asarray(over), [True, False, True, False])
-    mem = perception.init_memory(3)
+    chex.assert_shape(over, (6,))
+    np.testing.assert_array_equal(np.asarray(over), [True, False, True, False, False, False])
+    # brute force: a box is dropped iff its centre is inside the ego rectangle (yaw 0 here)
+    c = np.asarray(boxes.center[:, :2])
+    ref = (np.abs(c[:, 0] - 10.0) <= 0.5 * 4.69) & (np.abs(c[:, 1]) <= 0.5 * 1.85)
+    np.testing.assert_array_equal(np.asarray(over), ref)
+    mem = perception.init_memory(4)
     for t in range(3):
-        mem = perception.update_memory(mem, boxes[:2], jnp.array([True, True]), jnp.array([0.9, 0.8]),
-                                       jnp.float32(t), CFG)
+        mem = perception.update_memory(mem, boxes[jnp.array([0, 1, 5])], jnp.array([True, True, True]),
+                                       jnp.array([0.9, 0.8, 0.7]), jnp.float32(t), CFG)
     cleared = jax.jit(perception.forget_under_ego)(mem, ego)
-    np.testing.assert_array_equal(np.asarray(cleared.hits), [0, 3, 0])
+    # the box centred under the ego is freed; the far one and the one the ego is touching are kept
+    np.testing.assert_array_equal(np.asarray(cleared.hits), [0, 3, 3, 0])
 
 
 # ----------------------------------------------------------------------------- target association at the prior
