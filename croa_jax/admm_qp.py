@@ -32,10 +32,14 @@ for quadratic programs", Math. Prog. Comp. 2020, Algorithm 1, with
   guessed from ``y`` with iterative refinement, accepted only if it does not
   worsen the residuals and has multipliers of the right sign.
 
-Under ``vmap`` the ``while_loop`` runs until the slowest problem of the batch
-has finished (finished problems are frozen); ``iterations`` reports each
-problem's own count (a multiple of ``check_every``). Warm starts (the MPC's
-normal case) are where iterations are saved.
+Under ``vmap`` (``settings.batching="vmap"``) the ``while_loop`` runs until
+the slowest problem of the batch has finished (finished problems are frozen)
+and a segment refactorises the batch only if some problem changed ρ;
+``batching="sequential"`` (or ``"auto"`` on XLA:CPU) makes ``vmap`` solve the
+problems one after the other instead, each with its own early exit.
+``iterations`` reports each problem's own count (a multiple of
+``check_every``). Warm starts (the MPC's normal case) are where iterations
+are saved.
 
 Differentiation (``settings.differentiation``):
 
@@ -141,7 +145,21 @@ class ADMMSettings:
             is where XLA:CPU was seen to deadlock (all threads waiting in
             ``ParallelBatchMap``). ``"auto"`` (default) = ``"inverse"``. The
             factor is recomputed only when the adaptive ρ changes (under
-            ``vmap`` the ``lax.cond`` becomes a select: once per segment).
+            ``vmap`` the factorisation runs for the whole batch, but only in
+            segments where some problem of the batch changed ρ).
+        batching: what ``jax.vmap`` of :func:`solve_qp` does (non-unrolled
+            solves only). ``"vmap"`` (default): one batched ``while_loop``
+            (every problem runs until the slowest one has finished; right on
+            GPUs). ``"sequential"``: a ``jax.custom_batching.sequential_vmap``
+            rule solves the problems one after the other (``lax.map``) inside
+            the same compiled call, each with its own early exit and its own
+            ``lax.cond`` refactorisation; on XLA:CPU this is several times
+            faster for planner-sized QPs (n ≈ 90, m ≈ 400: 64 warm planner QPs
+            in 0.29 s instead of 1.29 s on the 2-core CPU), because batched
+            small matrix-vector products lower poorly there and a problem's
+            matrices stay in cache. ``"auto"``: ``"sequential"`` on the CPU
+            backend, ``"vmap"`` elsewhere (resolved at trace time). Results
+            per problem are the same either way (to float rounding).
     """
 
     eps_abs: float = 1e-5
@@ -164,8 +182,11 @@ class ADMMSettings:
     polish_refine_iter: int = 3
     differentiation: str = "implicit"
     linear_solver: str = "auto"
+    batching: str = "vmap"
 
     def __post_init__(self):
+        if self.batching not in ("vmap", "sequential", "auto"):
+            raise ValueError(f"batching must be 'vmap', 'sequential' or 'auto', got {self.batching!r}")
         if self.linear_solver not in ("auto", "inverse", "cholesky"):
             raise ValueError(f"linear_solver must be 'auto', 'inverse' or 'cholesky', got {self.linear_solver!r}")
         for name in ("eps_abs", "eps_rel"):
@@ -201,6 +222,12 @@ class ADMMSettings:
     def num_segments(self) -> int:
         """Number of segments of ``check_every`` iterations covering ``max_iter``."""
         return -(-int(self.max_iter) // int(self.check_every))
+
+    def batching_for_backend(self) -> str:
+        """``"vmap"`` or ``"sequential"`` (``"auto"`` resolved for the default backend)."""
+        if self.batching == "auto":
+            return "sequential" if jax.default_backend() == "cpu" else "vmap"
+        return self.batching
 
     def sigma_for(self, dtype) -> float:
         if self.sigma is not None:
@@ -460,6 +487,45 @@ def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse"):
     return jnp.stack([jnp.linalg.cholesky(K), K])
 
 
+def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver):
+    """``F`` refactorised with ``rho`` if ``pred`` (one problem: a ``lax.cond``).
+
+    Under ``jax.vmap`` a ``lax.cond`` with a batched predicate becomes a
+    select that runs the factorisation of every problem in every segment
+    (measured: half the time of 64 vmapped planner QPs on the 2-core CPU).
+    The ``custom_vmap`` rule below instead factorises the batch only when
+    *some* problem needs it (``lax.cond`` on ``any(pred)``) and keeps the old
+    factor of the others, so each problem gets exactly what the unbatched
+    ``lax.cond`` gives it.
+
+    Args:
+        pred: () bool. sc: scaled problem. rho: () step. F: (2, n, n) factor
+        and K. sigma, linear_solver: static.
+
+    Returns:
+        (2, n, n).
+    """
+
+    @jax.custom_batching.custom_vmap
+    def refactor(pred, sc, rho, F):
+        return lax.cond(pred, lambda: _factor(sc, rho, sigma, linear_solver).astype(F.dtype), lambda: F)
+
+    @refactor.def_vmap
+    def _rule(axis_size, in_batched, pred, sc, rho, F):
+        def bcast(a, b):
+            return a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+
+        pred, sc, rho, F = jax.tree_util.tree_map(bcast, (pred, sc, rho, F), tuple(in_batched))
+
+        def refactor_batch():
+            new = jax.vmap(lambda s, r: _factor(s, r, sigma, linear_solver))(sc, rho).astype(F.dtype)
+            return jnp.where(pred[:, None, None, None], new, F)
+
+        return lax.cond(jnp.any(pred), refactor_batch, lambda: F), True
+
+    return refactor(pred, sc, rho, F)
+
+
 def _lin_solve(F, b, linear_solver):
     if linear_solver == "inverse":
         return F @ b
@@ -579,12 +645,15 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
     """``check_every`` ADMM iterations with one factorisation, then the checks."""
     alpha = settings.alpha
     ls = "inverse" if settings.linear_solver == "auto" else settings.linear_solver
-    # refactorise only when ρ changed since the last factorisation (lax.cond:
-    # skipped for one QP / under lax.map; under vmap it becomes a select, i.e.
-    # a factorisation per segment as before)
-    L = lax.cond(
-        state.rho != state.F_rho, lambda: _factor(sc, state.rho, sigma, ls).astype(state.F.dtype), lambda: state.F
-    )
+    # refactorise only when ρ changed since the last factorisation (one QP /
+    # lax.map: a lax.cond; under vmap: only in segments where some problem of
+    # the batch changed ρ, see _refactor_if)
+    if early_exit:
+        L = _refactor_if(state.rho != state.F_rho, sc, state.rho, state.F, sigma, ls)
+    else:  # unrolled (differentiated) solves keep the plain lax.cond
+        L = lax.cond(
+            state.rho != state.F_rho, lambda: _factor(sc, state.rho, sigma, ls).astype(state.F.dtype), lambda: state.F
+        )
     rho_vec = state.rho * sc.rho_w
     FK = (L[0], L[1])
 
@@ -806,6 +875,17 @@ def _run(P, q, A, l, u, init, settings: ADMMSettings, unroll: bool):
     return x, z, y, status, state, prim, dual, polished, lower_s, upper_s
 
 
+def _run_batchable(settings: ADMMSettings):
+    """``_run(P, q, A, l, u, init)`` (not unrolled) with the batching rule of ``settings.batching``."""
+
+    def run(P, q, A, l, u, init):
+        return _run(P, q, A, l, u, init, settings, False)
+
+    if settings.batching_for_backend() == "sequential":
+        return jax.custom_batching.sequential_vmap(run)
+    return run
+
+
 @jax.custom_vjp
 def _attach(x, y, P, q, A, l, u, lower, upper, delta):
     """Identity on (x, y) whose VJP is the implicit KKT gradient (see module doc)."""
@@ -881,8 +961,8 @@ def solve_qp(P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optio
             x, z, y, status, state, prim, dual, polished, lower, upper = _run(P, q, A, l, u, init, settings, True)
         else:
             sg = jax.lax.stop_gradient
-            x, z, y, status, state, prim, dual, polished, lower, upper = _run(
-                sg(P), sg(q), sg(A), sg(l), sg(u), None if init is None else jax.tree_util.tree_map(sg, init), settings, False
+            x, z, y, status, state, prim, dual, polished, lower, upper = _run_batchable(settings)(
+                sg(P), sg(q), sg(A), sg(l), sg(u), None if init is None else jax.tree_util.tree_map(sg, init)
             )
             delta = jnp.asarray(settings.polish_delta_for(dtype), dtype)
             x, y = _attach(x, y, P, q, A, l, u, lower.astype(dtype), upper.astype(dtype), delta)

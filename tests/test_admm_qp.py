@@ -1,5 +1,6 @@
 """Tests of croa_jax.admm_qp against Clarabel (interior point) and OSQP."""
 
+import dataclasses
 import functools
 
 import chex
@@ -324,6 +325,48 @@ def test_vmap_equals_loop_and_compiles_once(x64):
     with pytest.raises(ValueError, match="strategy"):
         admm_qp.solve_qp_batch(*batch, strategy="pmap")
     chex.clear_trace_counter()
+
+
+@pytest.mark.timeout(300)
+def test_batching_rules_match_loop(x64):
+    """vmap with batching="vmap" (refactorisation only when some ρ changed) and
+    batching="sequential" (lax.map rule) give each problem exactly its unbatched
+    solve, on a batch whose problems change the adaptive ρ in different segments."""
+    rng = np.random.default_rng(21)
+    probs = [pad_qp(*random_qp(rng, int(rng.integers(4, 10)), int(rng.integers(4, 14))), 10, 20) for _ in range(6)]
+    batch = [np.stack(a) for a in zip(*probs)]
+    base = ADMMSettings(polish=False, check_every=10, adaptive_rho_tolerance=2.0, rho=0.1)
+    one = jax.jit(lambda *a: solve_qp(*a, settings=base))
+    singles = [one(*p) for p in probs]
+    rho_final = np.array([float(s.rho) for s in singles])
+    # the batch mixes problems that changed ρ and problems that did not
+    assert np.any(rho_final != base.rho) and len(np.unique(rho_final)) > 2
+    for batching in ("vmap", "sequential"):
+        settings = dataclasses.replace(base, batching=batching)
+        lowered = jax.jit(jax.vmap(lambda *a, s=settings: solve_qp(*a, settings=s))).lower(*batch)
+        if batching == "vmap":
+            # the refactorisation stays a real conditional (not a select that runs every segment)
+            hlo = lowered.as_text()
+            assert "stablehlo.case" in hlo or "stablehlo.if" in hlo
+        sol = lowered.compile()(*batch)
+        chex.assert_shape(sol.x, (6, 10))
+        chex.assert_shape(sol.y, (6, 20))
+        for i, s in enumerate(singles):
+            np.testing.assert_allclose(np.asarray(sol.x[i]), np.asarray(s.x), rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(np.asarray(sol.y[i]), np.asarray(s.y), rtol=1e-9, atol=1e-9)
+            assert int(sol.iterations[i]) == int(s.iterations), batching
+            assert float(sol.rho[i]) == float(s.rho), batching
+    # sequential rule: one problem at a time inside the jit (a scan), and the implicit gradient still vmaps
+    sq = dataclasses.replace(base, batching="sequential")
+    jaxpr = str(jax.make_jaxpr(jax.vmap(lambda *a: solve_qp(*a, settings=sq).x))(*batch))
+    assert "scan" in jaxpr
+    f = lambda s, *a: jnp.sum(solve_qp(*a, settings=s).x ** 2)  # noqa: E731
+    g_seq = jax.jit(jax.vmap(jax.grad(functools.partial(f, sq), argnums=1)))(*batch)
+    g_one = jax.jit(jax.grad(functools.partial(f, base), argnums=1))
+    chex.assert_shape(g_seq, (6, 10))
+    np.testing.assert_allclose(np.asarray(g_seq), np.stack([np.asarray(g_one(*p)) for p in probs]), rtol=1e-7, atol=1e-9)
+    with pytest.raises(ValueError, match="batching"):
+        ADMMSettings(batching="pmap")
 
 
 def test_float32_follows_inputs_and_warm_start():
