@@ -331,8 +331,16 @@ def ap_from_flags(scores, is_tp, is_fp, num_gt: int) -> float:
 
 
 def ap_with_ci(rec: dict, frame_mask: np.ndarray, difficulty: int, mode: str, weights: np.ndarray,
-               level: float = 0.95):
+               level: float = 0.95, block: int = 25):
     """AP_R40 (percent) over the masked frames, with a cluster-bootstrap CI over runs.
+
+    A bootstrap resample repeats whole runs; its AP equals that of the pooled
+    detections with each detection weighted by its run's resampling count.
+    So the detections are sorted by score once, and every resample's
+    cumulative TP/FP counts are weighted cumulative sums along that order
+    (``block`` resamples at a time, vectorised) — the same numbers as
+    concatenating the drawn runs and calling :func:`ap_from_flags` on each
+    resample (tested against exactly that), without re-sorting per resample.
 
     Args:
         rec: records of one method (``det_score``, ``det_valid``, ``det_level``,
@@ -342,38 +350,57 @@ def ap_with_ci(rec: dict, frame_mask: np.ndarray, difficulty: int, mode: str, we
         mode: "bev" or "3d".
         weights: (n, B) integer resampling counts (n may be 0).
         level: CI level.
+        block: resamples evaluated together (memory ∝ block × detections).
 
     Returns:
         (ap, [lo, hi], num_gt): ``ap`` is None when no frame has a counted target.
     """
+    from croa_jax import metrics
+
     tp, fp, gtc = detection_flags(np.asarray(rec[f"det_match_{mode}"]), np.asarray(rec["det_valid"], bool),
                                   np.asarray(rec["det_level"]), np.asarray(rec["target_level"]), difficulty)
     fm = np.asarray(frame_mask, bool)
-    scores = np.asarray(rec["det_scores"], float)
     B = fm.shape[0]
-    per_run = []
-    for b in range(B):
-        f = fm[b]
-        per_run.append((scores[b][f].reshape(-1), tp[b][f].reshape(-1), fp[b][f].reshape(-1), int(gtc[b][f].sum())))
+    keep = fm[..., None] & (tp | fp)
+    run_of = np.nonzero(keep)[0]
+    scores = np.asarray(rec["det_scores"], float)[keep]
+    order = np.argsort(-scores, kind="stable")
+    run_of, is_tp, is_fp = run_of[order], tp[keep][order].astype(float), fp[keep][order].astype(float)
+    s_sorted = scores[order]
+    last_of_tie = np.append(s_sorted[1:] != s_sorted[:-1], True)  # a threshold keeps all ties
+    gt_per_run = (gtc & fm).sum(axis=1).astype(float)
+    r_k = np.arange(metrics.NUM_RECALL_POINTS) / (metrics.NUM_RECALL_POINTS - 1)
 
-    def ap_of(counts):
-        idx = np.repeat(np.arange(B), counts.astype(int))
-        if idx.size == 0:
-            return None
-        n_gt = int(sum(per_run[i][3] for i in idx))
-        if n_gt == 0:
-            return None
-        s = np.concatenate([per_run[i][0] for i in idx])
-        t = np.concatenate([per_run[i][1] for i in idx])
-        p = np.concatenate([per_run[i][2] for i in idx])
-        return ap_from_flags(s, t, p, n_gt)
+    def ap_of(w: np.ndarray) -> np.ndarray:
+        """(n,) AP in percent (NaN where the resample has no counted target) for (n, B) run weights."""
+        n_gt = w @ gt_per_run
+        ap = np.full(w.shape[0], np.nan)
+        has = n_gt > 0
+        if run_of.size == 0:
+            ap[has] = 0.0
+            return ap
+        wd = w[:, run_of]
+        ctp = np.cumsum(wd * is_tp[None, :], axis=1)[:, last_of_tie]
+        cfp = np.cumsum(wd * is_fp[None, :], axis=1)[:, last_of_tie]
+        precision = ctp / np.maximum(ctp + cfp, 1.0)
+        pmax = np.maximum.accumulate(precision[:, ::-1], axis=1)[:, ::-1]
+        for i in np.nonzero(has)[0]:
+            recall = ctp[i] / n_gt[i]
+            idx = np.searchsorted(recall, r_k - 1e-12, side="left")
+            ok = idx < recall.size
+            curve = np.zeros(r_k.size)
+            curve[ok] = pmax[i, idx[ok]]
+            ap[i] = 100.0 * curve[1:].mean()
+        return ap
 
-    est = ap_of(np.ones(B))
-    n_gt = int(sum(r[3] for r in per_run))
+    est = ap_of(np.ones((1, B)))[0]
+    n_gt = int(gt_per_run.sum())
+    est = None if not np.isfinite(est) else float(est)
+    weights = np.asarray(weights, float).reshape(-1, B)
     if est is None or weights.shape[0] == 0:
         return est, [None, None], n_gt
-    boots = [ap_of(w) for w in weights]
-    return est, percentile_ci([np.nan if v is None else v for v in boots], level), n_gt
+    boots = np.concatenate([ap_of(weights[i:i + block]) for i in range(0, weights.shape[0], block)])
+    return est, percentile_ci(boots, level), n_gt
 
 
 # =============================================================================== configuration

@@ -149,6 +149,37 @@ def test_ap_on_detectable_frames_equals_metrics_ap_r40():
     assert 0 <= ci[0] <= ci[1] <= 100
 
 
+def test_weighted_bootstrap_ap_equals_concatenating_the_drawn_runs():
+    # reference: every resample concatenates its drawn runs' detections and scores them from scratch
+    rng = np.random.default_rng(11)
+    B, T, D = 9, 7, 4
+    rec = {"det_match_bev": rng.integers(-1, 3, size=(B, T, D)), "det_valid": rng.uniform(size=(B, T, D)) < 0.8,
+           "det_level": rng.integers(0, 4, size=(B, T, D)), "target_level": rng.integers(0, 4, size=(B, T)),
+           "det_scores": np.round(rng.uniform(0.05, 1.0, size=(B, T, D)), 1)}  # rounded: many score ties
+    mask = rng.uniform(size=(B, T)) < 0.7
+    mask[0] = False  # a run without scored frames
+    W = evaluation.bootstrap_weights(B, 40, seed=1)
+    W[0] = 0.0
+    W[0, 0] = B  # a resample made of the empty run only: no counted target, NaN, dropped from the CI
+    for diff in (1, 2):
+        tp, fp, gtc = evaluation.detection_flags(rec["det_match_bev"], rec["det_valid"], rec["det_level"],
+                                                 rec["target_level"], diff)
+
+        def reference(counts):
+            idx = np.repeat(np.arange(B), counts.astype(int))
+            n_gt = int(sum((gtc[i] & mask[i]).sum() for i in idx))
+            if n_gt == 0:
+                return np.nan
+            cat = lambda a: np.concatenate([a[i][mask[i]].reshape(-1) for i in idx])  # noqa: E731
+            return evaluation.ap_from_flags(cat(rec["det_scores"]), cat(tp), cat(fp), n_gt)
+
+        ap, ci, n_gt = evaluation.ap_with_ci(rec, mask, diff, "bev", W, block=7)
+        assert ap == pytest.approx(reference(np.ones(B)), abs=1e-12)
+        boots = np.array([reference(w) for w in W])
+        assert np.isnan(boots[0])
+        np.testing.assert_allclose(ci, evaluation.percentile_ci(boots), atol=1e-12)
+
+
 # ----------------------------------------------------------------------------- input validation
 
 
