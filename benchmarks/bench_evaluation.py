@@ -55,7 +55,16 @@ def main(argv=None) -> None:
     p.add_argument("--time-limit", type=float, default=20.0)
     p.add_argument("--goal-s", type=float, default=300.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--compile-cache", default=None, metavar="DIR",
+                   help="persistent compilation cache (entries say whether it was empty: cold, or filled: warm)")
     args = p.parse_args(argv)
+    cache_tag = ""
+    if args.compile_cache:
+        from pathlib import Path
+
+        warm = Path(args.compile_cache).is_dir() and any(Path(args.compile_cache).iterdir())
+        evaluation.enable_compile_cache(args.compile_cache)
+        cache_tag = ", warm compile cache" if warm else ", cold compile cache"
     cfg = evaluation.EvaluationConfig(perception=args.perception, time_limit=args.time_limit,
                                       lidar=LidarConfig(points_per_ring=args.points_per_ring),
                                       max_batch=args.max_batch)
@@ -65,7 +74,7 @@ def main(argv=None) -> None:
     summary = evaluation.summarize(result, cfg, seed=args.seed)
     wall = time.perf_counter() - t0
     frames = sum(int(np.asarray(r["frames"]["time"]).shape[0]) * args.runs for r in result["methods"].values())
-    tag = f"{len(methods)} methods x {args.runs} runs, {args.perception}, {args.points_per_ring} pts/ring"
+    tag = f"{len(methods)} methods x {args.runs} runs, {args.perception}, {args.points_per_ring} pts/ring{cache_tag}"
     emit(f"evaluate_wall_s ({tag})", wall, "s", goal=f"<= {args.goal_s} s", met=bool(wall <= args.goal_s))
     for m, r in result["methods"].items():
         emit(f"evaluate_wall_s/{m}", float(r["wall_time_s"]), "s")

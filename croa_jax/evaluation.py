@@ -1590,6 +1590,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "croa_jax.second.save_weights); default: the shipped weights")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--compile-cache", default=None, metavar="DIR",
+                        help="persistent XLA compilation cache folder: a second run with the same settings "
+                             "skips most compilation (default: off; JAX_COMPILATION_CACHE_DIR also works)")
+
+
+def enable_compile_cache(path) -> Path:
+    """Turn on JAX's persistent compilation cache in ``path`` (created) for every compile of this process.
+
+    Every program is cached (no minimum compile time or size), and on GPUs
+    the per-fusion autotuning results too. Call before the first compilation.
+
+    Raises:
+        ValueError: ``path`` exists and is not a folder.
+    """
+    path = Path(path).expanduser()
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"--compile-cache {path} exists and is not a folder")
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    try:
+        jax.config.update("jax_persistent_cache_enable_xla_caches", "xla_gpu_per_fusion_autotune_cache_dir")
+    except (AttributeError, KeyError, ValueError):  # older jax without the option: programs are still cached
+        pass
+    return path
 
 
 def config_from_args(args) -> EvaluationConfig:
@@ -1619,6 +1645,8 @@ def run(args) -> int:
         raise ValueError(f"--runs must be a positive integer, got {args.runs}")
     out = check_output_dir(args.out)
     cfg = config_from_args(args)
+    if getattr(args, "compile_cache", None):
+        enable_compile_cache(args.compile_cache)
     detector = None
     if getattr(args, "detector_weights", None):
         from croa_jax import second

@@ -433,3 +433,18 @@ def test_vmap_strategy_equals_map_strategy_with_ended_runs(tiny):
         np.testing.assert_allclose(got["pose"][b][~act[b]], idle, atol=1e-3)
     with pytest.raises(ValueError, match="strategy"):
         evaluation.EvaluationConfig(strategy="pmap")
+
+
+def test_compile_cache_stores_programs_and_rejects_a_file(tmp_path):
+    # in a subprocess: the cache setting is process-wide and must not leak into the other tests
+    code = ("import sys, jax, jax.numpy as jnp\n"
+            "from croa_jax.evaluation import enable_compile_cache\n"
+            "enable_compile_cache(sys.argv[1])\n"
+            "print(jax.jit(lambda x: jnp.sin(x) * 2.0)(jnp.arange(3.0)).sum())\n")
+    cache = tmp_path / "xla"
+    subprocess.run([sys.executable, "-c", code, str(cache)], check=True, capture_output=True, timeout=300)
+    assert any(cache.iterdir()), "no compiled program was written to the cache"
+    bad = tmp_path / "file"
+    bad.write_text("x")
+    with pytest.raises(ValueError, match="not a folder"):
+        evaluation.enable_compile_cache(bad)
