@@ -104,7 +104,12 @@ class PlannerConfig:
             terminal-only view cost, see module docstring).
         outer_iterations: penalty-alternating iterations per MPC step
             (default 1: a real-time iteration, see module docstring).
-        admm: settings of the QP solver.
+        admm: settings of the QP solver. ``batching="auto"``: under ``jax.vmap``
+            of a step the QPs are solved one after the other on XLA:CPU (each
+            with its own early exit; 64 scenario-steps 1.70 s → 0.37 s on the
+            2-core CPU) and as one batched loop on accelerators
+            (:attr:`croa_jax.admm_qp.ADMMSettings.batching`); the result of
+            each scenario is the same either way.
         ref_speed: reference speed of the straight-line waypoints (m/s).
         initial_speed: speed of the ego at t = 0 (the first u_{-1}).
         standoff: the waypoints stop this far (m) from the target mean.
@@ -140,7 +145,7 @@ class PlannerConfig:
     occlusion_steps: tuple = (5, 10)
     outer_iterations: int = 1
     admm: admm_qp.ADMMSettings = admm_qp.ADMMSettings(
-        eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5
+        eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5, batching="auto"
     )
     ref_speed: float = 4.5
     initial_speed: float = 4.5
