@@ -41,6 +41,8 @@ ROOT = Path(__file__).resolve().parent.parent
 BENCH_DIR = ROOT / "benchmarks"
 
 GPU_BATCHES = ["1", "4", "16", "64", "256", "1024", "4096"]
+# persistent compilation cache of the device evaluation (empty on a fresh machine: the first run is cold)
+DEVICE_COMPILE_CACHE = "/tmp/croa_bench_xla_cache"
 
 
 @dataclass(frozen=True)
@@ -92,7 +94,8 @@ PLANS: dict[str, Plan] = {
                    ["--batch", "64", "--repeats", "2"],
                    timeout_quick=200, timeout_full=1200, timeout_device=90,
                    doc="tuning iteration (issue 8)"),
-    "evaluation": Plan("bench_evaluation", [], [], ["--runs", "1000", "--max-batch", "1000", "--goal-s", "120"],
+    "evaluation": Plan("bench_evaluation", [], [], ["--runs", "1000", "--max-batch", "1000", "--goal-s", "120",
+                                                    "--compile-cache", DEVICE_COMPILE_CACHE],
                        timeout_quick=330, timeout_full=1200, timeout_device=300,
                        doc="end-to-end evaluation (issue 7)",
                        timeout_entry={
@@ -101,12 +104,17 @@ PLANS: dict[str, Plan] = {
                            "device": ("evaluate_wall_s (4 methods x 1000 runs, detector, 1024 pts/ring)",
                                       "<= 120.0 s"),
                        }),
+    # the same evaluation again in a new process: what a second run costs once the compilation cache is filled
+    "evaluation_warm": Plan("bench_evaluation", None, None,
+                            ["--runs", "1000", "--max-batch", "1000", "--goal-s", "120",
+                             "--compile-cache", DEVICE_COMPILE_CACHE],
+                            timeout_device=240, doc="end-to-end evaluation, warm compilation cache (issue 7)"),
 }
 
 
-# On the accelerator the issue-9 goals come first (QP, planner, lidar, evaluation), so that a time budget
-# that runs out cuts the secondary figures.
-DEVICE_ORDER = ("lidar", "admm_qp", "planner", "evaluation", "detector", "tuning", "collision")
+# On the accelerator the issue-9 goals come first (lidar, the end-to-end evaluation cold then with a warm
+# compilation cache, planner, QP), so that a time budget that runs out cuts the secondary figures.
+DEVICE_ORDER = ("lidar", "evaluation", "evaluation_warm", "planner", "admm_qp", "detector", "tuning", "collision")
 
 
 def default_extra_args(mode: str) -> dict:
