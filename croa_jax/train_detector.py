@@ -80,6 +80,16 @@ class TrainConfig:
             the evaluation's ``LidarConfig()``).
         model_override: a custom :class:`second.SecondConfig` instead of ``model``.
         crop: optional (cx, cy) BEV training window in cells (see ``_batch``).
+        cache: generate the training scans once and reuse them every epoch
+            (stored sparsely, see :func:`build_cache`); otherwise every step
+            scans its layouts again.
+        flip: with ``cache``, mirror each training sample left-right
+            (y → −y, θ → −θ) with probability 1/2 (exact for the symmetric
+            lidar pattern).
+        crop_focus: with ``cache`` and ``crop``, the probability that a
+            sample's window is centred (± a quarter window) on one of its
+            labelled cars instead of placed uniformly: more positive anchors,
+            hence more box-regression signal, per step.
     """
 
     model: str = "small"
@@ -94,8 +104,15 @@ class TrainConfig:
     lidar_points_per_ring: int = 2048
     model_override: second.SecondConfig | None = None
     crop: tuple | None = None
+    cache: bool = False
+    flip: bool = False
+    crop_focus: float = 0.0
 
     def __post_init__(self):
+        if self.flip and not self.cache:
+            raise ValueError("flip augmentation needs cache=True (--cache)")
+        if not 0.0 <= self.crop_focus <= 1.0 or (self.crop_focus > 0 and (self.crop is None or not self.cache)):
+            raise ValueError(f"crop_focus must be in [0, 1] and needs crop and cache, got {self.crop_focus}")
         if self.crop is not None:
             nx, ny, _ = self.model_config.grid_shape
             cx, cy = self.crop
@@ -346,6 +363,214 @@ def split_keys(cfg: TrainConfig):
     return tr, va[: cfg.num_val]
 
 
+# ------------------------------------------------------------ cached dataset
+#
+# A SMALL scan has ~60 k points but only ~3 k occupied voxels (of 89,600), so a
+# training set is stored as the occupied voxels of each scan: their flat index
+# ``(ix · ny + iy) · nz + iz`` (int32, padded with ``nx · ny · nz``) and their
+# mean offset (3), mean intensity and log(1 + count) (float16; occupancy is
+# implied): ~60 kB a scan instead of 2.1 MB of dense BEV input. Targets are
+# assigned on the fly from the stored boxes (so a mirrored sample gets its own).
+
+CACHE_FILE = "dataset.npz"
+
+
+def _sparse_sample(key, lidar, model_config, max_voxels: int):
+    """One training sample as occupied voxels (see the comment above).
+
+    Returns:
+        idx (max_voxels,) int32, feat (max_voxels, 5) float16, count () int32,
+        gt (G, 7), labelled (G,), ignored (G,).
+    """
+    pts, valid, gt, lab, ign, _ = data.make_sample(key, lidar, model_config)
+    vox = second.voxelize(pts, valid, model_config).reshape(-1, model_config.num_voxel_features)
+    total = vox.shape[0]
+    occ = vox[:, 4] > 0
+    (idx,) = jnp.nonzero(occ, size=max_voxels, fill_value=total)
+    pad = idx >= total
+    feat = vox[jnp.minimum(idx, total - 1)][:, jnp.asarray([0, 1, 2, 3, 5])]
+    feat = jnp.where(pad[:, None], 0.0, feat)
+    return idx.astype(jnp.int32), feat.astype(jnp.float16), jnp.sum(occ).astype(jnp.int32), gt, lab, ign
+
+
+def dense_bev(idx: jax.Array, feat: jax.Array, flip: jax.Array, config: second.SecondConfig) -> jax.Array:
+    """BEV input (nx, ny, nz · 6) of one cached sample, optionally mirrored left-right.
+
+    Args:
+        idx: (K,) int32 flat voxel indices (``nx · ny · nz`` = padding).
+        feat: (K, 5) mean offset x, y, z, mean intensity, log(1 + count).
+        flip: () bool: mirror y (cell iy → ny − 1 − iy, y offset → −y offset).
+        config: detector configuration (static).
+
+    Returns:
+        The same array :func:`second.voxelize` gives for the (mirrored) scan,
+        up to float16 rounding.
+    """
+    nx, ny, nz = config.grid_shape
+    total = nx * ny * nz
+    pad = idx >= total
+    iz, iy, ix = idx % nz, (idx // nz) % ny, idx // (nz * ny)
+    idx = jnp.where(pad, total, jnp.where(flip, (ix * ny + (ny - 1 - iy)) * nz + iz, idx))
+    f = feat.astype(jnp.float32)
+    f = f * jnp.where(flip, jnp.asarray([1.0, -1.0, 1.0, 1.0, 1.0]), 1.0)[None, :]
+    vox = jnp.concatenate([f[:, :4], jnp.ones_like(f[:, :1]), f[:, 4:5]], axis=-1)
+    vox = jnp.where(pad[:, None], 0.0, vox)
+    dense = jnp.zeros((total + 1, config.num_voxel_features), jnp.float32).at[idx].set(vox)[:total]
+    return dense.reshape(nx, ny, nz * config.num_voxel_features)
+
+
+def flip_boxes(gt: jax.Array, flip: jax.Array) -> jax.Array:
+    """(G, 7) boxes mirrored left-right (y → −y, θ → −θ) where ``flip`` (() bool)."""
+    return jnp.where(flip, gt * jnp.asarray([1.0, -1.0, 1.0, 1.0, 1.0, 1.0, -1.0], gt.dtype)[None, :], gt)
+
+
+@functools.lru_cache(maxsize=4)
+def _sparse_fn(lidar, model_config, max_voxels):
+    return jax.jit(jax.vmap(lambda k: _sparse_sample(k, lidar, model_config, max_voxels)))
+
+
+def build_cache(cfg: TrainConfig, keys, chunk: int = 32, log=print) -> dict:
+    """Generate the training set once (sparse voxels + boxes), as numpy arrays.
+
+    Args:
+        cfg: training settings (lidar, model range).
+        keys: (N, 2) sample keys (the training split of :func:`split_keys`).
+        chunk: scans per jitted call.
+        log: printer of one-line messages.
+
+    Returns:
+        dict with idx (N, K) int32, feat (N, K, 5) float16, count (N,),
+        gt (N, G, 7) float32, labelled / ignored (N, G) bool; K = the largest
+        voxel count in the set (rounded up to 256).
+    """
+    mc = cfg.model_config
+    nx, ny, nz = mc.grid_shape
+    max_vox = max(nx * ny * nz // 4, 256)
+    fn = _sparse_fn(cfg.lidar, mc, max_vox)
+    n = keys.shape[0]
+    chunk = max(min(chunk, n), 1)
+    parts = []
+    t = time.time()
+    for s in range(0, n, chunk):
+        ks = keys[s : s + chunk]
+        if ks.shape[0] < chunk:  # keep one compiled shape
+            ks = jnp.concatenate([ks, jnp.tile(ks[:1], (chunk - ks.shape[0], 1))])
+        out = jax.device_get(fn(ks))
+        m = min(chunk, n - s)
+        parts.append(tuple(np.asarray(a[:m]) for a in out))
+        if (s // chunk) % 50 == 0:
+            log(f"cache: {s + m}/{n} scans, {time.time() - t:.0f} s")
+    idx, feat, count, gt, lab, ign = (np.concatenate(a) for a in zip(*parts))
+    if int(count.max()) > max_vox:
+        raise ValueError(f"a scan has {int(count.max())} occupied voxels, more than the cache's {max_vox}")
+    k = int(min(max_vox, 256 * math.ceil(max(int(count.max()), 1) / 256)))
+    return {"idx": idx[:, :k], "feat": feat[:, :k], "count": count, "gt": gt.astype(np.float32),
+            "labelled": lab.astype(bool), "ignored": ign.astype(bool)}
+
+
+def _cache_meta(cfg: TrainConfig) -> str:
+    return json.dumps({"num_train": cfg.num_train, "seed": cfg.seed, "lidar": [cfg.lidar_channels,
+                       cfg.lidar_points_per_ring], "model": cfg.model_config.to_dict(),
+                       "num_cars": data.NUM_CARS}, sort_keys=True, default=float)
+
+
+def load_or_build_cache(cfg: TrainConfig, out_dir: str, keys, log=print) -> dict:
+    """The cached training set of ``cfg`` from ``out_dir/dataset.npz``, built (and saved) if absent or stale."""
+    path = os.path.join(out_dir, CACHE_FILE)
+    meta = _cache_meta(cfg)
+    if os.path.exists(path):
+        with np.load(path) as z:
+            if str(z["meta"]) == meta:
+                log(f"cache: loaded {path}")
+                return {k: z[k] for k in z.files if k != "meta"}
+        log(f"cache: {path} belongs to other settings, rebuilding")
+    t = time.time()
+    ds = build_cache(cfg, keys, log=log)
+    log(f"cache: {keys.shape[0]} scans in {time.time() - t:.0f} s, K = {ds['idx'].shape[1]} voxels")
+    os.makedirs(out_dir, exist_ok=True)
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, meta=np.asarray(meta), **ds)
+    os.replace(tmp, path)
+    return ds
+
+
+def _crop_offsets(key, gt, lab, model_config, crop, focus):
+    """() int32 even offsets (ox, oy) of one sample's crop window (see ``TrainConfig.crop_focus``)."""
+    nx, ny, _ = model_config.grid_shape
+    cx, cy = crop
+    k_u, k_f, k_c, k_j = jax.random.split(key, 4)
+    ox = 2 * jax.random.randint(k_u, (), 0, (nx - cx) // 2 + 1)
+    oy = 2 * jax.random.randint(jax.random.fold_in(k_u, 1), (), 0, (ny - cy) // 2 + 1)
+    if focus <= 0.0:
+        return ox, oy
+    car = jax.random.categorical(k_c, jnp.where(lab, 0.0, -jnp.inf))
+    vx, vy, _ = model_config.voxel_size
+    jit_ = jax.random.uniform(k_j, (2,), minval=-0.25, maxval=0.25) * jnp.asarray([cx, cy], jnp.float32)
+    fx = (gt[car, 0] - model_config.x_range[0]) / vx - cx / 2 + jit_[0]
+    fy = (gt[car, 1] - model_config.y_range[0]) / vy - cy / 2 + jit_[1]
+    fx = jnp.clip(2 * jnp.round(fx / 2), 0, nx - cx).astype(jnp.int32)
+    fy = jnp.clip(2 * jnp.round(fy / 2), 0, ny - cy).astype(jnp.int32)
+    use = (jax.random.uniform(k_f) < focus) & jnp.any(lab)
+    return jnp.where(use, fx, ox), jnp.where(use, fy, oy)
+
+
+def _cached_batch(key, idx, feat, gt, lab, ign, model_config, crop, flip, focus=0.0):
+    """Batch of a cached set (inside jit): densify, mirror, assign, crop (one window per sample)."""
+    b = idx.shape[0]
+    k_flip, k_crop = jax.random.split(key)
+    flips = jax.random.bernoulli(k_flip, 0.5, (b,)) if flip else jnp.zeros((b,), bool)
+    bev = jax.vmap(lambda i, f, fl: dense_bev(i, f, fl, model_config))(idx, feat, flips)
+    gt = jax.vmap(flip_boxes)(gt, flips)
+    targets = jax.vmap(lambda g, l, i: assign_targets(g, l, i, model_config))(gt, lab, ign)
+    if crop is None:
+        return bev, targets
+    nx, ny, _ = model_config.grid_shape
+    a = model_config.num_anchors_per_cell
+    cx, cy = crop
+    ox, oy = jax.vmap(lambda k, g, l: _crop_offsets(k, g, l, model_config, crop, focus))(
+        jax.random.split(k_crop, b), gt, lab)
+
+    def cut_one(x, t, i, j):
+        x = jax.lax.dynamic_slice(x, (i, j, 0), (cx, cy, x.shape[-1]))
+        out = []
+        for u in t:
+            u = u.reshape(nx, ny, a, *u.shape[1:])
+            u = jax.lax.dynamic_slice(u, (i, j) + (0,) * (u.ndim - 2), (cx, cy) + u.shape[2:])
+            out.append(u.reshape(cx * cy * a, *u.shape[3:]))
+        return x, tuple(out)
+
+    return jax.vmap(cut_one)(bev, targets, ox, oy)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_data_step(key):
+    model_config, lidar, weight_decay, lr, crop, flip, focus = key
+    cfg = TrainConfig(model_override=model_config, lidar_channels=lidar.channels,
+                      lidar_points_per_ring=lidar.points_per_ring, weight_decay=weight_decay, lr=lr, crop=crop)
+    optimizer = make_optimizer(cfg)
+    net = second.SecondNet(model_config)
+
+    @jax.jit
+    def step(params, opt_state, key, idx, feat, gt, lab, ign):
+        bev, targets = _cached_batch(key, idx, feat, gt, lab, ign, model_config, crop, flip, focus)
+
+        def loss_fn(p):
+            return detection_loss(net.apply(p, bev), targets)
+
+        (loss, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss, parts
+
+    return optimizer, step
+
+
+def make_cached_train_step(cfg: TrainConfig):
+    """(optimizer, jitted step(params, opt_state, key, idx (B, K), feat (B, K, 5), gt (B, G, 7),
+    labelled (B, G), ignored (B, G)) -> (params, opt_state, loss, parts)) on a cached set."""
+    return _cached_data_step((cfg.model_config, cfg.lidar, cfg.weight_decay, cfg.lr, cfg.crop, cfg.flip,
+                              float(cfg.crop_focus)))
+
+
 # ---------------------------------------------------------------- checkpoint
 
 
@@ -536,7 +761,10 @@ def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = 
     model_config = cfg.model_config
     key = jax.random.PRNGKey(cfg.seed)
     params = second.init_params(jax.random.fold_in(key, 0), model_config)
-    optimizer, step_fn = make_train_step(cfg)
+    if cfg.cache:
+        optimizer, cached_step_fn = make_cached_train_step(cfg)
+    else:
+        optimizer, step_fn = make_train_step(cfg)
     opt_state = optimizer.init(params)
     state = {"params": params, "opt_state": opt_state, "step": 0,
              "history": {"train_loss": [], "val_loss": [], "epoch_time": []}}
@@ -547,6 +775,13 @@ def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = 
             log(f"resumed from step {int(state['step'])}")
     train_keys, val_keys = split_keys(cfg)
     val_fn = make_eval_loss(cfg)
+    cache_time = 0.0
+    if cfg.cache:
+        t_c = time.time()
+        ds = load_or_build_cache(cfg, out_dir, train_keys, log)
+        ds_fields = [ds[k] for k in ("idx", "feat", "gt", "labelled", "ignored")]
+        cache_time = time.time() - t_c
+        aug_key = jax.random.fold_in(key, 2000)
     spe = cfg.steps_per_epoch
     total = cfg.epochs * spe
     t0 = time.time()
@@ -573,7 +808,11 @@ def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = 
                 if progress >= 1.0:
                     break
             opt_state = _set_lr(opt_state, onecycle_lr(progress, cfg.lr))
-            params, opt_state, loss, parts = step_fn(params, opt_state, train_keys[idx])
+            if cfg.cache:
+                params, opt_state, loss, parts = cached_step_fn(
+                    params, opt_state, jax.random.fold_in(aug_key, step), *(a[idx] for a in ds_fields))
+            else:
+                params, opt_state, loss, parts = step_fn(params, opt_state, train_keys[idx])
             hist["train_loss"].append(float(loss))
             step += 1
             bar.update(1)
@@ -612,6 +851,8 @@ def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = 
         "val_loss": hist["val_loss"][-1] if hist["val_loss"] else None,
         "train_time_s_this_run": time.time() - t0,
         "train_time_s_total": float(np.sum(hist["epoch_time"])),
+        "cache_time_s_this_run": cache_time,
+        "samples_seen": step * cfg.batch_size,
         "machine": f"{platform.node()} {platform.machine()} jax {jax.__version__} {jax.devices()[0].device_kind}",
     }
     second.save_weights(os.path.join(out_dir, "weights"), params, model_config, record)
@@ -648,6 +889,11 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--crop", type=int, nargs=2, default=None, metavar=("CX", "CY"),
                    help="train on random CX × CY-cell BEV windows (cheaper steps on a CPU)")
+    p.add_argument("--cache", action="store_true",
+                   help="generate the training scans once (sparse voxels, OUT/dataset.npz) and reuse them every epoch")
+    p.add_argument("--flip", action="store_true", help="with --cache: random left-right mirror augmentation")
+    p.add_argument("--crop-focus", type=float, default=0.0, metavar="P",
+                   help="with --cache and --crop: probability that a crop window is centred on a labelled car")
     p.add_argument("--out", default="runs/detector", help="output folder (checkpoints, loss.png, weights)")
     p.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint")
     p.add_argument("--time-limit", type=float, default=None, help="interrupt after this many seconds (resumable)")
@@ -664,7 +910,8 @@ def main(argv=None) -> int:
         return _eval_only(args.eval_only, args.eval_scans)
     cfg = TrainConfig(model=args.model, num_train=args.num_train, num_val=args.num_val, epochs=args.epochs,
                       batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                      crop=tuple(args.crop) if args.crop else None)
+                      crop=tuple(args.crop) if args.crop else None, cache=args.cache, flip=args.flip,
+                      crop_focus=args.crop_focus)
     out = train(cfg, args.out, resume=not args.no_resume, progress=not args.no_progress,
                 time_limit_s=args.time_limit, time_budget_s=args.time_budget)
     record = out["record"]

@@ -160,3 +160,91 @@ def test_cli_help(capsys):
         T.main(["--help"])
     assert e.value.code == 0
     assert "--num-train" in capsys.readouterr().out
+
+
+def _cached_cfg(epochs, **kw):
+    return T.TrainConfig(num_train=2, num_val=0, epochs=epochs, batch_size=2, lr=3e-3, lidar_channels=32,
+                         lidar_points_per_ring=512, model_override=TINY, cache=True, **kw)
+
+
+def test_cache_matches_voxelize_and_flip_mirrors():
+    cfg = _cached_cfg(1, flip=True)
+    keys, _ = T.split_keys(cfg)
+    ds = T.build_cache(cfg, keys, chunk=2, log=lambda *a: None)
+    k = ds["idx"].shape[1]
+    chex.assert_shape(ds["idx"], (2, k))
+    chex.assert_shape(ds["feat"], (2, k, 5))
+    chex.assert_shape(ds["gt"], (2, D.NUM_CARS, 7))
+    assert k % 256 == 0 and k >= ds["count"].max() > 0
+    pts, valid, gt, lab, ign, _ = jax.jit(lambda kk: D.make_sample(kk, cfg.lidar, TINY))(keys[0])
+    np.testing.assert_array_equal(ds["gt"][0], np.asarray(gt))
+    np.testing.assert_array_equal(ds["labelled"][0], np.asarray(lab))
+    dense = jax.jit(lambda i, f, fl: T.dense_bev(i, f, fl, TINY))
+    got = dense(ds["idx"][0], ds["feat"][0], jnp.asarray(False))
+    ref = second.voxelize(pts, valid, TINY)
+    chex.assert_shape(got, ref.shape)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), atol=5e-3)  # float16 storage
+    # mirrored: the scan with y → −y voxelised directly (points exactly on a cell edge may move: tiny fraction)
+    got_f = np.asarray(dense(ds["idx"][0], ds["feat"][0], jnp.asarray(True)))
+    ref_f = np.asarray(second.voxelize(pts * jnp.asarray([1.0, -1.0, 1.0, 1.0])[None, :], valid, TINY))
+    bad = np.abs(got_f - ref_f) > 5e-3
+    assert np.mean(bad) < 1e-3, np.mean(bad)
+    assert np.abs(ref_f).sum() > 0
+    # mirrored boxes: footprint vertices are the mirror images of the original ones
+    fb = T.flip_boxes(jnp.asarray(ds["gt"][0]), jnp.asarray(True))
+    chex.assert_shape(fb, (D.NUM_CARS, 7))
+    to_box = lambda a: second._to_box(a)  # noqa: E731
+    v0 = np.asarray(jax.vmap(geometry.box_vertices)(to_box(jnp.asarray(ds["gt"][0]))))
+    v1 = np.asarray(jax.vmap(geometry.box_vertices)(to_box(fb)))
+    for a, b in zip(v0[:, :, :2], v1[:, :, :2]):
+        pa, pb = shapely.Polygon(a * np.array([1.0, -1.0])), shapely.Polygon(b)
+        assert pa.symmetric_difference(pb).area < 1e-3 * pa.area
+    np.testing.assert_array_equal(np.asarray(T.flip_boxes(fb, jnp.asarray(False))), np.asarray(fb))
+
+
+@pytest.mark.timeout(300)
+def test_cached_training_matches_on_the_fly_and_reuses_cache(tmp_path):
+    steps = 12
+    ref = T.train(_tiny_cfg(steps), str(tmp_path / "fly"), progress=False, log=lambda *a: None)
+    msgs = []
+    out = T.train(_cached_cfg(steps), str(tmp_path / "cached"), progress=False, log=msgs.append)
+    assert (tmp_path / "cached" / T.CACHE_FILE).exists()
+    assert not any("loaded" in m for m in msgs)
+    # same samples in the same order (no crop, no flip): the loss curve is the on-the-fly one up to float16 input
+    np.testing.assert_allclose(out["history"]["train_loss"], ref["history"]["train_loss"], rtol=2e-2)
+    assert out["record"]["samples_seen"] == steps * 2
+    # a resumed run reads the stored set instead of scanning again
+    msgs2 = []
+    T.train(_cached_cfg(steps + 2), str(tmp_path / "cached"), progress=False, log=msgs2.append)
+    assert any("cache: loaded" in m for m in msgs2) and any("resumed from step 12" in m for m in msgs2)
+    with pytest.raises(ValueError, match="flip"):
+        T.TrainConfig(flip=True)
+
+
+def test_crop_focus_windows_contain_a_labelled_car():
+    nx, ny, _ = TINY.grid_shape  # 64 × 32 cells
+    crop = (16, 16)
+    rng = np.random.default_rng(3)
+    n = 256
+    gt = np.zeros((n, D.NUM_CARS, 7), np.float32)
+    gt[..., 0] = rng.uniform(0.0, 25.6, (n, D.NUM_CARS))
+    gt[..., 1] = rng.uniform(-6.4, 6.4, (n, D.NUM_CARS))
+    lab = rng.uniform(size=(n, D.NUM_CARS)) < 0.2
+    lab[:8] = False  # no labelled car: uniform window
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    for focus in (1.0, 0.0):
+        off = jax.jit(jax.vmap(lambda k, g, l: T._crop_offsets(k, g, l, TINY, crop, focus)))
+        ox, oy = (np.asarray(a) for a in off(keys, jnp.asarray(gt), jnp.asarray(lab)))
+        chex.assert_shape([ox, oy], (n,))
+        assert np.all(ox % 2 == 0) and np.all(oy % 2 == 0)
+        assert np.all((ox >= 0) & (ox <= nx - crop[0]) & (oy >= 0) & (oy <= ny - crop[1]))
+        ix, iy = np.floor(gt[..., 0] / 0.4), np.floor((gt[..., 1] + 6.4) / 0.4)
+        inside = ((ix >= ox[:, None]) & (ix < ox[:, None] + crop[0]) & (iy >= oy[:, None])
+                  & (iy < oy[:, None] + crop[1]) & lab)
+        hit = inside.any(axis=1)[lab.any(axis=1)]
+        if focus == 1.0:
+            assert hit.all()
+        else:
+            assert 0.2 < hit.mean() < 0.95  # uniform windows miss the cars often
+    with pytest.raises(ValueError, match="crop_focus"):
+        T.TrainConfig(crop_focus=0.5, cache=True)
