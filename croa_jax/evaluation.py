@@ -843,6 +843,7 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
             seen_through = perception.contradicted(cand, sensor, free_pts, free_valid, tcfg)
             seen_through = jnp.concatenate([seen_through, jnp.ones((d_scores.shape[0] - n_cand,), bool)])
             usable = (d_valid & (d_scores >= tcfg.score_threshold) & ~perception.overlaps_ego(world, ego_now)
+                      & ~perception.behind_ego(world, ego_now, tcfg.behind_margin)
                       & perception.plausible_size(d_boxes, tcfg) & ~seen_through)
             track = perception.predict_track(carry.track, jnp.where(carry.tick > 0, cfg.tick_dt, 0.0), tcfg)
             track, t_index = perception.update_track(track, world.center[:, :2], usable, tcfg, d_scores)
@@ -850,6 +851,7 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
             memory, _ = perception.carve_memory(carry.memory, pose, sensor, free_pts, free_valid, tcfg)
             memory = perception.update_memory(memory, world, usable & not_target, d_scores, t, tcfg)
             memory = perception.forget_under_ego(memory, ego_now)
+            memory = perception.forget_behind_ego(memory, ego_now, tcfg.behind_margin)
             obstacles, conf_mask = perception.planner_obstacles(memory, pose, tcfg)
             confirmed = jnp.sum(conf_mask, dtype=jnp.int32)
         obs = Observation(ego=pose, obstacles=obstacles, target_mean=track.mean, target_cov=track.cov,

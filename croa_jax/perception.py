@@ -26,8 +26,9 @@ turns that list into what the planner needs (paper Sec. II: the detector output
   the ``max_candidates`` best of its frame, has a plausible car size
   (:func:`plausible_size`, ``min_size ≤ (l, w, h) ≤ max_size``), is not
   centred on the ego's footprint (:func:`overlaps_ego`: nothing but the ego
-  can be where the ego is; a box that only touches the ego is kept) and is
-  not contradicted by the scan's free space (below).
+  can be where the ego is; a box that only touches the ego is kept), is not
+  wholly behind the ego (:func:`behind_ego`) and is not contradicted by the
+  scan's free space (below).
 * **Free space** (:func:`free_space_counts`, :func:`contradicted`): a lidar
   ray that returned a point at range ``L`` proves the space along it empty up
   to the point; we use the segment from the sensor to ``free_margin`` metres
@@ -47,8 +48,11 @@ turns that list into what the planner needs (paper Sec. II: the detector output
   roof going up cannot cross a car's core) for cost.
 * **Obstacle memory** (:class:`ObstacleMemory`): a fixed number of slots (the
   planner needs a fixed-size obstacle set). Every scan first frees the
-  occupied slots it contradicts (:func:`carve_memory`) and the slots whose
-  centre the ego's footprint covers (:func:`forget_under_ego`). Then each screened
+  occupied slots it contradicts (:func:`carve_memory`), the slots whose
+  centre the ego's footprint covers (:func:`forget_under_ego`) and the slots
+  wholly behind the ego (:func:`forget_behind_ego`: the ego never reverses,
+  so a passed car needs no slot; otherwise passed cars and persistent
+  phantoms could fill every slot and a car ahead would find none). Then each screened
   non-target detection (taken in descending score order) updates the nearest
   occupied slot whose centre is within ``match_radius`` *and* which contains
   the detection's centre in its footprint or whose centre lies in the
@@ -86,7 +90,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from croa_jax.geometry import point_in_box, rotation
+from croa_jax.geometry import box_vertices, point_in_box, rotation, to_box_frame
 from croa_jax.types import Box
 
 # Placeholder for an empty / unconfirmed obstacle slot: a 0.1 m cube this far
@@ -124,6 +128,11 @@ class TrackerConfig:
         max_candidates: only the ``max_candidates`` highest-scored detections of a
             frame are used (the detector returns them sorted by score); this bounds
             the cost of the free-space test.
+        behind_margin: a box whose whole footprint lies this far (m) behind the
+            ego's rear bumper is out of the planner's reach (the ego never
+            reverses and its heading is bounded): such detections are ignored
+            and such slots freed (:func:`behind_ego`), so passed cars do not
+            hold the slots that the cars ahead need.
     """
 
     meas_std: float = 0.3
@@ -142,6 +151,7 @@ class TrackerConfig:
     free_min_rays: int = 3
     free_ray_stride: int = 4
     max_candidates: int = 10
+    behind_margin: float = 2.0
 
     def __post_init__(self):
         for name in ("meas_std", "max_var", "gate_chi2", "gate_radius", "match_radius"):
@@ -165,6 +175,8 @@ class TrackerConfig:
             raise ValueError(f"TrackerConfig.free_core must lie in (0, 1], got {self.free_core}")
         if not (np.isfinite(self.free_margin) and self.free_margin >= 0):
             raise ValueError(f"TrackerConfig.free_margin must be finite and >= 0, got {self.free_margin}")
+        if not (self.behind_margin >= 0):  # +inf: never forget a passed car
+            raise ValueError(f"TrackerConfig.behind_margin must be >= 0 (inf: off), got {self.behind_margin}")
 
 
 @struct.dataclass
@@ -612,6 +624,31 @@ def overlaps_ego(boxes: Box, ego_box: Box) -> jax.Array:
         ego_box: the ego body at the current pose (no leading dimension).
     """
     return jax.vmap(lambda c: point_in_box(c, ego_box))(boxes.center[..., :2])
+
+
+def behind_ego(boxes: Box, ego_box: Box, margin) -> jax.Array:
+    """(D,) bool: boxes whose every footprint corner lies more than ``margin`` behind the ego's rear bumper.
+
+    In the ego frame (x forward) a corner ``q`` is behind when
+    ``q_x < −L/2 − margin`` (``L`` the ego length).
+
+    Args:
+        boxes: Box with leading D (world frame).
+        ego_box: the ego body at the current pose (no leading dimension).
+        margin: () metres (≥ 0; +inf: nothing is behind).
+    """
+    def one(box):
+        corners = jax.vmap(lambda c: to_box_frame(c, ego_box))(box_vertices(box))  # (4, 2) in the ego frame
+        return jnp.all(corners[:, 0] < -0.5 * ego_box.size[0] - margin)
+
+    return jax.vmap(one)(boxes)
+
+
+def forget_behind_ego(memory: ObstacleMemory, ego_box: Box, margin) -> ObstacleMemory:
+    """Free the slots whose box lies wholly behind the ego (:func:`behind_ego`): passed cars."""
+    gone = behind_ego(memory.boxes, ego_box, margin) & (memory.hits > 0)
+    return memory.replace(hits=jnp.where(gone, 0, memory.hits),
+                          last_seen=jnp.where(gone, -jnp.inf, memory.last_seen))
 
 
 def forget_under_ego(memory: ObstacleMemory, ego_box: Box) -> ObstacleMemory:

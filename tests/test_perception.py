@@ -451,3 +451,47 @@ def test_scan_carves_a_stale_box_in_the_path_and_keeps_real_and_hidden_ones():
     for k, (ref, amb) in enumerate(counts):
         assert abs(int(got[k]) - ref) <= amb, (k, got[k], ref, amb)
     assert got[4] >= CFG.free_min_rays and got[5] >= CFG.free_min_rays and got[:4].max() < CFG.free_min_rays
+
+
+def test_passed_cars_are_forgotten_so_a_car_ahead_gets_a_slot():
+    from croa_jax.geometry import ego_box
+    from croa_jax.types import VehicleParams
+
+    veh = VehicleParams()
+    rng = np.random.default_rng(5)
+    pose = jnp.array([30.0, -1.0, 0.3])
+    ego = ego_box(pose, veh)
+    xy = rng.uniform([10.0, -8.0], [45.0, 8.0], size=(64, 2))
+    yaw = rng.uniform(-np.pi, np.pi, size=64)
+    boxes = Box(center=jnp.asarray(np.c_[xy, np.full(64, 0.95)], jnp.float32),
+                size=jnp.asarray(np.tile([5.1, 2.0, 1.9], (64, 1)), jnp.float32), yaw=jnp.asarray(yaw, jnp.float32))
+    fn = jax.jit(lambda b, e: perception.behind_ego(b, e, CFG.behind_margin))
+    behind = np.asarray(fn(boxes, ego))
+    chex.assert_shape(behind, (64,))
+    # brute force: every corner's coordinate along the ego heading, measured from the ego centre
+    c, s = np.cos(yaw), np.sin(yaw)
+    corners = xy[:, None, :] + np.stack([np.stack([c * dx - s * dy, s * dx + c * dy], -1)
+                                         for dx, dy in ((2.55, 1.0), (-2.55, 1.0), (-2.55, -1.0), (2.55, -1.0))], 1)
+    along = (corners - np.asarray(pose[:2])) @ np.array([np.cos(0.3), np.sin(0.3)])
+    ref = np.all(along < -0.5 * veh.length - CFG.behind_margin, axis=1)
+    np.testing.assert_array_equal(behind, ref)
+    assert 0 < ref.sum() < 64
+    # three slots, all confirmed by passed cars; after the ego has passed them a car ahead finds a slot
+    mem = perception.init_memory(3)
+    passed = _boxes([[5.0, 0.0], [12.0, 3.0], [18.0, -3.0]])
+    for t in range(3):
+        mem = perception.update_memory(mem, passed, jnp.ones(3, bool), jnp.array([0.9, 0.8, 0.7]), jnp.float32(t),
+                                       CFG)
+    ahead = _boxes([[45.0, -4.0]])
+    full = perception.update_memory(mem, ahead, jnp.ones(1, bool), jnp.array([0.9]), jnp.float32(3), CFG)
+    assert not np.any(np.isclose(np.asarray(full.boxes.center[:, 0]), 45.0))  # dropped: every slot confirmed
+    freed = jax.jit(lambda m, e: perception.forget_behind_ego(m, e, CFG.behind_margin))(mem, ego)
+    np.testing.assert_array_equal(np.asarray(freed.hits), [0, 0, 0])
+    taken = perception.update_memory(freed, ahead, jnp.ones(1, bool), jnp.array([0.9]), jnp.float32(3), CFG)
+    np.testing.assert_allclose(np.asarray(taken.boxes.center[0, :2]), [45.0, -4.0])
+    # a car beside the ego is not behind it; margin inf turns the rule off
+    beside = _boxes([[30.0, 2.5]])
+    assert not bool(perception.behind_ego(beside, ego, CFG.behind_margin)[0])
+    assert not np.any(np.asarray(perception.behind_ego(passed, ego, np.inf)))
+    with pytest.raises(ValueError, match="behind_margin"):
+        TrackerConfig(behind_margin=-1.0)
