@@ -1,6 +1,7 @@
 """Planner step latency and batched throughput (issue 4 benchmark).
 
-Run: ``python benchmarks/bench_planner.py [--batches 1,64,1024] [--methods croa,rda,ompc,pf] [--repeats 5]``.
+Run: ``python benchmarks/bench_planner.py [--batches 1,64,1024] [--methods croa,rda,ompc,pf] [--repeats 5]
+[--qp-batching auto|vmap|sequential] [--sparse-rows K]`` (``--methods ""`` skips the single-step part).
 
 Prints one JSON line per measurement ``{name, machine, value, unit, reference,
 reference_value, ratio, goal, met}``:
@@ -19,11 +20,14 @@ reference_value, ratio, goal, met}``:
 * ``planner_throughput/<method>/B=<B>``: scenario-steps per second of
   ``jit(vmap(step))`` over B scenarios (jittered multilane); goal for CROA at
   B = 1024: a batch in well under a second, i.e. ≥ 1024 scenario-steps/s.
+  The entry also records the mean / max ADMM iterations per scenario-step and
+  the ADMM batching and sparsity used (``--qp-batching``, ``--sparse-rows``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -92,11 +96,22 @@ def main(argv=None):
     ap.add_argument("--methods", default="croa,rda,ompc,pf")
     ap.add_argument("--throughput-methods", default="croa,rda,pf")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--qp-batching", default="", choices=["", "auto", "vmap", "sequential"],
+                    help="override ADMMSettings.batching of the planner's QPs (default: the planner's, 'auto')")
+    ap.add_argument("--sparse-rows", type=int, default=None,
+                    help="override ADMMSettings.sparse_row_nnz (0: dense A products; 6 bounds the planner QP's rows)")
     args = ap.parse_args(argv)
     machine = common.machine_label()
     cfg = planner.PlannerConfig()
+    admm = cfg.admm
+    if args.qp_batching:
+        admm = dataclasses.replace(admm, batching=args.qp_batching)
+    if args.sparse_rows is not None:
+        admm = dataclasses.replace(admm, sparse_row_nnz=args.sparse_rows)
+    cfg = dataclasses.replace(cfg, admm=admm)
+    variant = {"qp_batching": admm.batching, "sparse_row_nnz": admm.sparse_row_nnz}
     sc = scenarios.multilane_nominal()
-    for name in args.methods.split(","):
+    for name in [m for m in args.methods.split(",") if m]:
         pl, state, obs = _warm_state(name, sc, cfg)
         timing = common.time_call(jax.jit(pl.step), state, obs, repeats=args.repeats, min_time_s=1.0)
         ref_name, ref_val = None, None
@@ -112,7 +127,7 @@ def main(argv=None):
             common.emit(common.make_entry("planner_step_non_qp_ms/croa", 1e3 * part.median_s, "ms", machine=machine,
                                           step_ms=1e3 * timing.median_s, outer_iterations=cfg.outer_iterations))
     gen = scenarios.get_scenario("multilane")
-    for name in args.throughput_methods.split(","):
+    for name in [m for m in args.throughput_methods.split(",") if m]:
         pl = planner.get_planner(name)
         _, state1, obs1 = _warm_state(name, sc, cfg, steps=1)
         for B in (int(b) for b in args.batches.split(",")):
@@ -121,10 +136,13 @@ def main(argv=None):
             obs = jax.vmap(lambda s: planner.oracle_observation(s, s.ego))(batch)
             fn = jax.jit(jax.vmap(pl.step))
             timing = common.time_call(fn, states, obs, repeats=max(2, args.repeats // 2))
+            info = fn(states, obs)[2]
             goal = ">= 1024 scenario-steps/s" if (name == "croa" and B == 1024) else None
             common.emit(common.make_entry(f"planner_throughput/{name}/B={B}", B / timing.median_s, "scenario-steps/s",
                                           goal=goal, met="auto" if goal else None, machine=machine,
-                                          batch_time_s=timing.median_s, compile_s=timing.compile_s))
+                                          batch_time_s=timing.median_s, compile_s=timing.compile_s,
+                                          qp_iterations_mean=float(np.mean(np.asarray(info.qp_iterations))),
+                                          qp_iterations_max=int(np.max(np.asarray(info.qp_iterations))), **variant))
 
 
 if __name__ == "__main__":

@@ -160,6 +160,17 @@ class ADMMSettings:
             matrices stay in cache. ``"auto"``: ``"sequential"`` on the CPU
             backend, ``"vmap"`` elsewhere (resolved at trace time). Results
             per problem are the same either way (to float rounding).
+        sparse_row_nnz: ``0`` (default): the iteration's products with the
+            scaled ``Â`` and ``Âᵀ`` are dense mat-vecs. ``k > 0``: ``Â`` is
+            also stored row-compressed with ``k`` entries per row (ELLPACK:
+            the ``k`` largest ``|Â_ij|`` of row i and their columns, taken once
+            per solve), and every product with ``Â`` / ``Âᵀ`` inside the ADMM
+            loop is a gather / a segment sum over those ``m·k`` entries. Exact
+            only if no row of ``A`` has more than ``k`` non-zeros: a concrete
+            ``A`` with more raises ``ValueError``; for a traced ``A`` the
+            caller must guarantee it (e.g. by the QP's structure). Worth it
+            for sparse QPs whose dense ``A`` dominates the memory traffic (the
+            planner's A is ~3 % non-zero, ≤ 6 per row).
     """
 
     eps_abs: float = 1e-5
@@ -183,6 +194,7 @@ class ADMMSettings:
     differentiation: str = "implicit"
     linear_solver: str = "auto"
     batching: str = "vmap"
+    sparse_row_nnz: int = 0
 
     def __post_init__(self):
         if self.batching not in ("vmap", "sequential", "auto"):
@@ -215,6 +227,8 @@ class ADMMSettings:
             raise ValueError(f"polish_refine_iter must be an integer ≥ 0, got {self.polish_refine_iter}")
         if not self.adaptive_rho_tolerance >= 1:
             raise ValueError(f"adaptive_rho_tolerance must be ≥ 1, got {self.adaptive_rho_tolerance}")
+        if int(self.sparse_row_nnz) != self.sparse_row_nnz or self.sparse_row_nnz < 0:
+            raise ValueError(f"sparse_row_nnz must be an integer ≥ 0, got {self.sparse_row_nnz}")
         if self.differentiation not in ("implicit", "unroll"):
             raise ValueError(f"differentiation must be 'implicit' or 'unroll', got {self.differentiation!r}")
 
@@ -307,6 +321,8 @@ class _Scaled(NamedTuple):
     rho_w: jax.Array  # (m,) per-row ρ weight (1 ineq, eq_scale eq, tiny free)
     M: jax.Array  # (n, n) Âᵀ diag(rho_w) Â
     AT: jax.Array  # (n, m) Âᵀ, materialised once (XLA:CPU otherwise transposes Â in every iteration)
+    ell_vals: Optional[jax.Array] = None  # (m, k) row-compressed Â (settings.sparse_row_nnz = k > 0)
+    ell_cols: Optional[jax.Array] = None  # (m, k) int32 their column indices
 
 
 class _State(NamedTuple):
@@ -377,6 +393,16 @@ def validate_qp(P, q, A, l, u, *, psd_tol: float = 1e-9) -> None:
             )
 
 
+def _validate_sparsity(A, settings: ADMMSettings) -> None:
+    """``ValueError`` if a concrete ``A`` has a row with more than ``settings.sparse_row_nnz`` non-zeros."""
+    k = int(settings.sparse_row_nnz)
+    if k == 0 or _is_traced(A):
+        return
+    nnz = np.count_nonzero(np.asarray(A), axis=-1)
+    if nnz.size and nnz.max() > k:
+        raise ValueError(f"A has a row with {int(nnz.max())} non-zeros, more than sparse_row_nnz = {k}")
+
+
 # ----------------------------------------------------------------------------
 # Scaling
 # ----------------------------------------------------------------------------
@@ -434,7 +460,29 @@ def _scale(P, q, A, l, u, settings: ADMMSettings) -> _Scaled:
     rho_w = jnp.where(free, settings.rho_min / settings.rho, jnp.where(eq, eq_scale, 1.0)).astype(dtype)
     M = As.T @ (rho_w[:, None] * As)
     AT = lax.optimization_barrier(As.T)
-    return _Scaled(P=Ps, q=qs, A=As, l=ls, u=us, D=D, E=E, c=c, rho_w=rho_w, M=M, AT=AT)
+    ell_vals = ell_cols = None
+    k = int(settings.sparse_row_nnz)
+    if k > 0 and m > 0 and n > 0:
+        k = min(k, n)
+        _, ell_cols = lax.top_k(jnp.abs(As), k)
+        ell_vals = jnp.take_along_axis(As, ell_cols, axis=1)
+        ell_cols = ell_cols.astype(jnp.int32)
+    return _Scaled(P=Ps, q=qs, A=As, l=ls, u=us, D=D, E=E, c=c, rho_w=rho_w, M=M, AT=AT, ell_vals=ell_vals, ell_cols=ell_cols)
+
+
+def _A_mul(sc: _Scaled, x):
+    """Â x (m,) for x (n,): dense, or a gather over the row-compressed entries."""
+    if sc.ell_vals is None:
+        return sc.A @ x
+    return jnp.sum(sc.ell_vals * x[sc.ell_cols], axis=1)
+
+
+def _AT_mul(sc: _Scaled, y):
+    """Âᵀ y (n,) for y (m,): dense, or a segment sum over the row-compressed entries."""
+    if sc.ell_vals is None:
+        return sc.AT @ y
+    n = sc.q.shape[0]
+    return jax.ops.segment_sum((sc.ell_vals * y[:, None]).reshape(-1), sc.ell_cols.reshape(-1), num_segments=n)
 
 
 # ----------------------------------------------------------------------------
@@ -541,7 +589,7 @@ def _admm_step(sc: _Scaled, L, rho_vec, sigma, alpha, x, z, y, linear_solver="ch
     """One iteration of OSQP Algorithm 1 (lines numbered as in the paper)."""
     # line 3: (x̃, ν) from the KKT system, here in its reduced (quasi-definite
     #         eliminated) form  (P + σI + Aᵀ diag(ρ) A) x̃ = σx − q + Aᵀ(ρz − y)
-    rhs = sigma * x - sc.q + sc.AT @ (rho_vec * z - y)
+    rhs = sigma * x - sc.q + _AT_mul(sc, rho_vec * z - y)
     F, K = L  # (factor, K), split outside the iteration loop
     x_t = _lin_solve(F, rhs, linear_solver)
     if linear_solver == "inverse":
@@ -549,7 +597,7 @@ def _admm_step(sc: _Scaled, L, rho_vec, sigma, alpha, x, z, y, linear_solver="ch
         # badly conditioned K is not backward stable, the refined solve is
         x_t = x_t + F @ (rhs - K @ x_t)
     # line 4: z̃ = z + ρ⁻¹(ν − y)  ==  A x̃ in the reduced form
-    z_t = sc.A @ x_t
+    z_t = _A_mul(sc, x_t)
     # line 5: x ← α x̃ + (1 − α) x
     x_new = alpha * x_t + (1.0 - alpha) * x
     # line 6: z ← Π(α z̃ + (1 − α) z + ρ⁻¹ y)
@@ -566,9 +614,9 @@ def _unscale(sc: _Scaled, x, z, y):
 
 def _residuals(sc: _Scaled, settings: ADMMSettings, x, z, y):
     """Unscaled residuals and the termination test (OSQP eq. 24)."""
-    Ax = sc.A @ x
+    Ax = _A_mul(sc, x)
     Px = sc.P @ x
-    Aty = sc.AT @ y
+    Aty = _AT_mul(sc, y)
     inv_E = 1.0 / sc.E
     inv_cD = 1.0 / (sc.c * sc.D)
     r_prim_vec = inv_E * (Ax - z)
@@ -613,7 +661,7 @@ def _infeasibility(sc: _Scaled, settings: ADMMSettings, l, u, dx_s, dy_s):
     dy = sc.E * dy_s / sc.c
     dy = jnp.where(u_inf & l_inf, 0.0, jnp.where(u_inf, jnp.minimum(dy, 0.0), jnp.where(l_inf, jnp.maximum(dy, 0.0), dy)))
     ndy = jnp.max(jnp.abs(dy), initial=0.0)
-    Atdy = (sc.AT @ (dy / sc.E)) / sc.D  # = Aᵀ δy unscaled
+    Atdy = _AT_mul(sc, dy / sc.E) / sc.D  # = Aᵀ δy unscaled
     u_fin = jnp.where(u_inf, 0.0, u)
     l_fin = jnp.where(l_inf, 0.0, l)
     support = jnp.sum(u_fin * jnp.maximum(dy, 0.0)) + jnp.sum(l_fin * jnp.minimum(dy, 0.0))
@@ -627,7 +675,7 @@ def _infeasibility(sc: _Scaled, settings: ADMMSettings, l, u, dx_s, dy_s):
     dx = sc.D * dx_s
     ndx = jnp.max(jnp.abs(dx), initial=0.0)
     Pdx = (sc.P @ dx_s) / (sc.c * sc.D)
-    Adx = (sc.A @ dx_s) / sc.E
+    Adx = _A_mul(sc, dx_s) / sc.E
     qdx = jnp.sum(sc.q * dx_s) / sc.c
     ok_u = jnp.where(u_inf, True, Adx <= eps_d * ndx)
     ok_l = jnp.where(l_inf, True, Adx >= -eps_d * ndx)
@@ -945,6 +993,7 @@ def solve_qp(P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optio
     if not isinstance(settings, ADMMSettings):
         raise ValueError(f"settings must be an ADMMSettings, got {type(settings).__name__}")
     validate_qp(P, q, A, l, u)
+    _validate_sparsity(A, settings)
     P, q, A, l, u, dtype = _prepare(P, q, A, l, u, init)
     if init is not None and not _is_traced(init.x, init.z, init.y):
         n, m = q.shape[0], l.shape[0]

@@ -369,6 +369,59 @@ def test_batching_rules_match_loop(x64):
         ADMMSettings(batching="pmap")
 
 
+def sparse_qp(rng, n, m, k):
+    """A random feasible QP whose A has at most k non-zeros per row (random columns)."""
+    M = rng.normal(size=(n, n))
+    P = M @ M.T / n + 0.1 * np.eye(n)
+    A = np.zeros((m, n))
+    for i in range(m):
+        cols = rng.choice(n, size=int(rng.integers(1, k + 1)), replace=False)
+        A[i, cols] = rng.normal(size=cols.size)
+    x0 = rng.normal(size=n)
+    z0 = A @ x0
+    l = z0 - rng.uniform(0.0, 1.0, m)
+    u = z0 + rng.uniform(0.0, 1.0, m)
+    l[rng.random(m) < 0.2] = -np.inf
+    u[rng.random(m) < 0.2] = np.inf
+    e = rng.random(m) < 0.15
+    l[e] = u[e] = z0[e]
+    return P, rng.normal(size=n), A, l, u
+
+
+@pytest.mark.timeout(300)
+def test_sparse_rows_match_dense_and_reference(x64):
+    """sparse_row_nnz = k (row-compressed Â inside the loop) solves the same QPs as the dense
+    products: against Clarabel at tight tolerance, batched under jit + vmap with traced A."""
+    rng = np.random.default_rng(31)
+    k = 3
+    probs = [sparse_qp(rng, 12, 30, k) for _ in range(6)]
+    batch = [np.stack(a) for a in zip(*probs)]
+    tight = ADMMSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=20000, polish=False)
+    out = {}
+    for nnz in (0, k):
+        s = dataclasses.replace(tight, sparse_row_nnz=nnz)
+        out[nnz] = jax.jit(jax.vmap(lambda *a, s=s: solve_qp(*a, settings=s)))(*batch)
+        chex.assert_shape(out[nnz].x, (6, 12))
+        chex.assert_shape(out[nnz].y, (6, 30))
+        assert np.all(np.asarray(out[nnz].status) == admm_qp.SOLVED)
+    for i, p in enumerate(probs):
+        xr, fr, st = clarabel_solve(*p)
+        assert st == "Solved"
+        scale = max(1.0, np.abs(xr).max())
+        assert np.abs(np.asarray(out[k].x[i]) - xr).max() <= 1e-6 * scale
+        assert abs(float(out[k].objective[i]) - fr) <= 1e-6 * max(1.0, abs(fr))
+    np.testing.assert_allclose(np.asarray(out[k].x), np.asarray(out[0].x), rtol=1e-7, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(out[k].y), np.asarray(out[0].y), rtol=1e-6, atol=1e-6)
+    # a concrete A with a denser row is refused, not silently truncated
+    P, q, A, l, u = probs[0]
+    A = A.copy()
+    A[0, :] = 1.0
+    with pytest.raises(ValueError, match="sparse_row_nnz"):
+        solve_qp(P, q, A, l, u, settings=dataclasses.replace(tight, sparse_row_nnz=k))
+    with pytest.raises(ValueError, match="sparse_row_nnz"):
+        ADMMSettings(sparse_row_nnz=-1)
+
+
 def test_float32_follows_inputs_and_warm_start():
     rng = np.random.default_rng(5)
     P, q, A, l, u = random_qp(rng, 12, 20, inf_frac=0.1)

@@ -138,6 +138,12 @@ def test_mpc_qp_tight_x64_matches_clarabel(croa_qp, x64):
     S_ref, U_ref, _, _ = mpc.split_solution(x_ref, CFG.horizon)
     np.testing.assert_allclose(S, S_ref, atol=1e-3)
     np.testing.assert_allclose(U, U_ref, atol=1e-3)
+    # row-compressed products (ADMMSettings.sparse_row_nnz = 6, the structural bound of the MPC QP's
+    # rows: dynamics 1 + 3 + 2): the concrete A is checked eagerly, same solution
+    sol_s = admm_qp.solve_qp(*qp, settings=dataclasses.replace(tight, sparse_row_nnz=6))
+    assert int(sol_s.status) == admm_qp.SOLVED
+    assert float(sol_s.objective) == pytest.approx(obj_ref, rel=1e-5, abs=1e-6)
+    np.testing.assert_allclose(mpc.split_solution(np.asarray(sol_s.x), CFG.horizon)[1], U_ref, atol=1e-3)
 
 
 def test_ompc_and_pf_steps_shapes():
