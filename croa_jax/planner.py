@@ -66,6 +66,25 @@ detectable frames by −259 [−759, +220] and −197 [−759, +354] (of ≈ 5,0
 26 on the CPU (exact McNemar p = 0.035) but from 26 to 27 on the H100
 (p = 1.0), so a small loss of reach is possible.
 
+Batched throughput (``jit(vmap(step))``, measured on the 2-core CPU, B = 64
+jittered multilane scenarios, first step): the ADMM solve is ≈ 97 % of the
+step (everything else, vmapped, 42 ms of 1.3–1.7 s). The QPs (n = 92,
+m = 394, A ≈ 3 % non-zero) run to or near the 400-iteration cap (mean 398;
+without a cap median 462, max 1,075 — so the batch's slowest problem is not
+what costs at this cap), and warm-starting y from the last step saves no
+iterations measurably (its samples and CCP rows change every step). Of the
+vmapped solve, about half was the refactorisation in every segment (a
+``lax.cond`` under ``vmap`` is a select) and the rest the batched dense
+mat-vecs, ≈ 3× slower per problem on XLA:CPU than one problem at a time.
+``admm_qp`` now refactorises a vmapped batch only when some problem changed
+ρ, and ``admm.batching="auto"`` solves the batch's QPs one after the other on
+the CPU: B = 64 went from 32–38 to 150–172 scenario-steps/s and B = 256 from
+40 to 206 (load 4–9), with the same per-scenario results. A lower cap trades
+quality for time: ``max_iter = 200`` halves the QP time, and over 100 oracle
+rollouts (``rollout.simulate``, paired) changed CROA's occlusion ratio by
+−0.024 [95 % CI −0.050, +0.002] but reached the target in 73 instead of 78
+runs with more safety fallbacks, so the default stays 400.
+
 Occlusion steps: the paper puts C_occ at the horizon end only. In receding
 horizon that invites procrastination (the plan keeps postponing the lateral
 move to the last steps, and the executed first step never moves); averaging
