@@ -1,7 +1,8 @@
 """Planner step latency and batched throughput (issue 4 benchmark).
 
 Run: ``python benchmarks/bench_planner.py [--batches 1,64,1024] [--methods croa,rda,ompc,pf] [--repeats 5]
-[--qp-batching auto|vmap|sequential] [--sparse-rows K]`` (``--methods ""`` skips the single-step part).
+[--qp-batching auto|vmap|sequential] [--sparse-rows K] [--admm 'adaptive_rho=False,...']``
+(``--methods ""`` skips the single-step part).
 
 Prints one JSON line per measurement ``{name, machine, value, unit, reference,
 reference_value, ratio, goal, met}``:
@@ -39,6 +40,20 @@ import numpy as np  # noqa: E402
 
 from benchmarks import common  # noqa: E402
 from croa_jax import kinematics, mpc, planner, scenarios  # noqa: E402
+
+
+def common_overrides(text: str) -> dict:
+    """``"k=v,k2=v2"`` → ``{k: literal(v)}`` (Python literals: ints, floats, True/False, strings)."""
+    import ast
+
+    out = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        key, _, val = item.partition("=")
+        try:
+            out[key.strip()] = ast.literal_eval(val.strip())
+        except (ValueError, SyntaxError):
+            out[key.strip()] = val.strip()
+    return out
 
 
 def _warm_state(name, sc, cfg, steps=6):
@@ -100,16 +115,17 @@ def main(argv=None):
                     help="override ADMMSettings.batching of the planner's QPs (default: the planner's, 'auto')")
     ap.add_argument("--sparse-rows", type=int, default=None,
                     help="override ADMMSettings.sparse_row_nnz (0: dense A products; 6 bounds the planner QP's rows)")
+    ap.add_argument("--admm", default="", help="more ADMMSettings overrides, e.g. 'adaptive_rho=False,max_iter=200'")
     args = ap.parse_args(argv)
     machine = common.machine_label()
     cfg = planner.PlannerConfig()
-    admm = cfg.admm
+    admm = dataclasses.replace(cfg.admm, **common_overrides(args.admm))
     if args.qp_batching:
         admm = dataclasses.replace(admm, batching=args.qp_batching)
     if args.sparse_rows is not None:
         admm = dataclasses.replace(admm, sparse_row_nnz=args.sparse_rows)
     cfg = dataclasses.replace(cfg, admm=admm)
-    variant = {"qp_batching": admm.batching, "sparse_row_nnz": admm.sparse_row_nnz}
+    variant = {"qp_batching": admm.batching, "sparse_row_nnz": admm.sparse_row_nnz, "admm_overrides": args.admm}
     sc = scenarios.multilane_nominal()
     for name in [m for m in args.methods.split(",") if m]:
         pl, state, obs = _warm_state(name, sc, cfg)

@@ -106,7 +106,7 @@ def summarize_trace(trace_dir: str, top: int = 25) -> dict:
     return out
 
 
-def _planner_stage(batch: int, linear_solver: str | None = None, sparse_rows: int = 0):
+def _planner_stage(batch: int, linear_solver: str | None = None, sparse_rows: int = 0, admm: str = ""):
     import dataclasses
 
     from croa_jax import planner as P
@@ -119,6 +119,10 @@ def _planner_stage(batch: int, linear_solver: str | None = None, sparse_rows: in
         cfg = dataclasses.replace(cfg, admm=dataclasses.replace(cfg.admm, linear_solver=linear_solver))
     if sparse_rows:
         cfg = dataclasses.replace(cfg, admm=dataclasses.replace(cfg.admm, sparse_row_nnz=sparse_rows))
+    if admm:
+        from benchmarks.bench_planner import common_overrides
+
+        cfg = dataclasses.replace(cfg, admm=dataclasses.replace(cfg.admm, **common_overrides(admm)))
     keys = jax.random.split(jax.random.PRNGKey(1), batch)
     state = jax.jit(jax.vmap(lambda s, k: pl.init(s, cfg, key=k)))(sc, keys)
     obs = jax.vmap(P.oracle_observation)(sc, sc.ego)
@@ -126,7 +130,7 @@ def _planner_stage(batch: int, linear_solver: str | None = None, sparse_rows: in
     return fn, (state, obs), batch, "scenario-steps/s"
 
 
-def _qp_stage(batch: int, linear_solver: str | None = None, sparse_rows: int = 0):
+def _qp_stage(batch: int, linear_solver: str | None = None, sparse_rows: int = 0, admm: str = ""):
     """B planner-sized QPs (the first CROA QP of B jittered multilane scenarios), solved cold, batched."""
     import dataclasses
 
@@ -140,6 +144,10 @@ def _qp_stage(batch: int, linear_solver: str | None = None, sparse_rows: int = 0
     settings = cfg.admm if not linear_solver else dataclasses.replace(cfg.admm, linear_solver=linear_solver)
     if sparse_rows:
         settings = dataclasses.replace(settings, sparse_row_nnz=sparse_rows)
+    if admm:
+        from benchmarks.bench_planner import common_overrides
+
+        settings = dataclasses.replace(settings, **common_overrides(admm))
     keys = jax.random.split(jax.random.PRNGKey(1), batch)
     state = jax.jit(jax.vmap(lambda s, k: pl.init(s, cfg, key=k)))(sc, keys)
     obs = jax.vmap(P.oracle_observation)(sc, sc.ego)
@@ -177,21 +185,25 @@ def main(argv=None) -> int:
     p.add_argument("--no-trace", action="store_true", help="time only (compile, cost analysis, median)")
     p.add_argument("--sparse-rows", type=int, default=0,
                    help="planner/qp stages: ADMMSettings.sparse_row_nnz (0: the planner's dense A products)")
+    p.add_argument("--admm", default="", help="planner/qp stages: more ADMMSettings overrides, 'k=v,k2=v2'")
+    p.add_argument("--tag", default="", help="suffix of the output names / entry (default: none)")
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tag = (args.stage + (f"_{args.linear_solver}" if args.linear_solver else "")
-           + (f"_sparse{args.sparse_rows}" if args.sparse_rows else "") + f"_B{args.batch}")
+           + (f"_sparse{args.sparse_rows}" if args.sparse_rows else "") + (f"_{args.tag}" if args.tag else "")
+           + f"_B{args.batch}")
     machine = common.machine_label()
     summary = {"stage": args.stage, "batch": args.batch, "machine": machine, "tag": tag}
     hlo_path = out / f"{tag}.hlo.txt"
     if args.stage in ("planner", "qp"):
         stage_fn = _planner_stage if args.stage == "planner" else _qp_stage
-        fn, fargs, units, unit = stage_fn(args.batch, args.linear_solver or None, args.sparse_rows)
+        fn, fargs, units, unit = stage_fn(args.batch, args.linear_solver or None, args.sparse_rows, args.admm)
         summary["qp_shape"] = None if args.stage == "planner" else {"n": int(fargs[1].shape[-1]),
                                                                      "m": int(fargs[3].shape[-1])}
         summary["linear_solver"] = args.linear_solver or "planner default"
         summary["sparse_row_nnz"] = args.sparse_rows
+        summary["admm_overrides"] = args.admm
         t0 = time.perf_counter()
         compiled = fn.lower(*fargs).compile()
         summary["compile_s"] = time.perf_counter() - t0
