@@ -171,6 +171,12 @@ class ADMMSettings:
             caller must guarantee it (e.g. by the QP's structure). Worth it
             for sparse QPs whose dense ``A`` dominates the memory traffic (the
             planner's A is ~3 % non-zero, ≤ 6 per row).
+        inverse_refinement: with the explicit inverse (``linear_solver``
+            ``"inverse"`` / ``"auto"``), refine each solve by one step
+            ``x̃ += K⁻¹(rhs − K x̃)`` (default; keeps a float32 solve backward
+            stable). ``False`` drops it: one n×n mat-vec per iteration
+            instead of three (less memory traffic per batched iteration on a
+            GPU), at the accuracy of the explicit inverse.
     """
 
     eps_abs: float = 1e-5
@@ -195,6 +201,7 @@ class ADMMSettings:
     linear_solver: str = "auto"
     batching: str = "vmap"
     sparse_row_nnz: int = 0
+    inverse_refinement: bool = True
 
     def __post_init__(self):
         if self.batching not in ("vmap", "sequential", "auto"):
@@ -585,14 +592,14 @@ def _cho_solve(L, b):
     return jax.scipy.linalg.solve_triangular(L, w, lower=True, trans=1)
 
 
-def _admm_step(sc: _Scaled, L, rho_vec, sigma, alpha, x, z, y, linear_solver="cholesky"):
+def _admm_step(sc: _Scaled, L, rho_vec, sigma, alpha, x, z, y, linear_solver="cholesky", refine=True):
     """One iteration of OSQP Algorithm 1 (lines numbered as in the paper)."""
     # line 3: (x̃, ν) from the KKT system, here in its reduced (quasi-definite
     #         eliminated) form  (P + σI + Aᵀ diag(ρ) A) x̃ = σx − q + Aᵀ(ρz − y)
     rhs = sigma * x - sc.q + _AT_mul(sc, rho_vec * z - y)
     F, K = L  # (factor, K), split outside the iteration loop
     x_t = _lin_solve(F, rhs, linear_solver)
-    if linear_solver == "inverse":
+    if linear_solver == "inverse" and refine:
         # one step of iterative refinement: an explicit float32 inverse of a
         # badly conditioned K is not backward stable, the refined solve is
         x_t = x_t + F @ (rhs - K @ x_t)
@@ -707,7 +714,7 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
 
     def body(_, c):
         x, z, y, _, _ = c
-        x1, z1, y1 = _admm_step(sc, FK, rho_vec, sigma, alpha, x, z, y, linear_solver=ls)
+        x1, z1, y1 = _admm_step(sc, FK, rho_vec, sigma, alpha, x, z, y, linear_solver=ls, refine=settings.inverse_refinement)
         return x1, z1, y1, x, y
 
     x1, z1, y1, x, y = lax.fori_loop(

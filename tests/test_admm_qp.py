@@ -391,7 +391,8 @@ def sparse_qp(rng, n, m, k):
 @pytest.mark.timeout(300)
 def test_sparse_rows_match_dense_and_reference(x64):
     """sparse_row_nnz = k (row-compressed Â inside the loop) solves the same QPs as the dense
-    products: against Clarabel at tight tolerance, batched under jit + vmap with traced A."""
+    products: against Clarabel at tight tolerance, batched under jit + vmap with traced A;
+    so does the unrefined explicit-inverse solve (inverse_refinement=False)."""
     rng = np.random.default_rng(31)
     k = 3
     probs = [sparse_qp(rng, 12, 30, k) for _ in range(6)]
@@ -412,6 +413,11 @@ def test_sparse_rows_match_dense_and_reference(x64):
         assert abs(float(out[k].objective[i]) - fr) <= 1e-6 * max(1.0, abs(fr))
     np.testing.assert_allclose(np.asarray(out[k].x), np.asarray(out[0].x), rtol=1e-7, atol=1e-7)
     np.testing.assert_allclose(np.asarray(out[k].y), np.asarray(out[0].y), rtol=1e-6, atol=1e-6)
+    # inverse_refinement=False (one n×n product per iteration): same solutions in float64
+    s = dataclasses.replace(tight, sparse_row_nnz=k, inverse_refinement=False)
+    nr = jax.jit(jax.vmap(lambda *a: solve_qp(*a, settings=s)))(*batch)
+    assert np.all(np.asarray(nr.status) == admm_qp.SOLVED)
+    np.testing.assert_allclose(np.asarray(nr.x), np.asarray(out[0].x), rtol=1e-7, atol=1e-7)
     # a concrete A with a denser row is refused, not silently truncated
     P, q, A, l, u = probs[0]
     A = A.copy()
