@@ -12,11 +12,12 @@ method, so comparisons are paired), a closed loop runs in ticks of
 2. **detect** — the shipped SECOND detector (:mod:`croa_jax.second`) turns the
    (R, 4) point cloud into scored boxes (ego frame);
 3. **perceive** — :mod:`croa_jax.perception` screens the detections (score,
-   size, ego overlap, free space of the scan) and associates them: the
+   size, centred on the ego, wholly behind the ego, free space of the scan) and associates them: the
    target Gaussian (association gated at the prior, mean = latest target
    detection, covariance growing while unseen, scenario prior before the
    first detection) and the persistent obstacle memory (fixed ``K`` slots,
-   carved by the scan's free space, running-mean boxes; see that module's
+   carved by the scan's free space, running-mean boxes of the detections
+   whose centre a slot contains, passed cars freed; see that module's
    docstring for how detections become the planner's obstacles);
    in ``oracle`` mode the planner instead gets the ground-truth obstacle boxes
    and the scenario prior of the target (ablation), while the lidar and the
