@@ -36,6 +36,28 @@ fixed wall time ends annealed; ``--crop CX CY`` trains on random BEV windows
 160 × 80 grid; the network is fully convolutional). The shipped weights'
 JSON (``croa_jax/weights/second_small.json``) records the command, data
 size, steps, wall time, machine and the held-out AP.
+
+Cached training (the CPU recipe). On the 2-core CPU a step spends ~20 ms a
+scan on data (lidar scan ~8, voxelisation ~8, target assignment ~4 ms)
+against ~35–50 ms for forward + backward at a 64 × 64 window (measured at
+load 2.5–4; full 160 × 80 grid: 120–200 ms). ``--cache`` therefore generates
+the training set once (:func:`build_cache`: a SMALL scan has ~60 k points
+but only ~3 k occupied voxels of 89,600, stored as flat indices and float16
+features, ~47 kB a scan; ``OUT/dataset.npz`` is reused on resume) and every
+step densifies its batch (~4.5 ms a scan) and assigns targets on the fly.
+``--flip`` mirrors samples left-right; on the cached path every sample gets
+its own crop window, and ``--crop-focus P`` centres it (± a quarter window)
+on a labelled car with probability P. The backbone's receptive field is only
+~10 cells (4 m), so small windows lose little context: in 8-minute runs on
+the loaded CPU, 32 × 32 windows with P = 0.7 (2,030 steps of 8) reached
+56.6 % held-out AP_R40 BEV moderate against 52.3 % for 48 × 48 / P = 0.5
+(1,017 steps), 55.3 % for 24 × 24 / P = 0.8 and 42.8 % for uniform
+64 × 64 windows (607 steps, 7 min); the uncached 64 × 64 run of 40 min got
+44.8 %. XLA:CPU's multi-threaded Eigen makes a training step ~1.8× faster
+on the two cores than the single-threaded Eigen that the ``croa-jax``
+console script selects by default, so the CPU recipe is launched with
+``XLA_FLAGS=--xla_cpu_multi_thread_eigen=true`` (no hang was seen in any
+training run; the known wedge is in the planner's batched while loops).
 """
 
 from __future__ import annotations

@@ -1,6 +1,9 @@
 """Tests of croa_jax.train_detector and croa_jax.detector_data: target
 assignment, loss, schedule, data generation, and that training from scratch
-overfits a tiny dataset (and resumes from its checkpoint)."""
+overfits a tiny dataset (and resumes from its checkpoint); the cached dataset
+(sparse voxels, left-right mirror, car-centred crop windows)."""
+
+import functools
 
 import chex
 import jax
@@ -20,6 +23,12 @@ TINY = second.SecondConfig(x_range=(0.0, 25.6), y_range=(-6.4, 6.4), mid_channel
 def _tiny_cfg(epochs):
     return T.TrainConfig(num_train=2, num_val=0, epochs=epochs, batch_size=2, lr=3e-3, lidar_channels=32,
                          lidar_points_per_ring=512, model_override=TINY)
+
+
+@functools.lru_cache(maxsize=1)
+def _sample_fn():
+    """One jitted make_sample of the tiny setting, shared by the tests (one compilation)."""
+    return jax.jit(lambda k: D.make_sample(k, _tiny_cfg(1).lidar, TINY))
 
 
 def test_aa_iou_matches_shapely():
@@ -125,7 +134,7 @@ def test_random_layout_and_sample():
     free = np.abs(np.angle(np.exp(1j * y[pr])))
     assert 0.1 < np.mean((free > 0.3) & (free < np.pi - 0.3)) < 0.5  # some cars at arbitrary yaw
     cfg = _tiny_cfg(1)
-    pts, valid, gt, lab, ign, npts = jax.jit(lambda k: D.make_sample(k, cfg.lidar, TINY))(jax.random.PRNGKey(5))
+    pts, valid, gt, lab, ign, npts = _sample_fn()(jax.random.PRNGKey(5))
     r = cfg.lidar.num_rays
     chex.assert_shape(pts, (r, 4))
     chex.assert_shape([valid], (r,))
@@ -176,7 +185,7 @@ def test_cache_matches_voxelize_and_flip_mirrors():
     chex.assert_shape(ds["feat"], (2, k, 5))
     chex.assert_shape(ds["gt"], (2, D.NUM_CARS, 7))
     assert k % 256 == 0 and k >= ds["count"].max() > 0
-    pts, valid, gt, lab, ign, _ = jax.jit(lambda kk: D.make_sample(kk, cfg.lidar, TINY))(keys[0])
+    pts, valid, gt, lab, ign, _ = _sample_fn()(keys[0])
     np.testing.assert_array_equal(ds["gt"][0], np.asarray(gt))
     np.testing.assert_array_equal(ds["labelled"][0], np.asarray(lab))
     dense = jax.jit(lambda i, f, fl: T.dense_bev(i, f, fl, TINY))
