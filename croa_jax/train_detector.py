@@ -37,27 +37,33 @@ fixed wall time ends annealed; ``--crop CX CY`` trains on random BEV windows
 JSON (``croa_jax/weights/second_small.json``) records the command, data
 size, steps, wall time, machine and the held-out AP.
 
-Cached training (the CPU recipe). On the 2-core CPU a step spends ~20 ms a
-scan on data (lidar scan ~8, voxelisation ~8, target assignment ~4 ms)
-against ~35–50 ms for forward + backward at a 64 × 64 window (measured at
-load 2.5–4; full 160 × 80 grid: 120–200 ms). ``--cache`` therefore generates
-the training set once (:func:`build_cache`: a SMALL scan has ~60 k points
-but only ~3 k occupied voxels of 89,600, stored as flat indices and float16
-features, ~47 kB a scan; ``OUT/dataset.npz`` is reused on resume) and every
-step densifies its batch (~4.5 ms a scan) and assigns targets on the fly.
-``--flip`` mirrors samples left-right; on the cached path every sample gets
-its own crop window, and ``--crop-focus P`` centres it (± a quarter window)
-on a labelled car with probability P. The backbone's receptive field is only
-~10 cells (4 m), so small windows lose little context: in 8-minute runs on
-the loaded CPU, 32 × 32 windows with P = 0.7 (2,030 steps of 8) reached
-56.6 % held-out AP_R40 BEV moderate against 52.3 % for 48 × 48 / P = 0.5
-(1,017 steps), 55.3 % for 24 × 24 / P = 0.8 and 42.8 % for uniform
+Cached training (the CPU recipe). On the 2-core CPU (quiet, load 1.5) an
+uncached step spends ~10.5 ms a scan on data (lidar scan 4.4, voxelisation
+4.0, target assignment 2.0 ms) against ~20 ms for forward + backward at a
+64 × 64 window (batch 8; full 160 × 80 grid: 86–113 ms); at load 3–4 every
+figure roughly doubles. ``--cache`` therefore generates the training set once
+(:func:`build_cache`: a SMALL scan has ~60 k points but only ~3 k occupied
+voxels of 89,600, stored as flat indices and float16 features, ~47 kB a
+scan; ``OUT/dataset.npz`` is reused on resume) and every step densifies its
+batch (~2.3 ms a scan) and assigns targets on the fly. ``--flip`` mirrors
+samples left-right; on the cached path every sample gets its own crop
+window, and ``--crop-focus P`` centres it (± a quarter window) on a labelled
+car with probability P. A cached step costs 5.9 ms a scan at 32 × 32 and
+21.6 ms at 64 × 64 (batch 8, quiet machine). The backbone's receptive field
+is only ~10 cells (4 m), so small windows lose little context: in 8-minute
+runs on the loaded CPU, 32 × 32 windows with P = 0.7 (2,030 steps of 8)
+reached 56.6 % held-out AP_R40 BEV moderate against 52.3 % for 48 × 48 /
+P = 0.5 (1,017 steps), 55.3 % for 24 × 24 / P = 0.8 and 42.8 % for uniform
 64 × 64 windows (607 steps, 7 min); the uncached 64 × 64 run of 40 min got
-44.8 %. XLA:CPU's multi-threaded Eigen makes a training step ~1.8× faster
-on the two cores than the single-threaded Eigen that the ``croa-jax``
-console script selects by default, so the CPU recipe is launched with
-``XLA_FLAGS=--xla_cpu_multi_thread_eigen=true`` (no hang was seen in any
-training run; the known wedge is in the planner's batched while loops).
+44.8 %. Multi-threaded Eigen (``XLA_FLAGS=--xla_cpu_multi_thread_eigen=true``;
+the ``croa-jax`` console script selects single-threaded Eigen unless
+XLA_FLAGS is set) makes a step only ~5 % faster on the quiet machine
+(cached 32 × 32: 5.9 vs 6.2 ms a scan; uncached 64 × 64: 31 vs 33 ms); the
+CPU recipe ran with it, and no training run hung. The recipe's one-hour
+run (8,000 cached scans, 32 × 32 windows, P = 0.7, batch 8, lr 3e-3, flip,
+``--time-budget 3400``: 39,213 steps, 314 k windows, 39 epochs, 57 min of
+training at load ~4 plus 8.5 min of cache generation) reached 86.1 % held-out
+AP_R40 BEV moderate (3D 77.2 %) with the SMALL configuration.
 """
 
 from __future__ import annotations
