@@ -616,7 +616,7 @@ def overlaps_ego(boxes: Box, ego_box: Box) -> jax.Array:
     no obstacle. A box that merely *touches* the ego is kept: that is what a
     real car does when the ego is about to hit it (or is hitting it), and
     dropping it then would hide the car from the planner exactly when it
-    matters (an earlier touch-based rule let the ego drive on into cars whose
+    matters (an earlier touch-based rule could let the ego drive on into cars whose
     box it had grazed).
 
     Args:
