@@ -335,13 +335,12 @@ def ap_with_ci(rec: dict, frame_mask: np.ndarray, difficulty: int, mode: str, we
                level: float = 0.95, block: int = 25):
     """AP_R40 (percent) over the masked frames, with a cluster-bootstrap CI over runs.
 
-    A bootstrap resample repeats whole runs; its AP equals that of the pooled
-    detections with each detection weighted by its run's resampling count.
-    So the detections are sorted by score once, and every resample's
-    cumulative TP/FP counts are weighted cumulative sums along that order
-    (``block`` resamples at a time, vectorised) — the same numbers as
-    concatenating the drawn runs and calling :func:`ap_from_flags` on each
-    resample (tested against exactly that), without re-sorting per resample.
+    A bootstrap resample repeats whole runs: its AP is that of the pooled
+    detections with each detection weighted by its run's resampling count
+    (:func:`croa_jax.metrics.precision_recall_points` with ``weights``, ``block``
+    resamples at a time) — the same numbers as concatenating the drawn runs
+    and calling :func:`ap_from_flags` on each resample (tested against exactly
+    that), without re-pooling per resample.
 
     Args:
         rec: records of one method (``det_score``, ``det_valid``, ``det_level``,
@@ -358,41 +357,22 @@ def ap_with_ci(rec: dict, frame_mask: np.ndarray, difficulty: int, mode: str, we
     """
     from croa_jax import metrics
 
+    if int(block) < 1:
+        raise ValueError(f"block must be a positive integer, got {block}")
     tp, fp, gtc = detection_flags(np.asarray(rec[f"det_match_{mode}"]), np.asarray(rec["det_valid"], bool),
                                   np.asarray(rec["det_level"]), np.asarray(rec["target_level"]), difficulty)
     fm = np.asarray(frame_mask, bool)
     B = fm.shape[0]
     keep = fm[..., None] & (tp | fp)
-    run_of = np.nonzero(keep)[0]
-    scores = np.asarray(rec["det_scores"], float)[keep]
-    order = np.argsort(-scores, kind="stable")
-    run_of, is_tp, is_fp = run_of[order], tp[keep][order].astype(float), fp[keep][order].astype(float)
-    s_sorted = scores[order]
-    last_of_tie = np.append(s_sorted[1:] != s_sorted[:-1], True)  # a threshold keeps all ties
+    run_of = np.nonzero(keep)[0]  # the run of each kept detection
+    scores, is_tp, is_fp = np.asarray(rec["det_scores"], float)[keep], tp[keep], fp[keep]
     gt_per_run = (gtc & fm).sum(axis=1).astype(float)
-    r_k = np.arange(metrics.NUM_RECALL_POINTS) / (metrics.NUM_RECALL_POINTS - 1)
 
     def ap_of(w: np.ndarray) -> np.ndarray:
         """(n,) AP in percent (NaN where the resample has no counted target) for (n, B) run weights."""
         n_gt = w @ gt_per_run
-        ap = np.full(w.shape[0], np.nan)
-        has = n_gt > 0
-        if run_of.size == 0:
-            ap[has] = 0.0
-            return ap
-        wd = w[:, run_of]
-        ctp = np.cumsum(wd * is_tp[None, :], axis=1)[:, last_of_tie]
-        cfp = np.cumsum(wd * is_fp[None, :], axis=1)[:, last_of_tie]
-        precision = ctp / np.maximum(ctp + cfp, 1.0)
-        pmax = np.maximum.accumulate(precision[:, ::-1], axis=1)[:, ::-1]
-        for i in np.nonzero(has)[0]:
-            recall = ctp[i] / n_gt[i]
-            idx = np.searchsorted(recall, r_k - 1e-12, side="left")
-            ok = idx < recall.size
-            curve = np.zeros(r_k.size)
-            curve[ok] = pmax[i, idx[ok]]
-            ap[i] = 100.0 * curve[1:].mean()
-        return ap
+        curve = metrics.precision_recall_points(scores, is_tp, is_fp, n_gt, weights=w[:, run_of])
+        return np.where(n_gt > 0, 100.0 * curve[:, 1:].mean(axis=1), np.nan)
 
     est = ap_of(np.ones((1, B)))[0]
     n_gt = int(gt_per_run.sum())
@@ -843,7 +823,7 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
             cand = jax.tree_util.tree_map(lambda a: a[:n_cand], d_boxes)
             seen_through = perception.contradicted(cand, sensor, free_pts, free_valid, tcfg)
             seen_through = jnp.concatenate([seen_through, jnp.ones((d_scores.shape[0] - n_cand,), bool)])
-            usable = (d_valid & (d_scores >= tcfg.score_threshold) & ~perception.overlaps_ego(world, ego_now)
+            usable = (d_valid & (d_scores >= tcfg.score_threshold) & ~perception.centred_on_ego(world, ego_now)
                       & ~perception.behind_ego(world, ego_now, tcfg.behind_margin)
                       & perception.plausible_size(d_boxes, tcfg) & ~seen_through)
             track = perception.predict_track(carry.track, jnp.where(carry.tick > 0, cfg.tick_dt, 0.0), tcfg)

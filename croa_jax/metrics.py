@@ -462,7 +462,7 @@ def _difficulty_index(difficulty) -> int:
 
 
 def precision_recall_points(
-    scores: np.ndarray, is_tp: np.ndarray, is_fp: np.ndarray, num_gt: int
+    scores: np.ndarray, is_tp: np.ndarray, is_fp: np.ndarray, num_gt, weights: np.ndarray | None = None
 ) -> np.ndarray:
     """Interpolated precision at the 41 recall points k / 40, k = 0 … 40.
 
@@ -470,30 +470,42 @@ def precision_recall_points(
         scores: (M,) scores of the non-ignored detections of all frames.
         is_tp: (M,) bool, true positive; is_fp: (M,) bool, false positive
             (a detection is one or the other).
-        num_gt: number of non-ignored ground-truth boxes.
+        num_gt: number of non-ignored ground-truth boxes; (n,) with ``weights``.
+        weights: optional (n, M) non-negative integer multiplicities: row r is
+            the detection set in which detection j occurs ``weights[r, j]``
+            times (a bootstrap resample of whole runs, say). The detections
+            are sorted once and each row's counts are weighted cumulative
+            sums, which equals repeating the detections.
 
     Returns:
-        (41,) interpolated precision p(k / 40) in [0, 1].
+        (41,) interpolated precision p(k / 40) in [0, 1]; (n, 41) with ``weights``.
     """
-    out = np.zeros(NUM_RECALL_POINTS)
-    if num_gt == 0 or scores.size == 0:
-        return out
-    order = np.argsort(-scores, kind="stable")
-    s = scores[order]
-    tp = np.cumsum(is_tp[order])
-    fp = np.cumsum(is_fp[order])
-    last_of_tie = np.append(s[1:] != s[:-1], True)  # a threshold τ = s[i] keeps all ties
-    tp, fp = tp[last_of_tie], fp[last_of_tie]
-    precision = tp / np.maximum(tp + fp, 1)
-    recall = tp / num_gt
-    # running max from the right: p_interp at index i = max precision over thresholds with recall ≥ recall[i]
-    pmax = np.maximum.accumulate(precision[::-1])[::-1]
-    r_k = np.arange(NUM_RECALL_POINTS) / (NUM_RECALL_POINTS - 1)
-    # first threshold (in descending score = ascending recall) with recall ≥ r_k - eps
-    idx = np.searchsorted(recall, r_k - 1e-12, side="left")
-    ok = idx < recall.size
-    out[ok] = pmax[idx[ok]]
-    return out
+    scores = np.asarray(scores, float).reshape(-1)
+    single = weights is None
+    w = np.ones((1, scores.size)) if single else np.asarray(weights, float)
+    if w.ndim != 2 or w.shape[1] != scores.size:
+        raise ValueError(f"weights must be (n, {scores.size}) for {scores.size} detections, got {w.shape}")
+    n_gt = np.broadcast_to(np.asarray(num_gt, float).reshape(-1), (w.shape[0],))
+    out = np.zeros((w.shape[0], NUM_RECALL_POINTS))
+    if scores.size > 0:
+        order = np.argsort(-scores, kind="stable")
+        s = scores[order]
+        wo = w[:, order]
+        tp = np.cumsum(wo * np.asarray(is_tp, float).reshape(-1)[order], axis=1)
+        fp = np.cumsum(wo * np.asarray(is_fp, float).reshape(-1)[order], axis=1)
+        last_of_tie = np.append(s[1:] != s[:-1], True)  # a threshold τ = s[i] keeps all ties
+        tp, fp = tp[:, last_of_tie], fp[:, last_of_tie]
+        precision = tp / np.maximum(tp + fp, 1)
+        # running max from the right: p_interp at index i = max precision over thresholds with recall ≥ recall[i]
+        pmax = np.maximum.accumulate(precision[:, ::-1], axis=1)[:, ::-1]
+        r_k = np.arange(NUM_RECALL_POINTS) / (NUM_RECALL_POINTS - 1)
+        for i in np.nonzero(n_gt > 0)[0]:
+            recall = tp[i] / n_gt[i]
+            # first threshold (in descending score = ascending recall) with recall ≥ r_k - eps
+            idx = np.searchsorted(recall, r_k - 1e-12, side="left")
+            ok = idx < recall.size
+            out[i, ok] = pmax[i, idx[ok]]
+    return out[0] if single else out
 
 
 def ap_r40(

@@ -25,7 +25,7 @@ turns that list into what the planner needs (paper Sec. II: the detector output
   obstacles) only when it is valid, scores ≥ ``score_threshold``, is among
   the ``max_candidates`` best of its frame, has a plausible car size
   (:func:`plausible_size`, ``min_size ≤ (l, w, h) ≤ max_size``), is not
-  centred on the ego's footprint (:func:`overlaps_ego`: nothing but the ego
+  centred on the ego's footprint (:func:`centred_on_ego`: nothing but the ego
   can be where the ego is; a box that only touches the ego is kept), is not
   wholly behind the ego (:func:`behind_ego`) and is not contradicted by the
   scan's free space (below).
@@ -536,8 +536,12 @@ def carve_memory(memory: ObstacleMemory, ego_pose: jax.Array, sensor: jax.Array,
     """
     ego_boxes = boxes_to_ego(memory.boxes, ego_pose)
     freed = (memory.hits > 0) & contradicted(ego_boxes, sensor, points, valid, config)
-    return memory.replace(hits=jnp.where(freed, 0, memory.hits),
-                          last_seen=jnp.where(freed, -jnp.inf, memory.last_seen)), freed
+    return free_slots(memory, freed), freed
+
+
+def free_slots(memory: ObstacleMemory, mask: jax.Array) -> ObstacleMemory:
+    """The memory with the slots of ``mask`` (S,) bool emptied (no hits, never seen)."""
+    return memory.replace(hits=jnp.where(mask, 0, memory.hits), last_seen=jnp.where(mask, -jnp.inf, memory.last_seen))
 
 
 def planner_obstacles(memory: ObstacleMemory, ego_pose: jax.Array, config: TrackerConfig):
@@ -607,7 +611,7 @@ def boxes_to_ego(boxes: Box, ego_pose: jax.Array) -> Box:
     )
 
 
-def overlaps_ego(boxes: Box, ego_box: Box) -> jax.Array:
+def centred_on_ego(boxes: Box, ego_box: Box) -> jax.Array:
     """(D,) bool: which boxes are centred on the ego's own footprint (boundary included).
 
     Nothing but the ego can be where the ego is: a box whose centre lies in the
@@ -646,17 +650,14 @@ def behind_ego(boxes: Box, ego_box: Box, margin) -> jax.Array:
 
 def forget_behind_ego(memory: ObstacleMemory, ego_box: Box, margin) -> ObstacleMemory:
     """Free the slots whose box lies wholly behind the ego (:func:`behind_ego`): passed cars."""
-    gone = behind_ego(memory.boxes, ego_box, margin) & (memory.hits > 0)
-    return memory.replace(hits=jnp.where(gone, 0, memory.hits),
-                          last_seen=jnp.where(gone, -jnp.inf, memory.last_seen))
+    return free_slots(memory, behind_ego(memory.boxes, ego_box, margin))
 
 
 def forget_under_ego(memory: ObstacleMemory, ego_box: Box) -> ObstacleMemory:
-    """Free the slots whose box centre the ego's footprint covers (see :func:`overlaps_ego`).
+    """Free the slots whose box centre the ego's footprint covers (see :func:`centred_on_ego`).
 
-    This is the only way a slot is ever cleared: the ego standing on it proves
-    that the remembered box was wrong.
+    The ego standing on a slot's centre proves that the remembered box was
+    wrong. (Slots are also freed by :func:`carve_memory` and
+    :func:`forget_behind_ego`; never merely for being out of view.)
     """
-    under = overlaps_ego(memory.boxes, ego_box) & (memory.hits > 0)
-    return memory.replace(hits=jnp.where(under, 0, memory.hits),
-                          last_seen=jnp.where(under, -jnp.inf, memory.last_seen))
+    return free_slots(memory, centred_on_ego(memory.boxes, ego_box))

@@ -300,3 +300,26 @@ def test_ap_matches_independent_kitti_reference(x64):
     aps, refs = np.array(aps), np.array(refs)
     assert np.std(refs) > 5.0 and np.mean((refs > 0) & (refs < 100)) > 0.5  # non-trivial sets
     np.testing.assert_allclose(aps, refs, atol=0.1)
+
+
+def test_weighted_precision_points_equal_repeating_the_detections():
+    rng = np.random.default_rng(4)
+    m, n = 60, 12
+    scores = np.round(rng.uniform(size=m), 1)  # many ties
+    is_tp = rng.uniform(size=m) < 0.4
+    is_fp = ~is_tp & (rng.uniform(size=m) < 0.8)
+    w = rng.integers(0, 4, size=(n, m)).astype(float)
+    w[0] = 0.0  # an empty set: all zeros
+    num_gt = rng.integers(0, 30, size=n)
+    num_gt[1] = 0  # no ground truth: all zeros
+    curves = M.precision_recall_points(scores, is_tp, is_fp, num_gt, weights=w)
+    chex.assert_shape(curves, (n, M.NUM_RECALL_POINTS))
+    for r in range(n):
+        k = w[r].astype(int)
+        ref = M.precision_recall_points(np.repeat(scores, k), np.repeat(is_tp, k), np.repeat(is_fp, k), int(num_gt[r]))
+        np.testing.assert_array_equal(curves[r], ref)
+    np.testing.assert_array_equal(curves[0], 0.0)
+    np.testing.assert_array_equal(curves[1], 0.0)
+    assert curves[2:].max() > 0
+    with pytest.raises(ValueError, match="weights must be"):
+        M.precision_recall_points(scores, is_tp, is_fp, num_gt, weights=w[:, :-1])

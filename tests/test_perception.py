@@ -233,7 +233,7 @@ def test_detections_and_slots_under_the_ego_are_dropped():
     # ego half sizes (2.345, 0.925): centres (12.34, 0.9) and (10.5, 0.5) lie in its footprint; (12.36, 0) and
     # (10, 0.93) do not although their boxes overlap the ego deeply; (14.89, 0) only touches it (a car being hit)
     boxes = _boxes([[10.5, 0.5], [20.0, 0.0], [12.34, 0.9], [12.36, 0.0], [10.0, 0.93], [10.0 + 4.89, 0.0]])
-    over = jax.jit(perception.overlaps_ego)(boxes, ego)
+    over = jax.jit(perception.centred_on_ego)(boxes, ego)
     chex.assert_shape(over, (6,))
     np.testing.assert_array_equal(np.asarray(over), [True, False, True, False, False, False])
     # brute force: a box is dropped iff its centre is inside the ego rectangle (yaw 0 here)
@@ -486,6 +486,7 @@ def test_passed_cars_are_forgotten_so_a_car_ahead_gets_a_slot():
     full = perception.update_memory(mem, ahead, jnp.ones(1, bool), jnp.array([0.9]), jnp.float32(3), CFG)
     assert not np.any(np.isclose(np.asarray(full.boxes.center[:, 0]), 45.0))  # dropped: every slot confirmed
     freed = jax.jit(lambda m, e: perception.forget_behind_ego(m, e, CFG.behind_margin))(mem, ego)
+    chex.assert_shape(freed.hits, (3,))
     np.testing.assert_array_equal(np.asarray(freed.hits), [0, 0, 0])
     taken = perception.update_memory(freed, ahead, jnp.ones(1, bool), jnp.array([0.9]), jnp.float32(3), CFG)
     np.testing.assert_allclose(np.asarray(taken.boxes.center[0, :2]), [45.0, -4.0])
