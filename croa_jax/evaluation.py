@@ -54,7 +54,8 @@ level 3 — KITTI's "don't care": a detection of an obstacle counts neither as a
 true nor as a false positive, since Table 1 scores the *target's* detection.
 Detections carry their own level (image height), as KITTI ignores
 unmatched detections that are too small for the evaluated difficulty.
-Matching happens inside the jitted loop (:func:`croa_jax.metrics.match_frame`);
+Matching happens inside the jitted loop (:func:`croa_jax.metrics.match_iou` on the BEV
+and 3D IoUs of :func:`croa_jax.metrics.pairwise_iou_bev_3d`, i.e. :func:`croa_jax.metrics.match_frame`);
 the precision/recall aggregation is :func:`croa_jax.metrics.precision_recall_points`,
 which reproduces :func:`croa_jax.metrics.ap_r40` exactly (tested).
 
@@ -804,8 +805,11 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
         d_level = metrics.box_levels(d_boxes, jnp.ones(d_scores.shape, dtype), camera)
         gt_all = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), tgt_ego, obs_ego)
         gt_valid = jnp.ones(gt_all.yaw.shape, bool)
-        m_bev, _ = metrics.match_frame(d_boxes, d_scores, d_valid, gt_all, gt_valid, cfg.iou_threshold, "bev")
-        m_3d, _ = metrics.match_frame(d_boxes, d_scores, d_valid, gt_all, gt_valid, cfg.iou_threshold, "3d")
+        # both matchings from one footprint clipping per (detection, car) pair (same values as two
+        # match_frame calls, "bev" and "3d")
+        iou_bev, iou_3d = metrics.pairwise_iou_bev_3d(d_boxes, gt_all)
+        m_bev, _ = metrics.match_iou(iou_bev, d_scores, d_valid, gt_valid, cfg.iou_threshold)
+        m_3d, _ = metrics.match_iou(iou_3d, d_scores, d_valid, gt_valid, cfg.iou_threshold)
         # perception -> planner input
         if oracle:
             track = carry.track

@@ -12,10 +12,12 @@ Rotated IoU
     by the four half-planes of footprint B, in fixed-size buffers: clipping a
     convex polygon by a half-plane adds at most one vertex, so the intersection
     of two quadrilaterals has at most 8 vertices and every stage fits an
-    8-slot buffer with a vertex count. The area is the shoelace formula.
+    8-slot buffer with a vertex count (the four clips are one 4-step
+    ``lax.scan``, so the clipping is compiled once). The area is the shoelace formula.
     Coordinates are shifted to A's centre first (float32 cancellation).
     :func:`iou_bev` / :func:`iou_3d` take one pair; :func:`pairwise_iou`
-    vmaps them over two box sets.
+    vmaps them over two box sets; :func:`iou_bev_3d` / :func:`pairwise_iou_bev_3d`
+    give both from one clipping (the same values).
 
 AP_R40 (Simonelli et al., "Disentangling monocular 3D object detection",
 ICCV 2019; the KITTI benchmark's metric since 2019)
@@ -168,9 +170,11 @@ def bev_intersection_area(box_a: Box, box_b: Box) -> jax.Array:
     va = box_vertices(box_a) - origin[None, :]  # (4, 2) counter-clockwise
     vb = box_vertices(box_b) - origin[None, :]
     poly = jnp.zeros((_MAX_VERTS, 2), va.dtype).at[:4].set(va)
-    count = jnp.asarray(4)
-    for j in range(4):  # static: the four edges of B
-        poly, count = _clip_halfplane(poly, count, vb[j], vb[(j + 1) % 4])
+
+    def clip(carry, edge):  # one edge of B; a 4-step scan rather than 4 unrolled copies: ~2x faster to
+        return _clip_halfplane(*carry, edge[0], edge[1]), None  # compile, same values (every caller jits it)
+
+    (poly, count), _ = jax.lax.scan(clip, (poly, jnp.asarray(4)), (vb, jnp.roll(vb, -1, axis=0)))
     return _polygon_area(poly, count)
 
 
@@ -199,7 +203,10 @@ def iou_3d(box_a: Box, box_b: Box) -> jax.Array:
     Returns:
         () IoU in [0, 1].
     """
-    inter_bev = bev_intersection_area(box_a, box_b)
+    return _iou_3d_from_bev(box_a, box_b, bev_intersection_area(box_a, box_b))
+
+
+def _iou_3d_from_bev(box_a: Box, box_b: Box, inter_bev: jax.Array) -> jax.Array:
     top = jnp.minimum(box_a.center[2] + 0.5 * box_a.size[2], box_b.center[2] + 0.5 * box_b.size[2])
     bot = jnp.maximum(box_a.center[2] - 0.5 * box_a.size[2], box_b.center[2] - 0.5 * box_b.size[2])
     inter = inter_bev * jnp.maximum(top - bot, 0.0)
@@ -207,6 +214,23 @@ def iou_3d(box_a: Box, box_b: Box) -> jax.Array:
     vol_b = jnp.prod(box_b.size)
     union = vol_a + vol_b - inter
     return jnp.where(union > 0, inter / jnp.where(union > 0, union, 1.0), 0.0)
+
+
+def iou_bev_3d(box_a: Box, box_b: Box) -> tuple[jax.Array, jax.Array]:
+    """Both IoUs of one pair from one footprint clipping: ``(iou_bev(a, b), iou_3d(a, b))``, the same values.
+
+    Args:
+        box_a, box_b: one box each.
+
+    Returns:
+        (() BEV IoU, () 3D IoU).
+    """
+    inter = bev_intersection_area(box_a, box_b)
+    area_a = box_a.size[0] * box_a.size[1]
+    area_b = box_b.size[0] * box_b.size[1]
+    union = area_a + area_b - inter
+    bev = jnp.where(union > 0, inter / jnp.where(union > 0, union, 1.0), 0.0)
+    return bev, _iou_3d_from_bev(box_a, box_b, inter)
 
 
 def pairwise_iou(boxes_a: Box, boxes_b: Box, mode: str = "bev") -> jax.Array:
@@ -222,6 +246,19 @@ def pairwise_iou(boxes_a: Box, boxes_b: Box, mode: str = "bev") -> jax.Array:
     """
     fn = _iou_fn(mode)
     return jax.vmap(lambda a: jax.vmap(lambda b: fn(a, b))(boxes_b))(boxes_a)
+
+
+def pairwise_iou_bev_3d(boxes_a: Box, boxes_b: Box) -> tuple[jax.Array, jax.Array]:
+    """BEV and 3D IoU of every pair, one footprint clipping per pair (:func:`iou_bev_3d`).
+
+    Args:
+        boxes_a: Box with leading (M,).
+        boxes_b: Box with leading (N,).
+
+    Returns:
+        ((M, N) BEV IoU, (M, N) 3D IoU), equal to ``pairwise_iou(…, "bev")`` and ``pairwise_iou(…, "3d")``.
+    """
+    return jax.vmap(lambda a: jax.vmap(lambda b: iou_bev_3d(a, b))(boxes_b))(boxes_a)
 
 
 def _iou_fn(mode: str):
@@ -368,6 +405,21 @@ def match_frame(
         (also −1 for invalid detections); best_iou: (D,) IoU of that match (0 if none).
     """
     iou = pairwise_iou(det_boxes, gt_boxes, mode)  # (D, G)
+    return match_iou(iou, det_scores, det_valid, gt_valid, iou_threshold)
+
+
+def match_iou(iou: jax.Array, det_scores: jax.Array, det_valid: jax.Array, gt_valid: jax.Array,
+              iou_threshold: float) -> tuple[jax.Array, jax.Array]:
+    """:func:`match_frame` from a precomputed IoU matrix (e.g. one of :func:`pairwise_iou_bev_3d`).
+
+    Args:
+        iou: (D, G) IoU of every detection with every ground-truth box.
+        det_scores: (D,); det_valid: (D,) bool; gt_valid: (G,) bool.
+        iou_threshold: static float.
+
+    Returns:
+        matched_gt: (D,) int32 (−1 none); best_iou: (D,), as :func:`match_frame`.
+    """
     order = jnp.argsort(-jnp.where(det_valid, det_scores, -jnp.inf))
 
     def step(taken, d):

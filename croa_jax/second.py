@@ -274,10 +274,30 @@ class SecondNet(nn.Module):
     config: SecondConfig
 
     @nn.compact
-    def __call__(self, bev: jax.Array):
+    def __call__(self, bev: jax.Array, select=None):
+        """Run the network.
+
+        Args:
+            bev: (nx, ny, C_in) BEV input (or a batch (B, nx, ny, C_in) when
+                ``select`` is None).
+            select: None (train / dense form), or a static callable
+                ``select(cls (nx, ny, A)) -> (K,) int32`` flat anchor indices
+                (``(i ny + j) A + a``) of one scan (``bev`` unbatched). Then
+                the box and direction heads (1 × 1 convolutions) run only at
+                those K anchors' cells instead of at all nx · ny cells — what
+                inference needs, since only the ``pre_nms`` best anchors are
+                decoded; same parameters, same values up to float rounding.
+
+        Returns:
+            ``select`` None: cls (…, nx, ny, A), box (…, nx, ny, A, 7), dir (…, nx, ny, A, 2).
+            ``select`` given: cls (nx, ny, A), the (K,) selected indices, box (K, 7), dir (K, 2)
+            (the heads' outputs at the selected anchors).
+        """
         cfg = self.config
         a = cfg.num_anchors_per_cell
         single = bev.ndim == 3
+        if select is not None and not single:
+            raise ValueError("SecondNet(select=...) takes one scan (nx, ny, C_in); vmap it for batches")
         x = bev[None] if single else bev
         conv = functools.partial(nn.Conv, kernel_init=nn.initializers.kaiming_normal())
         x = nn.relu(conv(cfg.mid_channels, (1, 1), name="mid")(x))
@@ -296,8 +316,21 @@ class SecondNet(nn.Module):
         prior = -math.log((1 - 0.01) / 0.01)  # focal-loss prior p = 0.01 (RetinaNet)
         cls = nn.Conv(a, (1, 1), name="cls", kernel_init=nn.initializers.normal(0.01),
                       bias_init=nn.initializers.constant(prior))(f)
-        box = nn.Conv(a * 7, (1, 1), name="box", kernel_init=nn.initializers.normal(0.01))(f)
-        dirs = nn.Conv(a * 2, (1, 1), name="dir", kernel_init=nn.initializers.normal(0.01))(f)
+        box_head = nn.Conv(a * 7, (1, 1), name="box", kernel_init=nn.initializers.normal(0.01))
+        dir_head = nn.Conv(a * 2, (1, 1), name="dir", kernel_init=nn.initializers.normal(0.01))
+        if select is not None:
+            cls = cls[0]
+            top = select(cls)
+            cell, anchor = top // a, top % a
+            # the K selected cells as a K × 1 image: the same 1 × 1 convolutions, at K cells only
+            flat = lambda t: t[0].reshape(-1, t.shape[-1])[cell]  # noqa: E731
+            f_top = jnp.concatenate([flat(u1), flat(u2)], axis=-1)[:, None, :]
+            box = box_head(f_top)[:, 0].reshape(-1, a, 7)
+            dirs = dir_head(f_top)[:, 0].reshape(-1, a, 2)
+            rows = jnp.arange(top.shape[0])
+            return cls, top, box[rows, anchor], dirs[rows, anchor]
+        box = box_head(f)
+        dirs = dir_head(f)
         shp = cls.shape[:3]
         box = box.reshape(*shp, a, 7)
         dirs = dirs.reshape(*shp, a, 2)
@@ -395,23 +428,31 @@ def _to_box(b: jax.Array) -> Box:
     return Box(center=b[..., 0:3], size=b[..., 3:6], yaw=b[..., 6])
 
 
-def decode(cls: jax.Array, box: jax.Array, dirs: jax.Array, config: SecondConfig) -> Detections:
-    """Head outputs of one scan → scored, NMS-filtered detections.
+def _top_anchors(cls: jax.Array, config: SecondConfig) -> jax.Array:
+    """(pre_nms,) flat indices of the highest logits of one scan's (nx, ny, A) map (non-finite last)."""
+    logits = cls.reshape(-1)
+    logits = jnp.where(jnp.isfinite(logits), logits, -jnp.inf)
+    return jax.lax.top_k(logits, config.pre_nms)[1]
+
+
+def _decode_selected(logits: jax.Array, top: jax.Array, res: jax.Array, dir_logits: jax.Array,
+                     config: SecondConfig):
+    """Decode the K selected anchors.
 
     Args:
-        cls: (nx, ny, A) logits; box: (nx, ny, A, 7) residuals; dirs: (nx, ny, A, 2) logits.
+        logits: (K,) class logits of the selected anchors (descending).
+        top: (K,) their flat anchor indices.
+        res: (K, 7) their box residuals; dir_logits: (K, 2) their direction logits.
         config: detector configuration (static).
 
     Returns:
-        :class:`Detections` with M = config.max_detections.
+        (b (K, 7) boxes x, y, z, l, w, h, θ (a harmless unit box where not finite),
+        scores (K,), cand (K,) bool: finite and ``score ≥ score_threshold``).
     """
-    anc = anchors(config).reshape(-1, 7)
-    logits = cls.reshape(-1)
     logits = jnp.where(jnp.isfinite(logits), logits, -jnp.inf)
-    scores, top = jax.lax.top_k(logits, config.pre_nms)
-    scores = jax.nn.sigmoid(scores)
-    res = box.reshape(-1, 7)[top]
-    dir_label = jnp.argmax(dirs.reshape(-1, 2)[top], axis=-1)
+    scores = jax.nn.sigmoid(logits)
+    anc = anchors(config).reshape(-1, 7)
+    dir_label = jnp.argmax(dir_logits, axis=-1)
     b = decode_boxes(res, anc[top])
     rot = limit_period(b[:, 6] - config.dir_offset, 0.0, math.pi)
     yaw = rot + config.dir_offset + math.pi * dir_label.astype(b.dtype)
@@ -420,21 +461,70 @@ def decode(cls: jax.Array, box: jax.Array, dirs: jax.Array, config: SecondConfig
     finite = jnp.all(jnp.isfinite(b), axis=-1) & jnp.isfinite(scores)
     b = jnp.where(finite[:, None], b, jnp.asarray([1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0], b.dtype)[None, :])
     cand = finite & (scores >= config.score_threshold)
+    return b, scores, cand
+
+
+def nms_suppression_pairs(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The K (K − 1) / 2 ordered pairs (i < j) greedy NMS needs, and where each lies.
+
+    Returns:
+        (I (P,), J (P,), table (K, K)): ``table[i, j]`` is the pair index of
+        (i, j) for i < j and P (an appended ``False``) elsewhere.
+    """
+    I, J = np.triu_indices(k, 1)
+    table = np.full((k, k), I.size, np.int32)
+    table[I, J] = np.arange(I.size, dtype=np.int32)
+    return I, J, table
+
+
+def _nms_select(b: jax.Array, scores: jax.Array, cand: jax.Array, config: SecondConfig) -> Detections:
+    """Greedy rotated-BEV NMS over K score-sorted candidates, then the ``max_detections`` best survivors.
+
+    Candidate i (in score order) suppresses a later j when i is still kept
+    and ``iou_bev(box_i, box_j) > nms_iou``. Only those K (K − 1) / 2 IoUs
+    (i < j) are computed — the lower triangle and the diagonal of the
+    pairwise matrix are never read — and the greedy pass is unrolled (K
+    static steps on (K,) booleans, one fused kernel instead of a K-step loop).
+
+    Args:
+        b: (K, 7) decoded boxes, scores: (K,) descending, cand: (K,) bool.
+        config: detector configuration (static).
+
+    Returns:
+        :class:`Detections` with M = config.max_detections.
+    """
+    k = b.shape[0]
+    I, J, table = nms_suppression_pairs(k)
     boxes = _to_box(b)
-    iou = metrics.pairwise_iou(boxes, boxes, "bev")  # (K, K)
-    k = config.pre_nms
-    later = jnp.arange(k)[None, :] > jnp.arange(k)[:, None]
-
-    def body(i, keep):
-        sup = keep[i] & later[i] & (iou[i] > config.nms_iou)
-        return keep & ~sup
-
-    keep = jax.lax.fori_loop(0, k, body, cand)
+    iou = jax.vmap(metrics.iou_bev)(boxes[I], boxes[J])  # (P,) iou_bev(box_i, box_j), i < j
+    over = jnp.concatenate([iou > config.nms_iou, jnp.zeros((1,), bool)])[table]  # (K, K), True only for i < j
+    keep = cand
+    for i in range(k):  # static: greedy in score order
+        keep = keep & ~(keep[i] & over[i])
     ranked = jnp.where(keep, scores, -1.0)
     s_out, idx = jax.lax.top_k(ranked, config.max_detections)
     sel = b[idx]
     valid = s_out >= config.score_threshold
     return Detections(boxes=_to_box(sel), scores=jnp.where(valid, s_out, 0.0), valid=valid)
+
+
+def decode(cls: jax.Array, box: jax.Array, dirs: jax.Array, config: SecondConfig) -> Detections:
+    """Head outputs of one scan → scored, NMS-filtered detections.
+
+    The ``pre_nms`` highest logits are decoded (:func:`_decode_selected`) and
+    filtered by greedy rotated NMS (:func:`_nms_select`).
+
+    Args:
+        cls: (nx, ny, A) logits; box: (nx, ny, A, 7) residuals; dirs: (nx, ny, A, 2) logits.
+        config: detector configuration (static).
+
+    Returns:
+        :class:`Detections` with M = config.max_detections.
+    """
+    top = _top_anchors(cls, config)
+    b, scores, cand = _decode_selected(cls.reshape(-1)[top], top, box.reshape(-1, 7)[top],
+                                       dirs.reshape(-1, 2)[top], config)
+    return _nms_select(b, scores, cand, config)
 
 
 # ------------------------------------------------------------------ inference
@@ -453,8 +543,10 @@ def _check_points(points, valid) -> None:
 @functools.partial(jax.jit, static_argnames=("config",))
 def _detect_jit(params, points, valid, config):
     bev = voxelize(points, valid, config)
-    cls, box, dirs = SecondNet(config).apply(params, bev)
-    return decode(cls, box, dirs, config)
+    # box / direction heads only at the pre_nms best anchors (what decode reads of the dense maps)
+    cls, top, res, dir_logits = SecondNet(config).apply(params, bev, select=lambda c: _top_anchors(c, config))
+    b, scores, cand = _decode_selected(cls.reshape(-1)[top], top, res, dir_logits, config)
+    return _nms_select(b, scores, cand, config)
 
 
 def detect(params, points: jax.Array, config: SecondConfig, valid: jax.Array | None = None) -> Detections:
