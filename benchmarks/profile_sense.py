@@ -21,8 +21,14 @@ Parts: ``lidar`` (:func:`croa_jax.lidar_mjx.scan`, "boxes"), ``target_counts``
 (all of it, :func:`croa_jax.second.detect`), ``frame_metrics`` (KITTI levels
 and the BEV / 3D greedy matches), ``perception`` (free-space rays, screening,
 target track, obstacle memory) and ``sense`` (the whole compiled step as the
-evaluation runs it, with ``--strategy``). Prints one JSON line per part and
-figure in the benchmark format (``benchmarks.common``).
+evaluation runs it, with ``--strategy`` and ``--active-fraction`` of the runs
+not yet ended). Prints one JSON line per part and figure in the benchmark
+format (``benchmarks.common``) and a table.
+
+Caveat: XLA's cost analysis counts a loop body once, so parts with loops
+(``lax.map`` / ``lax.scan``: the lidar's ring loop on a CPU, the clipping's
+4-step scan in ``nms`` / ``frame_metrics``, the matching and memory scans,
+"map" / "chunks" ``sense``) are under-counted by their trip counts.
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 from benchmarks import common  # noqa: E402
 
@@ -66,12 +73,13 @@ def measure(name: str, fn, args, repeats: int) -> dict:
             "mbytes": nbytes / 1e6, "out": out}
 
 
-def build(batch: int, points_per_ring: int, strategy: str):
+def build(batch: int, points_per_ring: int, strategy: str, chunks: int = 4):
     """The evaluation's loop functions, a batch of scenarios and carries, and the detector."""
     from croa_jax import evaluation, scenarios
     from croa_jax.lidar_mjx import LidarConfig, build_scene
 
-    cfg = evaluation.EvaluationConfig(lidar=LidarConfig(points_per_ring=points_per_ring), strategy=strategy)
+    cfg = evaluation.EvaluationConfig(lidar=LidarConfig(points_per_ring=points_per_ring), strategy=strategy,
+                                      chunks=chunks)
     det = evaluation.load_detector()
     k_scen, k_runs = jax.random.split(jax.random.PRNGKey(0))
     scenario = scenarios.get_scenario(cfg.scenario)(k_scen, batch)
@@ -85,13 +93,20 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--strategy", default="vmap", choices=["vmap", "map"])
+    p.add_argument("--strategy", default="vmap", choices=["vmap", "map", "chunks"])
+    p.add_argument("--chunks", type=int, default=4, help="chunks of --strategy chunks")
+    p.add_argument("--active-fraction", type=float, default=1.0,
+                   help="fraction of the B runs still active in the 'sense' part (the others ended; "
+                        "a random subset): what 'map' / 'chunks' skip and 'vmap' computes anyway")
     p.add_argument("--points-per-ring", type=int, default=1024)
     p.add_argument("--parts", default="all")
     args = p.parse_args(argv)
     from croa_jax import evaluation, geometry, lidar_mjx, metrics, perception, second
 
-    cfg, det, scene, scenario, carry, sense = build(args.batch, args.points_per_ring, args.strategy)
+    cfg, det, scene, scenario, carry, sense = build(args.batch, args.points_per_ring, args.strategy, args.chunks)
+    n_active = int(round(args.active_fraction * args.batch))
+    ended = np.random.default_rng(0).permutation(args.batch) >= n_active
+    carry_sense = carry.replace(done=jnp.asarray(ended))
     from croa_jax.second import load_pretrained
 
     mcfg, params = load_pretrained()
@@ -105,7 +120,8 @@ def main(argv=None) -> int:
         r = measure(name, fn, a, args.repeats)
         results[name] = r
         for key, unit in (("ms", "ms"), ("compile_s", "s"), ("gflop", "GFLOP"), ("mbytes", "MB")):
-            common.emit(common.make_entry(f"sense_part_{key}/{name}/B={args.batch}", r[key], unit), stream=None)
+            tag = f"/{args.strategy}/active={args.active_fraction:g}" if name == "sense" else ""
+            common.emit(common.make_entry(f"sense_part_{key}/{name}/B={args.batch}{tag}", r[key], unit))
         return r["out"]
 
     V = jax.vmap
@@ -196,7 +212,7 @@ def main(argv=None) -> int:
     free = run("free_rays", free_rays, pts, pvalid)
     usable, world = run("screening", V(screen), carry, dets, *free)
     run("track+memory", V(memory), carry, dets, usable, world, *free)
-    run("sense", lambda c, sc, pr: sense(c, sc, pr), carry, scenario, params)
+    run("sense", lambda c, sc, pr: sense(c, sc, pr), carry_sense, scenario, params)
     total = sum(r["ms"] for k, r in results.items() if k not in ("sense", "detector"))
     print(f"# sum of the parts (without 'sense', 'detector'): {total:.1f} ms; machine {machine}", flush=True)
     print("# part            ms    compile_s    GFLOP      MB", flush=True)

@@ -73,7 +73,10 @@ bar advances and the loop stops once every run has ended. The sensing tick
 ``EvaluationConfig.strategy`` (:func:`batch_over_runs`): on a CPU ("map")
 they go through the batch one run at a time (``lax.map``) and a ``lax.cond``
 skips the runs that have already ended, so a batch costs about what its
-active runs cost; on accelerators ("vmap") they are ``vmap``-ed.
+active runs cost; on accelerators ("vmap") they are ``vmap``-ed, ended runs
+included (in the H100 4 × 1,000-run evaluation about half of the sensed
+frames belonged to ended runs); "chunks" (opt-in, ``--strategy chunks``)
+sorts the active runs first and skips the vmapped chunks that hold none.
 
 Confidence intervals: 95 % cluster bootstrap over runs (see
 :func:`summarize_runs`).
@@ -108,6 +111,7 @@ from croa_jax.types import Box, Scenario, VehicleParams
 
 METHODS = ("croa", "ompc", "rda", "pf")
 PERCEPTION_MODES = ("detector", "oracle")
+STRATEGIES = ("auto", "map", "vmap", "chunks")
 DETECTABLE_MIN_POINTS = 10
 BATCH_AXIS = "batch"
 
@@ -429,8 +433,12 @@ class EvaluationConfig:
         run_detector: run the detector (always in "detector" mode; in "oracle"
             mode it only feeds the AP metrics, False skips it and AP is null).
         strategy: how the detector and the planner are batched over runs:
-            "map" (one run at a time, ended runs skipped), "vmap", or "auto"
-            ("map" on a CPU, "vmap" on accelerators); see :func:`batch_over_runs`.
+            "map" (one run at a time, ended runs skipped), "vmap", "chunks"
+            (``chunks`` vmapped chunks, active runs first, chunks without an
+            active run skipped), or "auto" ("map" on a CPU, "vmap" on
+            accelerators); see :func:`batch_over_runs`. Active runs get the
+            same values under every strategy.
+        chunks: number of chunks of the "chunks" strategy.
         ap_mode: "bev" (Table 1's AP_R40 here) or "3d" for the headline AP; both are reported.
         iou_threshold: IoU a detection must exceed to match (0.7, cars).
         segment_periods: planning periods between progress updates and end-of-batch checks.
@@ -453,6 +461,7 @@ class EvaluationConfig:
     planner: Any = dataclasses.field(default_factory=_default_planner)
     run_detector: bool = True
     strategy: str = "auto"
+    chunks: int = 4
     ap_mode: str = "bev"
     iou_threshold: float = 0.7
     segment_periods: int = 10
@@ -492,8 +501,10 @@ class EvaluationConfig:
             raise ValueError("n_boot must be >= 1")
         if not 0.0 < self.ci_level < 1.0:
             raise ValueError(f"ci_level must lie in (0, 1), got {self.ci_level}")
-        if self.strategy not in ("auto", "map", "vmap"):
-            raise ValueError(f"strategy must be 'auto', 'map' or 'vmap', got {self.strategy!r}")
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"strategy must be one of {', '.join(STRATEGIES)}, got {self.strategy!r}")
+        if isinstance(self.chunks, bool) or not isinstance(self.chunks, (int, np.integer)) or self.chunks < 1:
+            raise ValueError(f"chunks must be a positive integer, got {self.chunks!r}")
         if self.ap_mode not in ("bev", "3d"):
             raise ValueError(f"ap_mode must be 'bev' or '3d', got {self.ap_mode!r}")
         if not 0.0 <= self.iou_threshold < 1.0:
@@ -652,23 +663,33 @@ def resolve_strategy(strategy: str) -> str:
     return strategy
 
 
-def batch_over_runs(fn: Callable, skip: Callable, strategy: str) -> Callable:
+def batch_over_runs(fn: Callable, skip: Callable, strategy: str, chunks: int = 4) -> Callable:
     """Batch a one-run function over the leading axis of its arguments.
 
     Args:
         fn: ``fn(*args) -> out`` for one run.
         skip: ``skip(*args) -> out`` of the same structure, used for ended runs.
-        strategy: "vmap" (``jax.vmap(fn)``; ended runs are computed anyway) or
+        strategy: "vmap" (``jax.vmap(fn)``; ended runs are computed anyway),
             "map" (``lax.map`` one run at a time with a ``lax.cond`` on the
             run's ``active`` flag, so ended runs cost nothing; on XLA:CPU this
             also keeps each run's working set in cache and is faster than a
-            wide ``vmap`` of the detector or of the QP solver).
+            wide ``vmap`` of the detector or of the QP solver), or "chunks"
+            (accelerators: the runs are permuted so that the active ones come
+            first, cut into ``chunks`` equal chunks that ``lax.map`` visits in
+            turn, each a ``vmap`` of ``fn`` — or of ``skip`` when the chunk
+            holds no active run, a real branch since the predicate is not
+            batched — and permuted back; a batch where half of the runs have
+            ended then costs about half a "vmap" batch, while each active
+            run gets ``fn``'s values as under "vmap").
+        chunks: number of chunks of the "chunks" strategy (static; at most B).
 
     Returns:
         ``batched(active (B,), *args with leading B) -> out with leading B``.
     """
     if strategy == "vmap":
         return lambda active, *args: jax.vmap(fn)(*args)
+    if strategy == "chunks":
+        return _chunked(fn, skip, chunks)
 
     def batched(active, *args):
         def body(xs):
@@ -676,6 +697,38 @@ def batch_over_runs(fn: Callable, skip: Callable, strategy: str) -> Callable:
             return jax.lax.cond(a, lambda r: fn(*r), lambda r: skip(*r), rest)
 
         return jax.lax.map(body, (active,) + tuple(args))
+
+    return batched
+
+
+def _chunked(fn: Callable, skip: Callable, chunks: int) -> Callable:
+    """The "chunks" strategy of :func:`batch_over_runs` (active runs first, inactive chunks skipped)."""
+
+    def batched(active, *args):
+        B = active.shape[0]
+        n = min(int(chunks), B)
+        c = -(-B // n)  # chunk size; the sorted batch is padded to n c with copies of its last run
+        order = jnp.argsort(~active, stable=True)  # active runs first, each group in batch order
+        pad = n * c - B
+
+        def arrange(a):
+            a = a[order]
+            if pad:
+                a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)], axis=0)
+            return a.reshape((n, c) + a.shape[1:])
+
+        act = arrange(active)
+        if pad:
+            act = act.reshape(-1).at[B:].set(False).reshape(n, c)
+        xs = jax.tree_util.tree_map(arrange, tuple(args))
+
+        def body(chunk):
+            a, rest = chunk
+            return jax.lax.cond(jnp.any(a), lambda r: jax.vmap(fn)(*r), lambda r: jax.vmap(skip)(*r), rest)
+
+        out = jax.lax.map(body, (act, xs))
+        inverse = jnp.zeros((B,), order.dtype).at[order].set(jnp.arange(B, dtype=order.dtype))
+        return jax.tree_util.tree_map(lambda o: o.reshape((n * c,) + o.shape[2:])[inverse], out)
 
     return batched
 
@@ -899,7 +952,7 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
         active = ~carry.done & (carry.tick < num_ticks)
         run = lambda c, sc: sense_one(c, sc, det_params)  # noqa: E731
         skip = lambda c, sc: skip_one(c, sc, det_params)  # noqa: E731
-        return batch_over_runs(run, skip, strategy)(active, carry, scenario)
+        return batch_over_runs(run, skip, strategy, cfg.chunks)(active, carry, scenario)
 
     def act_one(carry: LoopCarry, rec: FrameRecord, scenario: Scenario, control, risk):
         """Apply the held control (of the latest plan) over one tick and check the end of the run."""
@@ -945,7 +998,7 @@ def _make_plan_functions(method: str, cfg: EvaluationConfig):
     def hold(state, obs):
         return state, jnp.zeros((2,), obs.ego.dtype), jnp.zeros((), bool)
 
-    batched = batch_over_runs(step, hold, strategy)
+    batched = batch_over_runs(step, hold, strategy, cfg.chunks)
 
     def plan(state, obs, done):
         return batched(~done, state, obs)
@@ -1572,6 +1625,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--points-per-ring", type=int, default=None,
                         help="lidar azimuth resolution (default: 1024; the sensor default is 2048)")
     parser.add_argument("--max-batch", type=int, default=100, help="most runs in one batched call (default: 100)")
+    parser.add_argument("--strategy", default="auto",
+                        help="batching of the sensing and planning over runs: auto (map on a CPU, vmap on "
+                             "accelerators), map, vmap, or chunks (vmapped chunks, ended chunks skipped)")
+    parser.add_argument("--chunks", type=int, default=4, help="chunks of --strategy chunks (default: 4)")
     parser.add_argument("--detector-weights", default=None,
                         help="path prefix of other detector weights (<prefix>.msgpack/.json as written by "
                              "croa_jax.second.save_weights); default: the shipped weights")
@@ -1621,8 +1678,15 @@ def config_from_args(args) -> EvaluationConfig:
         raise ValueError(f"--stuck-time must be a non-negative number of seconds, got {stuck}")
     if args.max_batch <= 0:
         raise ValueError(f"--max-batch must be positive, got {args.max_batch}")
+    strategy = getattr(args, "strategy", "auto")
+    if strategy not in STRATEGIES:
+        raise ValueError(f"--strategy must be one of {', '.join(STRATEGIES)}, got {strategy!r}")
+    chunks = getattr(args, "chunks", 4)
+    if chunks <= 0:
+        raise ValueError(f"--chunks must be positive, got {chunks}")
     return EvaluationConfig(perception=args.perception, time_limit=float(args.time_limit), lidar=lidar,
-                            max_batch=int(args.max_batch), stuck_time=float(stuck))
+                            max_batch=int(args.max_batch), stuck_time=float(stuck), strategy=strategy,
+                            chunks=int(chunks))
 
 
 def run(args) -> int:

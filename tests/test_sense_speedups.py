@@ -256,3 +256,67 @@ def test_match_iou_equals_two_match_frames(detections):
     chex.assert_shape(ib, (4, cfg.max_detections, g))
     chex.assert_trees_all_equal(fast, ref)
     assert int(jnp.sum(fast[0][0] >= 0)) >= 4  # some detections do match
+
+
+@pytest.mark.parametrize("B,chunks", [(7, 3), (8, 4), (3, 5)])
+def test_chunks_strategy_equals_vmap_for_active_runs_and_skips_empty_chunks(B, chunks):
+    from croa_jax import evaluation
+
+    def fn(x, y):  # a per-run function with a pytree output
+        return {"a": jnp.sin(x) * y[0], "b": y + x}
+
+    def skip(x, y):
+        return {"a": jnp.full((), -7.0), "b": jnp.zeros_like(y)}
+
+    rng = np.random.default_rng(B)
+    x = jnp.asarray(rng.normal(size=B), jnp.float32)
+    y = jnp.asarray(rng.normal(size=(B, 2)), jnp.float32)
+    masks = np.array([rng.uniform(size=B) < p for p in (0.0, 0.3, 0.6, 1.0)])
+    f = jax.jit(evaluation.batch_over_runs(fn, skip, "chunks", chunks))  # one compilation, a real lax.cond
+    outs = [f(jnp.asarray(m), x, y) for m in masks]
+    out = jax.tree_util.tree_map(lambda *o: jnp.stack(o), *outs)
+    ref = jax.vmap(fn)(x, y)
+    chex.assert_shape(out["a"], (4, B))
+    chex.assert_shape(out["b"], (4, B, 2))
+    for i, m in enumerate(masks):
+        np.testing.assert_array_equal(np.asarray(out["a"][i])[m], np.asarray(ref["a"])[m])
+        np.testing.assert_array_equal(np.asarray(out["b"][i])[m], np.asarray(ref["b"])[m])
+        # runs of a chunk without an active run get skip's output; the others fn's (active first, batch order)
+        c = -(-B // min(chunks, B))
+        order = np.argsort(~m, kind="stable")
+        skipped_sorted = np.array([not m[order[k // c * c:(k // c + 1) * c]].any() for k in range(B)])
+        skipped = np.empty(B, bool)
+        skipped[order] = skipped_sorted
+        np.testing.assert_array_equal(np.asarray(out["a"][i])[skipped], -7.0)
+        np.testing.assert_array_equal(np.asarray(out["a"][i])[~skipped], np.asarray(ref["a"])[~skipped])
+    assert np.asarray(out["a"][0] == -7.0).all()  # nobody active: every chunk skipped
+    with pytest.raises(ValueError, match="chunks"):
+        evaluation.EvaluationConfig(strategy="chunks", chunks=0)
+
+
+@pytest.mark.timeout(300)
+def test_chunks_strategy_evaluation_equals_map_strategy():
+    """The whole loop with "chunks" (one run per chunk, so an ended run's chunk is skipped) equals "map".
+
+    Oracle perception without the detector keeps the two compilations cheap; the batching code is the same.
+    """
+    import dataclasses
+
+    from croa_jax import evaluation
+
+    key = jax.random.PRNGKey(0)
+    sc = scenarios.get_scenario("multilane")(jax.random.split(key)[0], 2)
+    d0 = np.linalg.norm(np.asarray(sc.target.center[:, :2]) - np.asarray(sc.ego[:, :2]), axis=1)
+    base = evaluation.EvaluationConfig(time_limit=0.9, lidar=LidarConfig(points_per_ring=256), n_boot=10,
+                                       n_boot_ap=0, reach_distance=float(d0.min() - 1.0), chunks=2,
+                                       perception="oracle", run_detector=False)
+    res = {s: evaluation.evaluate(key, ("pf",), 2, dataclasses.replace(base, strategy=s))["methods"]["pf"]
+           for s in ("map", "chunks")}
+    ref, got = res["map"]["frames"], res["chunks"]["frames"]
+    act = ref["active"]
+    assert not act.all() and act[:, 0].all()  # one run ends within the 0.9 s, and its chunk is then skipped
+    np.testing.assert_array_equal(got["active"], act)
+    for k in res["map"]["runs"]:
+        np.testing.assert_array_equal(res["chunks"]["runs"][k], res["map"]["runs"][k], err_msg=k)
+    for k in (k for k in ref if np.ndim(ref[k]) >= 2):
+        np.testing.assert_allclose(got[k][act], ref[k][act], rtol=1e-5, atol=1e-5, err_msg=k)
