@@ -887,7 +887,11 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
             track, t_index = perception.update_track(track, world.center[:, :2], usable, tcfg, d_scores)
             not_target = jnp.arange(d_scores.shape[0]) != t_index
             memory, _ = perception.carve_memory(carry.memory, pose, sensor, free_pts, free_valid, tcfg)
-            memory = perception.update_memory(memory, world, usable & not_target, d_scores, t, tcfg)
+            # only the n_cand best can be usable (the rest are marked seen-through above), and unusable
+            # detections are no-ops of the merge scan: merging the n_cand first gives the same memory
+            # in n_cand scan steps instead of D
+            memory = perception.update_memory(memory, world[:n_cand], (usable & not_target)[:n_cand],
+                                              d_scores[:n_cand], t, tcfg)
             memory = perception.forget_under_ego(memory, ego_now)
             memory = perception.forget_behind_ego(memory, ego_now, tcfg.behind_margin)
             obstacles, conf_mask = perception.planner_obstacles(memory, pose, tcfg)

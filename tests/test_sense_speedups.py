@@ -320,3 +320,30 @@ def test_chunks_strategy_evaluation_equals_map_strategy():
         np.testing.assert_array_equal(res["chunks"]["runs"][k], res["map"]["runs"][k], err_msg=k)
     for k in (k for k in ref if np.ndim(ref[k]) >= 2):
         np.testing.assert_allclose(got[k][act], ref[k][act], rtol=1e-5, atol=1e-5, err_msg=k)
+
+
+def test_memory_merge_of_the_candidates_equals_merge_of_all_detections():
+    """The loop merges only the max_candidates best detections (the others are never usable): same memory."""
+    from croa_jax import perception
+
+    tcfg = perception.TrackerConfig()
+    rng = np.random.default_rng(11)
+    D, S, n = 32, 6, tcfg.max_candidates
+    mem = perception.init_memory(S)
+    boxes = Box(center=jnp.asarray(np.c_[rng.uniform(0, 30, (D, 2)), np.full(D, 0.8)], jnp.float32),
+                size=jnp.asarray(np.tile([4.5, 1.9, 1.6], (D, 1)), jnp.float32),
+                yaw=jnp.asarray(rng.uniform(-0.2, 0.2, D), jnp.float32))
+    scores = jnp.asarray(np.sort(rng.uniform(0.3, 0.9, D))[::-1].copy(), jnp.float32)
+
+    def both(mem, boxes, usable, scores):
+        return (perception.update_memory(mem, boxes, usable, scores, 1.0, tcfg),
+                perception.update_memory(mem, boxes[:n], usable[:n], scores[:n], 1.0, tcfg))
+
+    f = jax.jit(both)
+    for step in range(3):  # a few frames, so that matches, refreshes and new slots all happen
+        usable = jnp.asarray(np.r_[rng.uniform(size=n) < 0.8, np.zeros(D - n, bool)])
+        jitter = jnp.asarray(np.c_[rng.normal(0, 0.3, (D, 2)), np.zeros(D)], jnp.float32)
+        full, cut = f(mem, boxes.replace(center=boxes.center + jitter), usable, scores)
+        chex.assert_trees_all_equal(full, cut)
+        mem = full
+    assert int(jnp.sum(mem.hits > 1)) >= 1 and int(jnp.sum(mem.hits > 0)) >= 3
