@@ -1,7 +1,8 @@
 """Planner step latency and batched throughput (issue 4 benchmark).
 
 Run: ``python benchmarks/bench_planner.py [--batches 1,64,1024] [--methods croa,rda,ompc,pf] [--repeats 5]
-[--qp-batching auto|vmap|sequential] [--sparse-rows K] [--admm 'adaptive_rho=False,...']``
+[--qp-batching auto|vmap|sequential] [--sparse-rows K] [--admm 'adaptive_rho=False,...']
+[--config 'occlusion_rho_scale=1.0,...']``
 (``--methods ""`` skips the single-step part).
 
 Prints one JSON line per measurement ``{name, machine, value, unit, reference,
@@ -116,16 +117,18 @@ def main(argv=None):
     ap.add_argument("--sparse-rows", type=int, default=None,
                     help="override ADMMSettings.sparse_row_nnz (0: dense A products; 6 bounds the planner QP's rows)")
     ap.add_argument("--admm", default="", help="more ADMMSettings overrides, e.g. 'adaptive_rho=False,max_iter=200'")
+    ap.add_argument("--config", default="", help="PlannerConfig overrides, e.g. 'occlusion_rho_scale=1.0'")
     args = ap.parse_args(argv)
     machine = common.machine_label()
-    cfg = planner.PlannerConfig()
+    cfg = dataclasses.replace(planner.PlannerConfig(), **common_overrides(args.config))
     admm = dataclasses.replace(cfg.admm, **common_overrides(args.admm))
     if args.qp_batching:
         admm = dataclasses.replace(admm, batching=args.qp_batching)
     if args.sparse_rows is not None:
         admm = dataclasses.replace(admm, sparse_row_nnz=args.sparse_rows)
     cfg = dataclasses.replace(cfg, admm=admm)
-    variant = {"qp_batching": admm.batching, "sparse_row_nnz": admm.sparse_row_nnz, "admm_overrides": args.admm}
+    variant = {"qp_batching": admm.batching, "sparse_row_nnz": admm.sparse_row_nnz, "admm_overrides": args.admm,
+               "config_overrides": args.config}
     sc = scenarios.multilane_nominal()
     for name in [m for m in args.methods.split(",") if m]:
         pl, state, obs = _warm_state(name, sc, cfg)

@@ -17,7 +17,10 @@ Algorithm: the ADMM of Stellato et al., "OSQP: an operator splitting solver
 for quadratic programs", Math. Prog. Comp. 2020, Algorithm 1, with
 
 * Ruiz equilibration of the KKT matrix and cost scaling (paper §5.1);
-* a per-row step ``ρ_i`` (larger on equality rows, tiny on free rows);
+* a per-row step ``ρ_i`` (larger on equality rows, tiny on free rows, and
+  optionally multiplied per row by the caller's ``rho_row_scale``: the
+  ADMM converges for any positive diagonal step, so this changes the
+  iterates, not the solution);
 * over-relaxation ``α``;
 * the reduced linear system ``(P + σI + Aᵀ diag(ρ) A) x̃ = σx − q + Aᵀ(ρz − y)``,
   factorised densely by Cholesky (right for n ≤ ~200);
@@ -410,11 +413,24 @@ def _validate_sparsity(A, settings: ADMMSettings) -> None:
         raise ValueError(f"A has a row with {int(nnz.max())} non-zeros, more than sparse_row_nnz = {k}")
 
 
+def _validate_rho_row_scale(rho_row_scale, shape) -> None:
+    """``ValueError`` unless ``rho_row_scale`` has ``shape`` and (if concrete) is finite and positive."""
+    if tuple(np.shape(rho_row_scale)) != tuple(shape):
+        raise ValueError(f"rho_row_scale must have shape {tuple(shape)}, got {tuple(np.shape(rho_row_scale))}")
+    if not _is_traced(rho_row_scale):
+        r = np.asarray(rho_row_scale)
+        if not (np.all(np.isfinite(r)) and np.all(r > 0)):
+            raise ValueError("rho_row_scale must be finite and positive")
+
+
 # ----------------------------------------------------------------------------
 # Scaling
 # ----------------------------------------------------------------------------
-def _scale(P, q, A, l, u, settings: ADMMSettings) -> _Scaled:
-    """Ruiz equilibration of [[P, Aᵀ], [A, 0]] and cost scaling (OSQP §5.1)."""
+def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None) -> _Scaled:
+    """Ruiz equilibration of [[P, Aᵀ], [A, 0]] and cost scaling (OSQP §5.1).
+
+    ``rho_row_scale`` (m,) or None multiplies the per-row ρ weights (see
+    :func:`solve_qp`)."""
     n, m = q.shape[0], l.shape[0]
     dtype = q.dtype
     D = jnp.ones((n,), dtype)
@@ -465,6 +481,8 @@ def _scale(P, q, A, l, u, settings: ADMMSettings) -> _Scaled:
     eq = jnp.isfinite(l) & jnp.isfinite(u) & ((u - l) <= _RHO_TOL_EQ * jnp.maximum(1.0, jnp.abs(l)))
     eq_scale = settings.rho_eq_scale_for(dtype)
     rho_w = jnp.where(free, settings.rho_min / settings.rho, jnp.where(eq, eq_scale, 1.0)).astype(dtype)
+    if rho_row_scale is not None:
+        rho_w = rho_w * jnp.where(free, 1.0, rho_row_scale).astype(dtype)
     M = As.T @ (rho_w[:, None] * As)
     AT = lax.optimization_barrier(As.T)
     ell_vals = ell_cols = None
@@ -860,11 +878,11 @@ def _convexity_ok(P, dtype):
     return jnp.all(jnp.isfinite(Lp))
 
 
-def _run(P, q, A, l, u, init, settings: ADMMSettings, unroll: bool):
+def _run(P, q, A, l, u, init, settings: ADMMSettings, unroll: bool, rho_row_scale=None):
     """Scale, iterate, polish; returns unscaled (x, z, y), the state and masks."""
     dtype = q.dtype
     sigma = settings.sigma_for(dtype)
-    sc = _scale(P, q, A, l, u, settings)
+    sc = _scale(P, q, A, l, u, settings, rho_row_scale)
     state = _init_state(sc, settings, init, dtype)
     convex = _convexity_ok(P, dtype)
 
@@ -933,8 +951,8 @@ def _run(P, q, A, l, u, init, settings: ADMMSettings, unroll: bool):
 def _run_batchable(settings: ADMMSettings):
     """``_run(P, q, A, l, u, init)`` (not unrolled) with the batching rule of ``settings.batching``."""
 
-    def run(P, q, A, l, u, init):
-        return _run(P, q, A, l, u, init, settings, False)
+    def run(P, q, A, l, u, init, rho_row_scale):
+        return _run(P, q, A, l, u, init, settings, False, rho_row_scale)
 
     if settings.batching_for_backend() == "sequential":
         return jax.custom_batching.sequential_vmap(run)
@@ -972,7 +990,9 @@ def _attach_bwd(res, cts):
 _attach.defvjp(_attach_fwd, _attach_bwd)
 
 
-def solve_qp(P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optional[QPInit] = None) -> QPSolution:
+def solve_qp(
+    P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optional[QPInit] = None, rho_row_scale=None
+) -> QPSolution:
     """Solve ``min ½ xᵀPx + qᵀx  s.t.  l ≤ Ax ≤ u`` by ADMM (OSQP Algorithm 1).
 
     Written for one QP: batch with ``jax.vmap`` (``settings`` closed over).
@@ -986,6 +1006,15 @@ def solve_qp(P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optio
         u: (m,) upper bounds (``+inf`` allowed), ``l ≤ u``.
         settings: :class:`ADMMSettings` (default settings if ``None``).
         init: optional :class:`QPInit` warm start ``(x (n,), z (m,), y (m,))``.
+        rho_row_scale: optional (m,) positive factors on the step of each
+            row: row i iterates with ``ρ_i = ρ · w_i · rho_row_scale_i``
+            (``w_i``: 1, ``rho_eq_scale`` on equality rows; free rows keep
+            their tiny weight); the adaptive ρ still scales all rows
+            together. It changes the iterates, not the solution: give a
+            larger step to rows whose multipliers are large relative to
+            their (scaled) constraint values, e.g. the rows behind an
+            expensive ℓ1 slack (the planner's occlusion rows, see
+            :mod:`croa_jax.planner`). ``None``: all factors 1.
 
     Returns:
         :class:`QPSolution` with x (n,), y (m,), z (m,), status (), iterations
@@ -994,7 +1023,8 @@ def solve_qp(P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optio
 
     Raises:
         ValueError: eagerly (concrete inputs only) on mismatched shapes,
-            non-square P, NaN/inf in P, q, A, NaN in l, u, l > u, or non-PSD P.
+            non-square P, NaN/inf in P, q, A, NaN in l, u, l > u, non-PSD P, or
+            a ``rho_row_scale`` of the wrong shape or not finite and positive.
     """
     settings = ADMMSettings() if settings is None else settings
     if not isinstance(settings, ADMMSettings):
@@ -1002,6 +1032,12 @@ def solve_qp(P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optio
     validate_qp(P, q, A, l, u)
     _validate_sparsity(A, settings)
     P, q, A, l, u, dtype = _prepare(P, q, A, l, u, init)
+    m = l.shape[0]
+    if rho_row_scale is None:
+        rho_row_scale = jnp.ones((m,), dtype)
+    else:
+        _validate_rho_row_scale(rho_row_scale, (m,))
+        rho_row_scale = jnp.asarray(rho_row_scale, dtype)
     if init is not None and not _is_traced(init.x, init.z, init.y):
         n, m = q.shape[0], l.shape[0]
         if np.shape(init.x) != (n,) or np.shape(init.z) != (m,) or np.shape(init.y) != (m,):
@@ -1014,11 +1050,14 @@ def solve_qp(P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optio
     with jax.default_matmul_precision("highest"):
         unroll = settings.differentiation == "unroll"
         if unroll:
-            x, z, y, status, state, prim, dual, polished, lower, upper = _run(P, q, A, l, u, init, settings, True)
+            x, z, y, status, state, prim, dual, polished, lower, upper = _run(
+                P, q, A, l, u, init, settings, True, jax.lax.stop_gradient(rho_row_scale)
+            )
         else:
             sg = jax.lax.stop_gradient
             x, z, y, status, state, prim, dual, polished, lower, upper = _run_batchable(settings)(
-                sg(P), sg(q), sg(A), sg(l), sg(u), None if init is None else jax.tree_util.tree_map(sg, init)
+                sg(P), sg(q), sg(A), sg(l), sg(u), None if init is None else jax.tree_util.tree_map(sg, init),
+                sg(rho_row_scale),
             )
             delta = jnp.asarray(settings.polish_delta_for(dtype), dtype)
             x, y = _attach(x, y, P, q, A, l, u, lower.astype(dtype), upper.astype(dtype), delta)
@@ -1041,7 +1080,8 @@ def solve_qp(P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optio
 
 
 def solve_qp_batch(
-    P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optional[QPInit] = None, strategy: str = "auto"
+    P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optional[QPInit] = None, strategy: str = "auto",
+    rho_row_scale=None,
 ) -> QPSolution:
     """Solve a batch of same-shaped QPs (leading axis B on every argument).
 
@@ -1054,6 +1094,7 @@ def solve_qp_batch(
             one QP after the other inside one compiled call; best on XLA:CPU,
             where batched small linear algebra is poorly lowered), or
             ``"auto"`` (``"map"`` on CPU, ``"vmap"`` otherwise).
+        rho_row_scale: optional (B, m) per-row step factors (see :func:`solve_qp`).
 
     Returns:
         :class:`QPSolution` with leading B. Differentiable like
@@ -1064,14 +1105,16 @@ def solve_qp_batch(
     if strategy not in ("vmap", "map"):
         raise ValueError(f"strategy must be 'auto', 'vmap' or 'map', got {strategy!r}")
     validate_qp(P, q, A, l, u)
+    if rho_row_scale is not None:
+        _validate_rho_row_scale(rho_row_scale, np.shape(l))
 
     def one(args):
-        Pi, qi, Ai, li, ui, ii = args
-        return solve_qp(Pi, qi, Ai, li, ui, settings=settings, init=ii)
+        Pi, qi, Ai, li, ui, ii, si = args
+        return solve_qp(Pi, qi, Ai, li, ui, settings=settings, init=ii, rho_row_scale=si)
 
     if strategy == "vmap":
-        return jax.vmap(one)((P, q, A, l, u, init))
-    return lax.map(one, (P, q, A, l, u, init))
+        return jax.vmap(one)((P, q, A, l, u, init, rho_row_scale))
+    return lax.map(one, (P, q, A, l, u, init, rho_row_scale))
 
 
 def make_solver(settings: Optional[ADMMSettings] = None):

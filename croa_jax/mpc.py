@@ -64,6 +64,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from croa_jax import ccp, collision, geometry, kinematics
 from croa_jax.types import Box, VehicleParams
@@ -108,6 +109,21 @@ def qp_sizes(method: str, horizon: int, num_samples: int, num_obstacles: int, nu
     elif method == "ompc":
         m += K + K
     return n, m
+
+
+def occlusion_row_mask(method: str, horizon: int, num_samples: int, num_obstacles: int, num_steps: int = 1) -> np.ndarray:
+    """Static (m,) bool mask of the occlusion rows of :func:`build_qp` (block 6).
+
+    CROA: the CCP rows and the ``0 ≤ ω ≤ 1`` rows of every occlusion step; RDA
+    and OMPC: none (all False). The planner gives these rows a larger ADMM
+    step (``PlannerConfig.occlusion_rho_scale``).
+    """
+    _, m = qp_sizes(method, horizon, num_samples, num_obstacles, num_steps)
+    mask = np.zeros((m,), bool)
+    if method == "croa":
+        H, K = horizon, num_obstacles
+        mask[10 * H + H * K + H :] = True
+    return mask
 
 
 # ----------------------------------------------------------------------------- geometry helpers

@@ -85,6 +85,43 @@ rollouts (``rollout.simulate``, paired) changed CROA's occlusion ratio by
 −0.024 [95 % CI −0.050, +0.002] but reached the target in 73 instead of 78
 runs with more safety fallbacks, so the default stays 400.
 
+Occlusion-row step (``occlusion_rho_scale = 30``): what made the planner QPs
+slow is the occlusion block, not the solver's settings. OSQP 1.x on the same
+160 real CROA QPs (16 jittered multilane runs, every third of 30 steps,
+eps_abs 1e-3, eps_rel 2e-4, float64, warm-started like the planner) needs a
+median 800 iterations (p90 1,577; 800 without adaptive ρ, 668 checking
+every iteration), ``admm_qp`` 525 uncapped (p90 825). Varying α, σ, ρ, the
+equality-row ρ, the scaling passes or the adaptive-ρ tolerance changed
+little; dividing the ω costs by 20 (a different problem) cut the median to
+175. The ω costs ``Q_i / ((ω*_i + ε) T ρ)`` reach ≈ 10³, so the multipliers
+of the CCP rows and the ω bounds are 10–1000× those of the other rows, and
+ADMM with one scalar ρ builds them up slowly; the states, then the
+controls, are only as accurate as those large multipliers. A 30× larger
+step on exactly those rows (``admm_qp.solve_qp(rho_row_scale=...)``; the QP
+and its solution are unchanged) brings the same 160 QPs to the planner's
+stopping rule in a median 125 iterations (p90 250, max 525 uncapped; at the
+400 cap: median 125 instead of 400), and closer to Clarabel's solution than
+before at the cap: max |U − U*| median 0.039 (was 0.081), p90 0.150 (0.195),
+max 0.43 (1.12); first control median 0.014 (0.032); objective rel. error
+1.8e-4 (1.9e-3); OSQP at these eps: 0.032, 0.096, 0.24 and 2.0e-4 (float32
+here, float64 for OSQP). ×3 and ×10 help less, ×100 about as much (worse
+worst case). Measured (2-core CPU, load 2.7–3.6 from other jobs, two
+before/after pairs back to back, ``bench_planner.py --batches 1,64,256
+--config occlusion_rho_scale=1.0`` for before): first-step ADMM iterations
+mean 398 → 211–221 (the rest of a QP solve — scaling, the factorisation —
+and of the step now weigh more), B = 64 from 212–218 to 311–344
+scenario-steps/s, B = 256 from 206–217 to 320–322, single step 4.6–5.0 →
+3.6 ms (vs the cvxpy step: 1.3–1.4× → 1.95–2.06×). Closed loop (``rollout.simulate``,
+oracle perception, paired, 160 jittered multilane runs in two seed sets):
+QP iterations per step mean 263–274 → 160–163, CROA's occlusion ratio
+changed by +0.009 [95 % CI −0.010, +0.031] (64 runs) and −0.002 [−0.027,
++0.024] (96 runs), targets reached 47 → 47 and 76 → 74 (McNemar p = 1.0,
+0.75), 0 collisions either way; safety fallbacks 3 → 30 and 66 → 22 steps:
+they come from a few runs stuck at an obstacle (which runs is chaotic), and
+at 155 of 156 fallback steps of a separate 64-run check the exact (Clarabel)
+QP solution would have fallen back too, so they are the MPC's, not the
+solver's.
+
 Occlusion steps: the paper puts C_occ at the horizon end only. In receding
 horizon that invites procrastination (the plan keeps postponing the lateral
 move to the last steps, and the executed first step never moves); averaging
@@ -142,6 +179,12 @@ class PlannerConfig:
         occ_eps: ε of the reweighted ℓ1 occlusion cost.
         ompc_weight: weight of OMPC's line-of-sight slacks.
         collision_penalty: ℓ1 weight of the per-step collision slacks (per metre).
+        occlusion_rho_scale: factor on the ADMM step ρ of CROA's occlusion rows
+            (CCP rows and ω bounds; ``admm_qp.solve_qp(rho_row_scale=...)``).
+            Their multipliers carry the ω costs (up to ≈ 1/(ε T ρ) ≈ 10³),
+            orders of magnitude above the other rows'; a larger step there
+            cuts the ADMM iterations ≈ 3× at better accuracy (module
+            docstring). The QP and its solution are unchanged.
         candidates: choose the expansion point among the shifted solution and
             lane-tracking rollouts (:func:`select_nominal`).
         candidate_penalty: weight (per metre, in C_tar units) of d0 / road violations in
@@ -181,6 +224,7 @@ class PlannerConfig:
     occ_eps: float = 0.02
     ompc_weight: float = 1.0
     collision_penalty: float = 300.0
+    occlusion_rho_scale: float = 30.0
     candidates: bool = True
     candidate_penalty: float = 5e4
     safety_tol: float = 0.25
@@ -197,7 +241,8 @@ class PlannerConfig:
             raise ValueError(f"num_samples must be a positive int, got {self.num_samples}")
         if int(self.outer_iterations) != self.outer_iterations or self.outer_iterations < 1:
             raise ValueError(f"outer_iterations must be a positive int, got {self.outer_iterations}")
-        for name in ("dt", "rho", "ref_speed", "trust_pos", "trust_heading", "occ_eps", "pf_decel", "collision_penalty", "heading_max"):
+        for name in ("dt", "rho", "ref_speed", "trust_pos", "trust_heading", "occ_eps", "pf_decel", "collision_penalty", "heading_max",
+                     "occlusion_rho_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("d0", "standoff", "safety_tol", "initial_speed", "road_margin"):
@@ -540,18 +585,26 @@ def select_nominal(method: str, data: mpc.StepData, lane_centers: jax.Array, con
     return data._replace(nominal_states=S, nominal_controls=U, omega_star=omega)
 
 
+def qp_row_scale(method: str, horizon: int, num_samples: int, num_obstacles: int, config: PlannerConfig) -> np.ndarray:
+    """(m,) static ``rho_row_scale`` of the planner's QPs: ``config.occlusion_rho_scale`` on
+    :func:`croa_jax.mpc.occlusion_row_mask`, 1 elsewhere (see module docstring)."""
+    mask = mpc.occlusion_row_mask(method, horizon, num_samples, num_obstacles, len(config.occlusion_steps))
+    return np.where(mask, float(config.occlusion_rho_scale), 1.0)
+
+
 def _mpc_iterate(method: str, data: mpc.StepData, qp_y, qp_rho, config: PlannerConfig):
     """Penalty-alternating iterations; returns (data at the final nominal, solution pieces)."""
     H = config.horizon
     K = data.obstacles.yaw.shape[0]
     veh = config.vehicle
+    row_scale = qp_row_scale(method, H, data.samples.shape[0], K, config)
 
     def body(carry, _):
         d, y, rho_admm = carry
         qp = mpc.build_qp(method, d, config)
         x0 = mpc.pack_solution(d.nominal_states[1:], d.nominal_controls, jnp.zeros((H,), d.pose0.dtype), _slack_guess(method, d, K))
         z0 = jnp.clip(qp.A @ x0, qp.l, qp.u)
-        sol = admm_qp.solve_qp(*qp, settings=config.admm, init=admm_qp.QPInit(x=x0, z=z0, y=y, rho=rho_admm))
+        sol = admm_qp.solve_qp(*qp, settings=config.admm, init=admm_qp.QPInit(x=x0, z=z0, y=y, rho=rho_admm), rho_row_scale=row_scale)
         _, U, _, _ = mpc.split_solution(sol.x, H)
         ok = jnp.all(jnp.isfinite(sol.x))
         U = jnp.where(ok, kinematics.clip_controls(U, veh), d.nominal_controls)

@@ -206,6 +206,31 @@ def test_random_qps_tight_tolerance(x64, random_batches):
 
 
 @pytest.mark.timeout(300)
+def test_rho_row_scale_keeps_the_solution(x64, random_batches):
+    """Per-row step factors (``rho_row_scale``, log-uniform in [0.1, 10], per problem under vmap) change
+    the iterates, not the solution: 32 random QPs still match Clarabel to 1e-4 and satisfy the KKT
+    conditions; all factors 1 is bit-identical to the default."""
+    batch, refs, sizes = random_batches[0]
+    B = 32
+    batch, refs, sizes = tuple(a[:B] for a in batch), refs[:B], sizes[:B]
+    m = batch[2].shape[1]
+    scale = jnp.asarray(10.0 ** np.random.default_rng(7).uniform(-1, 1, (B, m)))
+    solve = jax.jit(jax.vmap(lambda s, *a: solve_qp(*a, rho_row_scale=s)))
+    sol = solve(scale, *batch)
+    chex.assert_shape(sol.x, (B, batch[1].shape[1]))
+    chex.assert_shape(sol.iterations, (B,))
+    assert np.all(np.asarray(sol.status) == admm_qp.SOLVED)
+    _check_against_reference(sol, refs, sizes, 1e-4)
+    _check_kkt(batch, sol)
+    ones = solve(jnp.ones((B, m)), *batch)
+    base = jax.jit(jax.vmap(solve_qp))(*batch)
+    np.testing.assert_array_equal(np.asarray(ones.x), np.asarray(base.x))
+    np.testing.assert_array_equal(np.asarray(ones.iterations), np.asarray(base.iterations))
+    # the factors reach the iteration: some problem takes a different number of iterations
+    assert np.any(np.asarray(sol.iterations) != np.asarray(base.iterations))
+
+
+@pytest.mark.timeout(300)
 def test_linear_solvers_agree_with_reference(x64, random_batches):
     """Both linear solvers ("inverse": sweep-operator K⁻¹ + one refinement step; "cholesky"), under
     lax.map (vmap = loop is tested below), in float64 (1e-4 vs Clarabel) and float32 at eps 1e-4 (≥ 95 % solved, 1e-2 vs Clarabel)."""
@@ -471,6 +496,11 @@ def test_bad_inputs_raise():
         solve_qp(np.diag([1.0, -1.0, 1.0]), q, A, l, u)
     with pytest.raises(ValueError, match="init shapes"):
         solve_qp(P, q, A, l, u, init=QPInit(np.zeros(2), np.zeros(2), np.zeros(2)))
+    with pytest.raises(ValueError, match="rho_row_scale must have shape"):
+        solve_qp(P, q, A, l, u, rho_row_scale=np.ones(3))
+    for bad in (np.array([1.0, 0.0]), np.array([1.0, np.inf]), np.array([-1.0, 1.0])):
+        with pytest.raises(ValueError, match="finite and positive"):
+            solve_qp(P, q, A, l, u, rho_row_scale=bad)
     for bad in (dict(alpha=2.0), dict(eps_abs=-1.0), dict(max_iter=0), dict(rho=0.0),
                 dict(check_every=0), dict(differentiation="magic"), dict(eps_abs=0.0, eps_rel=0.0)):
         with pytest.raises(ValueError):

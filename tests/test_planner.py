@@ -126,6 +126,31 @@ def test_mpc_qp_matches_clarabel(croa_after_steps, croa_qp):
     np.testing.assert_allclose(mpc.split_solution(np.asarray(sol.x), CFG.horizon)[1], U_ref, atol=0.1)
 
 
+def test_occlusion_rho_scale_fewer_iterations_same_solution(croa_after_steps, croa_qp):
+    """The planner's larger ADMM step on the occlusion rows (PlannerConfig.occlusion_rho_scale): on the real
+    CROA QP, uncapped at the planner's tolerances, it converges in far fewer iterations than equal row
+    steps, at least as close to Clarabel's solution (controls, objective)."""
+    sc, _, _, _ = croa_after_steps
+    qp = croa_qp
+    scale = planner.qp_row_scale("croa", CFG.horizon, CFG.num_samples, sc.num_obstacles, CFG)
+    chex.assert_shape(scale, qp.l.shape)
+    mask = mpc.occlusion_row_mask("croa", CFG.horizon, CFG.num_samples, sc.num_obstacles, len(CFG.occlusion_steps))
+    assert CFG.occlusion_rho_scale > 1 and np.all(scale[mask] == CFG.occlusion_rho_scale) and np.all(scale[~mask] == 1)
+    # the mask is the CCP rows (one-sided, u finite or inf) and the 0 <= omega <= 1 rows
+    assert mask.sum() == len(CFG.occlusion_steps) * CFG.num_samples * (sc.num_obstacles + 1)
+    assert not mpc.occlusion_row_mask("rda", CFG.horizon, CFG.num_samples, sc.num_obstacles).any()
+    x_ref, obj_ref = _solve_reference(qp)
+    U_ref = mpc.split_solution(x_ref, CFG.horizon)[1]
+    uncapped = dataclasses.replace(CFG.admm, max_iter=4000)
+    solve = jax.jit(lambda s, *a: admm_qp.solve_qp(*a, settings=uncapped, rho_row_scale=s))
+    sol_eq, sol = solve(jnp.ones(qp.l.shape), *qp), solve(jnp.asarray(scale, jnp.float32), *qp)
+    assert int(sol_eq.status) == admm_qp.SOLVED and int(sol.status) == admm_qp.SOLVED
+    assert int(sol.iterations) <= 0.5 * int(sol_eq.iterations), (int(sol.iterations), int(sol_eq.iterations))
+    err = lambda s: np.abs(mpc.split_solution(np.asarray(s.x), CFG.horizon)[1] - U_ref).max()  # noqa: E731
+    assert err(sol) <= max(err(sol_eq), 0.02), (err(sol), err(sol_eq))
+    assert abs(float(sol.objective) - obj_ref) <= abs(float(sol_eq.objective) - obj_ref) + 1e-3 * abs(obj_ref)
+
+
 def test_mpc_qp_tight_x64_matches_clarabel(croa_qp, x64):
     qp32 = croa_qp
     qp = mpc.QPData(*(jnp.asarray(np.asarray(a, np.float64)) for a in qp32))
