@@ -1,7 +1,8 @@
 """Split of the evaluation's batched sensing tick into its parts (issue 7: "make the sensing tick cheaper").
 
-Run: ``python benchmarks/profile_sense.py [--batch 16] [--repeats 5] [--strategy vmap|map]
-[--points-per-ring 1024] [--parts lidar,detector,...]``.
+Run: ``python benchmarks/profile_sense.py [--batch 16] [--repeats 5] [--strategy vmap|map|chunks]
+[--chunks 4] [--active-fraction 1.0] [--points-per-ring 1024] [--parts lidar,detector,...]``
+(on the GPU: ``--batch 1000``, the 4 × 1,000-run evaluation's batch).
 
 Each part of :func:`croa_jax.evaluation._make_loop_functions`' ``sense`` step
 is jitted on its own, batched over ``B`` runs of the multilane scenario with
@@ -15,9 +16,11 @@ is jitted on its own, batched over ``B`` runs of the multilane scenario with
 
 Parts: ``lidar`` (:func:`croa_jax.lidar_mjx.scan`, "boxes"), ``target_counts``
 (ground-truth target points and the target-alone second ray pass),
-``point_cloud``, the detector split into ``voxelize``, ``backbone``
-(:class:`croa_jax.second.SecondNet`), ``decode`` (top-k + box decoding),
-``nms`` (pairwise rotated IoU + greedy loop + final top-k) and ``detector``
+``point_cloud``, the detector split into ``voxelize``, ``network``
+(:class:`croa_jax.second.SecondNet`: middle layer, backbone convolutions and
+heads), ``decode`` (box decoding of the top-k anchors), ``nms`` (pairwise
+rotated IoU + greedy pass + final top-k; trees before the cheaper detector
+report ``decode+nms`` instead, from the dense head maps) and ``detector``
 (all of it, :func:`croa_jax.second.detect`), ``frame_metrics`` (KITTI levels
 and the BEV / 3D greedy matches), ``perception`` (free-space rays, screening,
 target track, obstacle memory) and ``sense`` (the whole compiled step as the
@@ -78,8 +81,9 @@ def build(batch: int, points_per_ring: int, strategy: str, chunks: int = 4):
     from croa_jax import evaluation, scenarios
     from croa_jax.lidar_mjx import LidarConfig, build_scene
 
+    extra = {"chunks": chunks} if strategy == "chunks" else {}  # (earlier versions have no "chunks")
     cfg = evaluation.EvaluationConfig(lidar=LidarConfig(points_per_ring=points_per_ring), strategy=strategy,
-                                      chunks=chunks)
+                                      **extra)
     det = evaluation.load_detector()
     k_scen, k_runs = jax.random.split(jax.random.PRNGKey(0))
     scenario = scenarios.get_scenario(cfg.scenario)(k_scen, batch)

@@ -76,7 +76,8 @@ skips the runs that have already ended, so a batch costs about what its
 active runs cost; on accelerators ("vmap") they are ``vmap``-ed, ended runs
 included (in the H100 4 × 1,000-run evaluation about half of the sensed
 frames belonged to ended runs); "chunks" (opt-in, ``--strategy chunks``)
-sorts the active runs first and skips the vmapped chunks that hold none.
+sorts the active runs first and skips the vmapped sensing chunks that hold
+none (the planner stays "vmap").
 
 Confidence intervals: 95 % cluster bootstrap over runs (see
 :func:`summarize_runs`).
@@ -437,7 +438,8 @@ class EvaluationConfig:
             (``chunks`` vmapped chunks, active runs first, chunks without an
             active run skipped), or "auto" ("map" on a CPU, "vmap" on
             accelerators); see :func:`batch_over_runs`. Active runs get the
-            same values under every strategy.
+            same values under every strategy. "chunks" applies to the sensing
+            step only; the planner then runs with "vmap".
         chunks: number of chunks of the "chunks" strategy.
         ap_mode: "bev" (Table 1's AP_R40 here) or "3d" for the headline AP; both are reported.
         iou_threshold: IoU a detection must exceed to match (0.7, cars).
@@ -983,13 +985,16 @@ def _make_plan_functions(method: str, cfg: EvaluationConfig):
     """Batched ``init(scenario, key)`` and ``plan(state, obs, done) -> (state, control, risk)`` of one method.
 
     The runs are batched by :func:`batch_over_runs` with ``cfg.strategy``
-    ("map" skips the runs that have ended).
+    ("map" skips the runs that have ended), except that "chunks" plans with
+    "vmap": the solver's iteration loop is latency-bound on an accelerator,
+    and chunks visited in turn would multiply its latency by their number.
     """
     from croa_jax.planner import get_planner
 
     planner = get_planner(method)
     pcfg = cfg.planner
     strategy = resolve_strategy(cfg.strategy)
+    strategy = "vmap" if strategy == "chunks" else strategy
 
     def init(scenario: Scenario, key):
         k_plan, _ = jax.random.split(key)
@@ -1631,7 +1636,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-batch", type=int, default=100, help="most runs in one batched call (default: 100)")
     parser.add_argument("--strategy", default="auto",
                         help="batching of the sensing and planning over runs: auto (map on a CPU, vmap on "
-                             "accelerators), map, vmap, or chunks (vmapped chunks, ended chunks skipped)")
+                             "accelerators), map, vmap, or chunks (sensing in vmapped chunks, chunks of ended "
+                             "runs skipped; planning vmapped)")
     parser.add_argument("--chunks", type=int, default=4, help="chunks of --strategy chunks (default: 4)")
     parser.add_argument("--detector-weights", default=None,
                         help="path prefix of other detector weights (<prefix>.msgpack/.json as written by "

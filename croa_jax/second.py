@@ -45,9 +45,15 @@ Pipeline (after OpenPCDet's ``second.yaml``, scaled for CPU inference):
    ``θ = ((θ_p − π/4) mod π) + π/4 + π · bin``.
 6. **Decoding and rotated NMS** (:func:`decode`): the ``pre_nms`` highest
    scores are decoded, greedy NMS with the exact rotated BEV IoU of
-   :mod:`croa_jax.metrics` (threshold ``nms_iou``) runs in a fixed-length
-   loop, and the ``max_detections`` best survivors are returned with a
-   ``valid`` mask (score ≥ ``score_threshold`` and not suppressed).
+   :mod:`croa_jax.metrics` (threshold ``nms_iou``; only the
+   ``K (K − 1) / 2`` pairs i < j a greedy pass reads are computed, and the
+   pass is unrolled over the K = ``pre_nms`` candidates), and the
+   ``max_detections`` best survivors are returned with a ``valid`` mask
+   (score ≥ ``score_threshold`` and not suppressed). At inference
+   (:func:`detect`) the box and direction heads run only at the cells of
+   the ``pre_nms`` selected anchors (``SecondNet(select=...)``): the
+   dense box / direction maps are what training needs, decoding reads 48
+   of their 25,600 anchors.
 
 Interfaces: :func:`load_pretrained` returns ``(SecondConfig, params)`` of the
 shipped weights (``croa_jax/weights/second_small.msgpack`` and its JSON

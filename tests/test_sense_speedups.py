@@ -296,7 +296,8 @@ def test_chunks_strategy_equals_vmap_for_active_runs_and_skips_empty_chunks(B, c
 
 @pytest.mark.timeout(300)
 def test_chunks_strategy_evaluation_equals_map_strategy():
-    """The whole loop with "chunks" (one run per chunk, so an ended run's chunk is skipped) equals "map".
+    """The whole loop with "chunks" (one run per sensing chunk, so an ended run's chunk is skipped; the planner
+    vmapped) equals "map".
 
     Oracle perception without the detector keeps the two compilations cheap; the batching code is the same.
     """
