@@ -10,8 +10,13 @@ Problems:
   equality rows, control / road bounds and H × K = 60 collision half-spaces
   (m = 150). Warm-started solves re-solve a slightly perturbed problem (the
   next MPC step) from the previous solution.
+* ``planner_croa`` (``--croa-qps B``): B real CROA planner QPs (n = 92,
+  m = 394) after 6 closed-loop steps on jittered multilane scenarios, with
+  the planner's own warm start and settings (occlusion-row steps; and
+  ``planner_croa_equal_row_rho`` without them), against OSQP warm-started
+  alike at the planner's eps; accuracy of both against Clarabel.
 
-Usage: python benchmarks/bench_admm_qp.py [--batch 256] [--quick]
+Usage: python benchmarks/bench_admm_qp.py [--batch 256] [--quick] [--croa-qps 64]
 """
 
 from __future__ import annotations
@@ -143,8 +148,11 @@ def perturb(rng, qp, scale=0.02):
     return P, q + dq, A, np.where(crossed, mid, l2), np.where(crossed, mid, u2)
 
 
-def osqp_solve_all(qps, eps, warm_from=None):
-    """OSQP sequential: returns (solve-only seconds, setup+solve seconds, solutions)."""
+def osqp_solve_all(qps, eps, warm_from=None, eps_rel=None, polishing=True):
+    """OSQP sequential: returns (solve-only seconds, setup+solve seconds, solutions).
+
+    ``eps`` is eps_abs (and eps_rel unless ``eps_rel`` is given); a solution is
+    ``(x, y)``, or ``(x, y, iterations)`` when ``polishing`` is False."""
     import osqp
     import scipy.sparse as sp
 
@@ -153,7 +161,7 @@ def osqp_solve_all(qps, eps, warm_from=None):
         t0 = time.perf_counter()
         prob = osqp.OSQP()
         prob.setup(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(A), l, u, verbose=False,
-                   eps_abs=eps, eps_rel=eps, polishing=True, max_iter=4000)
+                   eps_abs=eps, eps_rel=eps if eps_rel is None else eps_rel, polishing=polishing, max_iter=4000)
         if warm_from is not None:  # (a failed OSQP solve returns NaN, which warm_start rejects)
             prob.warm_start(x=np.nan_to_num(warm_from[0][i]), y=np.nan_to_num(warm_from[1][i]))
         t1 = time.perf_counter()
@@ -161,7 +169,7 @@ def osqp_solve_all(qps, eps, warm_from=None):
         t2 = time.perf_counter()
         t_solve += t2 - t1
         t_total += t2 - t0
-        xs.append((r.x, r.y))
+        xs.append((r.x, r.y) if polishing else (r.x, r.y, r.info.iter))
     return t_solve, t_total, xs
 
 
@@ -253,12 +261,77 @@ def bench_family(name, make, rng, B, eps, dtype):
     return qps, t_best_w
 
 
+def clarabel_x(P, q, A, l, u):
+    """Reference x of one QP (Clarabel, default tolerances; ±1e19 bounds are infinite)."""
+    import clarabel
+    import scipy.sparse as sp
+
+    P, q, A, l, u = (np.asarray(a, np.float64) for a in (P, q, A, l, u))
+    lf, uf = l > -1e19, u < 1e19
+    eq = lf & uf & (np.abs(u - l) < 1e-9)
+    ub, lb = uf & ~eq, lf & ~eq
+    s = clarabel.DefaultSettings()
+    s.verbose = False
+    cones = [clarabel.ZeroConeT(int(eq.sum())), clarabel.NonnegativeConeT(int(ub.sum() + lb.sum()))]
+    solver = clarabel.DefaultSolver(sp.csc_matrix(np.triu(0.5 * (P + P.T))), q, sp.csc_matrix(np.vstack([A[eq], A[ub], -A[lb]])),
+                                    np.concatenate([l[eq], u[ub], -l[lb]]), cones, s)
+    return np.asarray(solver.solve().x)
+
+
+def bench_croa_qps(B, steps=6):
+    """Real CROA planner QPs: B jittered multilane scenarios after ``steps`` closed-loop planner steps,
+    each QP with the warm start the planner gives it (:func:`croa_jax.planner.planning_problem`).
+    ``admm_qp`` with the planner's settings and occlusion-row steps (``lax.map``, the CPU strategy; and
+    with equal row steps for comparison) against OSQP sequential warm solve-only at the same eps
+    (polishing off, float64); accuracy of both: max |U − U*| over the controls against Clarabel."""
+    from croa_jax import kinematics, planner, scenarios
+
+    cfg = planner.PlannerConfig()
+    pl = planner.get_planner("croa")
+    sc = scenarios.get_scenario("multilane")(jax.random.PRNGKey(B), B)
+    states = jax.vmap(lambda s, k: pl.init(s, cfg, key=k))(sc, jax.random.split(jax.random.PRNGKey(1), B))
+    step, problem = jax.jit(jax.vmap(pl.step)), jax.jit(jax.vmap(planner.planning_problem))
+    observe = jax.jit(jax.vmap(planner.oracle_observation))
+    move = jax.jit(jax.vmap(lambda p, u: kinematics.step(p, u, cfg.dt, cfg.vehicle)))
+    pose = sc.ego
+    for _ in range(steps):
+        u, states, _ = step(states, observe(sc, pose))
+        pose = move(pose, u)
+    qp, init = problem(states, observe(sc, pose))
+    H, M, K = cfg.horizon, cfg.num_samples, sc.obstacles.yaw.shape[-1]
+    scale = planner.qp_row_scale("croa", H, M, K, cfg)
+    qps = [tuple(np.asarray(a[i], np.float64) for a in qp) for i in range(B)]
+    u_ref = np.stack([clarabel_x(*p)[3 * H : 5 * H] for p in qps])
+
+    def u_err(xs):
+        e = np.abs(np.asarray(xs, np.float64)[:, 3 * H : 5 * H] - u_ref).max(axis=1)
+        return float(np.median(e)), float(np.percentile(e, 90))
+
+    eps_abs, eps_rel = cfg.admm.eps_abs, cfg.admm.eps_rel
+    os_solve, _, os_sol = osqp_solve_all(qps, eps_abs, warm_from=(np.asarray(init.x), np.asarray(init.y)),
+                                         eps_rel=eps_rel, polishing=False)
+    os_err = u_err([x for x, _, _ in os_sol])
+    os_its = float(np.mean([it for _, _, it in os_sol]))
+    for name, w in (("planner_croa", scale), ("planner_croa_equal_row_rho", np.ones_like(scale))):
+        ws = jnp.asarray(np.broadcast_to(w, (B, w.shape[0])), qp.q.dtype)
+        f = jax.jit(lambda ini, *a: solve_qp_batch(*a, settings=cfg.admm, init=ini, strategy="map", rho_row_scale=ws))
+        t, sol = timeit(f, init, *qp)
+        err = u_err(sol.x)
+        emit(f"admm_qp/{name}/batched_warm_lax_map", B / t, "QP/s",
+             f"osqp sequential warm solve-only (eps_abs {eps_abs}, eps_rel {eps_rel}, no polishing, float64)", B / os_solve,
+             goal=">= osqp", met=bool(t <= os_solve), batch=B, occlusion_rho_scale=float(w.max()),
+             iterations_mean=float(np.mean(np.asarray(sol.iterations))), osqp_iterations_mean=os_its,
+             u_err_median=err[0], u_err_p90=err[1], osqp_u_err_median=os_err[0], osqp_u_err_p90=os_err[1])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--eps", type=float, default=1e-4)
     ap.add_argument("--float64", action="store_true")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--croa-qps", type=int, default=0,
+                    help="also benchmark B real CROA planner QPs (planner settings, occlusion-row steps) vs OSQP")
     args = ap.parse_args(argv)
     if args.float64:
         jax.config.update("jax_enable_x64", True)
@@ -274,6 +347,8 @@ def main(argv=None):
              1.0 / t_cv, goal=">= 20x", met=bool((B / t_w) * t_cv >= 20))
     except Exception as e:  # cvxpy optional
         emit("admm_qp/planner_n50_m150/vs_cvxpy_osqp", None, "QP/s", f"cvxpy unavailable: {e}", None)
+    if args.croa_qps > 0:
+        bench_croa_qps(args.croa_qps)
 
 
 if __name__ == "__main__":

@@ -111,7 +111,13 @@ before/after pairs back to back, ``bench_planner.py --batches 1,64,256
 mean 398 → 211–221 (the rest of a QP solve — scaling, the factorisation —
 and of the step now weigh more), B = 64 from 212–218 to 311–344
 scenario-steps/s, B = 256 from 206–217 to 320–322, single step 4.6–5.0 →
-3.6 ms (vs the cvxpy step: 1.3–1.4× → 1.95–2.06×). Closed loop (``rollout.simulate``,
+3.6 ms (vs the cvxpy step: 1.3–1.4× → 1.95–2.06×);
+``bench_admm_qp.py --croa-qps 64`` (64 real CROA QPs after 6 closed-loop
+steps, the planner's warm start, ``lax.map``): 321 QP/s against OSQP's 290
+sequential warm solve-only at the same eps (float64, no polishing, 909
+iterations mean against our 238), at matching accuracy (max |U − U*|
+median 0.034 / p90 0.111 against OSQP's 0.029 / 0.109); with equal row
+steps 210 QP/s at 0.113 / 0.225. Closed loop (``rollout.simulate``,
 oracle perception, paired, 160 jittered multilane runs in two seed sets):
 QP iterations per step mean 263–274 → 160–163, CROA's occlusion ratio
 changed by +0.009 [95 % CI −0.010, +0.031] (64 runs) and −0.002 [−0.027,
@@ -592,6 +598,15 @@ def qp_row_scale(method: str, horizon: int, num_samples: int, num_obstacles: int
     return np.where(mask, float(config.occlusion_rho_scale), 1.0)
 
 
+def _qp_and_init(method: str, d: mpc.StepData, y, rho_admm, config: PlannerConfig):
+    """The QP around ``d``'s nominal and its warm start (nominal states and controls, slacks guessed)."""
+    H, K = config.horizon, d.obstacles.yaw.shape[0]
+    qp = mpc.build_qp(method, d, config)
+    x0 = mpc.pack_solution(d.nominal_states[1:], d.nominal_controls, jnp.zeros((H,), d.pose0.dtype), _slack_guess(method, d, K))
+    z0 = jnp.clip(qp.A @ x0, qp.l, qp.u)
+    return qp, admm_qp.QPInit(x=x0, z=z0, y=y, rho=rho_admm)
+
+
 def _mpc_iterate(method: str, data: mpc.StepData, qp_y, qp_rho, config: PlannerConfig):
     """Penalty-alternating iterations; returns (data at the final nominal, solution pieces)."""
     H = config.horizon
@@ -601,10 +616,8 @@ def _mpc_iterate(method: str, data: mpc.StepData, qp_y, qp_rho, config: PlannerC
 
     def body(carry, _):
         d, y, rho_admm = carry
-        qp = mpc.build_qp(method, d, config)
-        x0 = mpc.pack_solution(d.nominal_states[1:], d.nominal_controls, jnp.zeros((H,), d.pose0.dtype), _slack_guess(method, d, K))
-        z0 = jnp.clip(qp.A @ x0, qp.l, qp.u)
-        sol = admm_qp.solve_qp(*qp, settings=config.admm, init=admm_qp.QPInit(x=x0, z=z0, y=y, rho=rho_admm), rho_row_scale=row_scale)
+        qp, init = _qp_and_init(method, d, y, rho_admm, config)
+        sol = admm_qp.solve_qp(*qp, settings=config.admm, init=init, rho_row_scale=row_scale)
         _, U, _, _ = mpc.split_solution(sol.x, H)
         ok = jnp.all(jnp.isfinite(sol.x))
         U = jnp.where(ok, kinematics.clip_controls(U, veh), d.nominal_controls)
@@ -653,11 +666,14 @@ def _make_mpc_step(method: str):
     return step
 
 
-def planning_qp(state: PlannerState, obs: Observation) -> mpc.QPData:
-    """The first QP that ``step(state, obs)`` would solve (for inspection and reference tests).
+def planning_problem(state: PlannerState, obs: Observation) -> tuple[mpc.QPData, admm_qp.QPInit]:
+    """The first QP that ``step(state, obs)`` would solve and its warm start (for inspection,
+    reference tests and benchmarks).
 
     Same samples, same expansion point (:func:`select_nominal` when
-    ``config.candidates``) as the step.
+    ``config.candidates``), same :class:`~croa_jax.admm_qp.QPInit` as the
+    step; the step solves it with ``settings=config.admm`` and
+    ``rho_row_scale=qp_row_scale(...)``.
     """
     if state.method not in mpc.METHODS_MPC:
         raise ValueError(f"planner {state.method!r} does not solve a QP")
@@ -666,7 +682,12 @@ def planning_qp(state: PlannerState, obs: Observation) -> mpc.QPData:
     data = mpc_step_data(state, obs, samples, weights)
     if cfg.candidates:
         data = select_nominal(state.method, data, obs.road.lane_centers.astype(obs.ego.dtype), cfg)
-    return mpc.build_qp(state.method, data, cfg)
+    return _qp_and_init(state.method, data, state.qp_y, state.qp_rho, cfg)
+
+
+def planning_qp(state: PlannerState, obs: Observation) -> mpc.QPData:
+    """The first QP that ``step(state, obs)`` would solve (:func:`planning_problem` without the warm start)."""
+    return planning_problem(state, obs)[0]
 
 
 # ----------------------------------------------------------------------------- PF

@@ -149,6 +149,14 @@ def test_occlusion_rho_scale_fewer_iterations_same_solution(croa_after_steps, cr
     err = lambda s: np.abs(mpc.split_solution(np.asarray(s.x), CFG.horizon)[1] - U_ref).max()  # noqa: E731
     assert err(sol) <= max(err(sol_eq), 0.02), (err(sol), err(sol_eq))
     assert abs(float(sol.objective) - obj_ref) <= abs(float(sol_eq.objective) - obj_ref) + 1e-3 * abs(obj_ref)
+    # planning_problem gives the step's own QP and warm start: solved as the step solves it, the same iterations
+    _, state, obs, _ = croa_after_steps
+    qp2, init = jax.jit(planner.planning_problem)(state, obs)
+    chex.assert_shape((init.x, init.z, init.y), ((qp.q.shape[0],), qp.l.shape, qp.l.shape))
+    np.testing.assert_array_equal(np.asarray(qp2.A), np.asarray(qp.A))
+    info = jax.jit(planner.get_planner("croa").step)(state, obs)[2]
+    sol_step = jax.jit(lambda *a: admm_qp.solve_qp(*a[:5], settings=CFG.admm, init=a[5], rho_row_scale=scale))(*qp2, init)
+    assert int(sol_step.iterations) == int(info.qp_iterations) < CFG.admm.max_iter
 
 
 def test_mpc_qp_tight_x64_matches_clarabel(croa_qp, x64):
