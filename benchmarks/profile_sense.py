@@ -21,7 +21,10 @@ Parts: ``lidar`` (:func:`croa_jax.lidar_mjx.scan`, "boxes"), ``target_counts``
 heads), ``decode`` (box decoding of the top-k anchors), ``nms`` (pairwise
 rotated IoU + greedy pass + final top-k; trees before the cheaper detector
 report ``decode+nms`` instead, from the dense head maps) and ``detector``
-(all of it, :func:`croa_jax.second.detect`), ``frame_metrics`` (KITTI levels
+(all of it, :func:`croa_jax.second.detect`), ``top_k`` (the ``pre_nms``
+anchor selection alone) beside ``top_k_2stage`` (an exact two-stage
+alternative, only here: worth it where the full-row top-k is a sort, as on
+XLA:GPU for k > 16), ``frame_metrics`` (KITTI levels
 and the BEV / 3D greedy matches), ``perception`` (free-space rays, screening,
 target track, obstacle memory) and ``sense`` (the whole compiled step as the
 evaluation runs it, with ``--strategy`` and ``--active-fraction`` of the runs
@@ -74,6 +77,17 @@ def measure(name: str, fn, args, repeats: int) -> dict:
         times.append(time.perf_counter() - t0)
     return {"part": name, "ms": 1e3 * statistics.median(times), "compile_s": compile_s, "gflop": flops / 1e9,
             "mbytes": nbytes / 1e6, "out": out}
+
+
+def top_k_two_stage(cls, k: int, rows: int = 160):
+    """Indices of the k best logits of one (nx, ny, A) map as ``second._top_anchors`` (ties included):
+    the k best of each of ``rows`` equal slices, then the k best of those (profile-only alternative)."""
+    logits = cls.reshape(-1)
+    logits = jnp.where(jnp.isfinite(logits), logits, -jnp.inf)
+    n = logits.shape[0]
+    v, i = jax.lax.top_k(logits.reshape(rows, n // rows), k)
+    i = i + (jnp.arange(rows) * (n // rows))[:, None]
+    return i.reshape(-1)[jax.lax.top_k(v.reshape(-1), k)[1]]
 
 
 def build(batch: int, points_per_ring: int, strategy: str, chunks: int = 4):
@@ -156,6 +170,11 @@ def main(argv=None) -> int:
     else:  # the dense heads and decode of earlier versions
         heads = run("network", lambda pr, x: second.SecondNet(mcfg).apply(pr, x), params, bev)
         run("decode+nms", V(lambda c, b, d: second.decode(c, b, d, mcfg)), *heads)
+    if hasattr(second, "_top_anchors"):
+        # the pre_nms selection alone, and an exact two-stage alternative (XLA:GPU's TopK kernel takes
+        # k <= 16 only; a larger k is a sort of the whole 25,600-logit row): is it worth it on the GPU?
+        run("top_k", V(lambda c: second._top_anchors(c, mcfg)), heads[0])
+        run("top_k_2stage", V(lambda c: top_k_two_stage(c, mcfg.pre_nms)), heads[0])
     dets = run("detector", V(lambda a, b: det.fn(params, a, b)), pts, pvalid)
 
     camera = metrics.VirtualCamera(position=(0.0, 0.0, float(lcfg.mount_height)))

@@ -348,3 +348,21 @@ def test_memory_merge_of_the_candidates_equals_merge_of_all_detections():
         chex.assert_trees_all_equal(full, cut)
         mem = full
     assert int(jnp.sum(mem.hits > 1)) >= 1 and int(jnp.sum(mem.hits > 0)) >= 3
+
+
+def test_profile_two_stage_top_k_equals_top_anchors():
+    """The alternative selection that benchmarks/profile_sense.py times on the GPU picks the same anchors."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "profile_sense.py"
+    spec = importlib.util.spec_from_file_location("profile_sense", path)
+    prof = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(prof)
+    cfg = second.SMALL
+    cls = jax.random.normal(jax.random.PRNGKey(0), (3,) + cfg.grid_shape[:2] + (cfg.num_anchors_per_cell,))
+    cls = cls.at[:, 3:5].set(1.0).at[0, 7, 7, 0].set(jnp.nan)  # ties across rows, a NaN
+    f = jax.jit(jax.vmap(lambda c: (second._top_anchors(c, cfg), prof.top_k_two_stage(c, cfg.pre_nms))))
+    a, b = f(cls)
+    chex.assert_shape(b, (3, cfg.pre_nms))
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
