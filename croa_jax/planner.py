@@ -69,7 +69,8 @@ detectable frames by −259 [−759, +220] and −197 [−759, +354] (of ≈ 5,0
 Batched throughput (``jit(vmap(step))``, measured on the 2-core CPU, B = 64
 jittered multilane scenarios, first step): the ADMM solve is ≈ 97 % of the
 step (everything else, vmapped, 42 ms of 1.3–1.7 s). The QPs (n = 92,
-m = 394, A ≈ 3 % non-zero) run to or near the 400-iteration cap (mean 398;
+m = 394, A ≈ 3 % non-zero) ran to or near the 400-iteration cap before the
+occlusion-row step below (mean 398;
 without a cap median 462, max 1,075 — so the batch's slowest problem is not
 what costs at this cap), and warm-starting y from the last step saves no
 iterations measurably (its samples and CCP rows change every step). Of the
@@ -126,7 +127,26 @@ changed by +0.009 [95 % CI −0.010, +0.031] (64 runs) and −0.002 [−0.027,
 they come from a few runs stuck at an obstacle (which runs is chaotic), and
 at 155 of 156 fallback steps of a separate 64-run check the exact (Clarabel)
 QP solution would have fallen back too, so they are the MPC's, not the
-solver's.
+solver's. Tried and not adopted (same QPs / paired closed loops): a dual
+warm start that puts each slack's cost on its most violated row (median
+288 iterations to the stopping rule from 550, but the controls less
+accurate there, p90 0.30 against 0.14; 64 paired runs: occlusion +0.013
+[−0.024, +0.051], reached 45 against 47); α = 1.9 without the refinement
+step at a 350 cap (as accurate as before at 400, but in closed loop more
+iterations to the stopping rule); on top of
+the row steps, one Ruiz pass and no refinement step (−24 % QP time at the
+same accuracy on the 160 QPs, closed-loop occlusion +0.014 [−0.007,
++0.035] over 96 runs: not clearly worse, not adopted); other row families
+(collision, state box, dynamics, rates) ×0.3–10 and other initial ρ gave
+nothing. With the row steps a 200 cap is more accurate than the old 400
+(on the 160 QPs: U error median 0.043, p90 0.162, max 0.43) and cuts the
+closed-loop mean from 160 to 135 iterations; 96 paired runs: occlusion
++0.014 [−0.006, +0.034], reached 77 against 74; kept at 400 (little to gain
+on the CPU, where each QP stops on its own) — a candidate for vmapped
+batches on a GPU, where every QP of a batch runs as long as the slowest. Polishing (OSQP §4) fails on these QPs (the guessed active set
+is wrong; a median 79 rows are active at the optimum for 92 variables),
+and Anderson acceleration of the ADMM map (memory 5, unguarded) made it
+worse.
 
 Occlusion steps: the paper puts C_occ at the horizon end only. In receding
 horizon that invites procrastination (the plan keeps postponing the lateral
