@@ -12,7 +12,11 @@ is jitted on its own, batched over ``B`` runs of the multilane scenario with
 * ``compile_s``: trace + lower + compile of that part alone;
 * ``gflop`` / ``mbytes``: XLA's ``cost_analysis()`` of the compiled part
   (FLOPs and bytes accessed; on a GPU the proportions follow these more than
-  the CPU times do).
+  the CPU times do);
+* ``kernels`` / ``loops``: fusions + convolutions + custom calls and
+  ``while`` loops in the optimised HLO (on a GPU, each kernel is compiled
+  and launched, and each loop step costs a launch round: proxies of compile
+  time and of latency).
 
 Parts: ``lidar`` (:func:`croa_jax.lidar_mjx.scan`, "boxes"), ``target_counts``
 (ground-truth target points and the target-alone second ray pass),
@@ -69,6 +73,9 @@ def measure(name: str, fn, args, repeats: int) -> dict:
     compiled = jf.lower(*args).compile()
     compile_s = time.perf_counter() - t0
     flops, nbytes = _cost(compiled)
+    hlo = compiled.as_text()
+    kernels = hlo.count(" fusion(") + hlo.count(" convolution(") + hlo.count(" custom-call(")
+    loops = hlo.count(" while(")
     out = jax.block_until_ready(compiled(*args))
     times = []
     for _ in range(repeats):
@@ -76,7 +83,7 @@ def measure(name: str, fn, args, repeats: int) -> dict:
         out = jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)
     return {"part": name, "ms": 1e3 * statistics.median(times), "compile_s": compile_s, "gflop": flops / 1e9,
-            "mbytes": nbytes / 1e6, "out": out}
+            "mbytes": nbytes / 1e6, "kernels": kernels, "loops": loops, "out": out}
 
 
 def top_k_two_stage(cls, k: int, rows: int = 160):
@@ -137,7 +144,8 @@ def main(argv=None) -> int:
             return jax.jit(fn)(*a)
         r = measure(name, fn, a, args.repeats)
         results[name] = r
-        for key, unit in (("ms", "ms"), ("compile_s", "s"), ("gflop", "GFLOP"), ("mbytes", "MB")):
+        for key, unit in (("ms", "ms"), ("compile_s", "s"), ("gflop", "GFLOP"), ("mbytes", "MB"),
+                          ("kernels", "kernels"), ("loops", "while loops")):
             tag = f"/{args.strategy}/active={args.active_fraction:g}" if name == "sense" else ""
             common.emit(common.make_entry(f"sense_part_{key}/{name}/B={args.batch}{tag}", r[key], unit))
         return r["out"]
@@ -238,9 +246,10 @@ def main(argv=None) -> int:
     run("sense", lambda c, sc, pr: sense(c, sc, pr), carry_sense, scenario, params)
     total = sum(r["ms"] for k, r in results.items() if k not in ("sense", "detector"))
     print(f"# sum of the parts (without 'sense', 'detector'): {total:.1f} ms; machine {machine}", flush=True)
-    print("# part            ms    compile_s    GFLOP      MB", flush=True)
+    print("# part            ms    compile_s    GFLOP      MB  kernels  loops", flush=True)
     for k, r in results.items():
-        print(f"# {k:14s} {r['ms']:8.2f} {r['compile_s']:9.2f} {r['gflop']:9.3f} {r['mbytes']:9.1f}", flush=True)
+        print(f"# {k:14s} {r['ms']:8.2f} {r['compile_s']:9.2f} {r['gflop']:9.3f} {r['mbytes']:9.1f} "
+              f"{r['kernels']:8d} {r['loops']:6d}", flush=True)
     return 0
 
 
