@@ -70,7 +70,7 @@ class Plan:
 
 # Order: short ones first, the evaluation (longest) last.
 PLANS: dict[str, Plan] = {
-    "admm_qp": Plan("bench_admm_qp", ["--quick"], [], [["--batch", "256"], ["--batch", "4096"]],
+    "admm_qp": Plan("bench_admm_qp", ["--quick"], ["--croa-qps", "64"], [["--batch", "256"], ["--batch", "4096"]],
                     timeout_quick=150, timeout_device=80,
                     doc="ADMM QP vs OSQP / Clarabel / cvxpy+OSQP (issue 3)"),
     "collision": Plan("bench_collision", ["--pairs", "2000"], [], None,
