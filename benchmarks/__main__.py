@@ -109,12 +109,23 @@ PLANS: dict[str, Plan] = {
                             ["--runs", "1000", "--max-batch", "1000", "--goal-s", "120",
                              "--compile-cache", DEVICE_COMPILE_CACHE],
                             timeout_device=240, doc="end-to-end evaluation, warm compilation cache (issue 7)"),
+    # the same once more with the sensing of ended runs skipped chunk by chunk (EvaluationConfig.strategy)
+    "evaluation_chunks": Plan("bench_evaluation", None, None,
+                              ["--runs", "1000", "--max-batch", "1000", "--goal-s", "120",
+                               "--compile-cache", DEVICE_COMPILE_CACHE, "--strategy", "chunks", "--chunks", "4"],
+                              timeout_device=240,
+                              doc="end-to-end evaluation, sensing in 4 chunks, ended chunks skipped (issue 7)"),
+    # where a sensing tick goes at the evaluation's batch (lidar, detector parts, perception, metrics)
+    "sense_split": Plan("profile_sense", None, None, ["--batch", "1000", "--repeats", "5"],
+                        timeout_device=180, doc="split of the batched sensing tick (issue 7)"),
 }
 
 
-# On the accelerator the issue-9 goals come first (lidar, the end-to-end evaluation cold then with a warm
-# compilation cache, planner, QP), so that a time budget that runs out cuts the secondary figures.
-DEVICE_ORDER = ("lidar", "evaluation", "evaluation_warm", "planner", "admm_qp", "detector", "tuning", "collision")
+# On the accelerator the unmet issue-7/9 goals come first (the end-to-end evaluation cold, with a warm
+# compilation cache and with ended chunks skipped; the planner; the sensing split; the QP), the lidar goal
+# (met in sessions 1-3) after them, so that a time budget that runs out cuts the secondary figures.
+DEVICE_ORDER = ("evaluation", "evaluation_warm", "evaluation_chunks", "planner", "sense_split", "admm_qp", "lidar",
+                "detector", "tuning", "collision")
 
 
 def default_extra_args(mode: str) -> dict:

@@ -1,7 +1,8 @@
 """End-to-end evaluation speed (issue 7): the default ``croa-jax evaluate`` command.
 
 Run: ``python benchmarks/bench_evaluation.py [--runs 20] [--methods croa,ompc,rda,pf]
-[--perception detector] [--points-per-ring 1024] [--max-batch 100] [--goal-s 300]``.
+[--perception detector] [--points-per-ring 1024] [--max-batch 100] [--goal-s 300]
+[--strategy auto|map|vmap|chunks] [--chunks 4] [--compile-cache DIR]``.
 
 Prints one JSON line per measurement:
 ``{name, machine, value, unit, reference, reference_value, ratio, goal, met}``.
@@ -55,6 +56,9 @@ def main(argv=None) -> None:
     p.add_argument("--time-limit", type=float, default=20.0)
     p.add_argument("--goal-s", type=float, default=300.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--strategy", default="auto", choices=list(evaluation.STRATEGIES),
+                   help="batching of sensing/planning over runs (EvaluationConfig.strategy)")
+    p.add_argument("--chunks", type=int, default=4, help="chunks of --strategy chunks")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="persistent compilation cache (entries say whether it was empty: cold, or filled: warm)")
     args = p.parse_args(argv)
@@ -67,14 +71,17 @@ def main(argv=None) -> None:
         cache_tag = ", warm compile cache" if warm else ", cold compile cache"
     cfg = evaluation.EvaluationConfig(perception=args.perception, time_limit=args.time_limit,
                                       lidar=LidarConfig(points_per_ring=args.points_per_ring),
-                                      max_batch=args.max_batch)
+                                      max_batch=args.max_batch, strategy=args.strategy, chunks=args.chunks)
     methods = evaluation.parse_methods(args.methods)
     t0 = time.perf_counter()
     result = evaluation.evaluate(jax.random.PRNGKey(args.seed), methods, args.runs, cfg, progress=False)
     summary = evaluation.summarize(result, cfg, seed=args.seed)
     wall = time.perf_counter() - t0
     frames = sum(int(np.asarray(r["frames"]["time"]).shape[0]) * args.runs for r in result["methods"].values())
-    tag = f"{len(methods)} methods x {args.runs} runs, {args.perception}, {args.points_per_ring} pts/ring{cache_tag}"
+    strategy_tag = "" if args.strategy == "auto" else f", strategy {args.strategy}" + (
+        f" x{args.chunks}" if args.strategy == "chunks" else "")
+    tag = (f"{len(methods)} methods x {args.runs} runs, {args.perception}, {args.points_per_ring} pts/ring"
+           f"{cache_tag}{strategy_tag}")
     emit(f"evaluate_wall_s ({tag})", wall, "s", goal=f"<= {args.goal_s} s", met=bool(wall <= args.goal_s))
     for m, r in result["methods"].items():
         emit(f"evaluate_wall_s/{m}", float(r["wall_time_s"]), "s")
