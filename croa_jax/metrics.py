@@ -178,6 +178,19 @@ def bev_intersection_area(box_a: Box, box_b: Box) -> jax.Array:
     return _polygon_area(poly, count)
 
 
+def _iou_from_parts(inter: jax.Array, size_a: jax.Array, size_b: jax.Array) -> jax.Array:
+    """() ``inter / (size_a + size_b - inter)`` in [0, 1] (areas or volumes).
+
+    The clipped intersection can exceed the smaller box by rounding (by far,
+    relatively, for a degenerate zero-size box); it is clamped to
+    ``[0, min(size_a, size_b)]`` first, so the union is never below the
+    intersection and two empty boxes give 0.
+    """
+    inter = jnp.clip(inter, 0.0, jnp.minimum(size_a, size_b))
+    union = size_a + size_b - inter
+    return jnp.where(union > 0, inter / jnp.where(union > 0, union, 1.0), 0.0)
+
+
 def iou_bev(box_a: Box, box_b: Box) -> jax.Array:
     """Rotated bird's-eye-view IoU of two boxes.
 
@@ -188,10 +201,7 @@ def iou_bev(box_a: Box, box_b: Box) -> jax.Array:
         () IoU in [0, 1].
     """
     inter = bev_intersection_area(box_a, box_b)
-    area_a = box_a.size[0] * box_a.size[1]
-    area_b = box_b.size[0] * box_b.size[1]
-    union = area_a + area_b - inter
-    return jnp.where(union > 0, inter / jnp.where(union > 0, union, 1.0), 0.0)
+    return _iou_from_parts(inter, box_a.size[0] * box_a.size[1], box_b.size[0] * box_b.size[1])
 
 
 def iou_3d(box_a: Box, box_b: Box) -> jax.Array:
@@ -210,10 +220,7 @@ def _iou_3d_from_bev(box_a: Box, box_b: Box, inter_bev: jax.Array) -> jax.Array:
     top = jnp.minimum(box_a.center[2] + 0.5 * box_a.size[2], box_b.center[2] + 0.5 * box_b.size[2])
     bot = jnp.maximum(box_a.center[2] - 0.5 * box_a.size[2], box_b.center[2] - 0.5 * box_b.size[2])
     inter = inter_bev * jnp.maximum(top - bot, 0.0)
-    vol_a = jnp.prod(box_a.size)
-    vol_b = jnp.prod(box_b.size)
-    union = vol_a + vol_b - inter
-    return jnp.where(union > 0, inter / jnp.where(union > 0, union, 1.0), 0.0)
+    return _iou_from_parts(inter, jnp.prod(box_a.size), jnp.prod(box_b.size))
 
 
 def iou_bev_3d(box_a: Box, box_b: Box) -> tuple[jax.Array, jax.Array]:
@@ -226,10 +233,7 @@ def iou_bev_3d(box_a: Box, box_b: Box) -> tuple[jax.Array, jax.Array]:
         (() BEV IoU, () 3D IoU).
     """
     inter = bev_intersection_area(box_a, box_b)
-    area_a = box_a.size[0] * box_a.size[1]
-    area_b = box_b.size[0] * box_b.size[1]
-    union = area_a + area_b - inter
-    bev = jnp.where(union > 0, inter / jnp.where(union > 0, union, 1.0), 0.0)
+    bev = _iou_from_parts(inter, box_a.size[0] * box_a.size[1], box_b.size[0] * box_b.size[1])
     return bev, _iou_3d_from_bev(box_a, box_b, inter)
 
 

@@ -95,6 +95,35 @@ def test_rotated_iou_float32_accuracy():
     np.testing.assert_allclose(got, ref, atol=2e-5)
 
 
+def test_iou_degenerate_boxes_stay_in_unit_interval():
+    """A zero-size box (length, width or both 0) has IoU 0 with anything, itself included; the clipped
+    intersection's rounding must not push a ratio out of [0, 1] (before the clamp it gave small positive
+    IoUs here, and values far above 1 in other degenerate pairs)."""
+    rng = np.random.default_rng(3)
+    n = 400
+    a = _random_boxes(rng, n)
+    size = np.asarray(a.size).copy()
+    size[: n // 3, 0] = 0.0
+    size[n // 3: 2 * n // 3, 1] = 0.0
+    size[2 * n // 3:, :2] = 0.0
+    zero = Box(center=a.center.astype(jnp.float32), size=jnp.asarray(size, jnp.float32), yaw=a.yaw.astype(jnp.float32))
+    near = Box(center=zero.center + jnp.asarray(rng.normal(0, 0.3, (n, 3)), jnp.float32),
+               size=jnp.asarray(rng.uniform(0.0, 5.0, (n, 3)), jnp.float32), yaw=jnp.asarray(rng.uniform(-4, 4, n), jnp.float32))
+    f = jax.jit(jax.vmap(lambda p, q: (M.iou_bev(p, q), M.iou_3d(p, q), *M.iou_bev_3d(p, q))))
+    for other in (zero, near):
+        outs = [np.asarray(o) for o in f(zero, other)]
+        chex.assert_shape(outs, (n,))
+        for o in outs:
+            assert np.all(np.isfinite(o)) and np.all(o >= 0.0) and np.all(o <= 1.0), float(np.max(o))
+            np.testing.assert_array_equal(o, 0.0)  # a zero-area footprint overlaps nothing
+    # identical proper boxes: exactly 1 after the clamp, not 1 + rounding
+    b = Box(center=a.center.astype(jnp.float32), size=a.size.astype(jnp.float32), yaw=a.yaw.astype(jnp.float32))
+    same = [np.asarray(o) for o in f(b, b)]
+    for o in same:
+        assert np.all(o <= 1.0)
+        np.testing.assert_allclose(o, 1.0, atol=1e-5)
+
+
 # ----------------------------------------------------------------- hand cases
 
 

@@ -225,16 +225,20 @@ def test_scan_clipping_equals_unrolled_clipping():
     (bev, v3, (bev2, v32)), (o_bev, o_3d) = jax.jit(both)(a, b)
     chex.assert_shape([bev, v3, bev2, v32], (n,))
     assert 0.1 < float(jnp.mean(o_bev > 0)) < 0.95
-    # the same arithmetic in a loop: equal to float rounding (bit-equal on XLA:CPU)
-    np.testing.assert_allclose(np.asarray(bev), np.asarray(o_bev), rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(np.asarray(v3), np.asarray(o_3d), rtol=1e-6, atol=1e-7)
+    # the same arithmetic in a loop: equal to float rounding (bit-equal on XLA:CPU), except on the zero-size
+    # boxes (3k:4k), where the old formulation's union rounded to a tiny positive number and gave IoUs far
+    # above 1, and metrics now clamps the intersection (IoU 0)
+    proper = np.ones(n, bool)
+    proper[3 * k:4 * k] = False
+    np.testing.assert_allclose(np.asarray(bev)[proper], np.asarray(o_bev)[proper], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(v3)[proper], np.asarray(o_3d)[proper], rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(bev)[~proper], 0.0)
+    np.testing.assert_array_equal(np.asarray(v3)[~proper], 0.0)
     np.testing.assert_array_equal(np.asarray(bev2), np.asarray(bev))
     np.testing.assert_array_equal(np.asarray(v32), np.asarray(v3))
     np.testing.assert_allclose(np.asarray(bev[:k]), 1.0, atol=1e-5)  # float32
     np.testing.assert_allclose(np.asarray(bev[k:2 * k]), 0.0, atol=1e-5)
     np.testing.assert_allclose(np.asarray(bev[2 * k:3 * k]), 0.25, atol=1e-5)
-    # (zero-size boxes, 3k:4k, are only compared with the old formulation above: both give IoUs > 1 there,
-    # since the union rounds to a tiny positive number; the loop never sees such boxes)
 
 
 def test_match_iou_equals_two_match_frames(detections):
