@@ -98,12 +98,19 @@ def num_slacks(method: str, num_samples: int, num_obstacles: int, num_steps: int
     raise ValueError(f"unknown MPC method {method!r}; expected one of {METHODS_MPC}")
 
 
+def _shared_rows(horizon: int, num_obstacles: int) -> int:
+    """Rows every MPC method's QP starts with (blocks 1–5: dynamics 3H, control bounds 2H, rates 2H,
+    state box 3H, collision H·K, collision slacks H); the method's own block follows."""
+    H, K = horizon, num_obstacles
+    return 3 * H + 2 * H + 2 * H + 3 * H + H * K + H
+
+
 def qp_sizes(method: str, horizon: int, num_samples: int, num_obstacles: int, num_steps: int = 1) -> tuple[int, int]:
     """Static (n, m): numbers of QP variables and rows (T = num_steps occlusion steps)."""
     H, K, M = horizon, num_obstacles, num_samples
     ne = H + num_slacks(method, M, K, num_steps)
     n = 5 * H + ne
-    m = 3 * H + 2 * H + 2 * H + 3 * H + H * K + H
+    m = _shared_rows(H, K)
     if method == "croa":
         m += num_steps * (M * K + M)
     elif method == "ompc":
@@ -117,12 +124,20 @@ def occlusion_row_mask(method: str, horizon: int, num_samples: int, num_obstacle
     CROA: the CCP rows and the ``0 ≤ ω ≤ 1`` rows of every occlusion step; RDA
     and OMPC: none (all False). The planner gives these rows a larger ADMM
     step (``PlannerConfig.occlusion_rho_scale``).
+
+    Args:
+        method: "croa", "rda" or "ompc" (static).
+        horizon, num_samples, num_obstacles, num_steps: H, M, K and the
+            number T of occlusion steps, as for :func:`qp_sizes`.
+
+    Returns:
+        (m,) bool, True on the rows after the shared blocks 1–5 for CROA
+        (its whole block 6, T·(M·K + M) rows).
     """
     _, m = qp_sizes(method, horizon, num_samples, num_obstacles, num_steps)
     mask = np.zeros((m,), bool)
     if method == "croa":
-        H, K = horizon, num_obstacles
-        mask[10 * H + H * K + H :] = True
+        mask[_shared_rows(horizon, num_obstacles):] = True
     return mask
 
 

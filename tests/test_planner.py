@@ -138,6 +138,9 @@ def test_occlusion_rho_scale_fewer_iterations_same_solution(croa_after_steps, cr
     assert CFG.occlusion_rho_scale > 1 and np.all(scale[mask] == CFG.occlusion_rho_scale) and np.all(scale[~mask] == 1)
     # the mask is the CCP rows (one-sided, u finite or inf) and the 0 <= omega <= 1 rows
     assert mask.sum() == len(CFG.occlusion_steps) * CFG.num_samples * (sc.num_obstacles + 1)
+    # ... located from the QP itself: exactly the rows that touch the omega columns (the last T*M variables)
+    n_omega = len(CFG.occlusion_steps) * CFG.num_samples
+    np.testing.assert_array_equal(mask, np.any(np.asarray(qp.A)[:, -n_omega:] != 0, axis=1))
     assert not mpc.occlusion_row_mask("rda", CFG.horizon, CFG.num_samples, sc.num_obstacles).any()
     x_ref, obj_ref = _solve_reference(qp)
     U_ref = mpc.split_solution(x_ref, CFG.horizon)[1]
