@@ -612,8 +612,18 @@ def select_nominal(method: str, data: mpc.StepData, lane_centers: jax.Array, con
 
 
 def qp_row_scale(method: str, horizon: int, num_samples: int, num_obstacles: int, config: PlannerConfig) -> np.ndarray:
-    """(m,) static ``rho_row_scale`` of the planner's QPs: ``config.occlusion_rho_scale`` on
-    :func:`croa_jax.mpc.occlusion_row_mask`, 1 elsewhere (see module docstring)."""
+    """Static ``rho_row_scale`` of the planner's QPs (see module docstring).
+
+    Args:
+        method: "croa", "rda" or "ompc" (static).
+        horizon, num_samples, num_obstacles: H, M, K of the QP (static ints).
+        config: the planner's :class:`PlannerConfig` (its ``occlusion_rho_scale``
+            and ``occlusion_steps``).
+
+    Returns:
+        (m,) float64 numpy array: ``config.occlusion_rho_scale`` on the rows of
+        :func:`croa_jax.mpc.occlusion_row_mask`, 1 elsewhere.
+    """
     mask = mpc.occlusion_row_mask(method, horizon, num_samples, num_obstacles, len(config.occlusion_steps))
     return np.where(mask, float(config.occlusion_rho_scale), 1.0)
 
