@@ -24,7 +24,16 @@ method, so comparisons are paired), a closed loop runs in ticks of
    detector still run so that the frame metrics are the same;
 4. **plan** — every ``plan_every = 3`` ticks (the planner's Δt = 0.3 s) the
    planner's ``step`` returns a control, which is held until the next plan;
-5. **act** — the ego moves by forward Euler over ``tick_dt``
+5. **guard** — the lidar guard (ours, not the paper's;
+   :func:`croa_jax.perception.lidar_guard`) refuses the held control, and the
+   ego stops for this tick (speed 0, steering kept), when the step would bring
+   its footprint within ``guard_margin`` (0.3 m) of the scan's above-ground
+   points (unless it leaves the ego no closer than it is): a safety layer that
+   needs nothing but the scan, against what the boxes miss (in the H100
+   1,000-run evaluation of session 5, PF drove into a car whose detected box
+   sat 1 m behind the rear face the lidar saw). Guard stops are recorded
+   (``guard_stop``, ``guard_stops`` in the results), never hidden;
+6. **act** — the ego moves by forward Euler over ``tick_dt``
    (:func:`croa_jax.kinematics.step`).
 
 A run ends when the ego centre comes within ``reach_distance`` (10 m, as
@@ -441,6 +450,10 @@ class EvaluationConfig:
             same values under every strategy. "chunks" applies to the sensing
             step only; the planner then runs with "vmap".
         chunks: number of chunks of the "chunks" strategy.
+        guard_margin: stand-off (m) of the lidar guard (:func:`croa_jax.perception.lidar_guard`):
+            a tick's control is replaced by a stop when its step would end closer than this to
+            the scan's above-ground points; 0 turns the guard off.
+        guard_min_height: lidar points below this height (m) are ground for the guard.
         ap_mode: "bev" (Table 1's AP_R40 here) or "3d" for the headline AP; both are reported.
         iou_threshold: IoU a detection must exceed to match (0.7, cars).
         segment_periods: planning periods between progress updates and end-of-batch checks.
@@ -464,6 +477,8 @@ class EvaluationConfig:
     run_detector: bool = True
     strategy: str = "auto"
     chunks: int = 4
+    guard_margin: float = 0.3
+    guard_min_height: float = 0.3
     ap_mode: str = "bev"
     iou_threshold: float = 0.7
     segment_periods: int = 10
@@ -487,7 +502,7 @@ class EvaluationConfig:
         if not (isinstance(self.reach_distance, (int, float)) and math.isfinite(self.reach_distance)
                 and self.reach_distance > 0):
             raise ValueError(f"reach_distance must be a finite positive number, got {self.reach_distance!r}")
-        for name in ("stuck_time", "stuck_speed"):
+        for name in ("stuck_time", "stuck_speed", "guard_margin", "guard_min_height"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
@@ -575,6 +590,7 @@ class FrameRecord:
         collision: () bool, ego box overlaps a ground-truth box (obstacles or target).
         clearance: () exact min distance between the ego box and the ground-truth boxes.
         collision_risk: () bool, the planner's safety check fired at the latest plan.
+        guard_stop: () bool, the lidar guard replaced this tick's control by a stop.
         memory_boxes: Box (S,) obstacle memory slots after this tick's update (world frame;
             in oracle mode the unused memory); memory_hits: (S,) int32 their hit counts.
     """
@@ -602,6 +618,7 @@ class FrameRecord:
     collision: jax.Array
     clearance: jax.Array
     collision_risk: jax.Array
+    guard_stop: jax.Array
     memory_boxes: Box
     memory_hits: jax.Array
 
@@ -619,6 +636,8 @@ class LoopCarry:
         still_time: () seconds the ego has been standing; stuck: () bool run ended as stuck.
         risk: () bool safety flag of the latest plan.
         key: PRNG key of the run's sensing noise.
+        guard_points: (R', 3) the latest scan's free-space rays' points (ego frame of that scan),
+            read by the lidar guard; guard_valid: (R',) bool.
     """
 
     tick: jax.Array
@@ -633,6 +652,8 @@ class LoopCarry:
     stuck: jax.Array
     risk: jax.Array
     key: jax.Array
+    guard_points: jax.Array
+    guard_valid: jax.Array
 
 
 class Detector(NamedTuple):
@@ -773,6 +794,13 @@ def _ego_clearance(pose, boxes: Box, vehicle: VehicleParams):
     return jnp.any(overlap), jnp.min(clear)
 
 
+def _free_ray_count(lidar, stride: int) -> int:
+    """R', the number of rays :func:`_free_space_rays` keeps per scan."""
+    C, P = int(lidar.channels), int(lidar.points_per_ring)
+    down = int(np.sum(lidar.elevations < 0)) or C
+    return down * len(range(0, P, stride))
+
+
 def _free_space_rays(points, valid, lidar, stride: int):
     """The rays of the free-space test: every ``stride``-th azimuth of the downward channels.
 
@@ -814,6 +842,7 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
     num_ticks = cfg.num_ticks
     reach_dist = cfg.reach_distance
     strategy = resolve_strategy(cfg.strategy)
+    n_free = _free_ray_count(cfg.lidar, tcfg.free_ray_stride)
     # KITTI's virtual camera for the difficulty levels, at the lidar, looking along ego +x
     camera = metrics.VirtualCamera(position=(0.0, 0.0, float(cfg.lidar.mount_height)))
 
@@ -833,6 +862,8 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
             stuck=jnp.zeros((), bool),
             risk=jnp.zeros((), bool),
             key=k_sense,
+            guard_points=jnp.zeros((n_free, 3), dtype),
+            guard_valid=jnp.zeros((n_free,), bool),
         )
 
     def scan_one(carry: LoopCarry, scenario: Scenario):
@@ -928,6 +959,7 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
             collision=collision,
             clearance=clearance,
             collision_risk=carry.risk,
+            guard_stop=jnp.zeros((), bool),  # set in `act`
             memory_boxes=memory.boxes,
             memory_hits=memory.hits,
         )
@@ -941,8 +973,10 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
         else:
             d_boxes, d_scores, d_valid = _no_detections(max_det, carry.pose.dtype)
         free_pts, free_valid = _free_space_rays(points[None], pvalid[None], cfg.lidar, tcfg.free_ray_stride)
-        return perceive_one(carry, scenario, n_target, n_alone, d_boxes, d_scores, d_valid, free_pts[0],
-                            free_valid[0])
+        carry, rec, obs = perceive_one(carry, scenario, n_target, n_alone, d_boxes, d_scores, d_valid,
+                                       free_pts[0], free_valid[0])
+        guard_points = free_pts[0].astype(carry.guard_points.dtype)
+        return carry.replace(guard_points=guard_points, guard_valid=free_valid[0]), rec, obs
 
     def skip_one(carry: LoopCarry, scenario: Scenario, det_params):
         """An ended run's tick: nothing is computed; an inactive record (zeros, the standing pose)."""
@@ -963,6 +997,10 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
     def act_one(carry: LoopCarry, rec: FrameRecord, scenario: Scenario, control, risk):
         """Apply the held control (of the latest plan) over one tick and check the end of the run."""
         control = jnp.where(carry.done, jnp.zeros_like(carry.control), control.astype(carry.pose.dtype))
+        guard, _ = perception.lidar_guard(carry.guard_points, carry.guard_valid, control, cfg.tick_dt, veh,
+                                          cfg.guard_margin, cfg.guard_min_height)
+        guard = guard & ~carry.done
+        control = jnp.where(guard, jnp.stack([jnp.zeros_like(control[0]), control[1]]), control)
         new_pose = kinematics.step(carry.pose, control, cfg.tick_dt, veh)
         new_pose = jnp.where(carry.done, carry.pose, new_pose)
         tick = carry.tick + 1
@@ -976,7 +1014,7 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
         carry = carry.replace(tick=tick, pose=new_pose, control=control, risk=risk, done=done,
                               reached=carry.reached | reached_now, reach_time=reach_time, still_time=still,
                               stuck=carry.stuck | stuck_now)
-        return carry, rec.replace(control=control, collision_risk=risk)
+        return carry, rec.replace(control=control, collision_risk=risk, guard_stop=guard)
 
     return jax.vmap(init), sense, jax.vmap(act_one)
 
@@ -1401,6 +1439,7 @@ def summarize(result: dict, config: EvaluationConfig, seed: int = 0) -> dict:
         act = np.asarray(fr["active"], bool)
         res["min_clearance"] = _num(np.min(np.where(act, fr["clearance"], np.inf))) if act.any() else None
         res["safety_stops"] = int((np.asarray(fr["collision_risk"], bool) & act).sum())
+        res["guard_stops"] = int((np.asarray(fr["guard_stop"], bool) & act).sum())
         res["target_detected_frames"] = int(((np.asarray(fr["target_det_index"]) >= 0) & act).sum())
         res["ci95"] = ci
         res["wall_time_s"] = float(r["wall_time_s"])
@@ -1489,6 +1528,7 @@ CSV_COLUMNS = (
     "detectable", "occluded", "num_detections", "target_det_index", "target_det_x", "target_det_y",
     "target_det_score", "target_level", "gt_target_x", "gt_target_y", "gt_target_yaw", "track_mean_x",
     "track_mean_y", "track_std", "confirmed_obstacles", "clearance", "collision", "collision_risk",
+    "guard_stop",
 )
 
 
@@ -1536,6 +1576,7 @@ def write_frames_csv(path, result: dict) -> int:
                 col(fr["track_mean"][b, t, 0], "%.3f"), col(fr["track_mean"][b, t, 1], "%.3f"), col(std, "%.3f"),
                 col(fr["confirmed_obstacles"][b, t], "%d"), col(fr["clearance"][b, t], "%.3f"),
                 col(np.asarray(fr["collision"][b, t], int), "%d"), col(np.asarray(fr["collision_risk"][b, t], int), "%d"),
+                col(np.asarray(fr["guard_stop"][b, t], int), "%d"),
             ]
             rows = np.stack(cols, axis=1)
             fh.write("\n".join(",".join(row) for row in rows.tolist()) + "\n")

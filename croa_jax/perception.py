@@ -519,6 +519,69 @@ def contradicted(boxes: Box, sensor: jax.Array, points: jax.Array, valid: jax.Ar
     return free_space_counts(boxes, sensor, points, valid, config) >= config.free_min_rays
 
 
+def point_clearance(points: jax.Array, valid: jax.Array, box: Box, min_height) -> jax.Array:
+    """() smallest footprint distance from the above-ground lidar points to a box (the lidar guard).
+
+    A point counts when it is valid and its height ``z ≥ min_height`` (ground
+    returns do not); its distance is the planar distance to the box's
+    footprint rectangle, 0 for a point on or inside it. Exact for the sampled
+    points: the guard sees a surface only through its returns.
+
+    Args:
+        points: (R, 3) returned points (the box's frame, e.g. the ego frame of the scan).
+        valid: (R,) bool returned-point mask.
+        box: one box in that frame (its footprint is used).
+        min_height: () points below this height (m) are ground and ignored.
+
+    Returns:
+        () the distance (m); +inf when no point counts.
+    """
+    c, s = jnp.cos(box.yaw), jnp.sin(box.yaw)
+    rx, ry = points[:, 0] - box.center[0], points[:, 1] - box.center[1]
+    qx = jnp.abs(c * rx + s * ry) - 0.5 * box.size[0]
+    qy = jnp.abs(c * ry - s * rx) - 0.5 * box.size[1]
+    dist = jnp.sqrt(jnp.maximum(qx, 0.0) ** 2 + jnp.maximum(qy, 0.0) ** 2)
+    counts = valid & (points[:, 2] >= min_height)
+    return jnp.min(jnp.where(counts, dist, jnp.inf))
+
+
+def lidar_guard(points: jax.Array, valid: jax.Array, control: jax.Array, dt, vehicle, margin,
+                min_height) -> tuple[jax.Array, jax.Array]:
+    """Should the ego stop before applying ``control``? The point-cloud safety layer.
+
+    The ego moves by one kinematic step ``f(0, u)`` in the frame of the scan
+    (the bicycle model is invariant to the starting pose). The step is refused
+    when it brings the ego's footprint closer than ``min(margin, clearance
+    now − 1 mm)`` to the scan's above-ground points (:func:`point_clearance`):
+    a move may not end within ``margin`` of a surface the lidar sees, unless
+    it leaves the ego no closer than it already is (so a car that stopped
+    near a surface can still pull away). This guards against what the boxes
+    miss — a detection placed a metre behind the rear face it sees, say —
+    and needs nothing but the scan.
+
+    Args:
+        points: (R, 3) returned points in the ego frame of the scan.
+        valid: (R,) bool.
+        control: (2,) the control (v, ψ) about to be applied.
+        dt: () the time it is applied for (s).
+        vehicle: the ego's ``VehicleParams`` (static).
+        margin: () the stand-off (m) the guard keeps; 0 turns it off.
+        min_height: () points below this height (m) are ground.
+
+    Returns:
+        (stop, clearance_next): () bool, refuse the step; () the point clearance after it.
+    """
+    from croa_jax import geometry, kinematics
+
+    dtype = points.dtype
+    here = jnp.zeros((3,), dtype)
+    nxt = kinematics.step(here, control.astype(dtype), dt, vehicle)
+    clear_now = point_clearance(points, valid, geometry.ego_box(here, vehicle), min_height)
+    clear_next = point_clearance(points, valid, geometry.ego_box(nxt, vehicle), min_height)
+    bound = jnp.minimum(margin, clear_now - 1e-3)
+    return (margin > 0) & (clear_next < bound), clear_next
+
+
 def carve_memory(memory: ObstacleMemory, ego_pose: jax.Array, sensor: jax.Array, points: jax.Array,
                  valid: jax.Array, config: TrackerConfig):
     """Free the occupied slots whose remembered box the current scan sees through.

@@ -496,3 +496,69 @@ def test_passed_cars_are_forgotten_so_a_car_ahead_gets_a_slot():
     assert not np.any(np.asarray(perception.behind_ego(passed, ego, np.inf)))
     with pytest.raises(ValueError, match="behind_margin"):
         TrackerConfig(behind_margin=-1.0)
+
+
+# ----------------------------------------------------------------------------- lidar guard
+
+
+def test_point_clearance_matches_shapely():
+    shapely = pytest.importorskip("shapely")
+    from shapely.geometry import Point, Polygon
+
+    from croa_jax.geometry import box_vertices
+
+    rng = np.random.default_rng(11)
+    n_box, n_pts = 40, 64
+    xy = rng.uniform(-3, 3, (n_box, 2))
+    size = np.c_[rng.uniform(1, 6, n_box), rng.uniform(0.5, 3, n_box), np.full(n_box, 1.5)]
+    yaw = rng.uniform(-np.pi, np.pi, n_box)
+    boxes = Box(center=jnp.asarray(np.c_[xy, np.full(n_box, 0.75)], jnp.float32),
+                size=jnp.asarray(size, jnp.float32), yaw=jnp.asarray(yaw, jnp.float32))
+    pts = rng.uniform(-8, 8, (n_box, n_pts, 3))
+    pts[..., 2] = rng.uniform(-0.2, 2.0, (n_box, n_pts))
+    valid = rng.random((n_box, n_pts)) < 0.8
+    min_h = 0.3
+    f = jax.jit(jax.vmap(lambda p, v, b: perception.point_clearance(p, v, b, min_h)))
+    got = np.asarray(f(jnp.asarray(pts, jnp.float32), jnp.asarray(valid), boxes))
+    chex.assert_shape(got, (n_box,))
+    for k in range(n_box):
+        poly = Polygon(np.asarray(box_vertices(jax.tree_util.tree_map(lambda a: a[k], boxes))))
+        counts = valid[k] & (pts[k, :, 2] >= min_h)
+        ref = min((poly.distance(Point(*p[:2])) for p in pts[k][counts]), default=np.inf)
+        np.testing.assert_allclose(got[k], ref, atol=1e-4)
+    assert (got == 0).any() and (got > 0).any()  # points inside and outside the boxes were drawn
+    # no point counts (all ground or invalid): +inf
+    none = perception.point_clearance(jnp.asarray(pts[0] * np.array([1.0, 1.0, 0.0]), jnp.float32),
+                                      jnp.asarray(valid[0]), jax.tree_util.tree_map(lambda a: a[0], boxes), min_h)
+    assert np.isinf(float(none))
+
+
+def test_lidar_guard_stops_before_a_seen_surface_and_lets_the_ego_back_off():
+    from croa_jax.types import VehicleParams
+
+    veh = VehicleParams()
+    half = 0.5 * veh.length
+    dt, margin = 0.1, 0.3
+    guard = jax.jit(lambda p, v, u, m: perception.lidar_guard(p, v, u, dt, veh, m, 0.3))
+    # a wall of returns 0.5 m ahead of the front bumper (x = half + 0.5), 0.2 to 1.4 m high, plus ground
+    ys = np.linspace(-1.5, 1.5, 31)
+    wall = np.stack([np.full_like(ys, half + 0.5), ys, np.full_like(ys, 0.8)], axis=1)
+    ground = np.stack([np.full_like(ys, half + 0.05), ys, np.zeros_like(ys)], axis=1)
+    pts = jnp.asarray(np.concatenate([wall, ground]), jnp.float32)
+    valid = jnp.ones((pts.shape[0],), bool)
+    for v, expect in ((1.0, False), (1.9, False), (2.1, True), (4.0, True), (-1.0, False), (0.0, False)):
+        # a step of v·dt: the gap becomes 0.5 − v dt, refused once it is below the 0.3 m margin
+        stop, clear = guard(pts, valid, jnp.array([v, 0.0]), margin)
+        chex.assert_shape(stop, ())
+        chex.assert_shape(clear, ())
+        np.testing.assert_allclose(float(clear), 0.5 - v * dt, atol=1e-5)
+        assert bool(stop) == expect, (v, float(clear))
+    # margin 0 turns the guard off; invalid points are not seen; ground points alone never stop it
+    assert not bool(guard(pts, valid, jnp.array([4.0, 0.0]), 0.0)[0])
+    assert not bool(guard(pts, jnp.zeros_like(valid), jnp.array([4.0, 0.0]), margin)[0])
+    assert not bool(guard(jnp.asarray(ground, jnp.float32), valid[:31], jnp.array([4.0, 0.0]), margin)[0])
+    # already within the margin (0.1 m): standing or backing off is allowed, creeping closer is not
+    near = pts.at[:31, 0].set(half + 0.1)
+    assert not bool(guard(near, valid, jnp.array([0.0, 0.3]), margin)[0])
+    assert not bool(guard(near, valid, jnp.array([-0.5, 0.0]), margin)[0])
+    assert bool(guard(near, valid, jnp.array([0.2, 0.0]), margin)[0])
