@@ -1507,6 +1507,11 @@ def format_table(summary: dict, num_runs: int, perception_mode: str, ap_mode: st
             out.append(f"  {name}: occlusion ratio {100 * o['difference']:+.1f} pp "
                        f"{_fmt_ci(o['ci95'], 100)}; detectable frames {f['difference']:+.0f} "
                        f"{_fmt_ci(f['ci95'], digits=0)}")
+    stops = [(m.upper(), s.get("safety_stops"), s.get("guard_stops")) for m, s in summary["methods"].items()]
+    if any(g is not None for _, _, g in stops):
+        out.append("Safety layers (active frames): planner safety-check fallbacks / lidar-guard stops: "
+                   + ", ".join(f"{m} {a if a is not None else '—'} / {g if g is not None else '—'}"
+                               for m, a, g in stops))
     return "\n".join(out)
 
 

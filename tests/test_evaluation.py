@@ -330,6 +330,7 @@ def test_cli_writes_results_schema(tiny, tmp_path, monkeypatch, capsys):
     assert _cli_main(argv, monkeypatch) == 0
     printed = capsys.readouterr().out
     assert "Table 1" in printed and "PF" in printed and "97.1%" in printed  # paper's numbers beside ours
+    assert "lidar-guard stops" in printed
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted(["results.json", "frames.csv", "trajectories.png", "occlusion_states.png",
                             "target_points_cdf.png", "target_points_bars.png"])
@@ -347,6 +348,9 @@ def test_cli_writes_results_schema(tiny, tmp_path, monkeypatch, capsys):
         assert len(pf["ci95"][key]) == 2
     fr = tiny["det"]["methods"]["pf"]["frames"]
     assert pf["frames"] == int(fr["active"].sum()) == 18
+    assert pf["guard_stops"] == int((fr["active"] & fr["guard_stop"]).sum())
+    assert pf["safety_stops"] == int((fr["active"] & fr["collision_risk"]).sum())
+    assert not (fr["guard_stop"] & (fr["control"][..., 0] != 0)).any()  # a guard stop applies speed 0
     assert pf["detectable_frames"] == int((fr["active"] & fr["detectable"]).sum())
     assert pf["occlusion_ratio"] == pytest.approx(1 - pf["detectable_frames"] / pf["frames"])
     assert res["config"]["lidar"]["points_per_ring"] == PPR and res["config"]["perception"] == "detector"
@@ -367,7 +371,7 @@ def test_free_space_rays_are_the_downward_channels_at_the_azimuth_stride():
     keep = [i * 12 + j for i in range(8) for j in range(12) if lidar.elevations[i] < 0 and j % 5 == 0]
     chex.assert_shape(got_p, (2, len(keep), 3))
     chex.assert_shape(got_v, (2, len(keep)))
-    assert len(keep) == 4 * 3
+    assert len(keep) == 4 * 3 == evaluation._free_ray_count(lidar, 5)
     np.testing.assert_array_equal(np.asarray(got_p), np.asarray(pts)[:, keep, :3])
     np.testing.assert_array_equal(np.asarray(got_v), np.asarray(valid)[:, keep])
 
