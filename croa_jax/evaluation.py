@@ -82,11 +82,12 @@ bar advances and the loop stops once every run has ended. The sensing tick
 ``EvaluationConfig.strategy`` (:func:`batch_over_runs`): on a CPU ("map")
 they go through the batch one run at a time (``lax.map``) and a ``lax.cond``
 skips the runs that have already ended, so a batch costs about what its
-active runs cost; on accelerators ("vmap") they are ``vmap``-ed, ended runs
-included (in the H100 4 × 1,000-run evaluation about half of the sensed
-frames belonged to ended runs); "chunks" (opt-in, ``--strategy chunks``)
-sorts the active runs first and skips the vmapped sensing chunks that hold
-none (the planner stays "vmap").
+active runs cost; on accelerators ("chunks") the sensing sorts the active
+runs first and ``vmap``s the batch in ``chunks`` chunks, skipping the chunks
+that hold none (in the H100 4 × 1,000-run evaluation about half of the sensed
+frames belonged to ended runs), and the planner is ``vmap``-ed; "vmap"
+(``--strategy vmap``, the accelerator default before session 5) computes
+every run at every tick, ended ones included.
 
 Confidence intervals: 95 % cluster bootstrap over runs (see
 :func:`summarize_runs`).
@@ -445,7 +446,7 @@ class EvaluationConfig:
         strategy: how the detector and the planner are batched over runs:
             "map" (one run at a time, ended runs skipped), "vmap", "chunks"
             (``chunks`` vmapped chunks, active runs first, chunks without an
-            active run skipped), or "auto" ("map" on a CPU, "vmap" on
+            active run skipped), or "auto" ("map" on a CPU, "chunks" on
             accelerators); see :func:`batch_over_runs`. Active runs get the
             same values under every strategy. "chunks" applies to the sensing
             step only; the planner then runs with "vmap".
@@ -680,9 +681,14 @@ def make_detector(model_config, params) -> Detector:
 
 
 def resolve_strategy(strategy: str) -> str:
-    """``"auto"`` → ``"map"`` on a CPU backend, ``"vmap"`` elsewhere; other values pass through."""
+    """``"auto"`` → ``"map"`` on a CPU backend, ``"chunks"`` elsewhere; other values pass through.
+
+    "chunks" on accelerators since session 5: on the H100, 4 methods × 1,000 runs took
+    97.8 s with it (filled compilation cache) against 196 s with "vmap" (empty cache);
+    active runs get the same values under both.
+    """
     if strategy == "auto":
-        return "map" if jax.default_backend() == "cpu" else "vmap"
+        return "map" if jax.default_backend() == "cpu" else "chunks"
     return strategy
 
 
@@ -1681,7 +1687,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="lidar azimuth resolution (default: 1024; the sensor default is 2048)")
     parser.add_argument("--max-batch", type=int, default=100, help="most runs in one batched call (default: 100)")
     parser.add_argument("--strategy", default="auto",
-                        help="batching of the sensing and planning over runs: auto (map on a CPU, vmap on "
+                        help="batching of the sensing and planning over runs: auto (map on a CPU, chunks on "
                              "accelerators), map, vmap, or chunks (sensing in vmapped chunks, chunks of ended "
                              "runs skipped; planning vmapped)")
     parser.add_argument("--chunks", type=int, default=4, help="chunks of --strategy chunks (default: 4)")

@@ -51,6 +51,9 @@ def _eval(setup, rho, d0):
     return float(loss), float(g["log_rho"]) / rho, float(g["d0_raw"]) / s, aux
 
 
+_OBJ = jax.jit(tuning.closed_loop_objective, static_argnums=3)
+
+
 def test_objective_shapes_and_terms(setup):
     cfg, sc, vg = setup
     (loss, aux), grads = vg(tuning.unconstrain(0.02, 1.0, cfg), sc)
@@ -70,16 +73,13 @@ def test_objective_shapes_and_terms(setup):
     assert np.all((t["occlusion"] >= 0) & (t["occlusion"] <= 1))
     assert np.all((t["progress"] > 0) & (t["progress"] <= 1))
     assert not np.any(t["collision"])
-    # the public objective (its own jit) gives the same value
-    J = jax.jit(tuning.closed_loop_objective, static_argnums=3)(0.02, 1.0, sc, cfg)
+    # the public objective (its own jit, shared with the finite-difference tests) gives the same value
+    J = _OBJ(0.02, 1.0, sc, cfg)
     chex.assert_shape(J, ())
     np.testing.assert_allclose(float(J), float(loss), rtol=1e-9)
 
 
 POINTS = [(0.02, 1.0), (0.1, 0.6), (0.04, 1.2)]
-
-
-_OBJ = jax.jit(tuning.closed_loop_objective, static_argnums=3)
 
 
 @pytest.mark.parametrize("rho,d0", POINTS)
