@@ -73,6 +73,13 @@ turns that list into what the planner needs (paper Sec. II: the detector output
   planner as a small placeholder box far behind the ego
   (:func:`planner_obstacles`), which no planner term reacts to.
 
+* **Lidar guard** (:func:`point_clearance`, :func:`lidar_guard`; used by the
+  evaluation loop at every tick): a control whose one-tick step would bring
+  the ego's footprint within ``guard_margin`` of the scan's above-ground
+  points is replaced by a stop, unless the step leaves the ego no closer than
+  it is. It reads the points, not the boxes, so it holds where a box is off
+  (a detected box a metre behind the rear face the lidar sees).
+
 Frames: detections arrive in the ego frame (origin at the ego body centre on
 the ground, x forward, yaw relative to the ego heading) and are moved to the
 world frame by :func:`boxes_to_world`.
