@@ -109,22 +109,24 @@ PLANS: dict[str, Plan] = {
                             ["--runs", "1000", "--max-batch", "1000", "--goal-s", "120",
                              "--compile-cache", DEVICE_COMPILE_CACHE],
                             timeout_device=240, doc="end-to-end evaluation, warm compilation cache (issue 7)"),
-    # the same once more with the sensing of ended runs skipped chunk by chunk (EvaluationConfig.strategy)
-    "evaluation_chunks": Plan("bench_evaluation", None, None,
-                              ["--runs", "1000", "--max-batch", "1000", "--goal-s", "120",
-                               "--compile-cache", DEVICE_COMPILE_CACHE, "--strategy", "chunks", "--chunks", "4"],
-                              timeout_device=240,
-                              doc="end-to-end evaluation, sensing in 4 chunks, ended chunks skipped (issue 7)"),
+    # the same once more with every run sensed at every tick ("vmap", the accelerator default before
+    # session 5; "auto" now picks "chunks": the sensing of ended runs skipped chunk by chunk)
+    "evaluation_vmap": Plan("bench_evaluation", None, None,
+                            ["--runs", "1000", "--max-batch", "1000", "--goal-s", "120",
+                             "--compile-cache", DEVICE_COMPILE_CACHE, "--strategy", "vmap"],
+                            timeout_device=240,
+                            doc="end-to-end evaluation, every run sensed at every tick (issue 7)"),
     # where a sensing tick goes at the evaluation's batch (lidar, detector parts, perception, metrics)
     "sense_split": Plan("profile_sense", None, None, ["--batch", "1000", "--repeats", "5"],
                         timeout_device=180, doc="split of the batched sensing tick (issue 7)"),
 }
 
 
-# On the accelerator the unmet issue-7/9 goals come first (the end-to-end evaluation cold, with a warm
-# compilation cache and with ended chunks skipped; the planner; the sensing split; the QP), the lidar goal
+# On the accelerator the unmet issue-7/9 goals come first (the end-to-end evaluation cold and with a warm
+# compilation cache, both with the default "chunks" sensing on accelerators, then with "vmap" for comparison;
+# the planner; the sensing split; the QP), the lidar goal
 # (met in sessions 1-3) after them, so that a time budget that runs out cuts the secondary figures.
-DEVICE_ORDER = ("evaluation", "evaluation_warm", "evaluation_chunks", "planner", "sense_split", "admm_qp", "lidar",
+DEVICE_ORDER = ("evaluation", "evaluation_warm", "evaluation_vmap", "planner", "sense_split", "admm_qp", "lidar",
                 "detector", "tuning", "collision")
 
 
