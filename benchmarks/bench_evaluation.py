@@ -78,8 +78,11 @@ def main(argv=None) -> None:
     summary = evaluation.summarize(result, cfg, seed=args.seed)
     wall = time.perf_counter() - t0
     frames = sum(int(np.asarray(r["frames"]["time"]).shape[0]) * args.runs for r in result["methods"].values())
-    strategy_tag = "" if args.strategy == "auto" else f", strategy {args.strategy}" + (
-        f" x{args.chunks}" if args.strategy == "chunks" else "")
+    # the strategy actually used ("auto" on an accelerator is "chunks"); the CPU default "map" stays
+    # untagged, so that the CPU entries keep their earlier names
+    resolved = evaluation.resolve_strategy(args.strategy)
+    strategy_tag = "" if resolved == "map" else f", strategy {resolved}" + (
+        f" x{args.chunks}" if resolved == "chunks" else "")
     tag = (f"{len(methods)} methods x {args.runs} runs, {args.perception}, {args.points_per_ring} pts/ring"
            f"{cache_tag}{strategy_tag}")
     emit(f"evaluate_wall_s ({tag})", wall, "s", goal=f"<= {args.goal_s} s", met=bool(wall <= args.goal_s))

@@ -683,9 +683,8 @@ def make_detector(model_config, params) -> Detector:
 def resolve_strategy(strategy: str) -> str:
     """``"auto"`` → ``"map"`` on a CPU backend, ``"chunks"`` elsewhere; other values pass through.
 
-    "chunks" on accelerators since session 5: on the H100, 4 methods × 1,000 runs took
-    97.8 s with it (filled compilation cache) against 196 s with "vmap" (empty cache);
-    active runs get the same values under both.
+    "chunks" on accelerators since session 5 ("vmap" before); active runs get the same
+    values under both, and the measured H100 times are in ``benchmarks/REPORT.md``.
     """
     if strategy == "auto":
         return "map" if jax.default_backend() == "cpu" else "chunks"
@@ -800,11 +799,15 @@ def _ego_clearance(pose, boxes: Box, vehicle: VehicleParams):
     return jnp.any(overlap), jnp.min(clear)
 
 
+def _free_ray_channels(lidar) -> np.ndarray:
+    """The channels :func:`_free_space_rays` keeps: the downward ones (all, if none points down)."""
+    down = np.nonzero(lidar.elevations < 0)[0]
+    return down if down.size else np.arange(int(lidar.channels))
+
+
 def _free_ray_count(lidar, stride: int) -> int:
     """R', the number of rays :func:`_free_space_rays` keeps per scan."""
-    C, P = int(lidar.channels), int(lidar.points_per_ring)
-    down = int(np.sum(lidar.elevations < 0)) or C
-    return down * len(range(0, P, stride))
+    return len(_free_ray_channels(lidar)) * len(range(0, int(lidar.points_per_ring), stride))
 
 
 def _free_space_rays(points, valid, lidar, stride: int):
@@ -820,8 +823,7 @@ def _free_space_rays(points, valid, lidar, stride: int):
         (B, R', 3) points and (B, R') valid, R' = (downward channels) × ⌈P / stride⌉.
     """
     C, P = int(lidar.channels), int(lidar.points_per_ring)
-    down = np.nonzero(lidar.elevations < 0)[0]
-    down = down if down.size else np.arange(C)
+    down = _free_ray_channels(lidar)
     B = points.shape[0]
     pts = points.reshape(B, C, P, points.shape[-1])[:, down][:, :, ::stride, :3]
     val = valid.reshape(B, C, P)[:, down][:, :, ::stride]

@@ -543,11 +543,9 @@ def point_clearance(points: jax.Array, valid: jax.Array, box: Box, min_height) -
     Returns:
         () the distance (m); +inf when no point counts.
     """
-    c, s = jnp.cos(box.yaw), jnp.sin(box.yaw)
-    rx, ry = points[:, 0] - box.center[0], points[:, 1] - box.center[1]
-    qx = jnp.abs(c * rx + s * ry) - 0.5 * box.size[0]
-    qy = jnp.abs(c * ry - s * rx) - 0.5 * box.size[1]
-    dist = jnp.sqrt(jnp.maximum(qx, 0.0) ** 2 + jnp.maximum(qy, 0.0) ** 2)
+    local = jax.vmap(lambda p: to_box_frame(p, box))(points[:, :2])  # (R, 2)
+    excess = jnp.maximum(jnp.abs(local) - 0.5 * box.size[None, :2], 0.0)
+    dist = jnp.sqrt(jnp.sum(excess * excess, axis=-1))
     counts = valid & (points[:, 2] >= min_height)
     return jnp.min(jnp.where(counts, dist, jnp.inf))
 

@@ -437,6 +437,17 @@ def test_vmap_strategy_equals_map_strategy_with_ended_runs(tiny):
         np.testing.assert_allclose(got["pose"][b][~act[b]], idle, atol=1e-3)
     with pytest.raises(ValueError, match="strategy"):
         evaluation.EvaluationConfig(strategy="pmap")
+    # on an accelerator backend "auto" senses in chunks (the planner then runs with "vmap")
+    from unittest import mock
+
+    with mock.patch.object(evaluation.jax, "default_backend", return_value="gpu"):
+        assert evaluation.resolve_strategy("auto") == "chunks"
+        assert evaluation.resolve_strategy("vmap") == "vmap"
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="guard_margin"):
+            evaluation.EvaluationConfig(guard_margin=bad)
+        with pytest.raises(ValueError, match="guard_min_height"):
+            evaluation.EvaluationConfig(guard_min_height=bad)
 
 
 def test_compile_cache_stores_programs_and_rejects_a_file(tmp_path):

@@ -540,7 +540,7 @@ def test_lidar_guard_stops_before_a_seen_surface_and_lets_the_ego_back_off():
     half = 0.5 * veh.length
     dt, margin = 0.1, 0.3
     guard = jax.jit(lambda p, v, u, m: perception.lidar_guard(p, v, u, dt, veh, m, 0.3))
-    # a wall of returns 0.5 m ahead of the front bumper (x = half + 0.5), 0.2 to 1.4 m high, plus ground
+    # a wall of returns 0.5 m ahead of the front bumper (x = half + 0.5) at 0.8 m height, plus ground returns
     ys = np.linspace(-1.5, 1.5, 31)
     wall = np.stack([np.full_like(ys, half + 0.5), ys, np.full_like(ys, 0.8)], axis=1)
     ground = np.stack([np.full_like(ys, half + 0.05), ys, np.zeros_like(ys)], axis=1)
