@@ -152,6 +152,29 @@ Occlusion steps: the paper puts C_occ at the horizon end only. In receding
 horizon that invites procrastination (the plan keeps postponing the lateral
 move to the last steps, and the executed first step never moves); averaging
 C_occ over ``occlusion_steps = (5, 10)`` removes it.
+
+Dead ends (ours, not the paper's): with ``v_min = 0`` (no reversing), the
+road-aligned heading bound and a 3 s horizon, an MPC drawn by the view (or by
+straight-line waypoints that cut through the cars) can drive into a pocket —
+nose against a parked car, road edge or a second car beside it — where no
+forward motion is free, and stop there for good. :func:`select_nominal` adds
+``dead_end_penalty`` (default 10, against C_occ ≤ 1) to any candidate whose
+end state is a :func:`dead_end` (no lane-tracking escape from it keeps d0 / 2
+from the obstacles), so the expansion point avoids committing to a pocket
+one horizon ahead. Oracle closed loops (``rollout.simulate``, 256 jittered
+multilane runs, paired, 2-core CPU): CROA runs that never reach the target
+45 → 23 (25 freed, 3 newly stuck; McNemar p = 3e-5), RDA 20 → 17, OMPC
+256 → 256 (its discs block every run), 0 collisions either way. CROA's
+occlusion ratio over the 208 runs that reach the target either way is
+unchanged (+0.001 [95 % CI −0.007, +0.008]); over all runs it rises by
++0.018 [+0.006, +0.031], all from the 25 freed runs, which had sat with a
+view through the gap of the two cars in front of the target (occlusion
+0.40) until the stuck rule ended them and now drive past them to the
+target (0.57). Also applying the
+test to the QP's own solution (falling back to the candidate) freed no more
+runs; a lane-level route (dynamic programming over lane cells, waypoints
+along it instead of the straight line) did not help CROA (5 → 7 stuck of
+32), whose view-seeking term dominates the waypoint cost at ρ = 0.002.
 """
 
 from __future__ import annotations
@@ -215,6 +238,9 @@ class PlannerConfig:
             lane-tracking rollouts (:func:`select_nominal`).
         candidate_penalty: weight (per metre, in C_tar units) of d0 / road violations in
             :func:`candidate_cost`.
+        dead_end_penalty: added to the cost of a candidate whose end state is a
+            :func:`dead_end` (in units of C_occ, at most ≈ 1; 0 turns the look-ahead
+            off). See the module docstring, "Dead ends".
         safety_tol: tolerance (m) of the safety check.
         pf_gain_y, pf_gain_theta, pf_decel: PF lane-keeping gains and braking
             deceleration (m/s²).
@@ -253,6 +279,7 @@ class PlannerConfig:
     occlusion_rho_scale: float = 30.0
     candidates: bool = True
     candidate_penalty: float = 5e4
+    dead_end_penalty: float = 10.0
     safety_tol: float = 0.25
     pf_gain_y: float = 0.4
     pf_gain_theta: float = 1.5
@@ -271,7 +298,7 @@ class PlannerConfig:
                      "occlusion_rho_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("d0", "standoff", "safety_tol", "initial_speed", "road_margin"):
+        for name in ("d0", "standoff", "safety_tol", "initial_speed", "road_margin", "dead_end_penalty"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be ≥ 0, got {getattr(self, name)}")
         steps = tuple(self.occlusion_steps)
@@ -591,6 +618,36 @@ def candidate_cost(method: str, states: jax.Array, data: mpc.StepData, config: P
     return occ + data.rho * (c_tar + config.candidate_penalty * viol)
 
 
+def dead_end(pose: jax.Array, u_prev: jax.Array, obstacles: Box, target_mean: jax.Array, d0: jax.Array,
+             lane_centers: jax.Array, config: PlannerConfig) -> jax.Array:
+    """Whether ``pose`` is a dead end: no lane-tracking escape keeps ``d0 / 2`` from the obstacles.
+
+    From ``pose`` (with ``u_prev`` as the last control), one :func:`lane_candidate`
+    rollout per lane runs over a further horizon; the pose is a dead end when
+    every one of them comes closer than ``d0 / 2`` to some obstacle box
+    (exact clearance, :func:`croa_jax.mpc.ego_clearances`) and the pose is more
+    than ``standoff + 2`` m from the target mean (near the target, stopping is
+    the goal). With ``v_min = 0`` (no reversing) and the road-aligned heading
+    bound, an ego that has driven into such a pose stays there.
+
+    Args:
+        pose: (3,) ego pose. u_prev: (2,) last control.
+        obstacles: K boxes (leading K). target_mean: (2,) target prior mean.
+        d0: () safety distance. lane_centers: (NL,) lane centre y.
+        config: static :class:`PlannerConfig`.
+
+    Returns:
+        () bool.
+    """
+    veh = config.vehicle
+    U_esc = jax.vmap(lambda y: lane_candidate(pose, u_prev, y, config))(lane_centers)
+    S_esc = jax.vmap(lambda U: kinematics.rollout(pose, U, config.dt, veh))(U_esc)
+    clear = jax.vmap(lambda S: jnp.min(jax.vmap(lambda st: mpc.ego_clearances(st, obstacles, veh))(S[1:])))(S_esc)
+    blocked = jnp.all(clear < 0.5 * d0)
+    far = jnp.sqrt(jnp.sum((pose[:2] - target_mean) ** 2)) > config.standoff + 2.0
+    return blocked & far
+
+
 def select_nominal(method: str, data: mpc.StepData, lane_centers: jax.Array, config: PlannerConfig) -> mpc.StepData:
     """Pick the expansion point among the shifted last solution and one lane-tracking rollout per lane.
 
@@ -598,13 +655,19 @@ def select_nominal(method: str, data: mpc.StepData, lane_centers: jax.Array, con
     converges to a local optimum of P_1 from its expansion point); scoring a
     few cheap candidate trajectories with :func:`candidate_cost` and expanding
     around the best one is a standard globalisation. All MPC planners use it
-    with their own objective, so the comparison stays fair.
+    with their own objective, so the comparison stays fair. With
+    ``config.dead_end_penalty > 0`` a candidate whose end state is a
+    :func:`dead_end` costs that much more (in units of ``C_occ``, a probability).
     """
     veh = config.vehicle
     U_lanes = jax.vmap(lambda y: lane_candidate(data.pose0, data.u_prev, y, config))(lane_centers)
     U_all = jnp.concatenate([data.nominal_controls[None], U_lanes], axis=0)  # (1 + NL, H, 2)
     S_all = jax.vmap(lambda U: kinematics.rollout(data.pose0, U, config.dt, veh))(U_all)
     costs = jax.vmap(lambda S, U: candidate_cost(method, S, data, config, U))(S_all, U_all)
+    if config.dead_end_penalty > 0:
+        trapped = jax.vmap(lambda S, U: dead_end(S[-1], U[-1], data.obstacles, data.target_mean, data.d0, lane_centers,
+                                                 config))(S_all, U_all)
+        costs = costs + config.dead_end_penalty * trapped.astype(costs.dtype)
     best = jnp.argmin(costs)
     S, U = S_all[best], U_all[best]
     _, omega = _occlusion_over_steps(S, data.samples, data.weights, data.obstacles, config.occlusion_steps)

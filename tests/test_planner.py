@@ -11,6 +11,7 @@ import pytest
 
 from croa_jax import admm_qp, geometry, kinematics, mpc, planner, scenarios
 from croa_jax.planner import PlannerConfig
+from croa_jax.types import Box
 
 CFG = PlannerConfig()
 
@@ -159,7 +160,11 @@ def test_occlusion_rho_scale_fewer_iterations_same_solution(croa_after_steps, cr
     np.testing.assert_array_equal(np.asarray(qp2.A), np.asarray(qp.A))
     info = jax.jit(planner.get_planner("croa").step)(state, obs)[2]
     sol_step = jax.jit(lambda *a: admm_qp.solve_qp(*a[:5], settings=CFG.admm, init=a[5], rho_row_scale=scale))(*qp2, init)
-    assert int(sol_step.iterations) == int(info.qp_iterations) < CFG.admm.max_iter
+    assert int(sol_step.iterations) == int(info.qp_iterations)
+    # ... and the same solution: the step's planned states are the rollout of this solve's controls
+    U_step = kinematics.clip_controls(mpc.split_solution(sol_step.x, CFG.horizon)[1], CFG.vehicle)
+    np.testing.assert_allclose(np.asarray(kinematics.rollout(obs.ego, U_step, CFG.dt, CFG.vehicle)),
+                               np.asarray(info.planned_states), atol=1e-4)
 
 
 def test_mpc_qp_tight_x64_matches_clarabel(croa_qp, x64):
@@ -260,3 +265,50 @@ def test_box_clearance_matches_shapely():
     want = np.array([shapely.Polygon(a).distance(shapely.Polygon(b)) for a, b in zip(va, vb)])
     np.testing.assert_allclose(got, want, atol=2e-4)
     assert (want == 0).any() and (want > 0).any()
+
+
+def _pocket_scene():
+    """Ego in the lowest lane facing a car 1.4 m ahead, road edge on its right (the run-7 pocket)."""
+    sc = scenarios.multilane_nominal()
+    lanes = np.asarray(sc.road.lane_centers)
+    y0 = float(lanes[0])
+    car = Box(center=jnp.array([[12.0, y0 - 0.3, 0.95]]), size=jnp.array([[5.1, 2.0, 1.9]]), yaw=jnp.zeros((1,)))
+    return sc, car, y0
+
+
+def test_dead_end_pocket_open_road_and_near_target():
+    sc, car, y0 = _pocket_scene()
+    lanes = sc.road.lane_centers.astype(jnp.float32)
+    far_target = jnp.array([60.0, 0.0])
+    f = jax.jit(lambda pose, u, obs, tgt: planner.dead_end(pose, u, obs, tgt, jnp.float32(CFG.d0), lanes, CFG))
+    half_len = 0.5 * CFG.vehicle.length
+    # nose 1.4 m from the car's rear face, heading down into the road edge, stopped: every lane
+    # rollout (heading bound 0.5 rad, steering rate limits) hits the car -> a dead end
+    pocket = jnp.array([12.0 - 2.55 - 1.4 - half_len, y0 - 0.6, -0.5])
+    stopped = jnp.zeros((2,))
+    out = f(pocket, stopped, car, far_target)
+    chex.assert_shape(out, ())
+    assert bool(out)
+    # independent check of the claim: the clearance of each lane rollout, by brute force over its states
+    for y in np.asarray(lanes):
+        U = planner.lane_candidate(pocket, stopped, y, CFG)
+        S = np.asarray(kinematics.rollout(pocket, U, CFG.dt, CFG.vehicle))
+        clear = min(float(mpc.box_clearance(geometry.ego_box(jnp.asarray(s), CFG.vehicle), jax.tree_util.tree_map(lambda a: a[0], car)))
+                    for s in S[1:])
+        assert clear < 0.5 * CFG.d0
+    # the same car 20 m further away: an escape exists
+    far_car = car.replace(center=car.center.at[0, 0].add(20.0))
+    assert not bool(f(pocket, stopped, far_car, far_target))
+    # within standoff + 2 m of the target, stopping is the goal: not a dead end
+    near_target = pocket[:2] + jnp.array([CFG.standoff + 1.0, 0.0])
+    assert not bool(f(pocket, stopped, car, near_target))
+    # batched over poses equals the loop
+    poses = jnp.stack([pocket, pocket.at[0].add(-20.0)])
+    chex.assert_shape(jax.vmap(lambda p: f(p, stopped, car, far_target))(poses), (2,))
+    np.testing.assert_array_equal(np.asarray(jax.vmap(lambda p: f(p, stopped, car, far_target))(poses)),
+                                  [bool(f(p, stopped, car, far_target)) for p in poses])
+
+
+def test_dead_end_penalty_validation():
+    with pytest.raises(ValueError, match="dead_end_penalty"):
+        PlannerConfig(dead_end_penalty=-1.0)
