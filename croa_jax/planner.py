@@ -170,7 +170,10 @@ unchanged (+0.001 [95 % CI −0.007, +0.008]); over all runs it rises by
 +0.018 [+0.006, +0.031], all from the 25 freed runs, which had sat with a
 view through the gap of the two cars in front of the target (occlusion
 0.40) until the stuck rule ended them and now drive past them to the
-target (0.57). Also applying the
+target (0.57). With the detector in the loop (``croa-jax evaluate --runs
+200``, seed 0): CROA stuck 27 → 18, RDA 14 → 15, 0 collisions; CROA's
+occlusion ratio +1.0 pp [0.1, 1.9] on the 170 runs that reach either way,
++3.2 pp overall (again mostly the freed runs). Also applying the
 test to the QP's own solution (falling back to the candidate) freed no more
 runs; a lane-level route (dynamic programming over lane cells, waypoints
 along it instead of the straight line) did not help CROA (5 → 7 stuck of

@@ -290,12 +290,15 @@ def test_dead_end_pocket_open_road_and_near_target():
     chex.assert_shape(out, ())
     assert bool(out)
     # independent check of the claim: the clearance of each lane rollout, by brute force over its states
+    one_car = jax.tree_util.tree_map(lambda a: a[0], car)
+
+    @jax.jit
+    def escape_clearances(y):
+        S = kinematics.rollout(pocket, planner.lane_candidate(pocket, stopped, y, CFG), CFG.dt, CFG.vehicle)
+        return jax.vmap(lambda st: mpc.box_clearance(geometry.ego_box(st, CFG.vehicle), one_car))(S[1:])
+
     for y in np.asarray(lanes):
-        U = planner.lane_candidate(pocket, stopped, y, CFG)
-        S = np.asarray(kinematics.rollout(pocket, U, CFG.dt, CFG.vehicle))
-        clear = min(float(mpc.box_clearance(geometry.ego_box(jnp.asarray(s), CFG.vehicle), jax.tree_util.tree_map(lambda a: a[0], car)))
-                    for s in S[1:])
-        assert clear < 0.5 * CFG.d0
+        assert float(np.min(np.asarray(escape_clearances(y)))) < 0.5 * CFG.d0
     # the same car 20 m further away: an escape exists
     far_car = car.replace(center=car.center.at[0, 0].add(20.0))
     assert not bool(f(pocket, stopped, far_car, far_target))
