@@ -1696,6 +1696,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detector-weights", default=None,
                         help="path prefix of other detector weights (<prefix>.msgpack/.json as written by "
                              "croa_jax.second.save_weights); default: the shipped weights")
+    parser.add_argument("--qp-max-iter", type=int, default=None,
+                        help="ADMM iteration cap of the planners' QPs (default: the planner's, 400; 100 is "
+                             "~4x faster batched on a GPU, less accurate, see README)")
+    parser.add_argument("--dead-end-penalty", type=float, default=None,
+                        help="cost of a dead-end expansion point (default: the planner's, 10; 0 turns the "
+                             "look-ahead off, as in the paper)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--compile-cache", default=None, metavar="DIR",
@@ -1748,9 +1754,20 @@ def config_from_args(args) -> EvaluationConfig:
     chunks = getattr(args, "chunks", 4)
     if chunks <= 0:
         raise ValueError(f"--chunks must be positive, got {chunks}")
+    planner_cfg = _default_planner()
+    max_iter = getattr(args, "qp_max_iter", None)
+    if max_iter is not None:
+        if max_iter <= 0:
+            raise ValueError(f"--qp-max-iter must be a positive integer, got {max_iter}")
+        planner_cfg = dataclasses.replace(planner_cfg, admm=dataclasses.replace(planner_cfg.admm, max_iter=int(max_iter)))
+    penalty = getattr(args, "dead_end_penalty", None)
+    if penalty is not None:
+        if not (math.isfinite(penalty) and penalty >= 0):
+            raise ValueError(f"--dead-end-penalty must be a finite number ≥ 0, got {penalty}")
+        planner_cfg = dataclasses.replace(planner_cfg, dead_end_penalty=float(penalty))
     return EvaluationConfig(perception=args.perception, time_limit=float(args.time_limit), lidar=lidar,
                             max_batch=int(args.max_batch), stuck_time=float(stuck), strategy=strategy,
-                            chunks=int(chunks))
+                            chunks=int(chunks), planner=planner_cfg)
 
 
 def run(args) -> int:

@@ -1,6 +1,7 @@
 """Tests for croa_jax.evaluation: metrics aggregation, AP on detectable frames, CLI, closed loop (issue 7)."""
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 
 from croa_jax import evaluation, metrics
+from croa_jax.planner import PlannerConfig
 from croa_jax.types import Box
 
 REPO = Path(__file__).resolve().parents[1]
@@ -211,6 +213,9 @@ def _cli_main(argv, monkeypatch):
         (["--runs", "-3"], "--runs"),
         (["--perception", "lidar"], "--perception"),
         (["--time-limit", "0"], "--time-limit"),
+        (["--qp-max-iter", "0"], "--qp-max-iter"),
+        (["--dead-end-penalty", "-1"], "--dead-end-penalty"),
+        (["--dead-end-penalty", "nan"], "--dead-end-penalty"),
         (["--out", "FILE/sub"], "not a directory"),
         (["--out", "FILE"], "not a directory"),
         (["--out", "/proc/croa-jax-test/out"], "not writable"),
@@ -229,6 +234,17 @@ def test_cli_bad_input_exit_code_2_nothing_written(extra, message, tmp_path, mon
     assert len(err.splitlines()) == 1 and "error" in err and message in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing written, no staging folder left
     assert blocker.read_text() == "a file, not a folder"
+
+
+def test_cli_planner_levers_reach_the_config():
+    parser = argparse.ArgumentParser()
+    evaluation.add_arguments(parser)
+    default = evaluation.config_from_args(parser.parse_args([]))
+    assert default.planner == PlannerConfig()
+    cfg = evaluation.config_from_args(parser.parse_args(["--qp-max-iter", "100", "--dead-end-penalty", "0"]))
+    assert cfg.planner.admm.max_iter == 100 and cfg.planner.dead_end_penalty == 0.0
+    assert cfg.planner.admm == dataclasses.replace(PlannerConfig().admm, max_iter=100)
+    assert cfg.to_dict()["planner"]["dead_end_penalty"] == 0.0  # recorded in results.json's config
 
 
 # ----------------------------------------------------------------------------- closed loop (tiny)
