@@ -1697,8 +1697,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="path prefix of other detector weights (<prefix>.msgpack/.json as written by "
                              "croa_jax.second.save_weights); default: the shipped weights")
     parser.add_argument("--qp-max-iter", type=int, default=None,
-                        help="ADMM iteration cap of the planners' QPs (default: the planner's, 400; 100 is "
-                             "~4x faster batched on a GPU, less accurate, see README)")
+                        help="ADMM iteration cap of the planners' QPs (default: the planner's, 400; lower is faster "
+                             "batched on a GPU and less accurate, figures in benchmarks/REPORT.md)")
     parser.add_argument("--dead-end-penalty", type=float, default=None,
                         help="cost of a dead-end expansion point (default: the planner's, 10; 0 turns the "
                              "look-ahead off, as in the paper)")

@@ -277,6 +277,7 @@ def _pocket_scene():
 
 
 def test_dead_end_pocket_open_road_and_near_target():
+    shapely = pytest.importorskip("shapely.geometry")
     sc, car, y0 = _pocket_scene()
     lanes = sc.road.lane_centers.astype(jnp.float32)
     far_target = jnp.array([60.0, 0.0])
@@ -289,16 +290,14 @@ def test_dead_end_pocket_open_road_and_near_target():
     out = f(pocket, stopped, car, far_target)
     chex.assert_shape(out, ())
     assert bool(out)
-    # independent check of the claim: the clearance of each lane rollout, by brute force over its states
-    one_car = jax.tree_util.tree_map(lambda a: a[0], car)
-
-    @jax.jit
-    def escape_clearances(y):
-        S = kinematics.rollout(pocket, planner.lane_candidate(pocket, stopped, y, CFG), CFG.dt, CFG.vehicle)
-        return jax.vmap(lambda st: mpc.box_clearance(geometry.ego_box(st, CFG.vehicle), one_car))(S[1:])
-
-    for y in np.asarray(lanes):
-        assert float(np.min(np.asarray(escape_clearances(y)))) < 0.5 * CFG.d0
+    # independent check of the claim: every lane rollout's closest approach, by shapely over its states
+    car_poly = shapely.Polygon(np.asarray(geometry.box_vertices(jax.tree_util.tree_map(lambda a: a[0], car))))
+    rollouts = jax.jit(jax.vmap(lambda y: kinematics.rollout(pocket, planner.lane_candidate(pocket, stopped, y, CFG),
+                                                             CFG.dt, CFG.vehicle)))(lanes)
+    for S in np.asarray(rollouts):
+        closest = min(shapely.Polygon(np.asarray(geometry.box_vertices(geometry.ego_box(jnp.asarray(st), CFG.vehicle))))
+                      .distance(car_poly) for st in S[1:])
+        assert closest < 0.5 * CFG.d0
     # the same car 20 m further away: an escape exists
     far_car = car.replace(center=car.center.at[0, 0].add(20.0))
     assert not bool(f(pocket, stopped, far_car, far_target))
@@ -308,8 +307,9 @@ def test_dead_end_pocket_open_road_and_near_target():
     # batched over poses equals the loop
     poses = jnp.stack([pocket, pocket.at[0].add(-20.0)])
     chex.assert_shape(jax.vmap(lambda p: f(p, stopped, car, far_target))(poses), (2,))
-    np.testing.assert_array_equal(np.asarray(jax.vmap(lambda p: f(p, stopped, car, far_target))(poses)),
-                                  [bool(f(p, stopped, car, far_target)) for p in poses])
+    batched = np.asarray(jax.vmap(lambda p: f(p, stopped, car, far_target))(poses))
+    np.testing.assert_array_equal(batched, [bool(f(p, stopped, car, far_target)) for p in poses])
+    np.testing.assert_array_equal(batched, [True, False])  # 20 m further back the ego can still steer out
 
 
 def test_dead_end_penalty_validation():
