@@ -177,9 +177,11 @@ class Goal:
 
 
 ISSUE9_GOALS: tuple[Goal, ...] = (
-    Goal("qp_cpu_vs_osqp", "ADMM QP: batched warm-started planner QPs/s ≥ OSQP sequential solve-only (CPU)",
-         "cpu", r"^admm_qp/planner_[^/]*/batched_warm", ">=", 1.0, "x",
-         "ratio of ADMM batched QPs/s to OSQP's sequential solve-only QPs/s at matching accuracy", field="ratio"),
+    Goal("qp_cpu_vs_osqp", "ADMM QP: batched warm-started planner QPs/s ≥ OSQP sequential solve-only at matching "
+         "accuracy (CPU)", "cpu", r"^admm_qp/planner_croa/batched_warm_matched_to_osqp", ">=", 1.0, "x",
+         "ratio of our cheapest swept setting at least as accurate as OSQP at the planner's eps (real CROA QPs, "
+         "error against Clarabel) to OSQP's sequential solve-only QPs/s; entries before session 7 compared at "
+         "equal eps, not equal accuracy, and no longer count", field="ratio"),
     Goal("qp_cpu_vs_cvxpy", "ADMM QP: ≥ 20× the cvxpy + OSQP path (CPU)",
          "cpu", r"^admm_qp/planner_[^/]*/vs_cvxpy", ">=", 20.0, "x", field="ratio"),
     Goal("qp_gpu_rate", "ADMM QP: ≥ 1e5 planner QPs/s (H100)",

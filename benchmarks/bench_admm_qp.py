@@ -14,14 +14,24 @@ Problems:
   m = 394) after 6 closed-loop steps on jittered multilane scenarios, with
   the planner's own warm start and settings (occlusion-row steps; and
   ``planner_croa_equal_row_rho`` without them), against OSQP warm-started
-  alike at the planner's eps; accuracy of both against Clarabel.
+  alike at the planner's eps; accuracy of both against Clarabel. Then the
+  accuracy-matched comparison: both solvers swept (OSQP's eps, our eps /
+  max_iter / refinement), accuracy = median over the QPs of max |U − U*|
+  against Clarabel; ``batched_warm_matched_to_osqp`` is our cheapest setting
+  at least as accurate as OSQP at the planner's eps (the issue-9 goal entry),
+  ``batched_warm_osqp_matched_to_ours`` the other way round, and
+  ``vs_cvxpy_osqp`` the matched setting against cvxpy + OSQP; each on one
+  device and, with ``--host-devices N``, with the batch split over N XLA:CPU
+  devices (``solve_qp_batch(devices=...)``; OSQP stays sequential on one core).
 
-Usage: python benchmarks/bench_admm_qp.py [--batch 256] [--quick] [--croa-qps 64]
+Usage: python benchmarks/bench_admm_qp.py [--batch 256] [--quick] [--croa-qps 64] [--host-devices 2]
+[--only-croa]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import os
@@ -173,16 +183,18 @@ def osqp_solve_all(qps, eps, warm_from=None, eps_rel=None, polishing=True):
     return t_solve, t_total, xs
 
 
-def cvxpy_time(qps, eps):
+def cvxpy_time(qps, eps, eps_rel=None):
+    """Seconds per QP of the cvxpy + OSQP path (problem built and solved for every QP; bounds with
+    |value| ≥ 1e19 are treated as absent)."""
     import cvxpy as cp
 
     t0 = time.perf_counter()
     for P, q, A, l, u in qps:
         x = cp.Variable(len(q))
-        fin_u, fin_l = np.isfinite(u), np.isfinite(l)
+        fin_u, fin_l = np.isfinite(u) & (u < 1e19), np.isfinite(l) & (l > -1e19)
         cons = [A[fin_u] @ x <= u[fin_u], A[fin_l] @ x >= l[fin_l]]
-        cp.Problem(cp.Minimize(0.5 * cp.quad_form(x, cp.psd_wrap(P)) + q @ x), cons).solve(
-            solver=cp.OSQP, eps_abs=eps, eps_rel=eps)
+        cp.Problem(cp.Minimize(0.5 * cp.quad_form(x, cp.psd_wrap(0.5 * (P + P.T))) + q @ x), cons).solve(
+            solver=cp.OSQP, eps_abs=eps, eps_rel=eps if eps_rel is None else eps_rel)
     return (time.perf_counter() - t0) / len(qps)
 
 
@@ -322,6 +334,89 @@ def bench_croa_qps(B, steps=6):
              goal=">= osqp", met=bool(t <= os_solve), batch=B, occlusion_rho_scale=float(w.max()),
              iterations_mean=float(np.mean(np.asarray(sol.iterations))), osqp_iterations_mean=os_its,
              u_err_median=err[0], u_err_p90=err[1], osqp_u_err_median=os_err[0], osqp_u_err_p90=os_err[1])
+    accuracy_matched(qp, init, jnp.asarray(np.broadcast_to(scale, (B, scale.shape[0])), qp.q.dtype), qps, cfg.admm,
+                     u_err)
+
+
+# our settings swept for the accuracy-matched comparison (overrides of the planner's ADMMSettings)
+OUR_SWEEP = (
+    ("planner", {}),
+    ("max_iter=800", {"max_iter": 800}),
+    ("max_iter=1600,eps/2", {"max_iter": 1600, "eps_scale": 0.5}),
+    ("max_iter=1600,eps/2,no refinement", {"max_iter": 1600, "eps_scale": 0.5, "inverse_refinement": False}),
+    ("max_iter=1600,eps/3", {"max_iter": 1600, "eps_scale": 1 / 3}),
+    ("max_iter=1600,eps/3,no refinement", {"max_iter": 1600, "eps_scale": 1 / 3, "inverse_refinement": False}),
+    ("max_iter=1600,eps/4", {"max_iter": 1600, "eps_scale": 0.25}),
+)
+OSQP_EPS_SCALES = (8.0, 4.0, 2.0, 1.0, 0.5, 0.25)  # × the planner's (eps_abs, eps_rel)
+
+
+def accuracy_matched(qp, init, ws, qps, admm, u_err):
+    """Throughput at matching accuracy on the real CROA QPs: both solvers swept, the accuracy of each
+    setting measured the same way (median over the QPs of max |U − U*| against Clarabel).
+
+    Emits ``.../batched_warm_matched_to_osqp`` (our cheapest setting at least as accurate as OSQP at the
+    planner's eps, against that OSQP) and ``.../batched_warm_osqp_matched_to_ours`` (the planner's own setting
+    against OSQP's cheapest eps at least as accurate), each for one device and, when this process has more
+    than one CPU device (``--host-devices``), for the batch split over all of them.
+    """
+    B = len(qps)
+    osqp_pts = []
+    for k in OSQP_EPS_SCALES:  # best of 5 passes, as for ours
+        runs = [osqp_solve_all(qps, admm.eps_abs * k, warm_from=(np.asarray(init.x), np.asarray(init.y)),
+                               eps_rel=admm.eps_rel * k, polishing=False) for _ in range(5)]
+        t, sol = min(r[0] for r in runs), runs[0][2]
+        e = u_err([x for x, _, _ in sol])
+        osqp_pts.append({"eps_scale": k, "qps_per_s": B / t, "u_err_median": e[0], "u_err_p90": e[1],
+                         "iterations_mean": float(np.mean([it for _, _, it in sol]))})
+        emit(f"admm_qp/planner_croa/osqp_sweep/eps_x{k:g}", B / t, "QP/s", None, None, batch=B, **osqp_pts[-1])
+    devs = jax.devices("cpu") if jax.default_backend() == "cpu" else []
+    splits = [("1 device", None)] + ([(f"{len(devs)} CPU devices", devs)] if len(devs) > 1 else [])
+    for split_name, devices in splits:
+        ours = []
+        for label, over in OUR_SWEEP:
+            over = dict(over)
+            k = over.pop("eps_scale", 1.0)
+            st = dataclasses.replace(admm, eps_abs=admm.eps_abs * k, eps_rel=admm.eps_rel * k, **over)
+            f = jax.jit(lambda ini, *a, st=st: solve_qp_batch(*a, settings=st, init=ini, strategy="map",
+                                                             rho_row_scale=ws, devices=devices))
+            t, sol = timeit(f, init, *qp, reps=5)
+            e = u_err(sol.x)
+            ours.append({"setting": label, "qps_per_s": B / t, "u_err_median": e[0], "u_err_p90": e[1],
+                         "iterations_mean": float(np.mean(np.asarray(sol.iterations))),
+                         "solved_fraction": float(np.mean(np.asarray(sol.status) == SOLVED))})
+            emit(f"admm_qp/planner_croa/ours_sweep/{label} [{split_name}]", B / t, "QP/s", None, None, batch=B,
+                 **ours[-1])
+        tag = "" if devices is None else f" [{split_name}]"
+        o_ref = next(p for p in osqp_pts if p["eps_scale"] == 1.0)
+        good = [p for p in ours if p["u_err_median"] <= o_ref["u_err_median"]]
+        best = max(good, key=lambda p: p["qps_per_s"]) if good else None
+        emit(f"admm_qp/planner_croa/batched_warm_matched_to_osqp{tag}", best and best["qps_per_s"], "QP/s",
+             f"osqp sequential warm solve-only at the planner's eps (u error median {o_ref['u_err_median']:.3g})",
+             o_ref["qps_per_s"], goal=">= osqp at matching accuracy",
+             met=bool(best is not None and best["qps_per_s"] >= o_ref["qps_per_s"]), batch=B,
+             **({"error": "no swept setting of ours reached OSQP's accuracy"} if best is None else
+                {"setting": best["setting"], "u_err_median": best["u_err_median"],
+                 "osqp_u_err_median": o_ref["u_err_median"]}))
+        if best is not None:  # the same setting against the cvxpy + OSQP path the paper used (setup included)
+            try:
+                t_cv = cvxpy_time(qps[:20], admm.eps_abs, eps_rel=admm.eps_rel)
+                emit(f"admm_qp/planner_croa/vs_cvxpy_osqp{tag}", best["qps_per_s"], "QP/s",
+                     f"cvxpy+osqp per QP (setup included, eps_abs {admm.eps_abs}, eps_rel {admm.eps_rel})", 1.0 / t_cv,
+                     goal=">= 20x", met=bool(best["qps_per_s"] * t_cv >= 20), batch=B, setting=best["setting"],
+                     u_err_median=best["u_err_median"])
+            except ImportError as e:  # cvxpy is a test extra
+                emit(f"admm_qp/planner_croa/vs_cvxpy_osqp{tag}", None, "QP/s", f"cvxpy unavailable: {e}", None)
+        mine = ours[0]
+        good_o = [p for p in osqp_pts if p["u_err_median"] <= mine["u_err_median"]]
+        o_best = max(good_o, key=lambda p: p["qps_per_s"]) if good_o else None
+        emit(f"admm_qp/planner_croa/batched_warm_osqp_matched_to_ours{tag}", mine["qps_per_s"], "QP/s",
+             "osqp sequential warm solve-only, its fastest eps at least as accurate as ours"
+             + ("" if o_best is None else f" (eps × {o_best['eps_scale']:g})"),
+             None if o_best is None else o_best["qps_per_s"], goal=">= osqp at matching accuracy",
+             met=bool(o_best is not None and mine["qps_per_s"] >= o_best["qps_per_s"]), batch=B,
+             u_err_median=mine["u_err_median"],
+             osqp_u_err_median=None if o_best is None else o_best["u_err_median"])
 
 
 def main(argv=None):
@@ -332,12 +427,22 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--croa-qps", type=int, default=0,
                     help="also benchmark B real CROA planner QPs (planner settings, occlusion-row steps) vs OSQP")
+    ap.add_argument("--host-devices", type=int, default=1,
+                    help="XLA:CPU devices (set before JAX starts; the real-QP comparison then also splits the batch "
+                         "over all of them with solve_qp_batch(devices=...))")
+    ap.add_argument("--only-croa", action="store_true", help="skip the random / planner-shaped families")
     args = ap.parse_args(argv)
+    if args.host_devices > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                                   + f" --xla_force_host_platform_device_count={args.host_devices}").strip()
     if args.float64:
         jax.config.update("jax_enable_x64", True)
     dtype = jnp.float64 if args.float64 else jnp.float32
     B = 32 if args.quick else args.batch
     rng = np.random.default_rng(0)
+    if args.only_croa:
+        bench_croa_qps(args.croa_qps or B)
+        return
     bench_family("random_n40_m60", random_qp, rng, B, args.eps, dtype)
     qps, t_w = bench_family("planner_n50_m150", planner_qp, rng, B, args.eps, dtype)
     try:

@@ -1081,7 +1081,7 @@ def solve_qp(
 
 def solve_qp_batch(
     P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optional[QPInit] = None, strategy: str = "auto",
-    rho_row_scale=None,
+    rho_row_scale=None, devices=None,
 ) -> QPSolution:
     """Solve a batch of same-shaped QPs (leading axis B on every argument).
 
@@ -1095,6 +1095,15 @@ def solve_qp_batch(
             where batched small linear algebra is poorly lowered), or
             ``"auto"`` (``"map"`` on CPU, ``"vmap"`` otherwise).
         rho_row_scale: optional (B, m) per-row step factors (see :func:`solve_qp`).
+        devices: optional sequence of devices to split the batch over (a
+            ``shard_map`` on a 1-D mesh; the batch is padded to a multiple of
+            the device count by repeating its last QP, and the padding is
+            dropped from the result). Each device solves its share with
+            ``strategy``. On a CPU started with
+            ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` this runs
+            the shares on N threads (the 2-core CPU: ~1.6–1.9× the QPs/s of
+            one device); with several GPUs, one share per GPU. ``None`` or one
+            device: no sharding.
 
     Returns:
         :class:`QPSolution` with leading B. Differentiable like
@@ -1112,9 +1121,28 @@ def solve_qp_batch(
         Pi, qi, Ai, li, ui, ii, si = args
         return solve_qp(Pi, qi, Ai, li, ui, settings=settings, init=ii, rho_row_scale=si)
 
-    if strategy == "vmap":
-        return jax.vmap(one)((P, q, A, l, u, init, rho_row_scale))
-    return lax.map(one, (P, q, A, l, u, init, rho_row_scale))
+    def local(args):
+        if strategy == "vmap":
+            return jax.vmap(one)(args)
+        return lax.map(one, args)
+
+    args = (P, q, A, l, u, init, rho_row_scale)
+    devices = None if devices is None else list(devices)
+    if not devices or len(devices) == 1:
+        return local(args)
+    from jax.sharding import Mesh, PartitionSpec
+
+    B, k = int(np.shape(q)[0]), len(devices)
+    size = -(-B // k) * k
+
+    def pad(a):
+        return a if size == B else jnp.concatenate([a, jnp.repeat(a[-1:], size - B, axis=0)], axis=0)
+
+    args = jax.tree_util.tree_map(lambda a: pad(jnp.asarray(a)), args)
+    spec = PartitionSpec("qp")
+    sharded = jax.shard_map(local, mesh=Mesh(np.array(devices), ("qp",)), in_specs=(spec,), out_specs=spec,
+                            check_vma=False)
+    return jax.tree_util.tree_map(lambda a: a[:B], sharded(args))
 
 
 def make_solver(settings: Optional[ADMMSettings] = None):

@@ -1816,13 +1816,24 @@ def run(args) -> int:
     }
     print(format_table(summary, int(args.runs), cfg.perception, cfg.ap_mode))
     names = write_outputs(out, payload, result, summary, plots=not args.no_plots)
-    print(f"wrote {', '.join(names)} to {out} in {wall:.1f} s")
+    devs = result["devices"]
+    print(f"wrote {', '.join(names)} to {out} in {wall:.1f} s (batch sharded over {len(devs)} device(s): {devs[0]}"
+          f"{' ...' if len(devs) > 1 else ''})")
     return 0
 
 
 def main(argv=None) -> int:
     """``python -m croa_jax.evaluation [...]``: the same as ``croa-jax evaluate [...]``."""
-    parser = argparse.ArgumentParser(prog="croa-jax evaluate", description="The paper's evaluation (issue 7).")
+    from croa_jax import cli
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        cli.configure_xla(argv)  # before JAX creates its CPU backend, as the console script does
+    except ValueError as err:
+        print(f"croa-jax evaluate: error: {err}", file=sys.stderr)
+        return 2
+    parser = argparse.ArgumentParser(prog="croa-jax evaluate", description="The paper's evaluation (issue 7).",
+                                     parents=[cli.host_devices_parser()])
     add_arguments(parser)
     args = parser.parse_args(argv)
     try:

@@ -362,12 +362,20 @@ def _make_generator(ego_xy, target_xy, obstacles_xy, jitter: float, y_jitter=Non
         jy[row] = value
     lo_np, hi_np = jitter_bounds(nominal_rows, sizes_np, jitter, jy)
     corridors = tuple(tuple(c) for c in corridors)
-    # the nominal layout must satisfy the rules it is the fallback for
-    nominal_boxes = _boxes(jnp.asarray(nominal_rows), jnp.asarray(sizes_np))
-    if bool(_any_overlap(nominal_boxes)) or not all(bool(corridor_open(nominal_boxes[2 + a], nominal_boxes[2 + b])) for a, b in corridors):
-        raise ValueError("the nominal layout must be collision-free with open corridors")
+    @functools.cache
+    def check_nominal() -> None:
+        # the nominal layout must satisfy the rules it is the fallback for; checked on first use, not at
+        # import, so that importing croa_jax does not start a JAX backend (the console script sets
+        # XLA_FLAGS first)
+        with jax.ensure_compile_time_eval():  # concrete even when first called under jit
+            nominal_boxes = _boxes(jnp.asarray(nominal_rows), jnp.asarray(sizes_np))
+            bad = bool(_any_overlap(nominal_boxes)) or not all(
+                bool(corridor_open(nominal_boxes[2 + a], nominal_boxes[2 + b])) for a, b in corridors)
+        if bad:
+            raise ValueError("the nominal layout must be collision-free with open corridors")
 
     def nominal(target_var=1.0) -> Scenario:
+        check_nominal()
         dtype = jnp.asarray(0.0).dtype
         sizes = _sizes(k, dtype)
         return _assemble(jnp.asarray(nominal_rows, dtype=dtype), sizes, _target_cov(target_var, dtype))
@@ -375,6 +383,7 @@ def _make_generator(ego_xy, target_xy, obstacles_xy, jitter: float, y_jitter=Non
     def generator(key: jax.Array, batch_size: int, target_var=1.0, num_candidates: int = DEFAULT_NUM_CANDIDATES) -> Scenario:
         _check_batch_size(batch_size)
         _check_key(key)
+        check_nominal()
         if isinstance(num_candidates, bool) or not isinstance(num_candidates, (int, np.integer)) or num_candidates <= 0:
             raise ValueError(f"num_candidates must be a positive int, got {num_candidates!r}")
         dtype = jnp.asarray(0.0).dtype

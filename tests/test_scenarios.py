@@ -356,3 +356,15 @@ def test_one_obstacle():
     # every jittered scene keeps the target hidden from the start
     for b in range(32):
         assert _occluded(np.asarray(sc.ego[b, :2]), np.asarray(sc.target_mean[b]), _all_polygons(sc[b])[2:])
+
+
+def test_bad_nominal_layout_is_refused_on_first_use():
+    # an obstacle on top of the ego: the generator pair is built lazily (no JAX work at import), and the
+    # first call of either function refuses the layout
+    nominal, generator = scenarios._make_generator((0.0, 0.0), (50.0, 0.0), [(1.0, 0.0)], jitter=1.0)
+    with pytest.raises(ValueError, match="collision-free"):
+        nominal()
+    with pytest.raises(ValueError, match="collision-free"):
+        generator(jax.random.PRNGKey(0), 2)
+    ok_nominal, _ = scenarios._make_generator((0.0, 0.0), (50.0, 0.0), [(20.0, 0.0)], jitter=1.0)
+    chex.assert_shape(jax.jit(ok_nominal)().obstacles.center, (1, 3))

@@ -1,4 +1,5 @@
-"""Sharded evaluation on 8 fake CPU devices equals the 1-device evaluation (issue 7).
+"""Sharded evaluation on 8 fake CPU devices equals the 1-device evaluation (issue 7), and so does a
+batch of QPs split over 4 of them (``admm_qp.solve_qp_batch(devices=...)``).
 
 Runs in a subprocess because the device count is fixed when JAX starts
 (``XLA_FLAGS=--xla_force_host_platform_device_count=8``).
@@ -47,6 +48,25 @@ from croa_jax import scenarios
 mesh = evaluation.batch_mesh()
 sc = evaluation.shard_batch(scenarios.get_scenario("multilane")(key, 8), mesh)
 report["scenario_devices"] = len(sc.ego.sharding.device_set)
+# a batch of QPs split over 4 of the devices (5 QPs: padded to 8) equals the unsplit batch, values and gradients
+import jax.numpy as jnp
+from croa_jax import admm_qp
+rng = np.random.default_rng(0)
+n, m, B = 6, 9, 5
+G = rng.standard_normal((B, n, n))
+qp = [jnp.asarray(a, jnp.float32) for a in (G @ G.transpose(0, 2, 1) + np.eye(n), rng.standard_normal((B, n)),
+      rng.standard_normal((B, m, n)), -1 - rng.random((B, m)), 1 + rng.random((B, m)))]
+s = admm_qp.ADMMSettings(eps_abs=1e-6, eps_rel=1e-6)
+f1 = jax.jit(lambda *a: admm_qp.solve_qp_batch(*a, settings=s))
+f4 = jax.jit(lambda *a: admm_qp.solve_qp_batch(*a, settings=s, devices=jax.devices()[:4]))
+r1, r4 = f1(*qp), f4(*qp)
+grad = lambda f: jax.grad(lambda q_: jnp.sum(f(qp[0], q_, *qp[2:]).x ** 2))(qp[1])
+report["qp_shape"] = list(r4.x.shape)
+report["qp_solved"] = int((r4.status == admm_qp.SOLVED).sum())
+report["qp_x_diff"] = float(jnp.abs(r1.x - r4.x).max())
+report["qp_grad_diff"] = float(jnp.abs(grad(f1) - grad(f4)).max())
+report["qp_grad_norm"] = float(jnp.abs(grad(f1)).max())
+report["qp_devices"] = len(f4.lower(*qp).compile().runtime_executable().local_devices())
 print("REPORT" + json.dumps(report))
 """
 
@@ -66,3 +86,7 @@ def test_sharded_equals_single_device():
     assert rep["scenario_devices"] == 8
     assert rep["frames"] > 0
     assert rep["mismatch"] == [], rep
+    # admm_qp.solve_qp_batch(devices=...): the split batch is the unsplit one
+    assert rep["qp_shape"] == [5, 6] and rep["qp_solved"] == 5 and rep["qp_devices"] == 4
+    assert rep["qp_x_diff"] <= 1e-6, rep
+    assert rep["qp_grad_norm"] > 1e-3 and rep["qp_grad_diff"] <= 1e-5 * max(1.0, rep["qp_grad_norm"]), rep
