@@ -290,12 +290,9 @@ def clarabel_x(P, q, A, l, u):
     return np.asarray(solver.solve().x)
 
 
-def bench_croa_qps(B, steps=6):
-    """Real CROA planner QPs: B jittered multilane scenarios after ``steps`` closed-loop planner steps,
-    each QP with the warm start the planner gives it (:func:`croa_jax.planner.planning_problem`).
-    ``admm_qp`` with the planner's settings and occlusion-row steps (``lax.map``, the CPU strategy; and
-    with equal row steps for comparison) against OSQP sequential warm solve-only at the same eps
-    (polishing off, float64); accuracy of both: max |U − U*| over the controls against Clarabel."""
+def croa_qps(B, steps=6):
+    """B real CROA planner QPs after ``steps`` closed-loop steps on jittered multilane scenarios:
+    ``(qp, init, rho_row_scale (B, m), config)``, each QP with the warm start the planner gives it."""
     from croa_jax import kinematics, planner, scenarios
 
     cfg = planner.PlannerConfig()
@@ -310,8 +307,52 @@ def bench_croa_qps(B, steps=6):
         u, states, _ = step(states, observe(sc, pose))
         pose = move(pose, u)
     qp, init = problem(states, observe(sc, pose))
-    H, M, K = cfg.horizon, cfg.num_samples, sc.obstacles.yaw.shape[-1]
-    scale = planner.qp_row_scale("croa", H, M, K, cfg)
+    scale = planner.qp_row_scale("croa", cfg.horizon, cfg.num_samples, sc.obstacles.yaw.shape[-1], cfg)
+    return qp, init, jnp.asarray(np.broadcast_to(scale, (B, scale.shape[0])), qp.q.dtype), cfg
+
+
+def bench_croa_rate(B, variants, n_ref=64):
+    """QPs/s of ``solve_qp_batch`` on B real CROA QPs (strategy "auto": one vmapped loop on a GPU) for each
+    variant (``;``-separated ``k=v,...`` overrides of the planner's ADMMSettings; ``planner`` = none), with
+    the accuracy (max |U − U*| against Clarabel) on the first ``n_ref`` QPs. The issue-9 GPU goal entry."""
+    qp, init, ws, cfg = croa_qps(B)
+    H = cfg.horizon
+    qps = [tuple(np.asarray(a[i], np.float64) for a in qp) for i in range(min(n_ref, B))]
+    try:
+        u_ref = np.stack([clarabel_x(*p)[3 * H : 5 * H] for p in qps])
+    except ImportError:
+        u_ref = None
+    for v in (x.strip() for x in variants.split(";") if x.strip()):
+        over = {} if v == "planner" else dict(kv.split("=", 1) for kv in v.split(","))
+        over = {k: (int(x) if x.lstrip("-").isdigit() else (x == "True") if x in ("True", "False") else float(x))
+                for k, x in over.items()}
+        st = dataclasses.replace(cfg.admm, **over)
+        f = jax.jit(lambda ini, *a, st=st: solve_qp_batch(*a, settings=st, init=ini, rho_row_scale=ws))
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(init, *qp))
+        compile_s = time.perf_counter() - t0
+        t, sol = timeit(f, init, *qp, reps=5)
+        err = None
+        if u_ref is not None:
+            e = np.abs(np.asarray(sol.x[: len(qps)], np.float64)[:, 3 * H : 5 * H] - u_ref).max(axis=1)
+            err = (float(np.median(e)), float(np.percentile(e, 90)))
+        emit(f"admm_qp/planner_croa/batched_warm_rate/B={B} [{v}]", B / t, "QPs/s", None, None,
+             goal=">= 1e5 (H100)", met=bool(B / t >= 1e5), batch=B, batch_time_s=t, compile_s=compile_s,
+             iterations_mean=float(np.mean(np.asarray(sol.iterations))),
+             iterations_max=int(np.max(np.asarray(sol.iterations))),
+             solved_fraction=float(np.mean(np.asarray(sol.status) == SOLVED)),
+             u_err_median=err and err[0], u_err_p90=err and err[1])
+
+
+def bench_croa_qps(B, steps=6):
+    """Real CROA planner QPs: B jittered multilane scenarios after ``steps`` closed-loop planner steps,
+    each QP with the warm start the planner gives it (:func:`croa_jax.planner.planning_problem`).
+    ``admm_qp`` with the planner's settings and occlusion-row steps (``lax.map``, the CPU strategy; and
+    with equal row steps for comparison) against OSQP sequential warm solve-only at the same eps
+    (polishing off, float64); accuracy of both: max |U − U*| over the controls against Clarabel."""
+    qp, init, ws_planner, cfg = croa_qps(B, steps)
+    H = cfg.horizon
+    scale = np.asarray(ws_planner[0])
     qps = [tuple(np.asarray(a[i], np.float64) for a in qp) for i in range(B)]
     u_ref = np.stack([clarabel_x(*p)[3 * H : 5 * H] for p in qps])
 
@@ -431,6 +472,11 @@ def main(argv=None):
                     help="XLA:CPU devices (set before JAX starts; the real-QP comparison then also splits the batch "
                          "over all of them with solve_qp_batch(devices=...))")
     ap.add_argument("--only-croa", action="store_true", help="skip the random / planner-shaped families")
+    ap.add_argument("--croa-rate", type=int, default=0,
+                    help="only: QPs/s of B real CROA QPs batched (the GPU goal), per --croa-variants")
+    ap.add_argument("--croa-variants", default="planner;sparse_row_nnz=6;inverse_refinement=False;"
+                                               "sparse_row_nnz=6,inverse_refinement=False",
+                    help="';'-separated ADMMSettings overrides for --croa-rate ('planner' = the planner's own)")
     args = ap.parse_args(argv)
     if args.host_devices > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
@@ -440,6 +486,9 @@ def main(argv=None):
     dtype = jnp.float64 if args.float64 else jnp.float32
     B = 32 if args.quick else args.batch
     rng = np.random.default_rng(0)
+    if args.croa_rate > 0:
+        bench_croa_rate(args.croa_rate, args.croa_variants)
+        return
     if args.only_croa:
         bench_croa_qps(args.croa_qps or B)
         return

@@ -118,7 +118,13 @@ def main(argv=None):
                     help="override ADMMSettings.sparse_row_nnz (0: dense A products; 6 bounds the planner QP's rows)")
     ap.add_argument("--admm", default="", help="more ADMMSettings overrides, e.g. 'adaptive_rho=False,max_iter=200'")
     ap.add_argument("--config", default="", help="PlannerConfig overrides, e.g. 'occlusion_rho_scale=1.0'")
+    ap.add_argument("--host-devices", type=int, default=1,
+                    help="XLA:CPU devices (set before JAX starts); with N > 1 the throughput is also measured with the "
+                         "batch split over the N devices (shard_map, as croa-jax evaluate does)")
     args = ap.parse_args(argv)
+    if args.host_devices > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                                   + f" --xla_force_host_platform_device_count={args.host_devices}").strip()
     machine = common.machine_label()
     cfg = dataclasses.replace(planner.PlannerConfig(), **common_overrides(args.config))
     admm = dataclasses.replace(cfg.admm, **common_overrides(args.admm))
@@ -162,6 +168,18 @@ def main(argv=None):
                                           batch_time_s=timing.median_s, compile_s=timing.compile_s,
                                           qp_iterations_mean=float(np.mean(np.asarray(info.qp_iterations))),
                                           qp_iterations_max=int(np.max(np.asarray(info.qp_iterations))), **variant))
+            devs = jax.devices("cpu") if jax.default_backend() == "cpu" else []
+            if len(devs) > 1 and B % len(devs) == 0:
+                from jax.sharding import Mesh, PartitionSpec
+
+                spec = PartitionSpec("b")
+                sharded = jax.jit(jax.shard_map(jax.vmap(pl.step), mesh=Mesh(np.array(devs), ("b",)),
+                                                in_specs=(spec, spec), out_specs=spec, check_vma=False))
+                t_sh = common.time_call(sharded, states, obs, repeats=max(2, args.repeats // 2))
+                common.emit(common.make_entry(f"planner_throughput/{name}/B={B} [{len(devs)} CPU devices]",
+                                              B / t_sh.median_s, "scenario-steps/s", goal=goal,
+                                              met="auto" if goal else None, machine=machine,
+                                              batch_time_s=t_sh.median_s, compile_s=t_sh.compile_s, **variant))
 
 
 if __name__ == "__main__":
