@@ -144,9 +144,12 @@ class ADMMSettings:
             triangular solves per iteration with the Cholesky factor
             (backward stable); ~1.25× faster under ``vmap`` on XLA:CPU, where
             the factorisation runs every segment (below) and the sweep does
-            not batch well, but the batched LAPACK Cholesky inside the loop
-            is where XLA:CPU was seen to deadlock (all threads waiting in
-            ``ParallelBatchMap``). ``"auto"`` (default) = ``"inverse"``. The
+            not batch well; the batched LAPACK Cholesky inside the loop is
+            where XLA:CPU was seen to deadlock (all threads waiting in
+            ``ParallelBatchMap``), so on XLA:CPU every Cholesky factorisation
+            of this module (this one, the polishing / gradient KKT solves and
+            the convexity check) is a pure-JAX loop instead
+            (``_loop_cholesky``). ``"auto"`` (default) = ``"inverse"``. The
             factor is recomputed only when the adaptive ρ changes (under
             ``vmap`` the factorisation runs for the whole batch, but only in
             segments where some problem of the batch changed ρ).
@@ -541,6 +544,38 @@ def _sweep_inverse(K):
     return 0.5 * (Ki + Ki.T)
 
 
+def _loop_cholesky(K):
+    """Lower Cholesky factor of an SPD ``K`` (n, n) in pure JAX (left-looking, one column per step).
+
+    NaN where ``K`` is not positive definite (the square root of a non-positive
+    pivot). Used on XLA:CPU instead of LAPACK's ``potrf``: under ``vmap`` the
+    LAPACK custom call splits its batch over XLA's intra-op thread pool
+    (``ParallelBatchMap``) and waits for the pieces, and when several XLA:CPU
+    devices run programmes at once (``--xla_force_host_platform_device_count``)
+    every pool thread can end up waiting that way — a deadlock seen with
+    JAX 0.10.2 in the tuning's backward pass on 2 devices.
+    """
+    n = K.shape[0]
+    idx = jnp.arange(n)
+
+    def column(j, L):
+        row = jnp.where(idx < j, lax.dynamic_index_in_dim(L, j, axis=0, keepdims=False), 0.0)  # L[j, :j]
+        kcol = lax.dynamic_index_in_dim(K, j, axis=1, keepdims=False)
+        d = jnp.sqrt(lax.dynamic_index_in_dim(kcol, j, keepdims=False) - jnp.sum(row * row))
+        col = jnp.where(idx > j, (kcol - L @ row) / d, jnp.where(idx == j, d, 0.0))
+        return lax.dynamic_update_index_in_dim(L, col, j, axis=1)
+
+    return lax.fori_loop(0, n, column, jnp.zeros_like(K))
+
+
+def _cholesky(K):
+    """Lower Cholesky factor: :func:`_loop_cholesky` on XLA:CPU, ``jnp.linalg.cholesky`` elsewhere
+    (resolved at trace time). NaN where ``K`` is not positive definite."""
+    if jax.default_backend() == "cpu":
+        return _loop_cholesky(K)
+    return jnp.linalg.cholesky(K)
+
+
 def _spd_inverse(K):
     """K⁻¹ of an SPD (n, n) matrix: the sweep operator on XLA:CPU, Cholesky and
     two triangular solves elsewhere (batched cuBLAS/cuSOLVER kernels on GPU,
@@ -557,7 +592,7 @@ def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse"):
     K = sc.P + sigma * jnp.eye(n, dtype=sc.q.dtype) + rho * sc.M
     if linear_solver == "inverse":
         return jnp.stack([_spd_inverse(K), K])
-    return jnp.stack([jnp.linalg.cholesky(K), K])
+    return jnp.stack([_cholesky(K), K])
 
 
 def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver):
@@ -800,7 +835,7 @@ def _kkt_solve(P, A, mask, r1, r2, delta, refine, linear_solver="cholesky"):
     n = P.shape[0]
     Am = mask[:, None] * A
     K = P + delta * jnp.eye(n, dtype=P.dtype) + (Am.T @ Am) / delta
-    L = _spd_inverse(K) if linear_solver == "inverse" else jnp.linalg.cholesky(K)
+    L = _spd_inverse(K) if linear_solver == "inverse" else _cholesky(K)
     r2 = mask * r2
 
     def reg_solve(s1, s2):
@@ -874,7 +909,7 @@ def _convexity_ok(P, dtype):
         return jnp.asarray(True)
     scale = jnp.maximum(1.0, jnp.max(jnp.abs(P)))
     eps = (1e-9 if jnp.dtype(dtype) == jnp.float64 else 1e-5) * scale * n
-    Lp = jnp.linalg.cholesky(P + eps * jnp.eye(n, dtype=dtype))
+    Lp = _cholesky(P + eps * jnp.eye(n, dtype=dtype))
     return jnp.all(jnp.isfinite(Lp))
 
 

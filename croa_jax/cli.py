@@ -35,7 +35,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("croa_jax.bench", "run the benchmark suite (source checkout) and write its report"),
 }
 # subcommands that shard their batch of runs over every device (and so take --host-devices)
-SHARDED_SUBCOMMANDS = ("evaluate",)
+SHARDED_SUBCOMMANDS = ("evaluate", "tune")
 # subcommands whose module parses its own arguments: name -> (module with main(argv), help)
 PASSTHROUGH: dict[str, tuple[str, str]] = {
     "train-detector": (

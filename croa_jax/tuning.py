@@ -245,6 +245,17 @@ class TuningConfig:
             (per unit of log ρ or d̃0; 0: none). A run's objective lies in
             about [0, 3], so a slope beyond ~10 per unit is a kink's local
             derivative, not the trend a step of ~0.2 in log ρ would follow.
+        shard_batch: split the batch of runs over ``jax.devices()`` (a
+            ``shard_map``; per-run keys are drawn for the whole batch first,
+            so every run computes what it computes unsplit) — over the
+            largest number of devices that divides the batch size. On a CPU
+            with several XLA:CPU devices (``croa-jax tune`` makes one per
+            core, ``--host-devices``) the shares run on threads of their own
+            (the README tuning example: 3 min 26 s → 2 min 17 s on 2 cores).
+            Each device compiles the programme for its smaller share, which
+            can round differently; the closed loop and the optimiser's path
+            then drift (the example ended at another ρ), so results repeat
+            for a fixed device count, not across device counts.
     """
 
     scenario: str = "multilane"
@@ -269,6 +280,7 @@ class TuningConfig:
     gradient_clip: float = 3.0
     gradient_cap: float = 10.0
     d0_step_scale: float = 0.3
+    shard_batch: bool = True
 
     def __post_init__(self):
         from croa_jax import scenarios
@@ -540,7 +552,30 @@ def objective_terms(key: jax.Array, rho, d0, scenarios: Scenario, config: Option
     rho = jnp.broadcast_to(jnp.asarray(rho, dtype), (B,))
     d0 = jnp.broadcast_to(jnp.asarray(d0, dtype), (B,))
     keys = jax.random.split(key, B)
-    return jax.vmap(lambda k, r, d, sc: run_terms(k, r, d, sc, config))(keys, rho, d0, scenarios)
+    per_run = jax.vmap(lambda k, r, d, sc: run_terms(k, r, d, sc, config))
+    return over_devices(per_run, B, config)(keys, rho, d0, scenarios)
+
+
+def batch_devices(batch_size: int, config: TuningConfig) -> list:
+    """Devices a batch of ``batch_size`` runs is split over: the first ``k`` of ``jax.devices()``, ``k`` the
+    largest count ≤ the device count that divides ``batch_size`` (one device if ``config.shard_batch`` is off)."""
+    devices = jax.devices()
+    if not config.shard_batch:
+        return devices[:1]
+    k = max(d for d in range(1, len(devices) + 1) if batch_size % d == 0)
+    return devices[:k]
+
+
+def over_devices(fn, batch_size: int, config: TuningConfig):
+    """``fn`` (batched over a leading axis of every argument and output) split over :func:`batch_devices`."""
+    devices = batch_devices(batch_size, config)
+    if len(devices) == 1:
+        return fn
+    from jax.sharding import Mesh, PartitionSpec
+
+    spec = PartitionSpec("batch")
+    return jax.shard_map(fn, mesh=Mesh(np.array(devices), ("batch",)), in_specs=spec, out_specs=spec,
+                         check_vma=False)
 
 
 def sample_key(config: TuningConfig) -> jax.Array:
@@ -795,8 +830,13 @@ def make_heldout_function(config: TuningConfig, time_limit: float):
         return out
 
     def batch(key, rho, d0, scenarios):
-        keys = jax.random.split(key, np.shape(scenarios.ego)[0])
-        return jax.vmap(lambda k, sc: one(k, rho, d0, sc))(keys, scenarios)
+        B = np.shape(scenarios.ego)[0]
+        keys = jax.random.split(key, B)
+        dtype = jnp.asarray(scenarios.ego).dtype
+        rho_b = jnp.broadcast_to(jnp.asarray(rho, dtype), (B,))
+        d0_b = jnp.broadcast_to(jnp.asarray(d0, dtype), (B,))
+        per_run = jax.vmap(lambda k, r, d, sc: one(k, r, d, sc))
+        return over_devices(per_run, B, config)(keys, rho_b, d0_b, scenarios)
 
     fn = jax.jit(batch)
     _HELDOUT_CACHE[ck] = fn

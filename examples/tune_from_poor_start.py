@@ -70,19 +70,20 @@ Writes ``tuning.json`` and ``tuning.png`` into ``--out`` (the same files as
 from __future__ import annotations
 
 import argparse
-import os
+import sys
 
-if "XLA_FLAGS" not in os.environ:  # as the console script: single-threaded Eigen (README troubleshooting)
-    os.environ["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false"
+from croa_jax import cli, scenarios, tuning
+from croa_jax.planner import PlannerConfig
 
-from croa_jax import scenarios, tuning  # noqa: E402
-from croa_jax.planner import PlannerConfig  # noqa: E402
+# as the console script, before JAX starts its CPU backend: single-threaded Eigen (README troubleshooting) and
+# one XLA:CPU device per core, over which tuning.TuningConfig.shard_batch splits the runs (--host-devices N)
+cli.configure_xla(sys.argv[1:])
 
 SCAN_RHOS = (2e-4, 6e-4, 2e-3, 6e-3, 2e-2, 6e-2, 0.2)
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], parents=[cli.host_devices_parser()])
     parser.add_argument("--factor", type=float, default=100.0, help="start ρ = factor × default ρ (default: 100)")
     parser.add_argument("--d0", type=float, default=PlannerConfig().d0, help="start d0 in metres (default: planner's)")
     parser.add_argument("--batch", type=int, default=16, help="training scenarios (default: 16)")

@@ -282,3 +282,44 @@ def test_collision_dual_gradient_option(x64_module):
     np.testing.assert_allclose(J, fd, atol=1e-6)
     J_off = np.asarray(jax.jit(jax.jacrev(lambda p: f(p, off)))(poses)).reshape(-1, poses.size)
     assert np.abs(J_off - fd).max() > 1e-3  # the default (constant duals) is not the derivative
+
+
+SHARDED_SCRIPT = r"""
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+from croa_jax import scenarios, tuning
+assert len(jax.devices()) == 2, jax.devices()
+cfg = tuning.tiny_config()
+sc = scenarios.get_scenario(cfg.scenario)(jax.random.PRNGKey(0), 2)
+sc = sc.replace(ego=sc.ego.at[:, 0].add(14.0))
+(loss, aux), g = tuning.make_value_and_grad(cfg)(tuning.unconstrain(0.04, 1.2, cfg), sc)
+print("REPORT" + json.dumps({"devices": len(tuning.batch_devices(2, cfg)), "loss": float(loss),
+                             "grads": {k: float(v) for k, v in g.items()},
+                             "per_run": [float(v) for v in aux["per_run"]["objective"]]}))
+"""
+
+
+def test_batch_split_over_two_devices_gives_the_same_objective_and_gradient(setup):
+    """TuningConfig.shard_batch: the batch split over 2 (fake CPU) devices, in a fresh process, equals the
+    unsplit value, per-run objectives and gradient of the shared compiled function."""
+    import os
+    import subprocess
+    import sys
+
+    cfg, sc, vg = setup
+    (loss, aux), g = vg(tuning.unconstrain(0.04, 1.2, cfg), sc)
+    assert len(tuning.batch_devices(2, cfg)) == 1  # this process has one CPU device
+    assert len(tuning.batch_devices(3, tuning.tiny_config(shard_batch=False))) == 1
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rep = json.loads([ln for ln in proc.stdout.splitlines() if ln.startswith("REPORT")][-1][len("REPORT"):])
+    assert rep["devices"] == 2
+    np.testing.assert_allclose(rep["loss"], float(loss), rtol=1e-10)
+    np.testing.assert_allclose(rep["per_run"], np.asarray(aux["per_run"]["objective"]), rtol=1e-10)
+    for k in ("log_rho", "d0_raw"):
+        np.testing.assert_allclose(rep["grads"][k], float(g[k]), rtol=1e-8, atol=1e-12)
+    assert abs(float(g["log_rho"])) > 1e-6  # not vacuous: ρ acts here
