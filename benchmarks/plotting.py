@@ -10,7 +10,11 @@ Curves (one line per machine and series, log-log axes):
 * ``qp_solves_vs_batch.png``: QP solves/s vs batch size, from ``admm_qp``
   entries with ``B=<n>`` and a unit ending in ``/s``;
 * ``evaluation_runs_vs_devices.png``: evaluation runs/s (methods × runs / wall
-  s) vs the number of devices of the machine.
+  s) vs the number of devices of the machine;
+* ``qp_accuracy_vs_rate.png``: QP solves/s vs accuracy (median max |U − U*|
+  against Clarabel) of the swept settings of ``bench_admm_qp --only-croa``
+  (``admm_qp/planner_croa/osqp_sweep/...`` and ``.../ours_sweep/... [devices]``
+  entries), one curve per solver and device split.
 
 matplotlib is imported lazily (Agg backend).
 """
@@ -50,12 +54,19 @@ def _short_machine(machine: str) -> str:
 
 def curves(entries: list) -> dict:
     """``{plot: {(machine, series): [(x, y), ...]}}`` for the four scaling plots."""
-    out = {"planner": {}, "lidar": {}, "qp": {}, "evaluation": {}}
+    out = {"planner": {}, "lidar": {}, "qp": {}, "evaluation": {}, "qp_accuracy": {}}
     for e in entries:
         name, v, unit = str(e.get("name", "")), e.get("value"), e.get("unit") or ""
         if e.get("error") or e.get("lower_bound") or not isinstance(v, (int, float)) or v <= 0:
             continue  # a run cut off at its limit gives no point
         mach = _short_machine(e.get("machine", ""))
+        sweep = re.match(r"^admm_qp/[^/]+/(osqp|ours)_sweep/[^\[]*(?:\[(.+)\])?$", name)
+        if sweep:  # accuracy sweep: one point per setting, never a batch-size curve
+            err = e.get("u_err_median")
+            if isinstance(err, (int, float)) and err > 0:
+                series = "OSQP, sequential" if sweep.group(1) == "osqp" else f"ADMM [{sweep.group(2) or '1 device'}]"
+                out["qp_accuracy"].setdefault((mach, series), []).append((float(err), v))
+            continue
         b = _batch_of(name)
         if b is None and isinstance(e.get("batch"), int):
             b = e["batch"]
@@ -69,7 +80,8 @@ def curves(entries: list) -> dict:
             else:
                 continue
             out["planner"].setdefault((mach, _series_name(name)), []).append((b, y))
-        elif (name.startswith("admm_qp") or name.startswith("profile/qp")) and b is not None and unit.endswith("/s"):
+        elif (name.startswith("admm_qp") or name.startswith("profile/qp")) and b is not None and unit.endswith("/s") \
+                and not re.search(r"matched_to_|/vs_cvxpy", name):  # one-batch comparisons: REPORT's tables
             out["qp"].setdefault((mach, _series_name(name)), []).append((b, v))
         elif name.startswith("evaluate_wall_s (") and unit == "s":
             m = re.search(r"(\d+) methods x (\d+) runs", name)
@@ -90,6 +102,8 @@ _META = {
     "qp": ("qp_solves_vs_batch.png", "ADMM QP: solves per second vs batch size", "batch size B", "QP solves/s"),
     "evaluation": ("evaluation_runs_vs_devices.png", "Evaluation: runs per second vs devices", "devices",
                    "runs/s (methods × runs / wall s)"),
+    "qp_accuracy": ("qp_accuracy_vs_rate.png", "Real CROA QPs: throughput vs accuracy (swept settings)",
+                    "median max |U − U*| against Clarabel (lower = more accurate)", "QP solves/s"),
 }
 
 
@@ -116,6 +130,8 @@ def write_plots(entries: list, folder) -> list:
             ax.set_xticks(sorted({x for pts in data.values() for x, _ in pts} | {1, 2}))
             ax.text(0.02, 0.02, "multi-GPU machines withheld this session: >1 device not measured",
                     transform=ax.transAxes, fontsize=8)
+        elif key == "qp_accuracy":
+            ax.set_xscale("log")
         else:
             ax.set_xscale("log", base=2)
         ax.set_yscale("log")

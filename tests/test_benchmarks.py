@@ -269,8 +269,17 @@ def test_plots_and_report(tmp_path):
         _e("admm_qp_qps_per_s/B=64", 5e4, "QPs/s", MACHINE_GPU),
         _e("planner_steps_per_s/croa/B=64", 6400.0, "scenario-steps/s"),
         _e("evaluate_wall_s (4 methods x 20 runs, detector, 1024 pts/ring)", 100.0, "s"),
+        dict(_e("admm_qp/planner_croa/osqp_sweep/eps_x1", 290.0, "QP/s"), u_err_median=0.032, batch=128),
+        dict(_e("admm_qp/planner_croa/ours_sweep/planner [1 device]", 380.0, "QP/s"), u_err_median=0.056, batch=128),
+        dict(_e("admm_qp/planner_croa/ours_sweep/planner [2 CPU devices]", 820.0, "QP/s"), u_err_median=0.056,
+             batch=128),
+        dict(_e("admm_qp/planner_croa/batched_warm_matched_to_osqp", 250.0, "QP/s"), batch=128),
     ]
     c = plotting.curves(entries)
+    mc = plotting._short_machine(MACHINE_CPU)
+    assert c["qp_accuracy"] == {(mc, "OSQP, sequential"): [(0.032, 290.0)], (mc, "ADMM [1 device]"): [(0.056, 380.0)],
+                                (mc, "ADMM [2 CPU devices]"): [(0.056, 820.0)]}
+    assert not any("sweep" in series or "matched" in series for _, series in c["qp"])
     assert c["lidar"][(plotting._short_machine(MACHINE_CPU), "lidar_rays_per_s/boxes/boxes=16")] == [
         (1, 1e8), (8, 3e8)]
     assert list(c["planner"].values()) == [[(64, pytest.approx(10.0))]]  # 64 steps / 6400 per s = 10 ms
@@ -284,7 +293,7 @@ def test_plots_and_report(tmp_path):
     assert "planted note" in text and "## Issue 9 goals" in text and "lidar_rays_vs_scenes.png" in text
     assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
         "evaluation_runs_vs_devices.png", "lidar_rays_vs_scenes.png", "planner_latency_vs_batch.png",
-        "qp_solves_vs_batch.png"]
+        "qp_accuracy_vs_rate.png", "qp_solves_vs_batch.png"]
 
 
 def test_cli_wrapper_parses_and_lists(capsys):
