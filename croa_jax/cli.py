@@ -19,7 +19,7 @@ import sys
 _EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 # One XLA:CPU device per usable core: the evaluation and the tuning shard their batch of runs
 # over every device (``evaluation.batch_mesh``), and XLA:CPU runs the devices' programmes on
-# threads of their own, so a 2-core machine does the 20-run main job in ~100 s instead of ~165 s
+# threads of their own, so a 2-core machine does the 20-run main job in 99 s instead of 137 s
 # (same results). Only the host (CPU) platform is affected; on a GPU machine jax.devices() are
 # still the GPUs.
 _HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"
