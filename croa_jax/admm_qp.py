@@ -1136,8 +1136,8 @@ def solve_qp_batch(
             dropped from the result). Each device solves its share with
             ``strategy``. On a CPU started with
             ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` this runs
-            the shares on N threads (the 2-core CPU: ~1.6–1.9× the QPs/s of
-            one device); with several GPUs, one share per GPU. ``None`` or one
+            the shares on N threads (the 2-core CPU: 1.9–2.2× the QPs/s of
+            one device on real CROA QPs); with several GPUs, one share per GPU. ``None`` or one
             device: no sharding.
 
     Returns:

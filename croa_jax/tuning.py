@@ -247,7 +247,7 @@ class TuningConfig:
             derivative, not the trend a step of ~0.2 in log ρ would follow.
         shard_batch: split the batch of runs over ``jax.devices()`` (a
             ``shard_map``; per-run keys are drawn for the whole batch first,
-            so every run computes what it computes unsplit) — over the
+            so every run gets the key and inputs it gets unsplit) — over the
             largest number of devices that divides the batch size. On a CPU
             with several XLA:CPU devices (``croa-jax tune`` makes one per
             core, ``--host-devices``) the shares run on threads of their own
