@@ -68,11 +68,18 @@ class Plan:
         return {"quick": self.timeout_quick, "full": self.timeout_full, "device": self.timeout_device}[mode]
 
 
+# the CPU cores this process may use: the full CPU plans also measure the batch split over that many
+# XLA:CPU devices (as croa-jax evaluate / tune do)
+HOST_CORES = str(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
 # Order: short ones first, the evaluation (longest) last.
 PLANS: dict[str, Plan] = {
-    "admm_qp": Plan("bench_admm_qp", ["--quick"], ["--croa-qps", "64"], [["--batch", "256"], ["--batch", "4096"]],
-                    timeout_quick=150, timeout_device=80,
-                    doc="ADMM QP vs OSQP / Clarabel / cvxpy+OSQP (issue 3)"),
+    "admm_qp": Plan("bench_admm_qp", ["--quick"], ["--croa-qps", "128", "--host-devices", HOST_CORES],
+                    [["--batch", "256"], ["--batch", "4096"], ["--croa-rate", "4096"]],
+                    timeout_quick=150, timeout_device=300,
+                    doc="ADMM QP vs OSQP / Clarabel / cvxpy+OSQP (issue 3); full: the accuracy-matched sweep on real "
+                        "CROA QPs on one device and split over one XLA:CPU device per core; device: also the "
+                        "real-QP rate at B = 4,096"),
     "collision": Plan("bench_collision", ["--pairs", "2000"], [], None,
                       timeout_quick=90, timeout_device=45,
                       doc="box-distance duals vs shapely (issue 3/4); not on the GPU machine (no shapely there)"),
@@ -85,7 +92,8 @@ PLANS: dict[str, Plan] = {
                      timeout_quick=150, timeout_device=60,
                      doc="SECOND detector inference / training (issue 6)"),
     "planner": Plan("bench_planner",
-                    ["--methods", "croa", "--throughput-methods", "croa", "--batches", "1,64", "--repeats", "3"], [],
+                    ["--methods", "croa", "--throughput-methods", "croa", "--batches", "1,64", "--repeats", "3"],
+                    ["--host-devices", HOST_CORES],
                     ["--methods", "croa", "--throughput-methods", "croa", "--batches", "1,256,4096",
                      "--repeats", "5"],
                     timeout_quick=240, timeout_full=1800, timeout_device=130,
