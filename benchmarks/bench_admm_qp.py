@@ -36,13 +36,16 @@ import functools
 import json
 import os
 import platform
+import sys
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # `benchmarks` as a script too
 
-from croa_jax.admm_qp import ADMMSettings, QPInit, SOLVED, solve_qp, solve_qp_batch
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from croa_jax.admm_qp import ADMMSettings, QPInit, SOLVED, solve_qp, solve_qp_batch  # noqa: E402
 
 
 def machine() -> str:
@@ -315,6 +318,8 @@ def bench_croa_rate(B, variants, n_ref=64):
     """QPs/s of ``solve_qp_batch`` on B real CROA QPs (strategy "auto": one vmapped loop on a GPU) for each
     variant (``;``-separated ``k=v,...`` overrides of the planner's ADMMSettings; ``planner`` = none), with
     the accuracy (max |U − U*| against Clarabel) on the first ``n_ref`` QPs. The issue-9 GPU goal entry."""
+    from benchmarks.bench_planner import common_overrides
+
     qp, init, ws, cfg = croa_qps(B)
     H = cfg.horizon
     qps = [tuple(np.asarray(a[i], np.float64) for a in qp) for i in range(min(n_ref, B))]
@@ -323,9 +328,7 @@ def bench_croa_rate(B, variants, n_ref=64):
     except ImportError:
         u_ref = None
     for v in (x.strip() for x in variants.split(";") if x.strip()):
-        over = {} if v == "planner" else dict(kv.split("=", 1) for kv in v.split(","))
-        over = {k: (int(x) if x.lstrip("-").isdigit() else (x == "True") if x in ("True", "False") else float(x))
-                for k, x in over.items()}
+        over = {} if v == "planner" else common_overrides(v)
         st = dataclasses.replace(cfg.admm, **over)
         f = jax.jit(lambda ini, *a, st=st: solve_qp_batch(*a, settings=st, init=ini, rho_row_scale=ws))
         t0 = time.perf_counter()
@@ -478,9 +481,10 @@ def main(argv=None):
                                                "sparse_row_nnz=6,inverse_refinement=False",
                     help="';'-separated ADMMSettings overrides for --croa-rate ('planner' = the planner's own)")
     args = ap.parse_args(argv)
-    if args.host_devices > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                                   + f" --xla_force_host_platform_device_count={args.host_devices}").strip()
+    if args.host_devices > 1:  # before JAX starts its CPU backend, as the console script does
+        from croa_jax import cli
+
+        cli.configure_xla(["--host-devices", str(args.host_devices)])
     if args.float64:
         jax.config.update("jax_enable_x64", True)
     dtype = jnp.float64 if args.float64 else jnp.float32

@@ -122,9 +122,10 @@ def main(argv=None):
                     help="XLA:CPU devices (set before JAX starts); with N > 1 the throughput is also measured with the "
                          "batch split over the N devices (shard_map, as croa-jax evaluate does)")
     args = ap.parse_args(argv)
-    if args.host_devices > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                                   + f" --xla_force_host_platform_device_count={args.host_devices}").strip()
+    if args.host_devices > 1:  # before JAX starts its CPU backend, as the console script does
+        from croa_jax import cli
+
+        cli.configure_xla(["--host-devices", str(args.host_devices)])
     machine = common.machine_label()
     cfg = dataclasses.replace(planner.PlannerConfig(), **common_overrides(args.config))
     admm = dataclasses.replace(cfg.admm, **common_overrides(args.admm))

@@ -668,3 +668,20 @@ def test_gradient_under_vmap_float32():
     with jax.enable_x64(True):
         g64 = jax.jit(jax.vmap(jax.grad(f, argnums=(0, 1))))(*(jnp.asarray(np.asarray(a), jnp.float64) for a in (q, u, P, A, l)))
     np.testing.assert_allclose(np.asarray(gq), np.asarray(g64[0]), rtol=2e-2, atol=2e-2)
+
+
+def test_loop_cholesky_matches_lapack_and_flags_indefinite(x64):
+    """The pure-JAX Cholesky used on XLA:CPU against numpy's LAPACK factor; NaN (so the convexity check
+    fails) for an indefinite matrix; batched under vmap and jit."""
+    rng = np.random.default_rng(3)
+    f = jax.jit(jax.vmap(admm_qp._loop_cholesky))
+    for n in (1, 5, 40):
+        G = rng.standard_normal((4, n, n))
+        K = G @ G.transpose(0, 2, 1) + 0.1 * np.eye(n)
+        L = f(jnp.asarray(K))
+        chex.assert_shape(L, (4, n, n))
+        np.testing.assert_allclose(np.asarray(L), np.linalg.cholesky(K), rtol=1e-10, atol=1e-12)
+    bad = np.diag([1.0, -1.0, 2.0])
+    assert not np.all(np.isfinite(np.asarray(admm_qp._loop_cholesky(jnp.asarray(bad)))))
+    assert not bool(admm_qp._convexity_ok(jnp.asarray(bad), jnp.float64))
+    assert bool(admm_qp._convexity_ok(jnp.asarray(np.eye(3)), jnp.float64))

@@ -60,6 +60,8 @@ s = admm_qp.ADMMSettings(eps_abs=1e-6, eps_rel=1e-6)
 f1 = jax.jit(lambda *a: admm_qp.solve_qp_batch(*a, settings=s))
 f4 = jax.jit(lambda *a: admm_qp.solve_qp_batch(*a, settings=s, devices=jax.devices()[:4]))
 r1, r4 = f1(*qp), f4(*qp)
+import chex
+chex.assert_shape(r4.x, (B, n))
 grad = lambda f: jax.grad(lambda q_: jnp.sum(f(qp[0], q_, *qp[2:]).x ** 2))(qp[1])
 report["qp_shape"] = list(r4.x.shape)
 report["qp_solved"] = int((r4.status == admm_qp.SOLVED).sum())
