@@ -4,6 +4,9 @@ XLA:CPU's multi-threaded Eigen pool can wedge on batched (vmap) while-loop
 programmes with every thread waiting (seen with JAX 0.10.2 on 2 cores; see
 the README's troubleshooting note), so the suite runs with single-threaded
 Eigen. The flag must be set before JAX creates its CPU backend.
+
+The suite runs on two pytest-xdist workers (``addopts`` in pyproject.toml);
+``pytest_collection_modifyitems`` below puts the longest modules first.
 """
 
 import os
@@ -23,3 +26,20 @@ def x64():
     """Run a test in float64 (reference comparisons at tight tolerances)."""
     with jax.enable_x64(True):
         yield
+
+
+# The suite runs on two pytest-xdist workers, one test module per worker at a
+# time (``-n 2 --dist loadfile`` in pyproject.toml): every module-scoped
+# compiled fixture is built once. Workers take modules in collection order, so
+# the longest modules (measured on the 2-core CI machine) go first and the
+# short ones fill in at the end, instead of one long module running alone.
+_LONG_MODULES_FIRST = ("test_tuning.py", "test_planner.py", "test_admm_qp.py", "test_evaluation.py",
+                       "test_sharding.py", "test_rollout.py", "test_train_detector.py", "test_second.py")
+
+
+def pytest_collection_modifyitems(items):
+    def rank(item):
+        name = item.path.name
+        return _LONG_MODULES_FIRST.index(name) if name in _LONG_MODULES_FIRST else len(_LONG_MODULES_FIRST)
+
+    items.sort(key=rank)  # stable: the order inside a module is kept
