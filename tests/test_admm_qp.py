@@ -685,3 +685,25 @@ def test_loop_cholesky_matches_lapack_and_flags_indefinite(x64):
     assert not np.all(np.isfinite(np.asarray(admm_qp._loop_cholesky(jnp.asarray(bad)))))
     assert not bool(admm_qp._convexity_ok(jnp.asarray(bad), jnp.float64))
     assert bool(admm_qp._convexity_ok(jnp.asarray(np.eye(3)), jnp.float64))
+
+
+def test_convexity_check_gershgorin_shortcut_agrees_with_eigenvalues(x64):
+    """_convexity_ok (Gershgorin shortcut, else a Cholesky) against numpy's eigenvalues on PSD matrices that
+    are and are not diagonally dominant, indefinite ones, a NaN, and a diagonally dominant indefinite-looking
+    edge case (zero diagonal entries, as the planner's slack variables have)."""
+    rng = np.random.default_rng(11)
+    check = jax.jit(jax.vmap(lambda P: admm_qp._convexity_ok(P, jnp.float64)))
+    n = 6
+    G = rng.standard_normal((8, n, n))
+    psd_dense = G @ G.transpose(0, 2, 1)  # PSD, generally not diagonally dominant
+    tri = np.diag(np.full(n, 2.0)) - np.eye(n, k=1) - np.eye(n, k=-1)  # rate penalty: dominant, PSD
+    slack = np.diag([1.0, 0.0, 3.0, 0.0, 2.0, 1.0])  # zero diagonal entries: PSD
+    indefinite = psd_dense - 2.0 * np.max(np.linalg.eigvalsh(psd_dense), axis=1)[:, None, None] * np.eye(n) / 3
+    mats = np.concatenate([psd_dense, tri[None], slack[None], indefinite, np.diag([1.0, -1e-3, 1, 1, 1, 1])[None]])
+    got = np.asarray(check(jnp.asarray(mats)))
+    chex.assert_shape(got, (mats.shape[0],))
+    want = np.linalg.eigvalsh(mats).min(axis=1) > -1e-9 * n * np.maximum(1.0, np.abs(mats).max(axis=(1, 2)))
+    np.testing.assert_array_equal(got, want)
+    assert got[:10].all() and not got[10:].any()  # the cases really are of both kinds
+    nan = np.eye(n); nan[0, 1] = nan[1, 0] = np.nan
+    assert not bool(admm_qp._convexity_ok(jnp.asarray(nan), jnp.float64))
