@@ -24,8 +24,13 @@ Problems:
   device and, with ``--host-devices N``, with the batch split over N XLA:CPU
   devices (``solve_qp_batch(devices=...)``; OSQP stays sequential on one core).
 
+* ``--qp-cost``: where one real CROA QP's solve time goes: the time at
+  fixed iteration counts (tolerance 1e-12, so every count runs in full), the
+  least-squares fixed part and per-iteration slope, and the set-up pieces
+  (Ruiz scaling, convexity check, first factorisation) jitted alone.
+
 Usage: python benchmarks/bench_admm_qp.py [--batch 256] [--quick] [--croa-qps 64] [--host-devices 2]
-[--only-croa]
+[--only-croa] [--qp-cost]
 """
 
 from __future__ import annotations
@@ -463,6 +468,39 @@ def accuracy_matched(qp, init, ws, qps, admm, u_err):
              osqp_u_err_median=None if o_best is None else o_best["u_err_median"])
 
 
+def bench_qp_cost(iterations=(25, 50, 100, 200, 400)):
+    """One real CROA QP (the first of :func:`croa_qps`): solve time at fixed iteration counts, the fixed part
+    and per-iteration cost of a least-squares line through them, and the set-up pieces jitted alone."""
+    from benchmarks import common
+    from croa_jax import admm_qp
+
+    qp, init, ws, cfg = croa_qps(2)
+    one = tuple(a[0] for a in qp)
+    init0 = jax.tree_util.tree_map(lambda a: a[0], init)
+    row = ws[0]
+    times = []
+    for it in iterations:
+        s = dataclasses.replace(cfg.admm, eps_abs=1e-12, eps_rel=0.0, max_iter=int(it))
+        f = jax.jit(lambda qp_, init_, s=s: admm_qp.solve_qp(*qp_, settings=s, init=init_, rho_row_scale=row))
+        times.append(common.time_call(f, one, init0, repeats=7, min_time_s=1.0).median_s)
+        emit(f"admm_qp/planner_croa/solve_ms_at_{it}_iterations", 1e3 * times[-1], "ms", n=int(one[1].shape[0]),
+             m=int(one[3].shape[0]))
+    slope, fixed = np.polyfit(np.asarray(iterations, float), np.asarray(times), 1)
+    emit("admm_qp/planner_croa/fixed_part_ms", 1e3 * fixed, "ms", fit="least squares over " + str(list(iterations)))
+    emit("admm_qp/planner_croa/per_iteration_us", 1e6 * slope, "us")
+    P, q, A, l, u, dtype = admm_qp._prepare(*one, init0)
+    sc = jax.jit(lambda *a: admm_qp._scale(*a, cfg.admm, row))(P, q, A, l, u)
+    pieces = {
+        "scaling": (lambda *a: admm_qp._scale(*a, cfg.admm, row), (P, q, A, l, u)),
+        "convexity_check": (lambda P_: admm_qp._convexity_ok(P_, dtype), (P,)),
+        "first_factorisation": (lambda sc_: admm_qp._factor(sc_, jnp.asarray(cfg.admm.rho, dtype),
+                                                            cfg.admm.sigma_for(dtype), "inverse"), (sc,)),
+    }
+    for name, (fn, args) in pieces.items():
+        emit(f"admm_qp/planner_croa/setup_{name}_ms", 1e3 * common.time_call(jax.jit(fn), *args, repeats=7,
+                                                                              min_time_s=1.0).median_s, "ms")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=256)
@@ -477,6 +515,8 @@ def main(argv=None):
     ap.add_argument("--only-croa", action="store_true", help="skip the random / planner-shaped families")
     ap.add_argument("--croa-rate", type=int, default=0,
                     help="only: QPs/s of B real CROA QPs batched (the GPU goal), per --croa-variants")
+    ap.add_argument("--qp-cost", action="store_true",
+                    help="only: fixed part and per-iteration cost of one real CROA QP solve, and its set-up pieces")
     ap.add_argument("--croa-variants", default="planner;sparse_row_nnz=6;inverse_refinement=False;"
                                                "sparse_row_nnz=6,inverse_refinement=False",
                     help="';'-separated ADMMSettings overrides for --croa-rate ('planner' = the planner's own)")
@@ -490,6 +530,9 @@ def main(argv=None):
     dtype = jnp.float64 if args.float64 else jnp.float32
     B = 32 if args.quick else args.batch
     rng = np.random.default_rng(0)
+    if args.qp_cost:
+        bench_qp_cost()
+        return
     if args.croa_rate > 0:
         bench_croa_rate(args.croa_rate, args.croa_variants)
         return
