@@ -910,8 +910,9 @@ def _convexity_ok(P, dtype):
     with a non-negative diagonal (the planner's QPs: diagonal weights plus
     rate penalties) is convex without a factorisation. Only otherwise is
     ``P + εI`` factorised (a ``lax.cond``; under ``vmap`` with
-    ``batching="vmap"`` both branches run, as before). Saves about 0.3 ms of a
-    planner QP solve (n = 92) on the 2-core CPU.
+    ``batching="vmap"`` both branches run, as before). For a planner QP
+    (n = 92) on the 2-core CPU the check alone went from 0.35 to 0.05 ms, a
+    whole solve on one pinned core 0.1–0.17 ms faster (benchmarks/REPORT.md).
     """
     n = P.shape[0]
     if n == 0:

@@ -688,9 +688,9 @@ def test_loop_cholesky_matches_lapack_and_flags_indefinite(x64):
 
 
 def test_convexity_check_gershgorin_shortcut_agrees_with_eigenvalues(x64):
-    """_convexity_ok (Gershgorin shortcut, else a Cholesky) against numpy's eigenvalues on PSD matrices that
-    are and are not diagonally dominant, indefinite ones, a NaN, and a diagonally dominant indefinite-looking
-    edge case (zero diagonal entries, as the planner's slack variables have)."""
+    """_convexity_ok (Gershgorin shortcut, else a Cholesky) against numpy's eigenvalues: PSD matrices that are
+    and are not diagonally dominant (a rate-penalty tridiagonal, a diagonal with zero entries as the planner's
+    slack variables have), indefinite ones (one only slightly), and a NaN entry."""
     rng = np.random.default_rng(11)
     check = jax.jit(jax.vmap(lambda P: admm_qp._convexity_ok(P, jnp.float64)))
     n = 6
