@@ -40,7 +40,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks import common  # noqa: E402
-from croa_jax import kinematics, mpc, planner, scenarios  # noqa: E402
+from croa_jax import kinematics, mpc, planner, scenarios, sharding  # noqa: E402
 
 
 def common_overrides(text: str) -> dict:
@@ -171,11 +171,7 @@ def main(argv=None):
                                           qp_iterations_max=int(np.max(np.asarray(info.qp_iterations))), **variant))
             devs = jax.devices("cpu") if jax.default_backend() == "cpu" else []
             if len(devs) > 1 and B % len(devs) == 0:
-                from jax.sharding import Mesh, PartitionSpec
-
-                spec = PartitionSpec("b")
-                sharded = jax.jit(jax.shard_map(jax.vmap(pl.step), mesh=Mesh(np.array(devs), ("b",)),
-                                                in_specs=(spec, spec), out_specs=spec, check_vma=False))
+                sharded = jax.jit(sharding.split_batch(jax.vmap(pl.step), devs))
                 t_sh = common.time_call(sharded, states, obs, repeats=max(2, args.repeats // 2))
                 common.emit(common.make_entry(f"planner_throughput/{name}/B={B} [{len(devs)} CPU devices]",
                                               B / t_sh.median_s, "scenario-steps/s", goal=goal,

@@ -15,6 +15,7 @@ Modules, one concept each:
 * ``lidar_mjx`` — MuJoCo-MJX box scenes and the vectorised lidar;
 * ``second`` / ``metrics`` / ``train_detector`` — the SECOND-style detector, AP_R40, training;
 * ``perception`` / ``evaluation`` — detector-in-the-loop evaluation (Table 1, Fig. 5);
+* ``sharding`` — splitting a batch (runs, scenarios, QPs) over devices;
 * ``tuning`` — gradient-based tuning of ρ and d0 through the closed loop.
 """
 
@@ -32,6 +33,7 @@ from croa_jax import planner
 from croa_jax import rollout
 from croa_jax import sampling
 from croa_jax import scenarios
+from croa_jax import sharding
 from croa_jax import second
 from croa_jax import tuning
 from croa_jax import types
@@ -107,6 +109,7 @@ __all__ = [
     "scan",
     "scenarios",
     "second",
+    "sharding",
     "simulate",
     "solve_qp",
     "target_point_count",

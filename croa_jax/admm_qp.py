@@ -1180,19 +1180,11 @@ def solve_qp_batch(
     devices = None if devices is None else list(devices)
     if not devices or len(devices) == 1:
         return local(args)
-    from jax.sharding import Mesh, PartitionSpec
+    from croa_jax import sharding
 
     B, k = int(np.shape(q)[0]), len(devices)
-    size = -(-B // k) * k
-
-    def pad(a):
-        return a if size == B else jnp.concatenate([a, jnp.repeat(a[-1:], size - B, axis=0)], axis=0)
-
-    args = jax.tree_util.tree_map(lambda a: pad(jnp.asarray(a)), args)
-    spec = PartitionSpec("qp")
-    sharded = jax.shard_map(local, mesh=Mesh(np.array(devices), ("qp",)), in_specs=(spec,), out_specs=spec,
-                            check_vma=False)
-    return jax.tree_util.tree_map(lambda a: a[:B], sharded(args))
+    padded = sharding.pad_batch(args, -(-B // k) * k)
+    return jax.tree_util.tree_map(lambda a: a[:B], sharding.split_batch(local, devices)(padded))
 
 
 def make_solver(settings: Optional[ADMMSettings] = None):

@@ -118,13 +118,13 @@ from flax import struct
 from croa_jax import types
 from croa_jax import geometry, kinematics, perception
 from croa_jax.perception import TrackerConfig
+from croa_jax.sharding import BATCH_AXIS, batch_mesh, pad_batch, replicate, shard_batch  # noqa: F401 (public here too)
 from croa_jax.types import Box, Scenario, VehicleParams
 
 METHODS = ("croa", "ompc", "rda", "pf")
 PERCEPTION_MODES = ("detector", "oracle")
 STRATEGIES = ("auto", "map", "vmap", "chunks")
 DETECTABLE_MIN_POINTS = 10
-BATCH_AXIS = "batch"
 
 #: Paper Table 1 (CARLA, SECOND, 20 runs); ratios as fractions, AP in percent.
 PAPER_TABLE1 = {
@@ -1062,41 +1062,6 @@ def _make_plan_functions(method: str, cfg: EvaluationConfig):
 
 
 # =============================================================================== batching / sharding
-
-
-def batch_mesh(devices=None):
-    """1-D device mesh with axis ``"batch"`` over ``devices`` (default: all of ``jax.devices()``)."""
-    from jax.sharding import Mesh
-
-    devices = list(jax.devices() if devices is None else devices)
-    return Mesh(np.array(devices), (BATCH_AXIS,))
-
-
-def shard_batch(tree, mesh):
-    """Place every leaf (leading batch axis) on ``mesh``, split along ``"batch"``."""
-    from jax.sharding import NamedSharding, PartitionSpec
-
-    sharding = NamedSharding(mesh, PartitionSpec(BATCH_AXIS))
-    return jax.device_put(tree, sharding)
-
-
-def replicate(tree, mesh):
-    """Place every leaf on every device of ``mesh``."""
-    from jax.sharding import NamedSharding, PartitionSpec
-
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
-
-
-def pad_batch(tree, size: int):
-    """Pad the leading axis of every leaf to ``size`` by repeating the last element."""
-    def pad(a):
-        a = jnp.asarray(a)
-        n = a.shape[0]
-        if n == size:
-            return a
-        return jnp.concatenate([a, jnp.repeat(a[-1:], size - n, axis=0)], axis=0)
-
-    return jax.tree_util.tree_map(pad, tree)
 
 
 def chunk_sizes(num_runs: int, max_batch: int, num_devices: int) -> tuple[int, int]:

@@ -568,14 +568,9 @@ def batch_devices(batch_size: int, config: TuningConfig) -> list:
 
 def over_devices(fn, batch_size: int, config: TuningConfig):
     """``fn`` (batched over a leading axis of every argument and output) split over :func:`batch_devices`."""
-    devices = batch_devices(batch_size, config)
-    if len(devices) == 1:
-        return fn
-    from jax.sharding import Mesh, PartitionSpec
+    from croa_jax import sharding
 
-    spec = PartitionSpec("batch")
-    return jax.shard_map(fn, mesh=Mesh(np.array(devices), ("batch",)), in_specs=spec, out_specs=spec,
-                         check_vma=False)
+    return sharding.split_batch(fn, batch_devices(batch_size, config))
 
 
 def sample_key(config: TuningConfig) -> jax.Array:

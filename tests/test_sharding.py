@@ -1,5 +1,6 @@
 """Sharded evaluation on 8 fake CPU devices equals the 1-device evaluation (issue 7), and so does a
-batch of QPs split over 4 of them (``admm_qp.solve_qp_batch(devices=...)``).
+batch of QPs split over 4 of them (``admm_qp.solve_qp_batch(devices=...)``), and so does a per-row map
+through ``sharding.split_batch`` / ``pad_batch`` directly.
 
 Runs in a subprocess because the device count is fixed when JAX starts
 (``XLA_FLAGS=--xla_force_host_platform_device_count=8``).
@@ -69,6 +70,16 @@ report["qp_x_diff"] = float(jnp.abs(r1.x - r4.x).max())
 report["qp_grad_diff"] = float(jnp.abs(grad(f1) - grad(f4)).max())
 report["qp_grad_norm"] = float(jnp.abs(grad(f1)).max())
 report["qp_devices"] = len(f4.lower(*qp).compile().runtime_executable().local_devices())
+# sharding.split_batch / pad_batch on their own: a per-row map over 8 devices equals the unsplit map
+from croa_jax import sharding
+rows = jnp.arange(5 * 3, dtype=jnp.float32).reshape(5, 3)
+row_fn = jax.vmap(lambda r: {"sum": jnp.sum(r ** 2), "twice": 2 * r})
+padded = sharding.pad_batch(rows, 8)
+split = jax.jit(sharding.split_batch(row_fn, jax.devices()))(padded)
+chex.assert_shape([split["sum"], split["twice"]], [(8,), (8, 3)])
+whole = row_fn(padded)
+report["split_diff"] = float(max(jnp.abs(split["sum"] - whole["sum"]).max(), jnp.abs(split["twice"] - whole["twice"]).max()))
+report["split_devices"] = len(split["sum"].sharding.device_set)
 print("REPORT" + json.dumps(report))
 """
 
@@ -91,4 +102,28 @@ def test_sharded_equals_single_device():
     # admm_qp.solve_qp_batch(devices=...): the split batch is the unsplit one
     assert rep["qp_shape"] == [5, 6] and rep["qp_solved"] == 5 and rep["qp_devices"] == 4
     assert rep["qp_x_diff"] <= 1e-6, rep
+    assert rep["split_diff"] == 0.0 and rep["split_devices"] == 8, rep
     assert rep["qp_grad_norm"] > 1e-3 and rep["qp_grad_diff"] <= 1e-5 * max(1.0, rep["qp_grad_norm"]), rep
+
+
+def test_pad_batch_and_single_device_split():
+    """sharding.pad_batch repeats the last row (against numpy), rejects a batch larger than the size;
+    split_batch over one device is the function itself; batch_mesh needs a device."""
+    import chex
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from croa_jax import sharding
+
+    tree = {"a": np.arange(6.0).reshape(3, 2), "b": np.array([1, 2, 3])}
+    out = jax.jit(lambda t: sharding.pad_batch(t, 5))(tree)
+    chex.assert_shape([out["a"], out["b"]], [(5, 2), (5,)])
+    np.testing.assert_array_equal(out["a"], np.concatenate([tree["a"], np.repeat(tree["a"][-1:], 2, axis=0)]))
+    np.testing.assert_array_equal(out["b"], [1, 2, 3, 3, 3])
+    with pytest.raises(ValueError, match="larger"):
+        sharding.pad_batch(tree, 2)
+    fn = jax.vmap(jnp.sin)
+    assert sharding.split_batch(fn, jax.devices()[:1]) is fn
+    with pytest.raises(ValueError, match="at least one device"):
+        sharding.batch_mesh([])
