@@ -98,16 +98,11 @@ def num_slacks(method: str, num_samples: int, num_obstacles: int, num_steps: int
     raise ValueError(f"unknown MPC method {method!r}; expected one of {METHODS_MPC}")
 
 
-def _rows_per_step(num_obstacles: int) -> tuple[int, ...]:
-    """Rows per horizon step of the shared blocks 1–5, in block order (dynamics 3, control bounds 2,
-    rates 2, state box 3, collision K, collision slack 1)."""
-    return (3, 2, 2, 3, num_obstacles, 1)
-
-
 def _shared_rows(horizon: int, num_obstacles: int) -> int:
     """Rows every MPC method's QP starts with (blocks 1–5: dynamics 3H, control bounds 2H, rates 2H,
     state box 3H, collision H·K, collision slacks H); the method's own block follows."""
-    return horizon * sum(_rows_per_step(num_obstacles))
+    H, K = horizon, num_obstacles
+    return 3 * H + 2 * H + 2 * H + 3 * H + H * K + H
 
 
 def qp_sizes(method: str, horizon: int, num_samples: int, num_obstacles: int, num_steps: int = 1) -> tuple[int, int]:
@@ -144,36 +139,6 @@ def occlusion_row_mask(method: str, horizon: int, num_samples: int, num_obstacle
     if method == "croa":
         mask[_shared_rows(horizon, num_obstacles):] = True
     return mask
-
-
-def shift_multipliers(y: jax.Array, horizon: int, num_obstacles: int) -> jax.Array:
-    """Multipliers of one MPC step's QP, shifted one step in time for the next step's warm start.
-
-    In the shared blocks 1–5 (module docstring) every horizon step ``h`` owns
-    a fixed group of rows; after a tick the next QP's step ``h`` is this
-    QP's step ``h + 1``, so each group takes the multipliers of the group
-    after it and the last group keeps its own (the primal warm start is
-    shifted the same way, :func:`croa_jax.planner.mpc_step_data`). Block 6
-    (occlusion rows, tied to fixed horizon steps and redrawn samples) is kept
-    as it is. On 900 real CROA QPs (32 jittered multilane runs, steps 3–30)
-    this cut the mean ADMM iterations from 201 to 194 (keeping the unshifted
-    multipliers) and from 218 with no dual warm start.
-
-    Args:
-        y: (m,) multipliers of a :func:`build_qp` QP (any method).
-        horizon: H (static).
-        num_obstacles: K (static).
-
-    Returns:
-        (m,) shifted multipliers.
-    """
-    parts, start = [], 0
-    for r in _rows_per_step(num_obstacles):
-        block = y[start : start + horizon * r].reshape(horizon, r)
-        parts.append(jnp.concatenate([block[1:], block[-1:]], axis=0).reshape(-1))
-        start += horizon * r
-    parts.append(y[start:])
-    return jnp.concatenate(parts)
 
 
 # ----------------------------------------------------------------------------- geometry helpers

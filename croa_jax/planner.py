@@ -146,7 +146,23 @@ on the CPU, where each QP stops on its own) — a candidate for vmapped
 batches on a GPU, where every QP of a batch runs as long as the slowest. Polishing (OSQP §4) fails on these QPs (the guessed active set
 is wrong; a median 79 rows are active at the optimum for 92 variables),
 and Anderson acceleration of the ADMM map (memory 5, unguarded) made it
-worse.
+worse. Also tried (session 9) and not adopted: the last QP's multipliers
+shifted one horizon step for the dual warm start (each per-step row group
+of blocks 1–5 taking the next group's), and one Ruiz pass instead of five.
+On 900 real CROA QPs (32 jittered runs, steps 3–30) they cut the mean
+iterations 201 → 194 (shift) and 196 → 193 (one pass; RDA 98 → 98), and
+the B = 64 benchmark's 210 → 190. In closed loop less: 200 paired oracle
+runs (seeds 7 and 8) went from 146.5 / 160 to 146.3 / 145.7 iterations per
+step, within the run-to-run spread of the time: 64 runs took
+12.0 / 13.1 / 11.6 / 14.5 s before against 11.2 / 14.5 / 12.7 / 11.5 s with both
+(one pinned core, alternated). CROA's occlusion ratio moved by +0.014
+[+0.003, +0.025] with both, −0.000 [−0.012, +0.011] with the shift alone and
++0.002 [−0.013, +0.017] with one pass alone; targets reached 174 → 174, 173
+and 169 of 200. With the detector in the loop (200 runs, seed 0, both) CROA
+had 64.9 % [61.9, 67.8] occlusion and 7,096 detectable frames against 67.0 %
+and 6,553. Looser stopping (eps_rel 4e-4) cut the closed-loop iterations by
+15–25 % but reached the target in 89 / 80 runs against 87 / 87 over two
+100-run seed sets, so it stays at 2e-4.
 
 Occlusion steps: the paper puts C_occ at the horizon end only. In receding
 horizon that invites procrastination (the plan keeps postponing the lateral
@@ -217,11 +233,7 @@ class PlannerConfig:
             with its own early exit; 64 scenario-steps 1.70 s → 0.37 s on the
             2-core CPU) and as one batched loop on accelerators
             (:attr:`croa_jax.admm_qp.ADMMSettings.batching`); the result of
-            each scenario is the same either way. ``scaling=1``: one Ruiz
-            pass; on 900 real QPs of each MPC method (32 jittered multilane
-            runs, steps 3–30) five passes gave the same mean ADMM iterations
-            (CROA 196 vs 193, RDA 98 vs 98, OMPC 157 vs 142) at four more
-            passes' cost per QP (each a few element-wise passes over A).
+            each scenario is the same either way.
         ref_speed: reference speed of the straight-line waypoints (m/s).
         initial_speed: speed of the ego at t = 0 (the first u_{-1}).
         standoff: the waypoints stop this far (m) from the target mean.
@@ -266,7 +278,7 @@ class PlannerConfig:
     occlusion_steps: tuple = (5, 10)
     outer_iterations: int = 1
     admm: admm_qp.ADMMSettings = admm_qp.ADMMSettings(
-        eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=1, batching="auto"
+        eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5, batching="auto"
     )
     ref_speed: float = 4.5
     initial_speed: float = 4.5
@@ -357,8 +369,7 @@ class PlannerState:
         states: (H + 1, 3) last planned states.
         u_prev: (2,) last applied control.
         omega: (T, M) last closed-form occlusion slacks at the occlusion steps (CROA).
-        qp_y: (m,) last QP multipliers, shifted one step in time (:func:`croa_jax.mpc.shift_multipliers`;
-            the next step's dual warm start); m = 0 for PF.
+        qp_y: (m,) last QP multipliers (warm start); m = 0 for PF.
         qp_rho: () last ADMM step size (warm start).
         t: () int32 MPC steps done.
         method: static planner name.
@@ -750,7 +761,7 @@ def _make_mpc_step(method: str):
             states=S,
             u_prev=control,
             omega=data.omega_star,
-            qp_y=mpc.shift_multipliers(y, cfg.horizon, obs.obstacles.yaw.shape[0]),
+            qp_y=y,
             qp_rho=rho_admm,
             t=state.t + 1,
         )

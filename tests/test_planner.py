@@ -127,54 +127,6 @@ def test_mpc_qp_matches_clarabel(croa_after_steps, croa_qp):
     np.testing.assert_allclose(mpc.split_solution(np.asarray(sol.x), CFG.horizon)[1], U_ref, atol=0.1)
 
 
-def test_shift_multipliers_maps_each_row_to_the_same_row_one_step_later(croa_after_steps, croa_qp):
-    """mpc.shift_multipliers on the real CROA QP, checked against the rows' column patterns read from A:
-    each row of blocks 1–5 at horizon step h < H − 1 takes the multiplier of the row at step h + 1 whose
-    pattern is its own moved one step (states +3, controls +2, collision slacks +1 columns); rows at
-    the last step and the occlusion block keep theirs; the planner stores the shifted multipliers."""
-    sc, state, obs, _ = croa_after_steps
-    H, K = CFG.horizon, sc.num_obstacles
-    A = np.asarray(croa_qp.A)
-    m = A.shape[0]
-    source = jax.jit(lambda y: mpc.shift_multipliers(y, H, K))(jnp.arange(m, dtype=jnp.float32))
-    chex.assert_shape(source, (m,))
-    source = np.asarray(source).astype(int)
-
-    def col_step(c):  # horizon step of column c: s_{h+1} (3 columns), u_h (2), sigma_{h+1} (1)
-        return c // 3 if c < 3 * H else (c - 3 * H) // 2 if c < 5 * H else c - 5 * H
-
-    def moved(cols):
-        return {c + 3 if c < 3 * H else c + 2 if c < 5 * H else c + 1 for c in cols}
-
-    shared = H * (3 + 2 + 2 + 3 + K + 1)
-    support = [set(np.flatnonzero(A[i]).tolist()) for i in range(m)]
-    assert all(max(support[i]) < 6 * H for i in range(shared)) and all(min(support[i]) >= 6 * H or i >= shared for i in range(shared, m))
-    np.testing.assert_array_equal(source[shared:], np.arange(shared, m))  # occlusion rows keep theirs
-    for i in range(shared):
-        h, j = max(map(col_step, support[i])), source[i]
-        if h == H - 1:
-            assert j == i, i
-            continue
-        assert max(map(col_step, support[j])) == h + 1, (i, j)
-        # same control / slack columns and the same state triples one step later (a collision row's
-        # coefficient on x, y or theta can be 0 by chance); step-0 rows lack the s_0 / u_{-1} columns
-        mi, sj = moved(support[i]), support[j]
-        if h >= 1:
-            assert {c for c in mi if c >= 3 * H} == {c for c in sj if c >= 3 * H}, (i, j)
-            assert {c // 3 for c in mi if c < 3 * H} == {c // 3 for c in sj if c < 3 * H}, (i, j)
-        else:
-            assert {c for c in mi if c >= 3 * H} <= sj and {c // 3 for c in mi if c < 3 * H} <= {c // 3 for c in sj}, (i, j)
-    # the planner keeps the shifted multipliers of the QP it solved as the next warm start
-    _, new_state, _ = jax.jit(planner.get_planner("croa").step)(state, obs)
-    scale = jnp.asarray(planner.qp_row_scale("croa", H, CFG.num_samples, K, CFG), jnp.float32)
-    sol = jax.jit(lambda qp, init: admm_qp.solve_qp(*qp, settings=CFG.admm, init=init, rho_row_scale=scale))(
-        *jax.jit(planner.planning_problem)(state, obs)
-    )
-    atol = 1e-3 * float(jnp.max(jnp.abs(sol.y)))
-    np.testing.assert_allclose(new_state.qp_y, mpc.shift_multipliers(sol.y, H, K), rtol=1e-3, atol=atol)
-    assert not np.allclose(new_state.qp_y, sol.y, rtol=1e-3, atol=atol)
-
-
 def test_occlusion_rho_scale_fewer_iterations_same_solution(croa_after_steps, croa_qp):
     """The planner's larger ADMM step on the occlusion rows (PlannerConfig.occlusion_rho_scale): on the real
     CROA QP, uncapped at the planner's tolerances, it converges in far fewer iterations than equal row
