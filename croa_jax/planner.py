@@ -160,7 +160,7 @@ step, within the run-to-run spread of the time: 64 runs took
 +0.002 [−0.013, +0.017] with one pass alone; targets reached 174 → 174, 173
 and 169 of 200. With the detector in the loop (200 runs, seed 0, both) CROA
 had 64.9 % [61.9, 67.8] occlusion and 7,096 detectable frames against 67.0 %
-and 6,553. Looser stopping (eps_rel 4e-4) cut the closed-loop iterations by
+and 6,553. Looser stopping (eps_rel 4e-4, with both) cut the closed-loop iterations by
 15–25 % but reached the target in 89 / 80 runs against 87 / 87 over two
 100-run seed sets, so it stays at 2e-4.
 
