@@ -20,7 +20,17 @@ BATCH_AXIS = "batch"
 
 
 def batch_mesh(devices=None):
-    """1-D device mesh with axis ``"batch"`` over ``devices`` (default: all of ``jax.devices()``)."""
+    """1-D device mesh with axis ``"batch"`` over ``devices``.
+
+    Args:
+        devices: sequence of k ≥ 1 ``jax.Device`` (default: all of ``jax.devices()``).
+
+    Returns:
+        ``jax.sharding.Mesh`` of shape (k,) with axis name :data:`BATCH_AXIS`.
+
+    Raises:
+        ValueError: on an empty device list.
+    """
     from jax.sharding import Mesh
 
     devices = list(jax.devices() if devices is None else devices)
@@ -30,14 +40,30 @@ def batch_mesh(devices=None):
 
 
 def shard_batch(tree, mesh):
-    """Place every leaf (leading batch axis B, a multiple of the mesh size) on ``mesh``, split along ``"batch"``."""
+    """Place every leaf on ``mesh``, split along ``"batch"``.
+
+    Args:
+        tree: pytree of arrays (B, ...), B a multiple of the mesh size k.
+        mesh: a :func:`batch_mesh`.
+
+    Returns:
+        The same pytree, each leaf (B, ...) with B / k rows on each device.
+    """
     from jax.sharding import NamedSharding, PartitionSpec
 
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec(BATCH_AXIS)))
 
 
 def replicate(tree, mesh):
-    """Place every leaf on every device of ``mesh``."""
+    """Place every leaf on every device of ``mesh``.
+
+    Args:
+        tree: pytree of arrays of any shape.
+        mesh: a :func:`batch_mesh`.
+
+    Returns:
+        The same pytree, each leaf a full copy on every device.
+    """
     from jax.sharding import NamedSharding, PartitionSpec
 
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
@@ -52,10 +78,15 @@ def pad_batch(tree, size: int):
 
     Returns:
         The same pytree with leaves (size, ...).
+
+    Raises:
+        ValueError: on an empty batch (nothing to repeat) or B > ``size``.
     """
     def pad(a):
         a = jnp.asarray(a)
         n = a.shape[0]
+        if n == 0:
+            raise ValueError("pad_batch: empty batch, nothing to repeat")
         if n > size:
             raise ValueError(f"pad_batch: batch of {n} is larger than size {size}")
         if n == size:
@@ -74,6 +105,13 @@ def split_batch(fn, devices):
     Rows must not interact (``fn`` must be a per-row map such as a ``vmap``):
     then the result equals ``fn`` on the whole batch up to XLA's rounding for
     the smaller share.
+
+    Args:
+        fn: batched function of pytrees with leaves (B, ...).
+        devices: sequence of k ``jax.Device``.
+
+    Returns:
+        A function with ``fn``'s signature and output shapes (B, ...).
     """
     devices = list(devices)
     if len(devices) <= 1:

@@ -107,7 +107,8 @@ def test_sharded_equals_single_device():
 
 
 def test_pad_batch_and_single_device_split():
-    """sharding.pad_batch repeats the last row (against numpy), rejects a batch larger than the size;
+    """sharding.pad_batch repeats the last row (against numpy), rejects a batch larger than the size and an
+    empty one;
     split_batch over one device is the function itself; batch_mesh needs a device."""
     import chex
     import jax
@@ -123,6 +124,8 @@ def test_pad_batch_and_single_device_split():
     np.testing.assert_array_equal(out["b"], [1, 2, 3, 3, 3])
     with pytest.raises(ValueError, match="larger"):
         sharding.pad_batch(tree, 2)
+    with pytest.raises(ValueError, match="empty batch"):
+        sharding.pad_batch(np.zeros((0, 2)), 4)
     fn = jax.vmap(jnp.sin)
     assert sharding.split_batch(fn, jax.devices()[:1]) is fn
     with pytest.raises(ValueError, match="at least one device"):
