@@ -62,9 +62,12 @@ the ego frame. The target is *detectable* when at least 10 points fall on it
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import math
 import os
+import sys
 from typing import Tuple
 
 import jax
@@ -72,7 +75,22 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
+
+
+def _import_mjx():
+    """``mujoco.mjx`` without the "Failed to import warp" lines it prints on stdout when the optional
+    ``warp`` package is absent (this module does not use the warp backend); anything else it prints is
+    passed on to stderr, so a command's stdout stays its own."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        from mujoco import mjx as module
+    for line in buf.getvalue().splitlines():
+        if not line.startswith(("Failed to import warp:", "Failed to import mujoco_warp:")):
+            print(line, file=sys.stderr)
+    return module
+
+
+mjx = _import_mjx()
 
 from croa_jax import geometry
 from croa_jax.types import Box, Scenario, VehicleParams, validate_box, Tracer

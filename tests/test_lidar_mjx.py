@@ -498,3 +498,15 @@ def test_ring_loop_and_ring_vmap_forms_agree(scenes, monkeypatch):
         out[flag] = fn(sc, sc.ego, key)
     np.testing.assert_array_equal(np.asarray(out["0"].geom_id), np.asarray(out["1"].geom_id))
     np.testing.assert_array_equal(np.asarray(out["0"].distance), np.asarray(out["1"].distance))
+
+
+def test_import_keeps_stdout_clean():
+    """mujoco.mjx prints "Failed to import warp" on stdout without the optional warp package; importing
+    croa_jax must leave stdout to the caller (a CLI's JSON output, a pipe)."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", "import croa_jax, croa_jax.lidar_mjx"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == "", r.stdout
