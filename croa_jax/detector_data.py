@@ -16,7 +16,14 @@ It is deliberately *not* the evaluation's multilane layout:
 * x is uniform in [4, 66] m ahead of the ego;
 * sizes uniform in l ∈ [3.5, 5.3], w ∈ [1.55, 2.1], h ∈ [1.35, 2.0] m
   (covers the evaluation's 3.8 × 1.7 × 1.5 target and 5.1 × 2.0 × 1.9
-  obstacles);
+  obstacles), drawn independently per dimension; with
+  ``catalogue_fraction = p > 0`` a car is instead, with probability p, one of
+  the :data:`VEHICLE_CATALOGUE` models the built-in scenarios use (target,
+  obstacle and ego car, each dimension × (1 + N(0, 0.01²))). Independent
+  uniform sizes carry no cue linking a car's visible face to its length, so
+  a detector trained on them predicts about the mean length (≈ 4.4 m) for
+  every car; with real models height and width tell the length, as they
+  would for a detector trained on the simulator's vehicle library;
 * a car that overlaps an earlier kept car or the ego (0.3 m margin) is
   dropped, so dense layouts with partial occlusions arise naturally;
 * absent cars are parked 1 km behind the ego (beyond the lidar's range).
@@ -39,10 +46,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from croa_jax import geometry, lidar_mjx
+from croa_jax import geometry, lidar_mjx, scenarios
 from croa_jax.types import Box, Road, Scenario, VehicleParams
 
 NUM_CARS = 12
+#: (l, w, h) in metres of the vehicle models of the built-in scenarios
+#: (:mod:`croa_jax.scenarios`): the target (Audi A2), the obstacles (Nissan
+#: Patrol) and the ego (Tesla Model 3).
+VEHICLE_CATALOGUE = np.asarray([scenarios.TARGET_SIZE, scenarios.OBSTACLE_SIZE, scenarios.EGO_SIZE], np.float32)
+CATALOGUE_JITTER = 0.01
 MIN_POINTS = 5
 _FAR_X = -1000.0
 
@@ -79,7 +91,7 @@ def scene_meta(num_cars: int = NUM_CARS) -> lidar_mjx.SceneMeta:
 
 
 def random_layout(key: jax.Array, num_cars: int = NUM_CARS, x_max: float = 66.0,
-                  y_max: float = 17.0) -> tuple[Box, jax.Array]:
+                  y_max: float = 17.0, catalogue_fraction: float = 0.0) -> tuple[Box, jax.Array]:
     """One random layout (module docstring).
 
     Args:
@@ -87,6 +99,9 @@ def random_layout(key: jax.Array, num_cars: int = NUM_CARS, x_max: float = 66.0,
         num_cars: static number of car slots.
         x_max, y_max: static extent of the car centres (x ∈ [4, x_max],
             |y| ≤ y_max); the defaults fit ``second.SMALL``'s range.
+        catalogue_fraction: static probability that a car is a
+            :data:`VEHICLE_CATALOGUE` model instead of a uniform size (0 gives
+            exactly the layouts of earlier versions).
 
     Returns:
         cars: Box with leading (num_cars,) (absent cars parked far away);
@@ -109,6 +124,15 @@ def random_layout(key: jax.Array, num_cars: int = NUM_CARS, x_max: float = 66.0,
     lo = jnp.asarray([3.5, 1.55, 1.35])
     hi = jnp.asarray([5.3, 2.1, 2.0])
     size = lo[None, :] + (hi - lo)[None, :] * jax.random.uniform(jax.random.fold_in(key, 7), (num_cars, 3))
+    if not 0.0 <= catalogue_fraction <= 1.0:
+        raise ValueError(f"catalogue_fraction must lie in [0, 1], got {catalogue_fraction}")
+    if catalogue_fraction > 0.0:
+        k_use, k_model, k_jit = jax.random.split(jax.random.fold_in(key, 11), 3)
+        use = jax.random.uniform(k_use, (num_cars,)) < catalogue_fraction
+        model = jax.random.randint(k_model, (num_cars,), 0, VEHICLE_CATALOGUE.shape[0])
+        model_size = jnp.asarray(VEHICLE_CATALOGUE)[model] * (
+            1.0 + CATALOGUE_JITTER * jax.random.normal(k_jit, (num_cars, 3)))
+        size = jnp.where(use[:, None], model_size, size)
     center = jnp.stack([x, y, 0.5 * size[:, 2]], axis=-1)
     cars = Box(center=center, size=size, yaw=yaw)
 
@@ -165,7 +189,8 @@ def scan_layout(key: jax.Array, cars: Box, lidar: lidar_mjx.LidarConfig):
     return points, valid, num_points
 
 
-def make_sample(key: jax.Array, lidar: lidar_mjx.LidarConfig, det_config, num_cars: int = NUM_CARS):
+def make_sample(key: jax.Array, lidar: lidar_mjx.LidarConfig, det_config, num_cars: int = NUM_CARS,
+                catalogue_fraction: float = 0.0):
     """One training sample (module docstring). Pure in ``key``; vmap for batches.
 
     Args:
@@ -173,13 +198,14 @@ def make_sample(key: jax.Array, lidar: lidar_mjx.LidarConfig, det_config, num_ca
         lidar: lidar configuration (static).
         det_config: :class:`croa_jax.second.SecondConfig` (static; its range).
         num_cars: static number of car slots.
+        catalogue_fraction: static share of catalogue cars (:func:`random_layout`).
 
     Returns:
         points (R, 4), valid (R,), gt (num_cars, 7), labelled (num_cars,),
         ignored (num_cars,), num_points (num_cars,).
     """
     k_layout, k_scan = jax.random.split(key)
-    cars, present = random_layout(k_layout, num_cars, *layout_extent(det_config))
+    cars, present = random_layout(k_layout, num_cars, *layout_extent(det_config), catalogue_fraction)
     points, valid, num_points = scan_layout(k_scan, cars, lidar)
     inside = in_range(cars.center, det_config)
     labelled = present & inside & (num_points >= MIN_POINTS)

@@ -118,6 +118,14 @@ class TrainConfig:
             sample's window is centred (± a quarter window) on one of its
             labelled cars instead of placed uniformly: more positive anchors,
             hence more box-regression signal, per step.
+        catalogue_fraction: share of training cars that are the built-in
+            scenarios' vehicle models instead of uniform sizes
+            (:func:`croa_jax.detector_data.random_layout`).
+        init_weights: optional weights prefix (``<prefix>.msgpack/.json`` as
+            written by :func:`croa_jax.second.save_weights`) to start from
+            instead of a random initialisation (fine-tuning); its model
+            configuration must equal :attr:`model_config`. A checkpoint in the
+            output folder still takes precedence (resume).
     """
 
     model: str = "small"
@@ -135,8 +143,14 @@ class TrainConfig:
     cache: bool = False
     flip: bool = False
     crop_focus: float = 0.0
+    catalogue_fraction: float = 0.0
+    init_weights: str | None = None
 
     def __post_init__(self):
+        if not 0.0 <= self.catalogue_fraction <= 1.0:
+            raise ValueError(f"catalogue_fraction must lie in [0, 1], got {self.catalogue_fraction}")
+        if self.init_weights is not None and not os.path.exists(self.init_weights + ".msgpack"):
+            raise ValueError(f"init_weights: no {self.init_weights}.msgpack")
         if self.flip and not self.cache:
             raise ValueError("flip augmentation needs cache=True (--cache)")
         if not 0.0 <= self.crop_focus <= 1.0 or (self.crop_focus > 0 and (self.crop is None or not self.cache)):
@@ -273,7 +287,7 @@ def detection_loss(outputs, targets):
 # --------------------------------------------------------------- train step
 
 
-def _batch(keys, lidar, model_config, crop=None):
+def _batch(keys, lidar, model_config, crop=None, catalogue_fraction=0.0):
     """Generate scans + targets of a batch of keys (inside jit).
 
     With ``crop = (cx, cy)`` (even cell counts) the BEV input and the anchor
@@ -281,7 +295,8 @@ def _batch(keys, lidar, model_config, crop=None):
     offsets so block 2's stride stays aligned): the network is fully
     convolutional, and a smaller window makes a CPU step cheaper.
     """
-    pts, valid, gt, lab, ign, _ = jax.vmap(lambda k: data.make_sample(k, lidar, model_config))(keys)
+    pts, valid, gt, lab, ign, _ = jax.vmap(
+        lambda k: data.make_sample(k, lidar, model_config, catalogue_fraction=catalogue_fraction))(keys)
     bev = jax.vmap(lambda p, v: second.voxelize(p, v, model_config))(pts, valid)
     targets = jax.vmap(lambda g, l, i: assign_targets(g, l, i, model_config))(gt, lab, ign)
     if crop is not None:
@@ -337,20 +352,21 @@ def _set_lr(opt_state, lr: float):
 
 def _step_key(cfg: TrainConfig):
     """What a compiled step depends on (not epochs / sizes: the schedule is injected)."""
-    return (cfg.model_config, cfg.lidar, cfg.weight_decay, cfg.lr, cfg.crop)
+    return (cfg.model_config, cfg.lidar, cfg.weight_decay, cfg.lr, cfg.crop, cfg.catalogue_fraction)
 
 
 @functools.lru_cache(maxsize=8)
 def _cached_steps(key):
-    model_config, lidar, weight_decay, lr, crop = key
+    model_config, lidar, weight_decay, lr, crop, catalogue_fraction = key
     cfg = TrainConfig(model_override=model_config, lidar_channels=lidar.channels,
-                      lidar_points_per_ring=lidar.points_per_ring, weight_decay=weight_decay, lr=lr, crop=crop)
+                      lidar_points_per_ring=lidar.points_per_ring, weight_decay=weight_decay, lr=lr, crop=crop,
+                      catalogue_fraction=catalogue_fraction)
     optimizer = make_optimizer(cfg)
     net = second.SecondNet(model_config)
 
     @jax.jit
     def step(params, opt_state, keys):
-        bev, targets = _batch(keys, lidar, model_config, crop)
+        bev, targets = _batch(keys, lidar, model_config, crop, catalogue_fraction)
 
         def loss_fn(p):
             return detection_loss(net.apply(p, bev), targets)
@@ -361,7 +377,7 @@ def _cached_steps(key):
 
     @jax.jit
     def eval_loss(params, keys):
-        bev, targets = _batch(keys, lidar, model_config)
+        bev, targets = _batch(keys, lidar, model_config, catalogue_fraction=catalogue_fraction)
         return detection_loss(net.apply(params, bev), targets)[0]
 
     return optimizer, step, eval_loss
@@ -403,14 +419,14 @@ def split_keys(cfg: TrainConfig):
 CACHE_FILE = "dataset.npz"
 
 
-def _sparse_sample(key, lidar, model_config, max_voxels: int):
+def _sparse_sample(key, lidar, model_config, max_voxels: int, catalogue_fraction: float = 0.0):
     """One training sample as occupied voxels (see the comment above).
 
     Returns:
         idx (max_voxels,) int32, feat (max_voxels, 5) float16, count () int32,
         gt (G, 7), labelled (G,), ignored (G,).
     """
-    pts, valid, gt, lab, ign, _ = data.make_sample(key, lidar, model_config)
+    pts, valid, gt, lab, ign, _ = data.make_sample(key, lidar, model_config, catalogue_fraction=catalogue_fraction)
     vox = second.voxelize(pts, valid, model_config).reshape(-1, model_config.num_voxel_features)
     total = vox.shape[0]
     occ = vox[:, 4] > 0
@@ -453,8 +469,8 @@ def flip_boxes(gt: jax.Array, flip: jax.Array) -> jax.Array:
 
 
 @functools.lru_cache(maxsize=4)
-def _sparse_fn(lidar, model_config, max_voxels):
-    return jax.jit(jax.vmap(lambda k: _sparse_sample(k, lidar, model_config, max_voxels)))
+def _sparse_fn(lidar, model_config, max_voxels, catalogue_fraction=0.0):
+    return jax.jit(jax.vmap(lambda k: _sparse_sample(k, lidar, model_config, max_voxels, catalogue_fraction)))
 
 
 def build_cache(cfg: TrainConfig, keys, chunk: int = 32, log=print) -> dict:
@@ -474,7 +490,7 @@ def build_cache(cfg: TrainConfig, keys, chunk: int = 32, log=print) -> dict:
     mc = cfg.model_config
     nx, ny, nz = mc.grid_shape
     max_vox = max(nx * ny * nz // 4, 256)
-    fn = _sparse_fn(cfg.lidar, mc, max_vox)
+    fn = _sparse_fn(cfg.lidar, mc, max_vox, cfg.catalogue_fraction)
     n = keys.shape[0]
     chunk = max(min(chunk, n), 1)
     parts = []
@@ -497,9 +513,11 @@ def build_cache(cfg: TrainConfig, keys, chunk: int = 32, log=print) -> dict:
 
 
 def _cache_meta(cfg: TrainConfig) -> str:
-    return json.dumps({"num_train": cfg.num_train, "seed": cfg.seed, "lidar": [cfg.lidar_channels,
-                       cfg.lidar_points_per_ring], "model": cfg.model_config.to_dict(),
-                       "num_cars": data.NUM_CARS}, sort_keys=True, default=float)
+    meta = {"num_train": cfg.num_train, "seed": cfg.seed, "lidar": [cfg.lidar_channels, cfg.lidar_points_per_ring],
+            "model": cfg.model_config.to_dict(), "num_cars": data.NUM_CARS}
+    if cfg.catalogue_fraction > 0:  # absent for uniform sizes, so caches of earlier versions stay valid
+        meta["catalogue_fraction"] = cfg.catalogue_fraction
+    return json.dumps(meta, sort_keys=True, default=float)
 
 
 def load_or_build_cache(cfg: TrainConfig, out_dir: str, keys, log=print) -> dict:
@@ -659,7 +677,8 @@ GOAL_VIEWS = {
 
 
 def evaluate(params, model_config: second.SecondConfig, keys, lidar: lidar_mjx.LidarConfig,
-             views: dict | None = None, batch_size: int = 16, num_cars: int = data.NUM_CARS) -> dict:
+             views: dict | None = None, batch_size: int = 16, num_cars: int = data.NUM_CARS,
+             catalogue_fraction: float = 0.0) -> dict:
     """AP_R40 of a parameter set on generated held-out scans.
 
     Ground-truth levels come from :func:`metrics.box_levels` (virtual KITTI
@@ -676,6 +695,10 @@ def evaluate(params, model_config: second.SecondConfig, keys, lidar: lidar_mjx.L
         lidar: lidar configuration.
         views: name → filter dict (default :data:`GOAL_VIEWS`).
         batch_size: scans per jitted call.
+        num_cars: car slots per layout.
+        catalogue_fraction: share of catalogue cars in the held-out layouts
+            (:func:`croa_jax.detector_data.random_layout`; 0: uniform sizes,
+            the held-out set of every recorded result).
 
     Returns:
         name → dict with AP_R40 (BEV and 3D; easy / moderate / hard) and counts.
@@ -688,7 +711,7 @@ def evaluate(params, model_config: second.SecondConfig, keys, lidar: lidar_mjx.L
     def run(ks):
         def one(k):
             k_layout, k_scan = jax.random.split(k)
-            cars, present = data.random_layout(k_layout, num_cars, *extent)
+            cars, present = data.random_layout(k_layout, num_cars, *extent, catalogue_fraction)
             pts, valid, npts = data.scan_layout(k_scan, cars, lidar)
             vis = data.visibility(k_scan, cars, present, lidar, npts)
             det = second._detect_jit.__wrapped__(params, pts, valid, model_config)
@@ -788,7 +811,14 @@ def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = 
 
     model_config = cfg.model_config
     key = jax.random.PRNGKey(cfg.seed)
-    params = second.init_params(jax.random.fold_in(key, 0), model_config)
+    if cfg.init_weights is not None:
+        init_config, params = second.load_weights(cfg.init_weights)
+        if init_config != model_config:
+            raise ValueError(f"init_weights {cfg.init_weights!r} belong to another model configuration "
+                             f"({init_config}) than the one trained ({model_config})")
+        log(f"initialised from {cfg.init_weights}")
+    else:
+        params = second.init_params(jax.random.fold_in(key, 0), model_config)
     if cfg.cache:
         optimizer, cached_step_fn = make_cached_train_step(cfg)
     else:
@@ -887,7 +917,7 @@ def train(cfg: TrainConfig, out_dir: str, resume: bool = True, progress: bool = 
     return {"params": params, "record": record, "history": hist}
 
 
-def _eval_only(prefix: str, n: int) -> int:
+def _eval_only(prefix: str, n: int, catalogue: bool = False) -> int:
     model_config, params = second.load_weights(prefix)
     with open(prefix + ".json") as f:
         meta = json.load(f)
@@ -896,12 +926,18 @@ def _eval_only(prefix: str, n: int) -> int:
     lidar = lidar_mjx.LidarConfig(channels=tc.get("lidar_channels", 64),
                                   points_per_ring=tc.get("lidar_points_per_ring", 2048))
     t = time.time()
-    ev = evaluate(params, model_config, heldout_keys(int(tc.get("seed", 0)), n), lidar)
+    keys = heldout_keys(int(tc.get("seed", 0)), n)
+    ev = evaluate(params, model_config, keys, lidar)
     rec["eval"] = ev
+    if catalogue:
+        ev = {"eval": ev, "eval_catalogue": evaluate(params, model_config, keys, lidar, catalogue_fraction=1.0)}
+        rec["eval_catalogue"] = ev["eval_catalogue"]
+    else:
+        ev = {"eval": ev}
     rec["eval_time_s"] = time.time() - t
     rec["eval_machine"] = f"{platform.node()} {platform.machine()} jax {jax.__version__} {jax.devices()[0].device_kind}"
     second.save_weights(prefix, params, model_config, rec)
-    print(json.dumps({"eval": ev}))
+    print(json.dumps(ev))
     return 0
 
 
@@ -922,6 +958,14 @@ def main(argv=None) -> int:
     p.add_argument("--flip", action="store_true", help="with --cache: random left-right mirror augmentation")
     p.add_argument("--crop-focus", type=float, default=0.0, metavar="P",
                    help="with --cache and --crop: probability that a crop window is centred on a labelled car")
+    p.add_argument("--catalogue-fraction", type=float, default=0.0, metavar="P",
+                   help="share of training cars that are the scenarios' vehicle models (target, obstacle, ego "
+                        "car) instead of independent uniform sizes (default 0)")
+    p.add_argument("--points-per-ring", type=int, default=2048,
+                   help="lidar azimuth resolution of the training scans (default 2048, the sensor's; "
+                        "croa-jax evaluate scans with 1024)")
+    p.add_argument("--init-weights", default=None, metavar="WEIGHTS_PREFIX",
+                   help="start from these weights (fine-tuning) instead of a random initialisation")
     p.add_argument("--out", default="runs/detector", help="output folder (checkpoints, loss.png, weights)")
     p.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint")
     p.add_argument("--time-limit", type=float, default=None, help="interrupt after this many seconds (resumable)")
@@ -931,26 +975,32 @@ def main(argv=None) -> int:
     p.add_argument("--install", action="store_true",
                    help="copy the final weights into croa_jax/weights/ as the shipped detector")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--eval-catalogue", action="store_true",
+                   help="also report the held-out AP on layouts of catalogue cars only")
     p.add_argument("--eval-only", default=None, metavar="WEIGHTS_PREFIX",
                    help="only evaluate weights (prefix of .msgpack/.json) and add the result to their JSON")
     args = p.parse_args(argv)
     if args.eval_only:
-        return _eval_only(args.eval_only, args.eval_scans)
+        return _eval_only(args.eval_only, args.eval_scans, args.eval_catalogue)
     cfg = TrainConfig(model=args.model, num_train=args.num_train, num_val=args.num_val, epochs=args.epochs,
                       batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                       crop=tuple(args.crop) if args.crop else None, cache=args.cache, flip=args.flip,
-                      crop_focus=args.crop_focus)
+                      crop_focus=args.crop_focus, catalogue_fraction=args.catalogue_fraction,
+                      lidar_points_per_ring=args.points_per_ring, init_weights=args.init_weights)
     out = train(cfg, args.out, resume=not args.no_resume, progress=not args.no_progress,
                 time_limit_s=args.time_limit, time_budget_s=args.time_budget)
     record = out["record"]
     record["command"] = "croa-jax train-detector " + " ".join(sys.argv[1:] if argv is None else argv)
     if args.eval_scans > 0:
         t = time.time()
-        ev = evaluate(out["params"], cfg.model_config, heldout_keys(cfg.seed, args.eval_scans), cfg.lidar)
-        record["eval"] = ev
+        keys = heldout_keys(cfg.seed, args.eval_scans)
+        record["eval"] = evaluate(out["params"], cfg.model_config, keys, cfg.lidar)
+        if args.eval_catalogue:
+            record["eval_catalogue"] = evaluate(out["params"], cfg.model_config, keys, cfg.lidar,
+                                                catalogue_fraction=1.0)
         record["eval_time_s"] = time.time() - t
         record["eval_machine"] = record["machine"]
-        print(json.dumps({"eval": ev}))
+        print(json.dumps({k: record[k] for k in ("eval", "eval_catalogue") if k in record}))
     prefix = os.path.join(args.out, "weights")
     second.save_weights(prefix, out["params"], cfg.model_config, record)
     if args.install:

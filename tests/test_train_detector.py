@@ -3,6 +3,7 @@ assignment, loss, schedule, data generation, and that training from scratch
 overfits a tiny dataset (and resumes from its checkpoint); the cached dataset
 (sparse voxels, left-right mirror, car-centred crop windows)."""
 
+import dataclasses
 import functools
 
 import chex
@@ -144,6 +145,57 @@ def test_random_layout_and_sample():
     assert int(npts.sum()) <= int(valid.sum())
 
 
+def test_catalogue_layouts_change_only_the_sizes():
+    keys = jax.random.split(jax.random.PRNGKey(1), 128)
+    lay = {p: jax.device_get(jax.jit(jax.vmap(lambda k, p=p: D.random_layout(k, catalogue_fraction=p)))(keys))
+           for p in (0.0, 0.5, 1.0)}
+    base = jax.device_get(jax.jit(jax.vmap(lambda k: D.random_layout(k)))(keys))
+    np.testing.assert_array_equal(lay[0.0][0].size, base[0].size)  # p = 0: the layouts of earlier versions
+    np.testing.assert_array_equal(lay[0.0][1], base[1])
+    for p, (cars, present) in lay.items():
+        chex.assert_shape(cars.size, (128, D.NUM_CARS, 3))
+        s = np.asarray(cars.size)[present]
+        rel = np.abs(s[:, None, :] / D.VEHICLE_CATALOGUE[None] - 1.0).max(-1)  # (cars, models)
+        near = rel.min(-1) < 5 * D.CATALOGUE_JITTER
+        if p == 1.0:
+            assert near.all()
+            counts = np.bincount(rel.argmin(-1), minlength=len(D.VEHICLE_CATALOGUE))
+            assert counts.min() > 0.2 * len(s)  # every model is drawn
+        elif p == 0.5:  # uniform sizes land within 5 % of a model ~6 % of the time
+            assert 0.42 < near.mean() < 0.62, near.mean()
+        else:
+            assert near.mean() < 0.12
+    # positions and headings are those of the uniform-size layout wherever a car is present in both
+    both = lay[0.0][1] & lay[1.0][1]
+    assert both.mean() > 0.3
+    np.testing.assert_array_equal(lay[1.0][0].center[..., :2][both], lay[0.0][0].center[..., :2][both])
+    np.testing.assert_array_equal(lay[1.0][0].yaw[both], lay[0.0][0].yaw[both])
+    with pytest.raises(ValueError, match="catalogue_fraction"):
+        D.random_layout(keys[0], catalogue_fraction=1.5)
+    with pytest.raises(ValueError, match="catalogue_fraction"):
+        T.TrainConfig(catalogue_fraction=-0.1)
+
+
+@pytest.mark.timeout(300)
+def test_training_starts_from_init_weights(tmp_path):
+    init = second.init_params(jax.random.PRNGKey(123), TINY)
+    second.save_weights(str(tmp_path / "init"), init, TINY)
+    cfg = dataclasses.replace(_tiny_cfg(1), init_weights=str(tmp_path / "init"))
+    msgs = []
+    out = T.train(cfg, str(tmp_path / "run"), progress=False, log=msgs.append)
+    assert any("initialised from" in m for m in msgs)
+    flat = lambda t: np.concatenate([np.ravel(a) for a in jax.tree_util.tree_leaves(t)])  # noqa: E731
+    moved = np.linalg.norm(flat(out["params"]) - flat(init))
+    fresh = np.linalg.norm(flat(second.init_params(jax.random.PRNGKey(0), TINY)) - flat(init))
+    assert 0.0 < moved < 0.05 * fresh, (moved, fresh)  # one step from the given weights, not from a new init
+    other = dataclasses.replace(TINY, max_detections=8)
+    with pytest.raises(ValueError, match="another model configuration"):
+        T.train(dataclasses.replace(cfg, model_override=other), str(tmp_path / "run2"), progress=False,
+                log=lambda *a: None)
+    with pytest.raises(ValueError, match="init_weights"):
+        T.TrainConfig(init_weights=str(tmp_path / "missing"))
+
+
 @pytest.mark.timeout(300)
 def test_training_overfits_tiny_dataset_and_resumes(tmp_path):
     steps = 150
@@ -168,7 +220,9 @@ def test_cli_help(capsys):
     with pytest.raises(SystemExit) as e:
         T.main(["--help"])
     assert e.value.code == 0
-    assert "--num-train" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    for flag in ("--num-train", "--catalogue-fraction", "--points-per-ring", "--init-weights", "--eval-catalogue"):
+        assert flag in out
 
 
 def _cached_cfg(epochs, **kw):
