@@ -64,6 +64,21 @@ run (8,000 cached scans, 32 × 32 windows, P = 0.7, batch 8, lr 3e-3, flip,
 ``--time-budget 3400``: 39,213 steps, 314 k windows, 39 epochs, 57 min of
 training at load ~4 plus 8.5 min of cache generation) reached 86.1 % held-out
 AP_R40 BEV moderate (3D 77.2 %) with the SMALL configuration.
+
+Catalogue cars and fine-tuning. With every car's l, w and h drawn
+independently, nothing in a scan links a car's visible face to its length,
+and the network predicts about the mean length (≈ 4.4 m) for every car: in
+the evaluation's loop 4.47 m for the 3.8 m target and 4.30 m for the 5.1 m
+obstacles, which costs many IoU-0.7 matches. ``catalogue_fraction`` makes a
+share of the cars the scenarios' own vehicle models
+(:data:`croa_jax.detector_data.VEHICLE_CATALOGUE`), ``lidar_points_per_ring``
+matches the scans to the evaluation's lidar (1,024), and ``init_weights``
+starts from trained weights. The shipped ``second_small`` weights are the
+H100 weights (``second_small_h100``) fine-tuned this way for 35 min on the
+2-core CPU (``catalogue_fraction=0.5``, 1,024 points per ring): held-out AP_R40
+BEV moderate 86.1 % on catalogue cars (72.9 % before) and 80.6 % on uniform
+sizes (81.8 % before), and in the loop CROA's AP 40.8 → 72.9 % (README, "The
+shipped detector").
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import shapely
 
-from croa_jax import detector_data, lidar_mjx, metrics, second
+from croa_jax import detector_data, lidar_mjx, metrics, scenarios, second
 from croa_jax.types import Box
 
 TINY = second.SecondConfig(x_range=(0.0, 12.8), y_range=(-3.2, 3.2), z_range=(-0.2, 2.6), mid_channels=8,
@@ -201,3 +201,42 @@ def test_pretrained_detects_a_clearly_visible_car(pretrained):
     # any detection away from the car scores clearly lower
     others = det.valid & (ious < 0.1)
     assert float(jnp.max(jnp.where(others, det.scores, 0.0))) < 0.75 * float(det.scores[best])
+
+
+def test_pretrained_sizes_the_scenario_cars(pretrained):
+    """The shipped weights tell the scenarios' small target (3.8 m Audi A2) from their 5.1 m obstacles
+    (Nissan Patrol) on single clearly visible cars at the evaluation's lidar (1,024 points per ring):
+    mean |length error| over 10 car poses < 0.45 m and mean BEV IoU with the true box > 0.75. The H100
+    weights before the catalogue fine-tune predicted ≈ 4.3 m for both (0.63 m, IoU 0.76)."""
+    cfg, params = pretrained
+    n = detector_data.NUM_CARS
+    poses = [(15.0, 1.5, 0.1), (12.0, -3.5, 0.0), (20.0, 3.5, 0.05), (25.0, 0.0, 0.0), (10.0, 4.0, 0.3)]
+    sizes = [scenarios.TARGET_SIZE, scenarios.OBSTACLE_SIZE]
+    far = np.stack([-1000.0 - 20.0 * np.arange(n), np.zeros(n), np.full(n, 0.75)], -1)
+    center = np.tile(far, (10, 1, 1))
+    size = np.tile(np.asarray(sizes[0], np.float32), (10, n, 1))
+    yaw = np.zeros((10, n), np.float32)
+    for i, (sz, (x, y, th)) in enumerate([(s, p) for s in sizes for p in poses]):
+        center[i, 0] = [x, y, sz[2] / 2]
+        size[i, 0] = sz
+        yaw[i, 0] = th
+    cars = Box(center=jnp.asarray(center, jnp.float32), size=jnp.asarray(size), yaw=jnp.asarray(yaw))
+    lidar = lidar_mjx.LidarConfig(points_per_ring=1024)
+
+    @jax.jit
+    def one(c):
+        pts, valid, _ = detector_data.scan_layout(jax.random.PRNGKey(0), c, lidar)
+        det = second._detect_jit.__wrapped__(params, pts, valid, cfg)
+        ious = jax.vmap(lambda b: metrics.iou_bev(b, c[0]))(det.boxes)
+        best = jnp.argmax(jnp.where(det.valid, det.scores, -1.0))
+        return det.boxes.size[best], ious[best], det.valid[best]
+
+    got_size, iou, valid = jax.lax.map(one, cars)
+    chex.assert_shape(got_size, (10, 3))
+    chex.assert_shape([iou, valid], (10,))
+    assert bool(jnp.all(valid))
+    length_err = np.abs(np.asarray(got_size[:, 0]) - np.asarray(size[:, 0, 0]))
+    assert length_err.mean() < 0.45, length_err
+    assert float(jnp.mean(iou)) > 0.75, iou
+    # the small target comes out shorter than the obstacles
+    assert float(jnp.mean(got_size[:5, 0])) + 0.3 < float(jnp.mean(got_size[5:, 0]))
