@@ -78,7 +78,8 @@ H100 weights (``second_small_h100``) fine-tuned this way for 35 min on the
 2-core CPU (``catalogue_fraction=0.5``, 1,024 points per ring): held-out AP_R40
 BEV moderate 86.1 % on catalogue cars (72.9 % before) and 80.6 % on uniform
 sizes (81.8 % before), and in the loop CROA's AP 40.8 → 72.9 % (README, "The
-shipped detector").
+shipped detector"). The catalogue is what matters: scanning the loop at the
+H100 weights' own 2,048 points per ring moved their AP only to 42.9 %.
 """
 
 from __future__ import annotations
