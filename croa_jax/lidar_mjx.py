@@ -76,6 +76,9 @@ import mujoco
 import numpy as np
 from flax import struct
 
+from croa_jax import geometry
+from croa_jax.types import Box, Scenario, VehicleParams, validate_box, Tracer
+
 
 def _import_mjx():
     """``mujoco.mjx`` without the "Failed to import warp" lines it prints on stdout when the optional
@@ -91,9 +94,6 @@ def _import_mjx():
 
 
 mjx = _import_mjx()
-
-from croa_jax import geometry
-from croa_jax.types import Box, Scenario, VehicleParams, validate_box, Tracer
 
 __all__ = [
     "BACKENDS",
