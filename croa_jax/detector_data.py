@@ -107,6 +107,8 @@ def random_layout(key: jax.Array, num_cars: int = NUM_CARS, x_max: float = 66.0,
         cars: Box with leading (num_cars,) (absent cars parked far away);
         present: (num_cars,) bool.
     """
+    if not 0.0 <= catalogue_fraction <= 1.0:
+        raise ValueError(f"catalogue_fraction must lie in [0, 1], got {catalogue_fraction}")
     ks = jax.random.split(key, 10)
     n = jax.random.randint(ks[0], (), 2, num_cars + 1)
     free = jax.random.uniform(ks[1], (num_cars,)) < 0.3
@@ -124,8 +126,6 @@ def random_layout(key: jax.Array, num_cars: int = NUM_CARS, x_max: float = 66.0,
     lo = jnp.asarray([3.5, 1.55, 1.35])
     hi = jnp.asarray([5.3, 2.1, 2.0])
     size = lo[None, :] + (hi - lo)[None, :] * jax.random.uniform(jax.random.fold_in(key, 7), (num_cars, 3))
-    if not 0.0 <= catalogue_fraction <= 1.0:
-        raise ValueError(f"catalogue_fraction must lie in [0, 1], got {catalogue_fraction}")
     if catalogue_fraction > 0.0:
         k_use, k_model, k_jit = jax.random.split(jax.random.fold_in(key, 11), 3)
         use = jax.random.uniform(k_use, (num_cars,)) < catalogue_fraction

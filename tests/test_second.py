@@ -172,19 +172,23 @@ def test_save_load_round_trip(tmp_path, tiny_params):
         second.load_weights(str(tmp_path / "missing"))
 
 
+def _single_car(x, y, yaw, size):
+    """A detector_data layout with one car (slot 0) at (x, y) on the ground and every other slot parked far away."""
+    n = detector_data.NUM_CARS
+    center = np.stack([-1000.0 - 20.0 * np.arange(n), np.zeros(n), np.full(n, 0.75)], -1)
+    center[0] = [x, y, size[2] / 2]
+    sizes = np.tile(np.asarray(size, np.float32), (n, 1))
+    yaws = np.zeros(n)
+    yaws[0] = yaw
+    return Box(center=jnp.asarray(center, jnp.float32), size=jnp.asarray(sizes, jnp.float32),
+               yaw=jnp.asarray(yaws, jnp.float32))
+
+
 def test_pretrained_detects_a_clearly_visible_car(pretrained):
     cfg, params = pretrained
     assert isinstance(cfg, second.SecondConfig)
     # one Audi-A2-sized car 15 m ahead, slightly to the left, yaw 0.1; nothing else
-    n = detector_data.NUM_CARS
-    far = np.stack([-1000.0 - 20.0 * np.arange(n), np.zeros(n), np.full(n, 0.75)], -1)
-    center = far.copy()
-    center[0] = [15.0, 1.5, 0.75]
-    size = np.tile([3.8, 1.7, 1.5], (n, 1))
-    yaw = np.zeros(n)
-    yaw[0] = 0.1
-    cars = Box(center=jnp.asarray(center, jnp.float32), size=jnp.asarray(size, jnp.float32),
-               yaw=jnp.asarray(yaw, jnp.float32))
+    cars = _single_car(15.0, 1.5, 0.1, (3.8, 1.7, 1.5))
     pts, valid, npts = jax.jit(lambda c: detector_data.scan_layout(jax.random.PRNGKey(0), c,
                                                                      lidar_mjx.LidarConfig()))(cars)
     assert int(npts[0]) > 500
@@ -209,18 +213,11 @@ def test_pretrained_sizes_the_scenario_cars(pretrained):
     mean |length error| over 10 car poses < 0.45 m and mean BEV IoU with the true box > 0.75. The H100
     weights before the catalogue fine-tune predicted ≈ 4.3 m for both (0.63 m, IoU 0.76)."""
     cfg, params = pretrained
-    n = detector_data.NUM_CARS
     poses = [(15.0, 1.5, 0.1), (12.0, -3.5, 0.0), (20.0, 3.5, 0.05), (25.0, 0.0, 0.0), (10.0, 4.0, 0.3)]
-    sizes = [scenarios.TARGET_SIZE, scenarios.OBSTACLE_SIZE]
-    far = np.stack([-1000.0 - 20.0 * np.arange(n), np.zeros(n), np.full(n, 0.75)], -1)
-    center = np.tile(far, (10, 1, 1))
-    size = np.tile(np.asarray(sizes[0], np.float32), (10, n, 1))
-    yaw = np.zeros((10, n), np.float32)
-    for i, (sz, (x, y, th)) in enumerate([(s, p) for s in sizes for p in poses]):
-        center[i, 0] = [x, y, sz[2] / 2]
-        size[i, 0] = sz
-        yaw[i, 0] = th
-    cars = Box(center=jnp.asarray(center, jnp.float32), size=jnp.asarray(size), yaw=jnp.asarray(yaw))
+    layouts = [_single_car(x, y, th, sz) for sz in (scenarios.TARGET_SIZE, scenarios.OBSTACLE_SIZE)
+               for (x, y, th) in poses]
+    cars = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *layouts)
+    true_length = np.asarray(cars.size[:, 0, 0])
     lidar = lidar_mjx.LidarConfig(points_per_ring=1024)
 
     @jax.jit
@@ -235,7 +232,7 @@ def test_pretrained_sizes_the_scenario_cars(pretrained):
     chex.assert_shape(got_size, (10, 3))
     chex.assert_shape([iou, valid], (10,))
     assert bool(jnp.all(valid))
-    length_err = np.abs(np.asarray(got_size[:, 0]) - np.asarray(size[:, 0, 0]))
+    length_err = np.abs(np.asarray(got_size[:, 0]) - true_length)
     assert length_err.mean() < 0.45, length_err
     assert float(jnp.mean(iou)) > 0.75, iou
     # the small target comes out shorter than the obstacles
