@@ -41,7 +41,11 @@ A run ends when the ego centre comes within ``reach_distance`` (10 m, as
 still for ``stuck_time`` (5 s: a standing ego in a static scene only repeats
 its last frame, so the time limit would merely multiply that frame), or at
 ``time_limit`` (20 s); frames after the end are *inactive* and excluded from
-every metric. Runs that do not reach the target are ``stuck_runs``.
+every metric. Runs that do not reach the target are ``stuck_runs``; for each
+of them :func:`unreached_runs` reads why from its final standing stretch
+(``planner_stop``, ``safety_check``, ``lidar_guard`` or ``time_limit``) and
+records where it ended (``unreached_causes`` / ``unreached_runs`` in the
+results, the figure ``unreached_runs.png``).
 (The loop is this module's own rather than :func:`croa_jax.rollout.simulate`
 because perception here is stateful — tracker and obstacle memory — and runs
 at every tick, not only at planning instants.) The collision metric always uses
@@ -1362,6 +1366,79 @@ def evaluate(key, methods, num_runs: int, config: EvaluationConfig | None = None
     return out
 
 
+UNREACHED_CAUSES = ("planner_stop", "safety_check", "lidar_guard", "time_limit")
+CAUSE_LABELS = {"planner_stop": "planner stop", "safety_check": "safety check", "lidar_guard": "lidar guard",
+                "time_limit": "time limit"}
+
+
+def unreached_runs(active, pose, control, collision_risk, guard_stop, clearance, reached, stuck_speed: float,
+                   tick_dt: float) -> list:
+    """Why and where each run that did not reach the target ended.
+
+    The cause is read from the run's final standing stretch (the last active
+    frames with ``|v| < stuck_speed``, as the standing rule counts them):
+
+    * ``"lidar_guard"``: the lidar guard stopped the ego in most of its frames;
+    * ``"safety_check"``: else the planner's safety check refused the plan
+      (emergency stop) in most of them;
+    * ``"planner_stop"``: else the planner itself chose to stand (a dead end:
+      no plan it finds makes progress while keeping ``d0``);
+    * ``"time_limit"``: the ego was still moving at its last frame (too slow
+      to arrive within the time limit).
+
+    Args:
+        active: (B, T) bool frames inside each run (a prefix of each row).
+        pose: (B, T, 3) ego pose. control: (B, T, 2) applied control.
+        collision_risk: (B, T) bool safety-check flags. guard_stop: (B, T) bool.
+        clearance: (B, T) exact clearance to the ground-truth boxes.
+        reached: (B,) bool.
+        stuck_speed: speed (m/s) under which the ego counts as standing.
+        tick_dt: seconds per frame.
+
+    Returns:
+        A list, by run index, of ``{"run", "cause", "time_s"`` (the last active
+        frame's time), ``"x", "y", "heading", "clearance", "standing_frames"}``
+        for every run with ``reached`` false and at least one active frame.
+
+    Raises:
+        ValueError: inconsistent shapes.
+    """
+    active = np.asarray(active, bool)
+    B, T = active.shape
+    pose, control = np.asarray(pose, float), np.asarray(control, float)
+    risk, guard = np.asarray(collision_risk, bool), np.asarray(guard_stop, bool)
+    clear, reached = np.asarray(clearance, float), np.asarray(reached, bool)
+    if pose.shape != (B, T, 3) or control.shape != (B, T, 2) or risk.shape != (B, T) or guard.shape != (B, T) \
+            or clear.shape != (B, T) or reached.shape != (B,):
+        raise ValueError(f"unreached_runs: inconsistent shapes, active {active.shape}, pose {pose.shape}, "
+                         f"control {control.shape}, flags {risk.shape} / {guard.shape}, clearance {clear.shape}, "
+                         f"reached {reached.shape}")
+    out = []
+    for b in np.flatnonzero(~reached):
+        n = int(active[b].sum())
+        if n == 0:
+            continue
+        last = n - 1
+        standing = np.abs(control[b, :n, 0]) < stuck_speed
+        k = 0
+        while k < n and standing[last - k]:
+            k += 1
+        if k == 0:
+            cause = "time_limit"
+        else:
+            stretch = slice(n - k, n)
+            if 2 * int(guard[b, stretch].sum()) > k:
+                cause = "lidar_guard"
+            elif 2 * int(risk[b, stretch].sum()) > k:
+                cause = "safety_check"
+            else:
+                cause = "planner_stop"
+        out.append({"run": int(b), "cause": cause, "time_s": round(last * float(tick_dt), 3),
+                    "x": float(pose[b, last, 0]), "y": float(pose[b, last, 1]), "heading": float(pose[b, last, 2]),
+                    "clearance": float(clear[b, last]), "standing_frames": int(k)})
+    return out
+
+
 def summarize(result: dict, config: EvaluationConfig, seed: int = 0) -> dict:
     """Table 1 / Fig. 5 metrics with 95 % CIs for every method of :func:`evaluate`'s result.
 
@@ -1413,6 +1490,10 @@ def summarize(result: dict, config: EvaluationConfig, seed: int = 0) -> dict:
         res["min_clearance"] = _num(np.min(np.where(act, fr["clearance"], np.inf))) if act.any() else None
         res["safety_stops"] = int((np.asarray(fr["collision_risk"], bool) & act).sum())
         res["guard_stops"] = int((np.asarray(fr["guard_stop"], bool) & act).sum())
+        ends = unreached_runs(fr["active"], fr["pose"], fr["control"], fr["collision_risk"], fr["guard_stop"],
+                              fr["clearance"], ru["reached"], config.stuck_speed, config.tick_dt)
+        res["unreached_causes"] = {c: sum(e["cause"] == c for e in ends) for c in UNREACHED_CAUSES}
+        res["unreached_runs"] = ends
         res["target_detected_frames"] = int(((np.asarray(fr["target_det_index"]) >= 0) & act).sum())
         res["ci95"] = ci
         res["wall_time_s"] = float(r["wall_time_s"])
@@ -1485,6 +1566,13 @@ def format_table(summary: dict, num_runs: int, perception_mode: str, ap_mode: st
         out.append("Safety layers (active frames): planner safety-check fallbacks / lidar-guard stops: "
                    + ", ".join(f"{m} {a if a is not None else '—'} / {g if g is not None else '—'}"
                                for m, a, g in stops))
+    causes = [(m.upper(), s["unreached_causes"]) for m, s in summary["methods"].items() if "unreached_causes" in s]
+    if causes:
+        def _one(c):
+            parts = [f"{CAUSE_LABELS[k]} {c[k]}" for k in UNREACHED_CAUSES if c.get(k)]
+            return f"{sum(c.values())}" + (f" ({', '.join(parts)})" if parts else "")
+
+        out.append("Runs that did not reach the target, by cause: " + ", ".join(f"{m} {_one(c)}" for m, c in causes))
     return "\n".join(out)
 
 
@@ -1625,6 +1713,7 @@ def write_outputs(out, payload: dict, result: dict, summary: dict, plots: bool =
             plotlib.plot_occlusion_states(stage / "occlusion_states.png", recs, run=0)
             plotlib.plot_points_cdf(stage / "target_points_cdf.png", recs, DETECTABLE_MIN_POINTS)
             plotlib.plot_points_bars(stage / "target_points_bars.png", summary["methods"])
+            plotlib.plot_unreached(stage / "unreached_runs.png", summary["methods"], sc, road=sc["road"])
         out.mkdir(parents=True, exist_ok=True)
         names = sorted(p.name for p in stage.iterdir())
         for name in names:
@@ -1667,6 +1756,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dead-end-penalty", type=float, default=None,
                         help="cost of a dead-end expansion point (default: the planner's, 10; 0 turns the "
                              "look-ahead off, as in the paper)")
+    parser.add_argument("--planner-config", default=None, metavar="K=V[,K=V]",
+                        help="PlannerConfig field overrides for every planner, e.g. 'heading_max=0.3,rho=0.005' "
+                             "(scalar and tuple fields; see croa_jax.planner.PlannerConfig)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--compile-cache", default=None, metavar="DIR",
@@ -1697,6 +1789,55 @@ def enable_compile_cache(path) -> Path:
     return path
 
 
+def override_planner_config(config, text: str):
+    """``config`` with the ``"k=v,k2=v2"`` overrides of ``text`` applied (``--planner-config``).
+
+    Values are Python literals (numbers, booleans, tuples such as ``(5, 10)``).
+    The nested settings (``admm``, ``collision``, ``vehicle``) are not
+    overridable here.
+
+    Raises:
+        ValueError: a malformed item, an unknown or nested field, a value that is
+            not a literal, or one that :class:`~croa_jax.planner.PlannerConfig` rejects.
+    """
+    import ast
+
+    fields = {f.name for f in dataclasses.fields(config)}
+    nested = {"admm", "collision", "vehicle"}
+    over = {}
+    for item in filter(None, (t.strip() for t in _split_top_level(text))):
+        key, sep, val = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--planner-config items must be k=v, got {item!r}")
+        if key not in fields or key in nested:
+            allowed = ", ".join(sorted(fields - nested))
+            raise ValueError(f"--planner-config: {key!r} is not an overridable PlannerConfig field ({allowed})")
+        try:
+            over[key] = ast.literal_eval(val.strip())
+        except (ValueError, SyntaxError) as exc:
+            raise ValueError(f"--planner-config: {key}={val.strip()!r} is not a Python literal") from exc
+    try:
+        return dataclasses.replace(config, **over)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"--planner-config: {exc}") from exc
+
+
+def _split_top_level(text: str) -> list:
+    """Split at commas outside parentheses/brackets (so that ``occlusion_steps=(5, 10)`` stays whole)."""
+    parts, depth, cur = [], 0, []
+    for ch in text:
+        depth += ch in "(["
+        depth -= ch in ")]"
+        if ch == "," and depth == 0:
+            parts.append("".join(cur))
+            cur = []
+        else:
+            cur.append(ch)
+    parts.append("".join(cur))
+    return parts
+
+
 def config_from_args(args) -> EvaluationConfig:
     """The :class:`EvaluationConfig` of parsed CLI arguments (raises ``ValueError`` on bad values)."""
     lidar = _default_lidar()
@@ -1720,6 +1861,9 @@ def config_from_args(args) -> EvaluationConfig:
     if chunks <= 0:
         raise ValueError(f"--chunks must be positive, got {chunks}")
     planner_cfg = _default_planner()
+    overrides = getattr(args, "planner_config", None)
+    if overrides:
+        planner_cfg = override_planner_config(planner_cfg, overrides)
     max_iter = getattr(args, "qp_max_iter", None)
     if max_iter is not None:
         if max_iter <= 0:
@@ -1772,6 +1916,10 @@ def run(args) -> int:
             "collisions": "runs whose ego box overlapped a ground-truth box in some frame",
             "stuck_runs": "runs that did not reach the target (stood still for stuck_time s, or hit the time limit)",
             "stuck_stops": "runs ended by the standing rule (subset of stuck_runs)",
+            "unreached_causes": "stuck_runs by the cause of their final standing stretch: planner_stop (the "
+                                "planner chose to stand), safety_check (its plans were refused), lidar_guard "
+                                "(the guard stopped the ego), time_limit (still moving at the end)",
+            "unreached_runs": "per stuck run: index, cause, end time, end pose and ground-truth clearance",
         },
         "config": cfg.to_dict(),
         "machine": machine_info(),

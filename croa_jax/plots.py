@@ -42,6 +42,17 @@ def _draw_box(ax, center, size, yaw, **kw):
     ax.add_patch(Polygon(world, closed=True, **kw))
 
 
+def _draw_road(ax, road) -> None:
+    """Road edges (solid) and lane lines (dashed) of ``road = (y_min, y_max, lane_centers)``; nothing if None."""
+    if road is None:
+        return
+    y_min, y_max, lanes = road
+    for y in (y_min, y_max):
+        ax.axhline(y, color="k", lw=1.0)
+    for y in np.asarray(lanes)[:-1] + 0.5 * np.diff(np.asarray(lanes)):
+        ax.axhline(y, color="k", lw=0.6, ls="--", alpha=0.5)
+
+
 def plot_trajectories(path, records: dict, scene: dict, run: int = 0, road=None) -> None:
     """Fig. 3 style: one top-down panel per method for one run.
 
@@ -63,12 +74,7 @@ def plot_trajectories(path, records: dict, scene: dict, run: int = 0, road=None)
     fig, axes = plt.subplots(len(methods), 1, figsize=(10, 2.3 * len(methods) + 0.5), sharex=True, squeeze=False)
     for ax, m in zip(axes[:, 0], methods):
         rec = records[m]
-        if road is not None:
-            y_min, y_max, lanes = road
-            for y in (y_min, y_max):
-                ax.axhline(y, color="k", lw=1.0)
-            for y in np.asarray(lanes)[:-1] + 0.5 * np.diff(np.asarray(lanes)):
-                ax.axhline(y, color="k", lw=0.6, ls="--", alpha=0.5)
+        _draw_road(ax, road)
         for k in range(scene["obstacle_center"].shape[1]):
             _draw_box(ax, scene["obstacle_center"][run, k], scene["obstacle_size"][run, k],
                       scene["obstacle_yaw"][run, k], facecolor="tab:blue", alpha=0.6, edgecolor="navy")
@@ -178,6 +184,57 @@ def plot_points_bars(path, summary: dict) -> None:
     ax.set_xticks(x, names)
     ax.set_ylabel("target points per frame")
     ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+CAUSE_STYLES = {"planner_stop": ("o", "tab:red", "planner stop"), "safety_check": ("s", "tab:orange", "safety check"),
+                "lidar_guard": ("^", "tab:purple", "lidar guard"), "time_limit": ("x", "k", "time limit")}
+
+
+def plot_unreached(path, summary: dict, scene: dict, road=None) -> None:
+    """Where the runs that did not reach the target ended, by cause: one top-down panel per method.
+
+    Every run's obstacle boxes are drawn faintly (the jitter shows as a cloud)
+    and its target box in green; each unreached run's final ego position is a
+    marker whose shape and colour give the cause
+    (:func:`croa_jax.evaluation.unreached_runs`), with a short heading tick.
+
+    Args:
+        path: output PNG path.
+        summary: {method: summary dict with ``unreached_runs``, a list of
+            ``{"cause", "x", "y", "heading"}``}.
+        scene: per-run scenario arrays as :func:`plot_trajectories` (all B runs are drawn).
+        road: optional (y_min, y_max, lane_centers) for lane lines.
+    """
+    plt = _plt()
+    methods = list(summary)
+    fig, axes = plt.subplots(len(methods), 1, figsize=(11.5, 2.3 * len(methods) + 0.7), sharex=True, squeeze=False)
+    oc, osz, oy = (np.asarray(scene[k]) for k in ("obstacle_center", "obstacle_size", "obstacle_yaw"))
+    alpha = float(np.clip(3.0 / max(oc.shape[0], 1), 0.02, 0.5))
+    for ax, m in zip(axes[:, 0], methods):
+        _draw_road(ax, road)
+        for b in range(oc.shape[0]):
+            for k in range(oc.shape[1]):
+                _draw_box(ax, oc[b, k], osz[b, k], oy[b, k], facecolor="tab:blue", alpha=alpha, edgecolor="none")
+            _draw_box(ax, scene["target_center"][b], scene["target_size"][b], scene["target_yaw"][b],
+                      facecolor="tab:green", alpha=alpha, edgecolor="none")
+        ends = summary[m].get("unreached_runs", [])
+        for cause, (marker, color, label) in CAUSE_STYLES.items():
+            pts = np.array([[e["x"], e["y"], e["heading"]] for e in ends if e["cause"] == cause]).reshape(-1, 3)
+            if pts.shape[0]:
+                ax.plot(pts[:, 0], pts[:, 1], marker, color=color, ms=5, ls="none", label=f"{label} ({len(pts)})",
+                        markerfacecolor="none" if marker != "x" else color)
+                ax.quiver(pts[:, 0], pts[:, 1], np.cos(pts[:, 2]), np.sin(pts[:, 2]), color=color,
+                          angles="xy", scale_units="xy", scale=0.6, width=0.003)
+        ax.set_aspect("equal")
+        ax.set_ylabel("y [m]")
+        ax.set_title(f"{_label(m)}: {len(ends)} of {int(summary[m].get('runs', oc.shape[0]))} runs did not reach "
+                     "the target (where they ended)", fontsize=9)
+        if ends:
+            ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    axes[-1, 0].set_xlabel("x [m]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -216,6 +216,7 @@ def _cli_main(argv, monkeypatch):
         (["--qp-max-iter", "0"], "--qp-max-iter"),
         (["--dead-end-penalty", "-1"], "--dead-end-penalty"),
         (["--dead-end-penalty", "nan"], "--dead-end-penalty"),
+        (["--planner-config", "heading_max=0"], "--planner-config"),
         (["--out", "FILE/sub"], "not a directory"),
         (["--out", "FILE"], "not a directory"),
         (["--out", "/proc/croa-jax-test/out"], "not writable"),
@@ -245,6 +246,12 @@ def test_cli_planner_levers_reach_the_config():
     assert cfg.planner.admm.max_iter == 100 and cfg.planner.dead_end_penalty == 0.0
     assert cfg.planner.admm == dataclasses.replace(PlannerConfig().admm, max_iter=100)
     assert cfg.to_dict()["planner"]["dead_end_penalty"] == 0.0  # recorded in results.json's config
+    cfg = evaluation.config_from_args(parser.parse_args(["--planner-config", "heading_max=0.3, occlusion_steps=(4, 10)"]))
+    assert cfg.planner == dataclasses.replace(PlannerConfig(), heading_max=0.3, occlusion_steps=(4, 10))
+    for bad, msg in (("heading_max", "k=v"), ("nope=1", "not an overridable"), ("admm=1", "not an overridable"),
+                     ("heading_max=abc", "not a Python literal"), ("heading_max=-1", "heading_max must be positive")):
+        with pytest.raises(ValueError, match=msg):
+            evaluation.config_from_args(parser.parse_args(["--planner-config", bad]))
 
 
 # ----------------------------------------------------------------------------- closed loop (tiny)
@@ -349,7 +356,7 @@ def test_cli_writes_results_schema(tiny, tmp_path, monkeypatch, capsys):
     assert "lidar-guard stops" in printed
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted(["results.json", "frames.csv", "trajectories.png", "occlusion_states.png",
-                            "target_points_cdf.png", "target_points_bars.png"])
+                            "target_points_cdf.png", "target_points_bars.png", "unreached_runs.png"])
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".croa")]
     res = json.loads((out / "results.json").read_text())
     for key in ("methods", "comparisons", "paper_table1", "config", "machine", "runs", "seed", "perception"):
@@ -366,6 +373,9 @@ def test_cli_writes_results_schema(tiny, tmp_path, monkeypatch, capsys):
     assert pf["frames"] == int(fr["active"].sum()) == 18
     assert pf["guard_stops"] == int((fr["active"] & fr["guard_stop"]).sum())
     assert pf["safety_stops"] == int((fr["active"] & fr["collision_risk"]).sum())
+    assert set(pf["unreached_causes"]) == set(evaluation.UNREACHED_CAUSES)
+    assert sum(pf["unreached_causes"].values()) == len(pf["unreached_runs"]) == pf["stuck_runs"]
+    assert "Runs that did not reach the target, by cause: PF" in printed
     assert not (fr["guard_stop"] & (fr["control"][..., 0] != 0)).any()  # a guard stop applies speed 0
     assert pf["detectable_frames"] == int((fr["active"] & fr["detectable"]).sum())
     assert pf["occlusion_ratio"] == pytest.approx(1 - pf["detectable_frames"] / pf["frames"])
@@ -373,6 +383,37 @@ def test_cli_writes_results_schema(tiny, tmp_path, monkeypatch, capsys):
     rows = (out / "frames.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + pf["frames"]
     assert rows[0].split(",") == list(evaluation.CSV_COLUMNS)
+
+
+def test_unreached_runs_reads_the_cause_from_the_final_standing_stretch():
+    B, T = 6, 10
+    active = np.ones((B, T), bool)
+    active[5, 4:] = False  # run 5 ends after 4 frames
+    pose = np.zeros((B, T, 3))
+    pose[..., 0] = np.arange(T)[None] + 10 * np.arange(B)[:, None]
+    control = np.full((B, T, 2), [3.0, 0.1])
+    risk, guard = np.zeros((B, T), bool), np.zeros((B, T), bool)
+    clearance = np.full((B, T), 2.0)
+    reached = np.array([True, False, False, False, False, False])
+    control[1, 6:, 0] = 0.0  # run 1: stands for 4 frames, plans refused in 3 of them
+    risk[1, [7, 8, 9]] = True
+    risk[1, 2] = True  # a refusal before the stretch does not count
+    control[2, 7:, 0] = 0.05  # run 2: creeps below stuck_speed for 3 frames, guard in 2
+    guard[2, [8, 9]] = True
+    control[3, 5:, 0] = 0.0  # run 3: stands for 5 frames, refused in only 2: the planner's own stop
+    risk[3, [8, 9]] = True
+    clearance[3, 9] = 0.8
+    control[0, 5:, 0] = 0.0  # run 0 reached the target: not listed
+    control[5, 2:4, 0] = 0.0  # run 5 stands for its last 2 active frames; later frames are inactive
+    control[5, 4:, 0] = 5.0
+    got = evaluation.unreached_runs(active, pose, control, risk, guard, clearance, reached, 0.1, 0.1)
+    assert [e["run"] for e in got] == [1, 2, 3, 4, 5]
+    assert [e["cause"] for e in got] == ["safety_check", "lidar_guard", "planner_stop", "time_limit", "planner_stop"]
+    assert [e["standing_frames"] for e in got] == [4, 3, 5, 0, 2]
+    assert got[2]["x"] == 39.0 and got[2]["clearance"] == 0.8 and got[2]["time_s"] == pytest.approx(0.9)
+    assert got[4]["x"] == 53.0 and got[4]["time_s"] == pytest.approx(0.3)
+    with pytest.raises(ValueError, match="inconsistent shapes"):
+        evaluation.unreached_runs(active, pose[:, :, :2], control, risk, guard, clearance, reached, 0.1, 0.1)
 
 
 def test_free_space_rays_are_the_downward_channels_at_the_azimuth_stride():
