@@ -193,7 +193,7 @@ CAUSE_STYLES = {"planner_stop": ("o", "tab:red", "planner stop"), "safety_check"
                 "lidar_guard": ("^", "tab:purple", "lidar guard"), "time_limit": ("x", "k", "time limit")}
 
 
-def plot_unreached(path, summary: dict, scene: dict, road=None) -> None:
+def plot_unreached(path, summary: dict, scene: dict, road=None, max_layouts: int = 200) -> None:
     """Where the runs that did not reach the target ended, by cause: one top-down panel per method.
 
     Every run's obstacle boxes are drawn faintly (the jitter shows as a cloud)
@@ -205,17 +205,20 @@ def plot_unreached(path, summary: dict, scene: dict, road=None) -> None:
         path: output PNG path.
         summary: {method: summary dict with ``unreached_runs``, a list of
             ``{"cause", "x", "y", "heading"}``}.
-        scene: per-run scenario arrays as :func:`plot_trajectories` (all B runs are drawn).
+        scene: per-run scenario arrays as :func:`plot_trajectories`; the boxes of
+            the first ``max_layouts`` runs are drawn (every end point is).
         road: optional (y_min, y_max, lane_centers) for lane lines.
+        max_layouts: most runs whose boxes are drawn.
     """
     plt = _plt()
     methods = list(summary)
     fig, axes = plt.subplots(len(methods), 1, figsize=(11.5, 2.3 * len(methods) + 0.7), sharex=True, squeeze=False)
     oc, osz, oy = (np.asarray(scene[k]) for k in ("obstacle_center", "obstacle_size", "obstacle_yaw"))
-    alpha = float(np.clip(3.0 / max(oc.shape[0], 1), 0.02, 0.5))
+    drawn = range(min(oc.shape[0], max_layouts))  # the layout cloud of the first runs keeps large B cheap
+    alpha = float(np.clip(3.0 / max(len(drawn), 1), 0.015, 0.5))
     for ax, m in zip(axes[:, 0], methods):
         _draw_road(ax, road)
-        for b in range(oc.shape[0]):
+        for b in drawn:
             for k in range(oc.shape[1]):
                 _draw_box(ax, oc[b, k], osz[b, k], oy[b, k], facecolor="tab:blue", alpha=alpha, edgecolor="none")
             _draw_box(ax, scene["target_center"][b], scene["target_size"][b], scene["target_yaw"][b],
