@@ -44,17 +44,10 @@ from croa_jax import kinematics, mpc, planner, scenarios, sharding  # noqa: E402
 
 
 def common_overrides(text: str) -> dict:
-    """``"k=v,k2=v2"`` → ``{k: literal(v)}`` (Python literals: ints, floats, True/False, strings)."""
-    import ast
+    """``"k=v,k2=v2"`` → ``{k: literal(v)}`` (Python literals; other values stay strings, e.g. ``batching=vmap``)."""
+    from croa_jax.evaluation import parse_overrides
 
-    out = {}
-    for item in filter(None, (t.strip() for t in text.split(","))):
-        key, _, val = item.partition("=")
-        try:
-            out[key.strip()] = ast.literal_eval(val.strip())
-        except (ValueError, SyntaxError):
-            out[key.strip()] = val.strip()
-    return out
+    return parse_overrides(text, "overrides", bare_strings=True)
 
 
 def _warm_state(name, sc, cfg, steps=6):

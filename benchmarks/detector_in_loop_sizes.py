@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     def frame(sc, pose, key):
         scan = lidar_mjx.scan(scene, sc, pose, lidar, key)
         pts, valid = lidar_mjx.to_point_cloud(scan)
-        det = second._detect_jit.__wrapped__(params, pts.astype(jnp.float32), valid, mcfg)
+        det = second.detect(params, pts, mcfg, valid=valid)
         gt = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]),
                                     perception.boxes_to_ego(jax.tree_util.tree_map(lambda a: a[None], sc.target), pose),
                                     perception.boxes_to_ego(sc.obstacles, pose))

@@ -1789,53 +1789,65 @@ def enable_compile_cache(path) -> Path:
     return path
 
 
-def override_planner_config(config, text: str):
-    """``config`` with the ``"k=v,k2=v2"`` overrides of ``text`` applied (``--planner-config``).
+def parse_overrides(text: str, option: str, bare_strings: bool = False) -> dict:
+    """``"k=v,k2=v2"`` → ``{k: literal(v)}``, splitting at commas outside brackets (``steps=(5, 10)`` stays whole).
 
-    Values are Python literals (numbers, booleans, tuples such as ``(5, 10)``).
-    The nested settings (``admm``, ``collision``, ``vehicle``) are not
-    overridable here.
+    Args:
+        text: the option's value. option: its name, for the error messages.
+        bare_strings: keep a value that is not a Python literal as a string
+            (e.g. ``batching=vmap``) instead of raising.
 
     Raises:
-        ValueError: a malformed item, an unknown or nested field, a value that is
-            not a literal, or one that :class:`~croa_jax.planner.PlannerConfig` rejects.
+        ValueError: an item without ``=`` or a key, or (unless ``bare_strings``) a non-literal value.
     """
     import ast
 
-    fields = {f.name for f in dataclasses.fields(config)}
-    nested = {"admm", "collision", "vehicle"}
-    over = {}
-    for item in filter(None, (t.strip() for t in _split_top_level(text))):
-        key, sep, val = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ValueError(f"--planner-config items must be k=v, got {item!r}")
-        if key not in fields or key in nested:
-            allowed = ", ".join(sorted(fields - nested))
-            raise ValueError(f"--planner-config: {key!r} is not an overridable PlannerConfig field ({allowed})")
-        try:
-            over[key] = ast.literal_eval(val.strip())
-        except (ValueError, SyntaxError) as exc:
-            raise ValueError(f"--planner-config: {key}={val.strip()!r} is not a Python literal") from exc
-    try:
-        return dataclasses.replace(config, **over)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"--planner-config: {exc}") from exc
-
-
-def _split_top_level(text: str) -> list:
-    """Split at commas outside parentheses/brackets (so that ``occlusion_steps=(5, 10)`` stays whole)."""
     parts, depth, cur = [], 0, []
     for ch in text:
-        depth += ch in "(["
-        depth -= ch in ")]"
+        depth += (ch in "([") - (ch in ")]")
         if ch == "," and depth == 0:
             parts.append("".join(cur))
             cur = []
         else:
             cur.append(ch)
     parts.append("".join(cur))
-    return parts
+    out = {}
+    for item in filter(None, (t.strip() for t in parts)):
+        key, sep, val = item.partition("=")
+        key, val = key.strip(), val.strip()
+        if not sep or not key:
+            raise ValueError(f"{option} items must be k=v, got {item!r}")
+        try:
+            out[key] = ast.literal_eval(val)
+        except (ValueError, SyntaxError) as exc:
+            if not bare_strings:
+                raise ValueError(f"{option}: {key}={val!r} is not a Python literal") from exc
+            out[key] = val
+    return out
+
+
+def override_planner_config(config, text: str):
+    """``config`` with the ``"k=v,k2=v2"`` overrides of ``text`` applied (``--planner-config``).
+
+    Values are Python literals (numbers, booleans, tuples such as ``(5, 10)``;
+    :func:`parse_overrides`). The nested settings (``admm``, ``collision``,
+    ``vehicle``) are not overridable here.
+
+    Raises:
+        ValueError: a malformed item, an unknown or nested field, a value that is
+            not a literal, or one that :class:`~croa_jax.planner.PlannerConfig` rejects.
+    """
+    fields = {f.name for f in dataclasses.fields(config)}
+    nested = {"admm", "collision", "vehicle"}
+    over = parse_overrides(text, "--planner-config")
+    for key in over:
+        if key not in fields or key in nested:
+            allowed = ", ".join(sorted(fields - nested))
+            raise ValueError(f"--planner-config: {key!r} is not an overridable PlannerConfig field ({allowed})")
+    try:
+        return dataclasses.replace(config, **over)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"--planner-config: {exc}") from exc
 
 
 def config_from_args(args) -> EvaluationConfig:

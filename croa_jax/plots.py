@@ -189,8 +189,8 @@ def plot_points_bars(path, summary: dict) -> None:
     plt.close(fig)
 
 
-CAUSE_STYLES = {"planner_stop": ("o", "tab:red", "planner stop"), "safety_check": ("s", "tab:orange", "safety check"),
-                "lidar_guard": ("^", "tab:purple", "lidar guard"), "time_limit": ("x", "k", "time limit")}
+CAUSE_STYLES = {"planner_stop": ("o", "tab:red"), "safety_check": ("s", "tab:orange"), "lidar_guard": ("^", "tab:purple"),
+                "time_limit": ("x", "k")}  # marker, colour; labels: croa_jax.evaluation.CAUSE_LABELS
 
 
 def plot_unreached(path, summary: dict, scene: dict, road=None, max_layouts: int = 200) -> None:
@@ -210,6 +210,8 @@ def plot_unreached(path, summary: dict, scene: dict, road=None, max_layouts: int
         road: optional (y_min, y_max, lane_centers) for lane lines.
         max_layouts: most runs whose boxes are drawn.
     """
+    from croa_jax.evaluation import CAUSE_LABELS
+
     plt = _plt()
     methods = list(summary)
     fig, axes = plt.subplots(len(methods), 1, figsize=(11.5, 2.3 * len(methods) + 0.7), sharex=True, squeeze=False)
@@ -224,7 +226,8 @@ def plot_unreached(path, summary: dict, scene: dict, road=None, max_layouts: int
             _draw_box(ax, scene["target_center"][b], scene["target_size"][b], scene["target_yaw"][b],
                       facecolor="tab:green", alpha=alpha, edgecolor="none")
         ends = summary[m].get("unreached_runs", [])
-        for cause, (marker, color, label) in CAUSE_STYLES.items():
+        for cause, (marker, color) in CAUSE_STYLES.items():
+            label = CAUSE_LABELS[cause]
             pts = np.array([[e["x"], e["y"], e["heading"]] for e in ends if e["cause"] == cause]).reshape(-1, 3)
             if pts.shape[0]:
                 ax.plot(pts[:, 0], pts[:, 1], marker, color=color, ms=5, ls="none", label=f"{label} ({len(pts)})",

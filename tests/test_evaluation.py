@@ -248,6 +248,10 @@ def test_cli_planner_levers_reach_the_config():
     assert cfg.to_dict()["planner"]["dead_end_penalty"] == 0.0  # recorded in results.json's config
     cfg = evaluation.config_from_args(parser.parse_args(["--planner-config", "heading_max=0.3, occlusion_steps=(4, 10)"]))
     assert cfg.planner == dataclasses.replace(PlannerConfig(), heading_max=0.3, occlusion_steps=(4, 10))
+    got = evaluation.parse_overrides("batching=vmap, max_iter=100,steps=(5, 10)", "--admm", bare_strings=True)
+    assert got == {"batching": "vmap", "max_iter": 100, "steps": (5, 10)}
+    with pytest.raises(ValueError, match="--admm: batching='vmap' is not a Python literal"):
+        evaluation.parse_overrides("batching=vmap", "--admm")
     for bad, msg in (("heading_max", "k=v"), ("nope=1", "not an overridable"), ("admm=1", "not an overridable"),
                      ("heading_max=abc", "not a Python literal"), ("heading_max=-1", "heading_max must be positive")):
         with pytest.raises(ValueError, match=msg):

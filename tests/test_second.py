@@ -223,7 +223,7 @@ def test_pretrained_sizes_the_scenario_cars(pretrained):
     @jax.jit
     def one(c):
         pts, valid, _ = detector_data.scan_layout(jax.random.PRNGKey(0), c, lidar)
-        det = second._detect_jit.__wrapped__(params, pts, valid, cfg)
+        det = second.detect(params, pts, cfg, valid=valid)
         ious = jax.vmap(lambda b: metrics.iou_bev(b, c[0]))(det.boxes)
         best = jnp.argmax(jnp.where(det.valid, det.scores, -1.0))
         return det.boxes.size[best], ious[best], det.valid[best]
