@@ -193,7 +193,11 @@ occlusion ratio +1.0 pp [0.1, 1.9] on the 170 runs that reach either way,
 test to the QP's own solution (falling back to the candidate) freed no more
 runs; a lane-level route (dynamic programming over lane cells, waypoints
 along it instead of the straight line) did not help CROA (5 → 7 stuck of
-32), whose view-seeking term dominates the waypoint cost at ρ = 0.002.
+32), whose view-seeking term dominates the waypoint cost at ρ = 0.002. A
+scripted reversing manoeuvre after 1.2 s of standing (2.4 m back, heading
+straightened, under the safety check) freed 2 of CROA's 26 unfinished
+detector runs (200 runs, seed 0): the MPC drives back into the same pocket,
+so it was not adopted (README, "Why runs do not reach the target").
 """
 
 from __future__ import annotations
