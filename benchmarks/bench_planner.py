@@ -148,7 +148,6 @@ def main(argv=None):
     gen = scenarios.get_scenario("multilane")
     for name in [m for m in args.throughput_methods.split(",") if m]:
         pl = planner.get_planner(name)
-        _, state1, obs1 = _warm_state(name, sc, cfg, steps=1)
         for B in (int(b) for b in args.batches.split(",")):
             batch = gen(jax.random.PRNGKey(B), B)
             states = jax.vmap(lambda s, k: pl.init(s, cfg, key=k))(batch, jax.random.split(jax.random.PRNGKey(1), B))

@@ -1185,17 +1185,3 @@ def solve_qp_batch(
     B, k = int(np.shape(q)[0]), len(devices)
     padded = sharding.pad_batch(args, -(-B // k) * k)
     return jax.tree_util.tree_map(lambda a: a[:B], sharding.split_batch(local, devices)(padded))
-
-
-def make_solver(settings: Optional[ADMMSettings] = None):
-    """A jitted ``solve(P, q, A, l, u, init=None)`` with ``settings`` fixed.
-
-    Convenience for batch use: ``jax.vmap(make_solver(s))`` or
-    ``jax.jit(jax.vmap(partial(solve_qp, settings=s)))``.
-    """
-    settings = ADMMSettings() if settings is None else settings
-
-    def solve(P, q, A, l, u, init=None):
-        return solve_qp(P, q, A, l, u, settings=settings, init=init)
-
-    return jax.jit(solve)

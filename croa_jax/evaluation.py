@@ -100,7 +100,6 @@ Confidence intervals: 95 % cluster bootstrap over runs (see
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import functools
 import json

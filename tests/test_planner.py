@@ -32,6 +32,32 @@ def test_registry_and_config_validation():
         planner.get_planner("croa").init(scenarios.multilane_nominal(), CFG, key=jax.random.PRNGKey(0), rho=-1.0)
 
 
+def test_register_planner_adds_a_usable_planner():
+    """A user planner (here: PF's init, a step that always stands) is found by name and steps under jit."""
+    pf = planner.get_planner("pf")
+
+    def stand(state, obs):
+        control, state, info = pf.step(state, obs)
+        return jnp.zeros_like(control), state, info
+
+    try:
+        planner.register_planner(planner.Planner("stand_still", pf.init, stand))
+        assert "stand_still" in planner.list_planners()
+        got = planner.get_planner("stand_still")
+        sc = scenarios.multilane_nominal()
+        state = got.init(sc, CFG, key=jax.random.PRNGKey(0))
+        control, _, _ = jax.jit(got.step)(state, planner.oracle_observation(sc, sc.ego))
+        chex.assert_shape(control, (2,))
+        np.testing.assert_array_equal(np.asarray(control), 0.0)
+        with pytest.raises(ValueError, match="already registered"):
+            planner.register_planner(planner.Planner("stand_still", pf.init, stand))
+        with pytest.raises(ValueError, match="already registered"):
+            planner.register_planner(pf)
+    finally:
+        planner._REGISTRY.pop("stand_still", None)
+    assert "stand_still" not in planner.list_planners()
+
+
 @pytest.fixture(scope="module")
 def croa_after_steps():
     """CROA state and observation after 6 closed-loop MPC steps on the nominal multilane scene."""
