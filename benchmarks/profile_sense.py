@@ -236,6 +236,7 @@ def main(argv=None) -> int:
         not_target = jnp.arange(d_scores.shape[0]) != t_index
         mem, _ = perception.carve_memory(c.memory, pose, sensor, fp, fv, tcfg)
         mem = perception.update_memory(mem, world, usable & not_target, d_scores, 0.0, tcfg)
+        mem, _ = perception.free_duplicate_slots(mem, tcfg)
         mem = perception.forget_under_ego(mem, ego_now)
         mem = perception.forget_behind_ego(mem, ego_now, tcfg.behind_margin)
         return perception.planner_obstacles(mem, pose, tcfg), track

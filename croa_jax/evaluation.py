@@ -17,7 +17,8 @@ method, so comparisons are paired), a closed loop runs in ticks of
    detection, covariance growing while unseen, scenario prior before the
    first detection) and the persistent obstacle memory (fixed ``K`` slots,
    carved by the scan's free space, running-mean boxes of the detections
-   whose centre a slot contains, passed cars freed; see that module's
+   whose centre a slot contains, duplicate slots of one car and passed cars
+   freed; see that module's
    docstring for how detections become the planner's obstacles);
    in ``oracle`` mode the planner instead gets the ground-truth obstacle boxes
    and the scenario prior of the target (ablation), while the lidar and the
@@ -936,6 +937,7 @@ def _make_loop_functions(cfg: EvaluationConfig, scene, detector: Detector | None
             # in n_cand scan steps instead of D
             memory = perception.update_memory(memory, world[:n_cand], (usable & not_target)[:n_cand],
                                               d_scores[:n_cand], t, tcfg)
+            memory, _ = perception.free_duplicate_slots(memory, tcfg)
             memory = perception.forget_under_ego(memory, ego_now)
             memory = perception.forget_behind_ego(memory, ego_now, tcfg.behind_margin)
             obstacles, conf_mask = perception.planner_obstacles(memory, pose, tcfg)

@@ -66,7 +66,16 @@ turns that list into what the planner needs (paper Sec. II: the detector output
   counts as a hit but leaves the box as it is). Otherwise the detection takes
   the first free slot; if none is free it evicts the unconfirmed slot with
   the fewest hits (ties: the one seen least recently); if every slot is
-  confirmed the detection is dropped. Slots are never cleared merely because
+  confirmed the detection is dropped. After the merge, two occupied slots
+  whose boxes overlap with BEV IoU ≥ ``duplicate_iou`` hold the same car
+  (parked cars do not overlap; two cars side by side overlap by a few
+  per cent at most), and the one with fewer hits is freed
+  (:func:`free_duplicate_slots`). Without that, a far car whose detected
+  centre wanders by more than half its length can take two slots, and with
+  as many slots as cars the last car ahead then finds none: in the 200-run
+  evaluation that left the lane-0 car O2 of run 180 out of the memory, so
+  every planner drove up to it until the lidar guard stopped the ego for good.
+  Slots are never cleared merely because
   their obstacle is out of view (obstacles are parked). A slot is
   *confirmed* — handed to the planner — once it has ``min_hits`` hits, which
   filters one-frame false positives. Unconfirmed slots are handed to the
@@ -97,6 +106,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from croa_jax import metrics
 from croa_jax.geometry import box_vertices, point_in_box, rotation, to_box_frame
 from croa_jax.types import Box
 
@@ -135,6 +145,9 @@ class TrackerConfig:
         max_candidates: only the ``max_candidates`` highest-scored detections of a
             frame are used (the detector returns them sorted by score); this bounds
             the cost of the free-space test.
+        duplicate_iou: two occupied memory slots whose boxes overlap with at least
+            this BEV IoU are one car; the slot with fewer hits is freed
+            (:func:`free_duplicate_slots`). A value above 1 turns this off.
         behind_margin: a box whose whole footprint lies this far (m) behind the
             ego's rear bumper is out of the planner's reach (the ego never
             reverses and its heading is bounded): such detections are ignored
@@ -158,6 +171,7 @@ class TrackerConfig:
     free_min_rays: int = 3
     free_ray_stride: int = 4
     max_candidates: int = 10
+    duplicate_iou: float = 0.2
     behind_margin: float = 2.0
 
     def __post_init__(self):
@@ -182,6 +196,8 @@ class TrackerConfig:
             raise ValueError(f"TrackerConfig.free_core must lie in (0, 1], got {self.free_core}")
         if not (np.isfinite(self.free_margin) and self.free_margin >= 0):
             raise ValueError(f"TrackerConfig.free_margin must be finite and >= 0, got {self.free_margin}")
+        if not (self.duplicate_iou > 0):  # > 1: off
+            raise ValueError(f"TrackerConfig.duplicate_iou must be > 0 (above 1: off), got {self.duplicate_iou}")
         if not (self.behind_margin >= 0):  # +inf: never forget a passed car
             raise ValueError(f"TrackerConfig.behind_margin must be >= 0 (inf: off), got {self.behind_margin}")
 
@@ -610,6 +626,31 @@ def carve_memory(memory: ObstacleMemory, ego_pose: jax.Array, sensor: jax.Array,
 def free_slots(memory: ObstacleMemory, mask: jax.Array) -> ObstacleMemory:
     """The memory with the slots of ``mask`` (S,) bool emptied (no hits, never seen)."""
     return memory.replace(hits=jnp.where(mask, 0, memory.hits), last_seen=jnp.where(mask, -jnp.inf, memory.last_seen))
+
+
+def free_duplicate_slots(memory: ObstacleMemory, config: TrackerConfig) -> tuple[ObstacleMemory, jax.Array]:
+    """Free the occupied slots that hold the same car as a stronger slot (module docstring).
+
+    Slot ``i`` is a duplicate when some other occupied slot ``j`` overlaps it
+    with BEV IoU ≥ ``config.duplicate_iou`` and has more hits (ties: the lower
+    index wins). Of a group of mutually overlapping slots only the strongest
+    stays.
+
+    Args:
+        memory: memory with S slots.
+        config: tracker settings.
+
+    Returns:
+        (memory with the duplicates freed, (S,) bool mask of the freed slots).
+    """
+    hits = memory.hits
+    occupied = hits > 0
+    iou = metrics.pairwise_iou(memory.boxes, memory.boxes, "bev")
+    idx = jnp.arange(hits.shape[0])
+    stronger = (hits[None, :] > hits[:, None]) | ((hits[None, :] == hits[:, None]) & (idx[None, :] < idx[:, None]))
+    dup = occupied[:, None] & occupied[None, :] & (idx[:, None] != idx[None, :]) & (iou >= config.duplicate_iou) & stronger
+    freed = jnp.any(dup, axis=1)
+    return free_slots(memory, freed), freed
 
 
 def planner_obstacles(memory: ObstacleMemory, ego_pose: jax.Array, config: TrackerConfig):

@@ -498,6 +498,68 @@ def test_passed_cars_are_forgotten_so_a_car_ahead_gets_a_slot():
         TrackerConfig(behind_margin=-1.0)
 
 
+def test_duplicate_slots_are_freed_and_side_by_side_cars_kept():
+    """free_duplicate_slots against a brute-force reference with shapely's polygon IoU."""
+    pytest.importorskip("shapely")
+    from shapely.geometry import Polygon
+
+    from croa_jax.geometry import box_vertices
+
+    rng = np.random.default_rng(17)
+    S, trials = 8, 40
+    fn = jax.jit(lambda m: perception.free_duplicate_slots(m, CFG))
+    freed_any = kept_pairs = 0
+    for trial in range(trials):
+        # clustered centres so that overlaps, near misses and clear separations all occur
+        xy = rng.uniform([0.0, -4.0], [14.0, 4.0], (S, 2))
+        size = np.c_[rng.uniform(3.5, 5.3, S), rng.uniform(1.6, 2.1, S), np.full(S, 1.8)]
+        yaw = rng.choice([0.0, 0.0, 0.1, np.pi / 2], S) + rng.normal(0, 0.05, S)
+        hits = rng.integers(0, 6, S).astype(np.int32)
+        hits[rng.random(S) < 0.2] = 0  # some empty slots
+        boxes = Box(center=jnp.asarray(np.c_[xy, np.full(S, 0.9)], jnp.float32), size=jnp.asarray(size, jnp.float32),
+                    yaw=jnp.asarray(yaw, jnp.float32))
+        mem = perception.ObstacleMemory(boxes=boxes, hits=jnp.asarray(hits),
+                                        last_seen=jnp.where(jnp.asarray(hits) > 0, 1.0, -jnp.inf))
+        out, freed = fn(mem)
+        chex.assert_shape(freed, (S,))
+        chex.assert_shape(out.hits, (S,))
+        polys = [Polygon(np.asarray(box_vertices(jax.tree_util.tree_map(lambda a: a[i], boxes)))) for i in range(S)]
+        ref = np.zeros(S, bool)
+        for i in range(S):
+            for j in range(S):
+                if i == j or hits[i] == 0 or hits[j] == 0:
+                    continue
+                inter = polys[i].intersection(polys[j]).area
+                iou = inter / (polys[i].area + polys[j].area - inter)
+                if iou >= CFG.duplicate_iou and (hits[j] > hits[i] or (hits[j] == hits[i] and j < i)):
+                    ref[i] = True
+                elif 0 < iou < CFG.duplicate_iou:
+                    kept_pairs += 1
+        np.testing.assert_array_equal(np.asarray(freed), ref, err_msg=f"trial {trial}")
+        np.testing.assert_array_equal(np.asarray(out.hits), np.where(ref, 0, hits))
+        freed_any += int(ref.sum())
+    assert freed_any > 10 and kept_pairs > 0  # both branches were exercised
+
+    # the two cases that matter: one far car detected twice, 2.1 m wandering along its length, shares a slot no
+    # more; two cars parked side by side (centres 1.9 m apart: the 2 m wide boxes overlap by 0.1 m) keep theirs
+    mem = perception.init_memory(4)
+    mem = mem.replace(boxes=_boxes([[26.4, -2.9], [28.5, -2.8], [40.0, 0.0], [40.0, 1.9]]),
+                      hits=jnp.array([9, 11, 5, 5], jnp.int32), last_seen=jnp.ones(4))
+    out, freed = fn(mem)
+    np.testing.assert_array_equal(np.asarray(freed), [True, False, False, False])
+    # a detection of a car that found no slot takes the freed one
+    ahead = _boxes([[15.3, -2.6]])
+    full = perception.update_memory(mem, ahead, jnp.ones(1, bool), jnp.array([0.9]), jnp.float32(2), CFG)
+    assert not np.any(np.isclose(np.asarray(full.boxes.center[:, 0]), 15.3))
+    taken = perception.update_memory(out, ahead, jnp.ones(1, bool), jnp.array([0.9]), jnp.float32(2), CFG)
+    np.testing.assert_allclose(np.asarray(taken.boxes.center[0, :2]), [15.3, -2.6])
+    # above 1 turns it off; 0 or negative is refused
+    off = perception.free_duplicate_slots(mem, TrackerConfig(duplicate_iou=1.5))[1]
+    assert not np.any(np.asarray(off))
+    with pytest.raises(ValueError, match="duplicate_iou"):
+        TrackerConfig(duplicate_iou=0.0)
+
+
 # ----------------------------------------------------------------------------- lidar guard
 
 
