@@ -223,6 +223,8 @@ def check_goal(goal: Goal, entries: list) -> dict:
     for e in entries:
         if e.get("error") or e.get("value") is None or not isinstance(e.get("value"), (int, float)):
             continue
+        if e.get("counts_for_goal") is False:  # e.g. a QP rate at a lower iteration cap than the planner's
+            continue
         kind = common.machine_kind(str(e.get("machine", "")))
         if goal.kind == "multi-gpu":
             if kind != "gpu":

@@ -344,8 +344,12 @@ def bench_croa_rate(B, variants, n_ref=64):
         if u_ref is not None:
             e = np.abs(np.asarray(sol.x[: len(qps)], np.float64)[:, 3 * H : 5 * H] - u_ref).max(axis=1)
             err = (float(np.median(e)), float(np.percentile(e, 90)))
+        # the goal is for QPs solved as the planner solves them: a variant with a lower iteration cap
+        # stops most QPs early (solved_fraction), so its rate does not count towards it
+        capped = st.max_iter < cfg.admm.max_iter
         emit(f"admm_qp/planner_croa/batched_warm_rate/B={B} [{v}]", B / t, "QPs/s", None, None,
-             goal=">= 1e5 (H100)", met=bool(B / t >= 1e5), batch=B, batch_time_s=t, compile_s=compile_s,
+             goal=None if capped else ">= 1e5 (H100)", met=None if capped else bool(B / t >= 1e5),
+             counts_for_goal=not capped, batch=B, batch_time_s=t, compile_s=compile_s,
              iterations_mean=float(np.mean(np.asarray(sol.iterations))),
              iterations_max=int(np.max(np.asarray(sol.iterations))),
              solved_fraction=float(np.mean(np.asarray(sol.status) == SOLVED)),

@@ -1754,6 +1754,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--qp-max-iter", type=int, default=None,
                         help="ADMM iteration cap of the planners' QPs (default: the planner's, 400; lower is faster "
                              "batched on a GPU and less accurate, figures in benchmarks/REPORT.md)")
+    parser.add_argument("--admm", default=None, metavar="K=V[,K=V]",
+                        help="ADMMSettings overrides of the planners' QPs, e.g. "
+                             "'sparse_row_nnz=6,inverse_refinement=False' (about 2x faster batched on a GPU at the "
+                             "same iterations; figures in benchmarks/REPORT.md; see croa_jax.admm_qp.ADMMSettings)")
     parser.add_argument("--dead-end-penalty", type=float, default=None,
                         help="cost of a dead-end expansion point (default: the planner's, 10; 0 turns the "
                              "look-ahead off, as in the paper)")
@@ -1851,6 +1855,39 @@ def override_planner_config(config, text: str):
         raise ValueError(f"--planner-config: {exc}") from exc
 
 
+def override_admm_settings(settings, text: str):
+    """The planners' ``settings`` with the ``"k=v,k2=v2"`` overrides of ``text`` applied (``--admm``).
+
+    Values are Python literals, or bare strings for the string fields
+    (``batching=vmap``). ``sparse_row_nnz`` must be 0 (dense products) or at
+    least :data:`croa_jax.mpc.MAX_ROW_NNZ`: the planners' ``A`` is traced, so a
+    smaller value would not be caught by the solver's own check and would drop
+    non-zeros silently.
+
+    Raises:
+        ValueError: a malformed item, an unknown field, a ``sparse_row_nnz``
+            below the planner QP's row bound, or a value that
+            :class:`~croa_jax.admm_qp.ADMMSettings` rejects.
+    """
+    from croa_jax import mpc
+
+    fields = {f.name for f in dataclasses.fields(settings)}
+    over = parse_overrides(text, "--admm", bare_strings=True)
+    for key, val in over.items():
+        if key not in fields:
+            raise ValueError(f"--admm: {key!r} is not an ADMMSettings field ({', '.join(sorted(fields))})")
+        if isinstance(getattr(settings, key), bool) and not isinstance(val, bool):
+            raise ValueError(f"--admm: {key} takes True or False, got {val!r}")
+    nnz = over.get("sparse_row_nnz", 0)
+    if isinstance(nnz, int) and 0 < nnz < mpc.MAX_ROW_NNZ:
+        raise ValueError(f"--admm: sparse_row_nnz={nnz} is below the planner QP's row bound "
+                         f"{mpc.MAX_ROW_NNZ} (croa_jax.mpc.MAX_ROW_NNZ); use 0 or ≥ {mpc.MAX_ROW_NNZ}")
+    try:
+        return dataclasses.replace(settings, **over)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"--admm: {exc}") from exc
+
+
 def config_from_args(args) -> EvaluationConfig:
     """The :class:`EvaluationConfig` of parsed CLI arguments (raises ``ValueError`` on bad values)."""
     lidar = _default_lidar()
@@ -1877,8 +1914,13 @@ def config_from_args(args) -> EvaluationConfig:
     overrides = getattr(args, "planner_config", None)
     if overrides:
         planner_cfg = override_planner_config(planner_cfg, overrides)
+    admm_over = getattr(args, "admm", None)
+    if admm_over:
+        planner_cfg = dataclasses.replace(planner_cfg, admm=override_admm_settings(planner_cfg.admm, admm_over))
     max_iter = getattr(args, "qp_max_iter", None)
     if max_iter is not None:
+        if admm_over and "max_iter" in parse_overrides(admm_over, "--admm", bare_strings=True):
+            raise ValueError("give the ADMM iteration cap once: --qp-max-iter or --admm max_iter=...")
         if max_iter <= 0:
             raise ValueError(f"--qp-max-iter must be a positive integer, got {max_iter}")
         planner_cfg = dataclasses.replace(planner_cfg, admm=dataclasses.replace(planner_cfg.admm, max_iter=int(max_iter)))

@@ -70,6 +70,11 @@ from croa_jax import ccp, collision, geometry, kinematics
 from croa_jax.types import Box, VehicleParams
 
 METHODS_MPC = ("croa", "rda", "ompc")
+# The most non-zeros in one row of A, for every method: a dynamics row holds s_{h+1} (1), s_h (3) and
+# u_h (2) for dense A_h, B_h (4 with the bicycle model's sparse ones); collision rows 3 + σ_h, CCP /
+# line-of-sight rows at most 3 + one slack. A structural bound, so
+# ``ADMMSettings(sparse_row_nnz=MAX_ROW_NNZ)`` is exact for the planners' traced A (test_planner).
+MAX_ROW_NNZ = 6
 _BIG = jnp.inf
 
 

@@ -168,6 +168,9 @@ def test_check_goal_best_value_machine_kind_and_status():
     # an error entry never counts as a measurement
     err = common.error_entry("bench_lidar: failed", "boom", MACHINE_GPU)
     assert runner.check_goal(g, [err])["status"] == "not measured"
+    # an entry marked counts_for_goal=False (a QP rate at a lower iteration cap) is skipped
+    capped = _e("lidar_rays_per_s/boxes/scenes=8192/boxes=16", 5e10, "rays/s", MACHINE_GPU, counts_for_goal=False)
+    assert runner.check_goal(g, entries + [capped])["value"] == 2e10
     table = runner.goals_table(entries, {"multi_gpu_scaling": "withheld"})
     assert "not measured: withheld" in table and table.count("\n") == len(runner.ISSUE9_GOALS) + 2
 

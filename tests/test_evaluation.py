@@ -217,6 +217,7 @@ def _cli_main(argv, monkeypatch):
         (["--dead-end-penalty", "-1"], "--dead-end-penalty"),
         (["--dead-end-penalty", "nan"], "--dead-end-penalty"),
         (["--planner-config", "heading_max=0"], "--planner-config"),
+        (["--admm", "sparse_row_nnz=3"], "--admm"),
         (["--out", "FILE/sub"], "not a directory"),
         (["--out", "FILE"], "not a directory"),
         (["--out", "/proc/croa-jax-test/out"], "not writable"),
@@ -256,6 +257,20 @@ def test_cli_planner_levers_reach_the_config():
                      ("heading_max=abc", "not a Python literal"), ("heading_max=-1", "heading_max must be positive")):
         with pytest.raises(ValueError, match=msg):
             evaluation.config_from_args(parser.parse_args(["--planner-config", bad]))
+    # --admm: ADMMSettings overrides of the planners' QPs, recorded in results.json's config
+    cfg = evaluation.config_from_args(parser.parse_args(["--admm", "sparse_row_nnz=6,inverse_refinement=False"]))
+    want = dataclasses.replace(PlannerConfig().admm, sparse_row_nnz=6, inverse_refinement=False)
+    assert cfg.planner == dataclasses.replace(PlannerConfig(), admm=want)
+    assert cfg.to_dict()["planner"]["admm"]["sparse_row_nnz"] == 6
+    cfg = evaluation.config_from_args(parser.parse_args(["--admm", "batching=vmap", "--qp-max-iter", "100"]))
+    assert (cfg.planner.admm.batching, cfg.planner.admm.max_iter) == ("vmap", 100)
+    for bad, msg in (("nope=1", "not an ADMMSettings field"), ("sparse_row_nnz=5", "row bound 6"),
+                     ("inverse_refinement=0", "True or False"), ("alpha=2.5", "alpha must lie"),
+                     ("batching=fast", "batching must be")):
+        with pytest.raises(ValueError, match=msg):
+            evaluation.config_from_args(parser.parse_args(["--admm", bad]))
+    with pytest.raises(ValueError, match="once"):
+        evaluation.config_from_args(parser.parse_args(["--admm", "max_iter=50", "--qp-max-iter", "100"]))
 
 
 # ----------------------------------------------------------------------------- closed loop (tiny)

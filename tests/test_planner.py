@@ -213,6 +213,21 @@ def test_mpc_qp_tight_x64_matches_clarabel(croa_qp, x64):
     np.testing.assert_allclose(mpc.split_solution(np.asarray(sol_s.x), CFG.horizon)[1], U_ref, atol=1e-3)
 
 
+def test_max_row_nnz_bounds_every_mpc_qp(croa_qp):
+    """mpc.MAX_ROW_NNZ is the row bound of every MPC method's A (what makes
+    ``sparse_row_nnz=MAX_ROW_NNZ`` exact for the planners' traced A). The bicycle model's A_h, B_h
+    are sparse, so real rows hold at most 4 (the bound is the structural one of dense A_h, B_h)."""
+    sc = scenarios.multilane_nominal()
+    obs = planner.oracle_observation(sc, sc.ego)
+    qps = {"croa": croa_qp}
+    for name in ("rda", "ompc"):
+        state = planner.get_planner(name).init(sc, CFG, key=jax.random.PRNGKey(2))
+        qps[name] = jax.jit(planner.planning_qp)(state, obs)
+    for name, qp in qps.items():
+        nnz = (np.asarray(qp.A) != 0).sum(axis=1)
+        assert 4 <= nnz.max() <= mpc.MAX_ROW_NNZ, (name, nnz.max())
+
+
 def test_ompc_and_pf_steps_shapes():
     sc = scenarios.multilane_nominal()
     for name in ("ompc", "pf"):

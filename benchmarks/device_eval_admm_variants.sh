@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# One device call: `croa-jax evaluate` (detector in the loop) with the planners' default ADMM settings
+# and with `--admm` variants on the same card, same scenarios and seed, to see whether a faster variant
+# changes the closed-loop outcome. Needs the wheels of benchmarks/fetch_device_wheels.sh (carry ".whl").
+#   RUNS=1000 METHODS=croa,rda bash benchmarks/device_eval_admm_variants.sh
+#   VARIANTS  space-separated name:admm_overrides ("base:" = the defaults; default: base and
+#             sparse rows without refinement)
+# Output ($OUT): log.txt, <name>.results.json (results.json of each run; frames.csv is dropped: too big).
+set -u
+source benchmarks/device_setup.sh
+for v in ${VARIANTS:-base: sp6_noref:sparse_row_nnz=6,inverse_refinement=False}; do
+  name=${v%%:*}; over=${v#*:}
+  args=(--runs "${RUNS:-1000}" --max-batch "${RUNS:-1000}" --methods "${METHODS:-croa,rda}" --seed 0
+        --out "/tmp/ev_$name" --no-plots --no-progress)
+  [ -n "$over" ] && args+=(--admm "$over")
+  python3 -m croa_jax.cli evaluate "${args[@]}" > "$OUT/$name.stdout" 2>&1
+  echo "evaluate $name rc=$? $(( $(date +%s) - t0 ))s" >> "$L"
+  cp "/tmp/ev_$name/results.json" "$OUT/$name.results.json" 2>> "$L"
+done
