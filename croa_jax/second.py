@@ -76,7 +76,6 @@ import functools
 import json
 import math
 import os
-from typing import Any, Sequence
 
 import flax.linen as nn
 import jax

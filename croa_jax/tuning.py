@@ -159,7 +159,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from croa_jax import types
-from croa_jax import ccp, mpc, rollout, sampling
+from croa_jax import ccp, rollout, sampling
 from croa_jax.types import Scenario
 
 

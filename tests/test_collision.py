@@ -204,7 +204,6 @@ def test_collision_halfspace_is_safe_up_to_linearisation(x64):
 
 def test_collision_halfspace_gradients(x64):
     """a is the gradient of the clearance at the nominal pose; c is linear in d0."""
-    rng = np.random.default_rng(3)
     obst = Box(center=jnp.array([0.0, 0.0, 0.7]), size=jnp.array([4.5, 1.9, 1.4]), yaw=jnp.array(0.3))
     pose = jnp.array([1.0, 5.0, 0.7])
     hs = jax.jit(lambda d0: collision.collision_halfspaces(pose[None], obst[None], VEHICLE, d0, EXACT))

@@ -564,7 +564,7 @@ def test_duplicate_slots_are_freed_and_side_by_side_cars_kept():
 
 
 def test_point_clearance_matches_shapely():
-    shapely = pytest.importorskip("shapely")
+    pytest.importorskip("shapely")
     from shapely.geometry import Point, Polygon
 
     from croa_jax.geometry import box_vertices

@@ -9,7 +9,7 @@ import scipy.stats
 import shapely
 
 from croa_jax import geometry, sampling, scenarios
-from croa_jax.types import Box, make_box
+from croa_jax.types import Box
 
 
 # ----------------------------------------------------------------------------- independent references
