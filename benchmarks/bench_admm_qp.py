@@ -323,7 +323,7 @@ def bench_croa_rate(B, variants, n_ref=64):
     """QPs/s of ``solve_qp_batch`` on B real CROA QPs (strategy "auto": one vmapped loop on a GPU) for each
     variant (``;``-separated ``k=v,...`` overrides of the planner's ADMMSettings; ``planner`` = none), with
     the accuracy (max |U − U*| against Clarabel) on the first ``n_ref`` QPs. The issue-9 GPU goal entry."""
-    from benchmarks.bench_planner import common_overrides
+    from benchmarks.bench_planner import override_admm
 
     qp, init, ws, cfg = croa_qps(B)
     H = cfg.horizon
@@ -333,8 +333,7 @@ def bench_croa_rate(B, variants, n_ref=64):
     except ImportError:
         u_ref = None
     for v in (x.strip() for x in variants.split(";") if x.strip()):
-        over = {} if v == "planner" else common_overrides(v)
-        st = dataclasses.replace(cfg.admm, **over)
+        st = cfg.admm if v == "planner" else override_admm(cfg.admm, v)
         f = jax.jit(lambda ini, *a, st=st: solve_qp_batch(*a, settings=st, init=ini, rho_row_scale=ws))
         t0 = time.perf_counter()
         jax.block_until_ready(f(init, *qp))
@@ -349,7 +348,8 @@ def bench_croa_rate(B, variants, n_ref=64):
         capped = st.max_iter < cfg.admm.max_iter
         emit(f"admm_qp/planner_croa/batched_warm_rate/B={B} [{v}]", B / t, "QPs/s", None, None,
              goal=None if capped else ">= 1e5 (H100)", met=None if capped else bool(B / t >= 1e5),
-             counts_for_goal=not capped, batch=B, batch_time_s=t, compile_s=compile_s,
+             counts_for_goal=not capped, sparse_row_nnz=st.for_backend().sparse_row_nnz,
+             inverse_refinement=st.for_backend().inverse_refinement, batch=B, batch_time_s=t, compile_s=compile_s,
              iterations_mean=float(np.mean(np.asarray(sol.iterations))),
              iterations_max=int(np.max(np.asarray(sol.iterations))),
              solved_fraction=float(np.mean(np.asarray(sol.status) == SOLVED)),

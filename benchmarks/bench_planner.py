@@ -50,6 +50,14 @@ def common_overrides(text: str) -> dict:
     return parse_overrides(text, "overrides", bare_strings=True)
 
 
+def override_admm(settings, text: str):
+    """``settings`` with the ``"k=v,..."`` ADMMSettings overrides of ``text`` on every backend (they replace the
+    planners' ``accelerator_overrides`` of the same fields; :func:`croa_jax.evaluation.override_admm_settings`)."""
+    from croa_jax.evaluation import override_admm_settings
+
+    return override_admm_settings(settings, text) if text.strip() else settings
+
+
 def _warm_state(name, sc, cfg, steps=6):
     pl = planner.get_planner(name)
     step = jax.jit(pl.step)
@@ -121,13 +129,15 @@ def main(argv=None):
         cli.configure_xla(["--host-devices", str(args.host_devices)])
     machine = common.machine_label()
     cfg = dataclasses.replace(planner.PlannerConfig(), **common_overrides(args.config))
-    admm = dataclasses.replace(cfg.admm, **common_overrides(args.admm))
+    admm = override_admm(cfg.admm, args.admm)
     if args.qp_batching:
-        admm = dataclasses.replace(admm, batching=args.qp_batching)
+        admm = override_admm(admm, f"batching={args.qp_batching}")
     if args.sparse_rows is not None:
-        admm = dataclasses.replace(admm, sparse_row_nnz=args.sparse_rows)
+        admm = override_admm(admm, f"sparse_row_nnz={args.sparse_rows}")
     cfg = dataclasses.replace(cfg, admm=admm)
-    variant = {"qp_batching": admm.batching, "sparse_row_nnz": admm.sparse_row_nnz, "admm_overrides": args.admm,
+    used = admm.for_backend()  # what the solves run with on this backend
+    variant = {"qp_batching": used.batching, "sparse_row_nnz": used.sparse_row_nnz,
+               "inverse_refinement": used.inverse_refinement, "admm_overrides": args.admm,
                "config_overrides": args.config}
     sc = scenarios.multilane_nominal()
     for name in [m for m in args.methods.split(",") if m]:

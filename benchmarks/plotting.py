@@ -22,6 +22,7 @@ matplotlib is imported lazily (Agg backend).
 from __future__ import annotations
 
 import re
+import textwrap
 from pathlib import Path
 
 _B_RE = re.compile(r"(?:^|[/_ (,])(?:B|batch|scenes)=(\d+)|_B(\d+)$")
@@ -122,9 +123,11 @@ def write_plots(entries: list, folder) -> list:
             continue
         fname, title, xlabel, ylabel = _META[key]
         fig, ax = plt.subplots(figsize=(7, 4.5))
-        for (mach, series), pts in sorted(data.items()):
+        colours = plt.get_cmap("tab20" if len(data) > 10 else "tab10")
+        for i, ((mach, series), pts) in enumerate(sorted(data.items())):
             xs, ys = zip(*pts)
-            ax.plot(xs, ys, "o-", label=f"{series} — {mach}" if key != "evaluation" else mach)
+            label = f"{series} — {mach}" if key != "evaluation" else mach
+            ax.plot(xs, ys, "o-", color=colours(i % colours.N), label=textwrap.fill(label, 110, subsequent_indent="    "))
         if key == "evaluation":
             ax.set_xscale("linear")
             ax.set_xticks(sorted({x for pts in data.values() for x, _ in pts} | {1, 2}))
@@ -139,10 +142,10 @@ def write_plots(entries: list, folder) -> list:
         ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel)
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-        fig.tight_layout()
+        # below the axes, so that long series names never cover the curves
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.0, -0.14), frameon=False)
         path = folder / fname
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=110, bbox_inches="tight")
         plt.close(fig)
         written.append(path)
     return written

@@ -106,6 +106,15 @@ def summarize_trace(trace_dir: str, top: int = 25) -> dict:
     return out
 
 
+def _stage_admm(settings, linear_solver: str | None, sparse_rows: int, admm: str):
+    """The planner's ADMM settings with a stage's options (on every backend, see ``bench_planner.override_admm``)."""
+    from benchmarks.bench_planner import override_admm
+
+    parts = [f"linear_solver={linear_solver}"] if linear_solver else []
+    parts += [f"sparse_row_nnz={sparse_rows}"] if sparse_rows else []
+    return override_admm(settings, ",".join(parts + ([admm] if admm else [])))
+
+
 def _planner_stage(batch: int, linear_solver: str | None = None, sparse_rows: int = 0, admm: str = ""):
     import dataclasses
 
@@ -115,14 +124,7 @@ def _planner_stage(batch: int, linear_solver: str | None = None, sparse_rows: in
     sc = scenarios.get_scenario("multilane")(jax.random.PRNGKey(0), batch)
     pl = P.get_planner("croa")
     cfg = P.PlannerConfig()
-    if linear_solver:
-        cfg = dataclasses.replace(cfg, admm=dataclasses.replace(cfg.admm, linear_solver=linear_solver))
-    if sparse_rows:
-        cfg = dataclasses.replace(cfg, admm=dataclasses.replace(cfg.admm, sparse_row_nnz=sparse_rows))
-    if admm:
-        from benchmarks.bench_planner import common_overrides
-
-        cfg = dataclasses.replace(cfg, admm=dataclasses.replace(cfg.admm, **common_overrides(admm)))
+    cfg = dataclasses.replace(cfg, admm=_stage_admm(cfg.admm, linear_solver, sparse_rows, admm))
     keys = jax.random.split(jax.random.PRNGKey(1), batch)
     state = jax.jit(jax.vmap(lambda s, k: pl.init(s, cfg, key=k)))(sc, keys)
     obs = jax.vmap(P.oracle_observation)(sc, sc.ego)
@@ -132,8 +134,6 @@ def _planner_stage(batch: int, linear_solver: str | None = None, sparse_rows: in
 
 def _qp_stage(batch: int, linear_solver: str | None = None, sparse_rows: int = 0, admm: str = ""):
     """B planner-sized QPs (the first CROA QP of B jittered multilane scenarios), solved cold, batched."""
-    import dataclasses
-
     from croa_jax import admm_qp
     from croa_jax import planner as P
     from croa_jax import scenarios
@@ -141,13 +141,7 @@ def _qp_stage(batch: int, linear_solver: str | None = None, sparse_rows: int = 0
     sc = scenarios.get_scenario("multilane")(jax.random.PRNGKey(0), batch)
     pl = P.get_planner("croa")
     cfg = P.PlannerConfig()
-    settings = cfg.admm if not linear_solver else dataclasses.replace(cfg.admm, linear_solver=linear_solver)
-    if sparse_rows:
-        settings = dataclasses.replace(settings, sparse_row_nnz=sparse_rows)
-    if admm:
-        from benchmarks.bench_planner import common_overrides
-
-        settings = dataclasses.replace(settings, **common_overrides(admm))
+    settings = _stage_admm(cfg.admm, linear_solver, sparse_rows, admm)
     keys = jax.random.split(jax.random.PRNGKey(1), batch)
     state = jax.jit(jax.vmap(lambda s, k: pl.init(s, cfg, key=k)))(sc, keys)
     obs = jax.vmap(P.oracle_observation)(sc, sc.ego)

@@ -183,6 +183,15 @@ class ADMMSettings:
             stable). ``False`` drops it: one n×n mat-vec per iteration
             instead of three (less memory traffic per batched iteration on a
             GPU), at the accuracy of the explicit inverse.
+        accelerator_overrides: ``(field, value)`` pairs (a dict is accepted
+            and stored as sorted pairs) that replace these settings' own
+            values when the default backend is not the CPU, resolved when the
+            solve is traced (:meth:`for_backend`, as ``batching="auto"``).
+            ``()`` (default): the same settings everywhere. The planners use
+            ``(("inverse_refinement", False), ("sparse_row_nnz", 6))``: on an
+            H100 their batched QPs run 1.9× faster that way at the same
+            iteration counts, and a 1,000-run closed loop gave the same
+            outcome (benchmarks/REPORT.md), while on the CPU neither helps.
     """
 
     eps_abs: float = 1e-5
@@ -208,8 +217,23 @@ class ADMMSettings:
     batching: str = "vmap"
     sparse_row_nnz: int = 0
     inverse_refinement: bool = True
+    accelerator_overrides: tuple = ()
 
     def __post_init__(self):
+        over = self.accelerator_overrides
+        if isinstance(over, dict):
+            over = tuple(sorted(over.items()))
+        try:
+            over = tuple((str(k), v) for k, v in over)
+        except (TypeError, ValueError):
+            raise ValueError(f"accelerator_overrides must be (field, value) pairs or a dict, got {over!r}") from None
+        object.__setattr__(self, "accelerator_overrides", over)
+        fields = {f.name for f in dataclasses.fields(self)} - {"accelerator_overrides"}
+        for k, _ in over:
+            if k not in fields:
+                raise ValueError(f"accelerator_overrides: {k!r} is not an ADMMSettings field")
+        if over:
+            dataclasses.replace(self, accelerator_overrides=(), **dict(over))  # validates the overridden values
         if self.batching not in ("vmap", "sequential", "auto"):
             raise ValueError(f"batching must be 'vmap', 'sequential' or 'auto', got {self.batching!r}")
         if self.linear_solver not in ("auto", "inverse", "cholesky"):
@@ -249,6 +273,12 @@ class ADMMSettings:
     def num_segments(self) -> int:
         """Number of segments of ``check_every`` iterations covering ``max_iter``."""
         return -(-int(self.max_iter) // int(self.check_every))
+
+    def for_backend(self) -> "ADMMSettings":
+        """These settings with ``accelerator_overrides`` applied when the default backend is not the CPU."""
+        if not self.accelerator_overrides or jax.default_backend() == "cpu":
+            return self
+        return dataclasses.replace(self, accelerator_overrides=(), **dict(self.accelerator_overrides))
 
     def batching_for_backend(self) -> str:
         """``"vmap"`` or ``"sequential"`` (``"auto"`` resolved for the default backend)."""
@@ -1079,6 +1109,7 @@ def solve_qp(
     settings = ADMMSettings() if settings is None else settings
     if not isinstance(settings, ADMMSettings):
         raise ValueError(f"settings must be an ADMMSettings, got {type(settings).__name__}")
+    settings = settings.for_backend()
     validate_qp(P, q, A, l, u)
     _validate_sparsity(A, settings)
     P, q, A, l, u, dtype = _prepare(P, q, A, l, u, init)

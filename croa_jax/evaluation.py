@@ -1859,18 +1859,17 @@ def override_admm_settings(settings, text: str):
     """The planners' ``settings`` with the ``"k=v,k2=v2"`` overrides of ``text`` applied (``--admm``).
 
     Values are Python literals, or bare strings for the string fields
-    (``batching=vmap``). ``sparse_row_nnz`` must be 0 (dense products) or at
-    least :data:`croa_jax.mpc.MAX_ROW_NNZ`: the planners' ``A`` is traced, so a
-    smaller value would not be caught by the solver's own check and would drop
-    non-zeros silently.
+    (``batching=vmap``). The overrides apply on every backend: they replace
+    the planners' ``accelerator_overrides`` where they set the same field
+    (``accelerator_overrides=()`` turns the accelerator settings off). The
+    :class:`~croa_jax.planner.PlannerConfig` built from the result checks
+    ``sparse_row_nnz`` against the MPC QP's row bound.
 
     Raises:
-        ValueError: a malformed item, an unknown field, a ``sparse_row_nnz``
-            below the planner QP's row bound, or a value that
+        ValueError: a malformed item, an unknown field, a flag that is not
+            ``True``/``False``, or a value that
             :class:`~croa_jax.admm_qp.ADMMSettings` rejects.
     """
-    from croa_jax import mpc
-
     fields = {f.name for f in dataclasses.fields(settings)}
     over = parse_overrides(text, "--admm", bare_strings=True)
     for key, val in over.items():
@@ -1878,10 +1877,9 @@ def override_admm_settings(settings, text: str):
             raise ValueError(f"--admm: {key!r} is not an ADMMSettings field ({', '.join(sorted(fields))})")
         if isinstance(getattr(settings, key), bool) and not isinstance(val, bool):
             raise ValueError(f"--admm: {key} takes True or False, got {val!r}")
-    nnz = over.get("sparse_row_nnz", 0)
-    if isinstance(nnz, int) and 0 < nnz < mpc.MAX_ROW_NNZ:
-        raise ValueError(f"--admm: sparse_row_nnz={nnz} is below the planner QP's row bound "
-                         f"{mpc.MAX_ROW_NNZ} (croa_jax.mpc.MAX_ROW_NNZ); use 0 or ≥ {mpc.MAX_ROW_NNZ}")
+    if "accelerator_overrides" not in over:
+        kept = tuple((k, v) for k, v in settings.accelerator_overrides if k not in over)
+        over["accelerator_overrides"] = kept
     try:
         return dataclasses.replace(settings, **over)
     except (TypeError, ValueError) as exc:
@@ -1916,7 +1914,11 @@ def config_from_args(args) -> EvaluationConfig:
         planner_cfg = override_planner_config(planner_cfg, overrides)
     admm_over = getattr(args, "admm", None)
     if admm_over:
-        planner_cfg = dataclasses.replace(planner_cfg, admm=override_admm_settings(planner_cfg.admm, admm_over))
+        admm = override_admm_settings(planner_cfg.admm, admm_over)
+        try:
+            planner_cfg = dataclasses.replace(planner_cfg, admm=admm)
+        except ValueError as exc:
+            raise ValueError(f"--admm: {exc}") from exc
     max_iter = getattr(args, "qp_max_iter", None)
     if max_iter is not None:
         if admm_over and "max_iter" in parse_overrides(admm_over, "--admm", bare_strings=True):

@@ -237,7 +237,13 @@ class PlannerConfig:
             with its own early exit; 64 scenario-steps 1.70 s → 0.37 s on the
             2-core CPU) and as one batched loop on accelerators
             (:attr:`croa_jax.admm_qp.ADMMSettings.batching`); the result of
-            each scenario is the same either way.
+            each scenario is the same either way. ``accelerator_overrides``:
+            off the CPU, row-compressed products of A (``sparse_row_nnz =
+            mpc.MAX_ROW_NNZ``) and no refinement step of the explicit-inverse
+            solve: 1.9× the batched steps on an H100 (12.7k → 24.3k
+            scenario-steps/s at B = 4,096), the same closed loop over 1,000
+            detector runs (occlusion 64.8 % vs 64.7 %, 121 stuck runs each);
+            ``accelerator_overrides=()`` gives the dense products there.
         ref_speed: reference speed of the straight-line waypoints (m/s).
         initial_speed: speed of the ego at t = 0 (the first u_{-1}).
         standoff: the waypoints stop this far (m) from the target mean.
@@ -282,7 +288,8 @@ class PlannerConfig:
     occlusion_steps: tuple = (5, 10)
     outer_iterations: int = 1
     admm: admm_qp.ADMMSettings = admm_qp.ADMMSettings(
-        eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5, batching="auto"
+        eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5, batching="auto",
+        accelerator_overrides=(("inverse_refinement", False), ("sparse_row_nnz", mpc.MAX_ROW_NNZ)),
     )
     ref_speed: float = 4.5
     initial_speed: float = 4.5
@@ -329,6 +336,12 @@ class PlannerConfig:
             raise ValueError(f"occlusion_steps must be distinct ints in [1, horizon], got {self.occlusion_steps}")
         if not self.vehicle.v_min <= self.initial_speed <= self.vehicle.v_max:
             raise ValueError(f"initial_speed {self.initial_speed} outside [v_min, v_max]")
+        # the planners' A is traced, so admm_qp cannot check the row bound itself: a smaller k would drop
+        # non-zeros silently
+        for k in (self.admm.sparse_row_nnz, dict(self.admm.accelerator_overrides).get("sparse_row_nnz", 0)):
+            if 0 < k < mpc.MAX_ROW_NNZ:
+                raise ValueError(f"admm sparse_row_nnz = {k} is below the MPC QP's row bound "
+                                 f"mpc.MAX_ROW_NNZ = {mpc.MAX_ROW_NNZ}; use 0 (dense) or ≥ {mpc.MAX_ROW_NNZ}")
 
 
 @struct.dataclass

@@ -453,6 +453,31 @@ def test_sparse_rows_match_dense_and_reference(x64):
         ADMMSettings(sparse_row_nnz=-1)
 
 
+def test_accelerator_overrides_apply_off_the_cpu_only(monkeypatch):
+    """ADMMSettings.accelerator_overrides replace fields when the default backend is not the CPU
+    (resolved at trace time): on the CPU a solve is unchanged; with the backend reported as "gpu" the
+    overridden iteration cap is what the solve runs with (and the result equals the explicit settings)."""
+    rng = np.random.default_rng(8)
+    P, q, A, l, u = (jnp.asarray(a) for a in random_qp(rng, 10, 16, inf_frac=0.1))
+    tight = ADMMSettings(eps_abs=1e-5, eps_rel=1e-5, polish=False)
+    over = dataclasses.replace(tight, accelerator_overrides={"max_iter": 25, "inverse_refinement": False})
+    assert over.accelerator_overrides == (("inverse_refinement", False), ("max_iter", 25))
+    assert over.for_backend() is over  # this machine's backend is the CPU
+    cpu = jax.jit(lambda *a: solve_qp(*a, settings=over))(P, q, A, l, u)
+    assert int(cpu.status) == admm_qp.SOLVED and int(cpu.iterations) > 25
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    resolved = over.for_backend()
+    assert resolved == dataclasses.replace(tight, max_iter=25, inverse_refinement=False)
+    gpu = jax.jit(lambda *a: solve_qp(*a, settings=over))(P, q, A, l, u)
+    ref = jax.jit(lambda *a: solve_qp(*a, settings=resolved))(P, q, A, l, u)
+    chex.assert_shape(gpu.x, (10,))
+    assert int(gpu.status) == admm_qp.MAX_ITER and int(gpu.iterations) == 25
+    np.testing.assert_array_equal(np.asarray(gpu.x), np.asarray(ref.x))
+    for bad, msg in (({"nope": 1}, "not an ADMMSettings field"), ({"alpha": 2.5}, "alpha"), (3, "pairs")):
+        with pytest.raises(ValueError, match=msg):
+            ADMMSettings(accelerator_overrides=bad)
+
+
 def test_float32_follows_inputs_and_warm_start():
     rng = np.random.default_rng(5)
     P, q, A, l, u = random_qp(rng, 12, 20, inf_frac=0.1)

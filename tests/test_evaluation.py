@@ -3,7 +3,6 @@
 import argparse
 import dataclasses
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -259,12 +258,20 @@ def test_cli_planner_levers_reach_the_config():
             evaluation.config_from_args(parser.parse_args(["--planner-config", bad]))
     # --admm: ADMMSettings overrides of the planners' QPs, recorded in results.json's config
     cfg = evaluation.config_from_args(parser.parse_args(["--admm", "sparse_row_nnz=6,inverse_refinement=False"]))
-    want = dataclasses.replace(PlannerConfig().admm, sparse_row_nnz=6, inverse_refinement=False)
+    # (both fields set on every backend, so the planners' accelerator overrides of them are dropped)
+    want = dataclasses.replace(PlannerConfig().admm, sparse_row_nnz=6, inverse_refinement=False,
+                               accelerator_overrides=())
     assert cfg.planner == dataclasses.replace(PlannerConfig(), admm=want)
     assert cfg.to_dict()["planner"]["admm"]["sparse_row_nnz"] == 6
+    cfg = evaluation.config_from_args(parser.parse_args(["--admm", "inverse_refinement=True"]))
+    assert cfg.planner.admm.accelerator_overrides == (("sparse_row_nnz", 6),)
+    cfg = evaluation.config_from_args(parser.parse_args(["--admm", "accelerator_overrides=()"]))
+    assert cfg.planner.admm == dataclasses.replace(PlannerConfig().admm, accelerator_overrides=())
     cfg = evaluation.config_from_args(parser.parse_args(["--admm", "batching=vmap", "--qp-max-iter", "100"]))
     assert (cfg.planner.admm.batching, cfg.planner.admm.max_iter) == ("vmap", 100)
-    for bad, msg in (("nope=1", "not an ADMMSettings field"), ("sparse_row_nnz=5", "row bound 6"),
+    for bad, msg in (("nope=1", "not an ADMMSettings field"), ("sparse_row_nnz=5", "row bound"),
+                     ("accelerator_overrides={'sparse_row_nnz': 2}", "row bound"),
+                     ("accelerator_overrides={'nope': 2}", "not an ADMMSettings field"),
                      ("inverse_refinement=0", "True or False"), ("alpha=2.5", "alpha must lie"),
                      ("batching=fast", "batching must be")):
         with pytest.raises(ValueError, match=msg):

@@ -28,6 +28,12 @@ def test_registry_and_config_validation():
         PlannerConfig(rho=0.0)
     with pytest.raises(ValueError, match="occlusion_steps"):
         PlannerConfig(occlusion_steps=(11,))
+    # a row-compressed A below the MPC rows' bound would drop non-zeros of the traced A silently
+    admm = PlannerConfig().admm
+    for bad in (dataclasses.replace(admm, sparse_row_nnz=3),
+                dataclasses.replace(admm, accelerator_overrides={"sparse_row_nnz": 5})):
+        with pytest.raises(ValueError, match="MAX_ROW_NNZ"):
+            PlannerConfig(admm=bad)
     with pytest.raises(ValueError, match="rho"):
         planner.get_planner("croa").init(scenarios.multilane_nominal(), CFG, key=jax.random.PRNGKey(0), rho=-1.0)
 
