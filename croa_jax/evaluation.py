@@ -1755,9 +1755,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ADMM iteration cap of the planners' QPs (default: the planner's, 400; lower is faster "
                              "batched on a GPU and less accurate, figures in benchmarks/REPORT.md)")
     parser.add_argument("--admm", default=None, metavar="K=V[,K=V]",
-                        help="ADMMSettings overrides of the planners' QPs, e.g. "
-                             "'sparse_row_nnz=6,inverse_refinement=False' (about 2x faster batched on a GPU at the "
-                             "same iterations; figures in benchmarks/REPORT.md; see croa_jax.admm_qp.ADMMSettings)")
+                        help="ADMMSettings overrides of the planners' QPs on every backend, e.g. 'eps_rel=1e-4'. "
+                             "Off the CPU the planners default to sparse_row_nnz=6,inverse_refinement=False (1.9x "
+                             "faster batched on an H100); 'accelerator_overrides=()' turns that off. See "
+                             "croa_jax.admm_qp.ADMMSettings")
     parser.add_argument("--dead-end-penalty", type=float, default=None,
                         help="cost of a dead-end expansion point (default: the planner's, 10; 0 turns the "
                              "look-ahead off, as in the paper)")
