@@ -1837,7 +1837,8 @@ def override_planner_config(config, text: str):
 
     Values are Python literals (numbers, booleans, tuples such as ``(5, 10)``;
     :func:`parse_overrides`). The nested settings (``admm``, ``collision``,
-    ``vehicle``) are not overridable here.
+    ``vehicle``) are not overridable here; ``admm`` is, with ``--admm``
+    (:func:`override_admm_settings`).
 
     Raises:
         ValueError: a malformed item, an unknown or nested field, a value that is
@@ -1847,6 +1848,8 @@ def override_planner_config(config, text: str):
     nested = {"admm", "collision", "vehicle"}
     over = parse_overrides(text, "--planner-config")
     for key in over:
+        if key == "admm":
+            raise ValueError("--planner-config: the QP solver's settings are set with --admm K=V[,K=V]")
         if key not in fields or key in nested:
             allowed = ", ".join(sorted(fields - nested))
             raise ValueError(f"--planner-config: {key!r} is not an overridable PlannerConfig field ({allowed})")

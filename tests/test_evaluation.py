@@ -252,7 +252,7 @@ def test_cli_planner_levers_reach_the_config():
     assert got == {"batching": "vmap", "max_iter": 100, "steps": (5, 10)}
     with pytest.raises(ValueError, match="--admm: batching='vmap' is not a Python literal"):
         evaluation.parse_overrides("batching=vmap", "--admm")
-    for bad, msg in (("heading_max", "k=v"), ("nope=1", "not an overridable"), ("admm=1", "not an overridable"),
+    for bad, msg in (("heading_max", "k=v"), ("nope=1", "not an overridable"), ("admm=1", "set with --admm"), ("vehicle=1", "not an overridable"),
                      ("heading_max=abc", "not a Python literal"), ("heading_max=-1", "heading_max must be positive")):
         with pytest.raises(ValueError, match=msg):
             evaluation.config_from_args(parser.parse_args(["--planner-config", bad]))
