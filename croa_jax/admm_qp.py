@@ -183,8 +183,8 @@ class ADMMSettings:
             stable). ``False`` drops it: one n×n mat-vec per iteration
             instead of three (less memory traffic per batched iteration on a
             GPU), at the accuracy of the explicit inverse.
-        accelerator_overrides: ``(field, value)`` pairs (a dict is accepted
-            and stored as sorted pairs) that replace these settings' own
+        accelerator_overrides: ``(field, value)`` pairs or a dict (stored
+            as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the
             solve is traced (:meth:`for_backend`, as ``batching="auto"``).
             ``()`` (default): the same settings everywhere. The planners use
@@ -222,16 +222,18 @@ class ADMMSettings:
     def __post_init__(self):
         over = self.accelerator_overrides
         if isinstance(over, dict):
-            over = tuple(sorted(over.items()))
+            over = over.items()
         try:
-            over = tuple((str(k), v) for k, v in over)
+            over = tuple(sorted(((str(k), v) for k, v in over), key=lambda kv: kv[0]))
         except (TypeError, ValueError):
             raise ValueError(f"accelerator_overrides must be (field, value) pairs or a dict, got {over!r}") from None
-        object.__setattr__(self, "accelerator_overrides", over)
+        object.__setattr__(self, "accelerator_overrides", over)  # sorted pairs: one hash per content
         fields = {f.name for f in dataclasses.fields(self)} - {"accelerator_overrides"}
-        for k, _ in over:
+        for i, (k, _) in enumerate(over):
             if k not in fields:
                 raise ValueError(f"accelerator_overrides: {k!r} is not an ADMMSettings field")
+            if i and over[i - 1][0] == k:
+                raise ValueError(f"accelerator_overrides: {k!r} is given twice")
         if over:
             dataclasses.replace(self, accelerator_overrides=(), **dict(over))  # validates the overridden values
         if self.batching not in ("vmap", "sequential", "auto"):

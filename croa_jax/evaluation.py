@@ -1929,7 +1929,8 @@ def config_from_args(args) -> EvaluationConfig:
             raise ValueError("give the ADMM iteration cap once: --qp-max-iter or --admm max_iter=...")
         if max_iter <= 0:
             raise ValueError(f"--qp-max-iter must be a positive integer, got {max_iter}")
-        planner_cfg = dataclasses.replace(planner_cfg, admm=dataclasses.replace(planner_cfg.admm, max_iter=int(max_iter)))
+        # on every backend, like --admm max_iter=...
+        planner_cfg = dataclasses.replace(planner_cfg, admm=override_admm_settings(planner_cfg.admm, f"max_iter={int(max_iter)}"))
     penalty = getattr(args, "dead_end_penalty", None)
     if penalty is not None:
         if not (math.isfinite(penalty) and penalty >= 0):

@@ -473,7 +473,10 @@ def test_accelerator_overrides_apply_off_the_cpu_only(monkeypatch):
     chex.assert_shape(gpu.x, (10,))
     assert int(gpu.status) == admm_qp.MAX_ITER and int(gpu.iterations) == 25
     np.testing.assert_array_equal(np.asarray(gpu.x), np.asarray(ref.x))
-    for bad, msg in (({"nope": 1}, "not an ADMMSettings field"), ({"alpha": 2.5}, "alpha"), (3, "pairs")):
+    assert ADMMSettings(accelerator_overrides=(("max_iter", 25), ("inverse_refinement", False))) == over.__class__(
+        accelerator_overrides={"inverse_refinement": False, "max_iter": 25})  # stored sorted: one hash per content
+    for bad, msg in (({"nope": 1}, "not an ADMMSettings field"), ({"alpha": 2.5}, "alpha"), (3, "pairs"),
+                     ((("max_iter", 5), ("max_iter", 6)), "twice")):
         with pytest.raises(ValueError, match=msg):
             ADMMSettings(accelerator_overrides=bad)
 
