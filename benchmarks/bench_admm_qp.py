@@ -345,7 +345,7 @@ def bench_croa_rate(B, variants, n_ref=64):
             err = (float(np.median(e)), float(np.percentile(e, 90)))
         # the goal is for QPs solved as the planner solves them: a variant with a lower iteration cap
         # stops most QPs early (solved_fraction), so its rate does not count towards it
-        capped = st.max_iter < cfg.admm.max_iter
+        capped = st.for_backend().max_iter < cfg.admm.for_backend().max_iter
         emit(f"admm_qp/planner_croa/batched_warm_rate/B={B} [{v}]", B / t, "QPs/s", None, None,
              goal=None if capped else ">= 1e5 (H100)", met=None if capped else bool(B / t >= 1e5),
              counts_for_goal=not capped, sparse_row_nnz=st.for_backend().sparse_row_nnz,

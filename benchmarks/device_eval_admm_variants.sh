@@ -3,12 +3,13 @@
 # and with `--admm` variants on the same card, same scenarios and seed, to see whether a faster variant
 # changes the closed-loop outcome. Needs the wheels of benchmarks/fetch_device_wheels.sh (carry ".whl").
 #   RUNS=1000 METHODS=croa,rda bash benchmarks/device_eval_admm_variants.sh
-#   VARIANTS  space-separated name:admm_overrides ("base:" = the defaults; default: base and
-#             sparse rows without refinement)
+#   VARIANTS  space-separated name:admm_overrides ("base:" = the defaults; default: base and the
+#             iteration cap 250, the open lead of session 13; session 13 ran
+#             "base: sp6_noref:sparse_row_nnz=6,inverse_refinement=False" before that pair became the GPU default)
 # Output ($OUT): log.txt, <name>.results.json (results.json of each run; frames.csv is dropped: too big).
 set -u
 source benchmarks/device_setup.sh
-for v in ${VARIANTS:-base: sp6_noref:sparse_row_nnz=6,inverse_refinement=False}; do
+for v in ${VARIANTS:-base: it250:max_iter=250}; do
   name=${v%%:*}; over=${v#*:}
   args=(--runs "${RUNS:-1000}" --max-batch "${RUNS:-1000}" --methods "${METHODS:-croa,rda}" --seed 0
         --out "/tmp/ev_$name" --no-plots --no-progress)
