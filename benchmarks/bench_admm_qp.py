@@ -323,7 +323,7 @@ def bench_croa_rate(B, variants, n_ref=64):
     """QPs/s of ``solve_qp_batch`` on B real CROA QPs (strategy "auto": one vmapped loop on a GPU) for each
     variant (``;``-separated ``k=v,...`` overrides of the planner's ADMMSettings; ``planner`` = none), with
     the accuracy (max |U − U*| against Clarabel) on the first ``n_ref`` QPs. The issue-9 GPU goal entry."""
-    from benchmarks.bench_planner import override_admm
+    from croa_jax.evaluation import override_admm_settings
 
     qp, init, ws, cfg = croa_qps(B)
     H = cfg.horizon
@@ -333,7 +333,7 @@ def bench_croa_rate(B, variants, n_ref=64):
     except ImportError:
         u_ref = None
     for v in (x.strip() for x in variants.split(";") if x.strip()):
-        st = cfg.admm if v == "planner" else override_admm(cfg.admm, v)
+        st = cfg.admm if v == "planner" else override_admm_settings(cfg.admm, v)
         f = jax.jit(lambda ini, *a, st=st: solve_qp_batch(*a, settings=st, init=ini, rho_row_scale=ws))
         t0 = time.perf_counter()
         jax.block_until_ready(f(init, *qp))

@@ -41,6 +41,7 @@ import numpy as np  # noqa: E402
 
 from benchmarks import common  # noqa: E402
 from croa_jax import kinematics, mpc, planner, scenarios, sharding  # noqa: E402
+from croa_jax.evaluation import override_admm_settings  # noqa: E402
 
 
 def common_overrides(text: str) -> dict:
@@ -48,14 +49,6 @@ def common_overrides(text: str) -> dict:
     from croa_jax.evaluation import parse_overrides
 
     return parse_overrides(text, "overrides", bare_strings=True)
-
-
-def override_admm(settings, text: str):
-    """``settings`` with the ``"k=v,..."`` ADMMSettings overrides of ``text`` on every backend (they replace the
-    planners' ``accelerator_overrides`` of the same fields; :func:`croa_jax.evaluation.override_admm_settings`)."""
-    from croa_jax.evaluation import override_admm_settings
-
-    return override_admm_settings(settings, text) if text.strip() else settings
 
 
 def _warm_state(name, sc, cfg, steps=6):
@@ -129,11 +122,11 @@ def main(argv=None):
         cli.configure_xla(["--host-devices", str(args.host_devices)])
     machine = common.machine_label()
     cfg = dataclasses.replace(planner.PlannerConfig(), **common_overrides(args.config))
-    admm = override_admm(cfg.admm, args.admm)
+    admm = override_admm_settings(cfg.admm, args.admm)
     if args.qp_batching:
-        admm = override_admm(admm, f"batching={args.qp_batching}")
+        admm = override_admm_settings(admm, f"batching={args.qp_batching}")
     if args.sparse_rows is not None:
-        admm = override_admm(admm, f"sparse_row_nnz={args.sparse_rows}")
+        admm = override_admm_settings(admm, f"sparse_row_nnz={args.sparse_rows}")
     cfg = dataclasses.replace(cfg, admm=admm)
     used = admm.for_backend()  # what the solves run with on this backend
     variant = {"qp_batching": used.batching, "sparse_row_nnz": used.sparse_row_nnz,

@@ -107,12 +107,12 @@ def summarize_trace(trace_dir: str, top: int = 25) -> dict:
 
 
 def _stage_admm(settings, linear_solver: str | None, sparse_rows: int, admm: str):
-    """The planner's ADMM settings with a stage's options (on every backend, see ``bench_planner.override_admm``)."""
-    from benchmarks.bench_planner import override_admm
+    """The planner's ADMM settings with a stage's options (on every backend: ``evaluation.override_admm_settings``)."""
+    from croa_jax.evaluation import override_admm_settings
 
     parts = [f"linear_solver={linear_solver}"] if linear_solver else []
     parts += [f"sparse_row_nnz={sparse_rows}"] if sparse_rows else []
-    return override_admm(settings, ",".join(parts + ([admm] if admm else [])))
+    return override_admm_settings(settings, ",".join(parts + ([admm] if admm else [])))
 
 
 def _planner_stage(batch: int, linear_solver: str | None = None, sparse_rows: int = 0, admm: str = ""):
