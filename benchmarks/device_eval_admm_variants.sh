@@ -6,7 +6,9 @@
 #   VARIANTS  space-separated name:admm_overrides ("base:" = the defaults; default: base and the
 #             iteration cap 250, the open lead of session 13; session 13 ran
 #             "base: sp6_noref:sparse_row_nnz=6,inverse_refinement=False" before that pair became the GPU default)
-# Output ($OUT): log.txt, <name>.results.json (results.json of each run; frames.csv is dropped: too big).
+# Output ($OUT): log.txt, <name>.results.json (results.json of each run) and <name>.per_run.csv (per method
+# and run: frames, detectable, occluded, collision_risk counts, for paired comparisons; frames.csv itself
+# is dropped: too big to bring back).
 set -u
 source benchmarks/device_setup.sh
 for v in ${VARIANTS:-base: it250:max_iter=250}; do
@@ -17,4 +19,5 @@ for v in ${VARIANTS:-base: it250:max_iter=250}; do
   python3 -m croa_jax.cli evaluate "${args[@]}" > "$OUT/$name.stdout" 2>&1
   echo "evaluate $name rc=$? $(( $(date +%s) - t0 ))s" >> "$L"
   cp "/tmp/ev_$name/results.json" "$OUT/$name.results.json" 2>> "$L"
+  python3 benchmarks/per_run_summary.py "/tmp/ev_$name/frames.csv" "$OUT/$name.per_run.csv" 2>> "$L"
 done
