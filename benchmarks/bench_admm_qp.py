@@ -323,10 +323,15 @@ def bench_croa_rate(B, variants, n_ref=64):
     """QPs/s of ``solve_qp_batch`` on B real CROA QPs (strategy "auto": one vmapped loop on a GPU) for each
     variant (``;``-separated ``k=v,...`` overrides of the planner's ADMMSettings; ``planner`` = none), with
     the accuracy (max |U − U*| against Clarabel) on the first ``n_ref`` QPs. The issue-9 GPU goal entry."""
+    from croa_jax import mpc
     from croa_jax.evaluation import override_admm_settings
 
     qp, init, ws, cfg = croa_qps(B)
     H = cfg.horizon
+    # the QP's diagonal tail (collision slacks and ω), used by variants with tail_elimination=True as the
+    # planner uses it (CROA's tail does not depend on the obstacle count)
+    tail = mpc.num_tail_variables("croa", H, cfg.num_samples, 0, len(cfg.occlusion_steps))
+    assert tail == qp.q.shape[-1] - 5 * H
     qps = [tuple(np.asarray(a[i], np.float64) for a in qp) for i in range(min(n_ref, B))]
     try:
         u_ref = np.stack([clarabel_x(*p)[3 * H : 5 * H] for p in qps])
@@ -334,7 +339,7 @@ def bench_croa_rate(B, variants, n_ref=64):
         u_ref = None
     for v in (x.strip() for x in variants.split(";") if x.strip()):
         st = cfg.admm if v == "planner" else override_admm_settings(cfg.admm, v)
-        f = jax.jit(lambda ini, *a, st=st: solve_qp_batch(*a, settings=st, init=ini, rho_row_scale=ws))
+        f = jax.jit(lambda ini, *a, st=st: solve_qp_batch(*a, settings=st, init=ini, rho_row_scale=ws, num_tail=tail))
         t0 = time.perf_counter()
         jax.block_until_ready(f(init, *qp))
         compile_s = time.perf_counter() - t0

@@ -183,6 +183,25 @@ class ADMMSettings:
             stable). ``False`` drops it: one n×n mat-vec per iteration
             instead of three (less memory traffic per batched iteration on a
             GPU), at the accuracy of the explicit inverse.
+        tail_elimination: with the explicit inverse, solve the iteration's
+            linear system by eliminating the problem's *diagonal tail* (the
+            last ``num_tail`` variables of :func:`solve_qp`, e.g. slacks):
+            when ``P``'s tail block is diagonal and no row of ``A`` holds two
+            tail variables, the tail block of ``K = P̂ + σI + ρ ÂᵀWÂ`` is
+            diagonal, and ``K x = r`` reduces to the Schur complement
+            ``S = K_hh − K_ht diag(K_tt)⁻¹ K_th`` of the head. The iteration
+            then reads ``S⁻¹`` ((n − t)², the planner's CROA QP: 50² instead
+            of 92²) and the coupling ``K_th`` instead of ``K⁻¹``. Exact (the
+            same linear system); only the memory traffic of a batched
+            iteration changes. ``False`` (default) or ``num_tail = 0``: the
+            full ``K⁻¹``.
+        tail_coupling_nnz: with ``tail_elimination``: ``0`` (default) keeps
+            the coupling ``K_th`` dense ((t, n − t)); ``k > 0`` stores, per
+            tail variable, its ``k`` largest couplings and their head indices
+            (taken at each factorisation). Exact only if no tail variable
+            couples to more than ``k`` head variables (through ``P`` or a
+            shared row of ``A``): checked for a concrete QP, guaranteed by the
+            caller for a traced one (the planners: 3, ``mpc.MAX_TAIL_COUPLING``).
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the
@@ -217,6 +236,8 @@ class ADMMSettings:
     batching: str = "vmap"
     sparse_row_nnz: int = 0
     inverse_refinement: bool = True
+    tail_elimination: bool = False
+    tail_coupling_nnz: int = 0
     accelerator_overrides: tuple = ()
 
     def __post_init__(self):
@@ -270,6 +291,12 @@ class ADMMSettings:
             raise ValueError(f"sparse_row_nnz must be an integer ≥ 0, got {self.sparse_row_nnz}")
         if self.differentiation not in ("implicit", "unroll"):
             raise ValueError(f"differentiation must be 'implicit' or 'unroll', got {self.differentiation!r}")
+        if not isinstance(self.tail_elimination, (bool, np.bool_)):
+            raise ValueError(f"tail_elimination must be a bool, got {self.tail_elimination!r}")
+        if self.tail_elimination and self.linear_solver == "cholesky":
+            raise ValueError("tail_elimination needs linear_solver 'inverse' or 'auto' (it inverts the Schur complement)")
+        if int(self.tail_coupling_nnz) != self.tail_coupling_nnz or self.tail_coupling_nnz < 0:
+            raise ValueError(f"tail_coupling_nnz must be an integer ≥ 0, got {self.tail_coupling_nnz}")
 
     @property
     def num_segments(self) -> int:
@@ -370,6 +397,23 @@ class _Scaled(NamedTuple):
     ell_cols: Optional[jax.Array] = None  # (m, k) int32 their column indices
 
 
+class _Factor(NamedTuple):
+    """Factor of the iteration's matrix ``K = P̂ + σI + ρ ÂᵀWÂ``."""
+
+    F: jax.Array  # (n, n) Cholesky factor L, or K⁻¹
+    K: jax.Array  # (n, n)
+
+
+class _TailFactor(NamedTuple):
+    """``K`` with its diagonal tail eliminated (``ADMMSettings.tail_elimination``); h = n − t head variables."""
+
+    S_inv: jax.Array  # (h, h) inverse of the Schur complement K_hh − K_ht diag(d)⁻¹ K_th
+    coupling: jax.Array  # (t, h) K_th dense, or (t, k) its k largest entries per tail variable
+    cols: Optional[jax.Array]  # None (dense coupling), or (t, k) int32 head indices of those entries
+    d: jax.Array  # (t,) diagonal of K_tt
+    K: jax.Array  # (n, n)
+
+
 class _State(NamedTuple):
     """ADMM state of one problem (scaled variables)."""
 
@@ -382,7 +426,7 @@ class _State(NamedTuple):
     dy: jax.Array  # (m,) last δy (unscaled)
     prim_res: jax.Array  # () unscaled primal residual
     dual_res: jax.Array  # () unscaled dual residual
-    F: jax.Array  # (2, n, n) [factor of K (Cholesky L or K⁻¹), K] made with ρ = F_rho
+    F: "_Factor | _TailFactor"  # factor of K made with ρ = F_rho
     F_rho: jax.Array  # () ρ of the current factor (NaN: none yet)
 
 
@@ -446,6 +490,39 @@ def _validate_sparsity(A, settings: ADMMSettings) -> None:
     nnz = np.count_nonzero(np.asarray(A), axis=-1)
     if nnz.size and nnz.max() > k:
         raise ValueError(f"A has a row with {int(nnz.max())} non-zeros, more than sparse_row_nnz = {k}")
+
+
+def _validate_tail(P, A, settings: ADMMSettings, num_tail) -> int:
+    """The number of tail variables to eliminate (0 unless ``settings.tail_elimination``).
+
+    ``ValueError`` if ``num_tail`` is not an integer in [0, n) or, with
+    ``tail_elimination`` on a concrete QP, if ``P``'s tail block is not
+    diagonal, a row of ``A`` holds two tail variables, or (``tail_coupling_nnz``
+    = k > 0) a tail variable couples to more than k head variables.
+    """
+    n = int(np.shape(P)[-1])
+    if isinstance(num_tail, bool) or int(num_tail) != num_tail or not 0 <= num_tail < max(n, 1):
+        raise ValueError(f"num_tail must be an integer in [0, n) = [0, {n}), got {num_tail!r}")
+    t = int(num_tail)
+    if not settings.tail_elimination or t == 0:
+        return 0
+    if _is_traced(P, A):
+        return t
+    h = n - t
+    P, A = np.asarray(P), np.asarray(A)
+    P_tt = P[..., h:, h:]
+    if np.any(P_tt * (1 - np.eye(t)) != 0):
+        raise ValueError("num_tail: P's tail block is not diagonal")
+    if A.shape[-2] and np.count_nonzero(A[..., h:], axis=-1).max() > 1:
+        raise ValueError("num_tail: a row of A holds two tail variables")
+    k = int(settings.tail_coupling_nnz)
+    if k:
+        absA = np.abs(A)
+        coupling = np.abs(P[..., h:, :h]) + np.swapaxes(absA[..., h:], -1, -2) @ absA[..., :h]  # (..., t, h)
+        worst = int(np.count_nonzero(coupling, axis=-1).max())
+        if worst > k:
+            raise ValueError(f"a tail variable couples to {worst} head variables, more than tail_coupling_nnz = {k}")
+    return t
 
 
 def _validate_rho_row_scale(rho_row_scale, shape) -> None:
@@ -618,16 +695,53 @@ def _spd_inverse(K):
     return _cho_solve(L, jnp.eye(K.shape[0], dtype=K.dtype))
 
 
-def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse"):
-    """(2, n, n): [factor of K = P̂ + σI + ρ M (Cholesky L, or K⁻¹), K]."""
+def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse", tail=0, tail_nnz=0):
+    """Factor of ``K = P̂ + σI + ρ M``: a :class:`_Factor` (Cholesky L, or K⁻¹), or with ``tail`` > 0
+    (static; the inverse only) a :class:`_TailFactor` (``tail_nnz``: see ``ADMMSettings.tail_coupling_nnz``)."""
     n = sc.q.shape[0]
     K = sc.P + sigma * jnp.eye(n, dtype=sc.q.dtype) + rho * sc.M
+    if tail > 0:
+        h = n - tail
+        d = jnp.diagonal(K)[h:]
+        K_th = K[h:, :h]
+        S_inv = _spd_inverse(K[:h, :h] - K_th.T @ (K_th / d[:, None]))
+        if tail_nnz > 0:
+            _, cols = lax.top_k(jnp.abs(K_th), min(int(tail_nnz), h))
+            return _TailFactor(S_inv, jnp.take_along_axis(K_th, cols, axis=1), cols.astype(jnp.int32), d, K)
+        return _TailFactor(S_inv, K_th, None, d, K)
     if linear_solver == "inverse":
-        return jnp.stack([_spd_inverse(K), K])
-    return jnp.stack([_cholesky(K), K])
+        return _Factor(_spd_inverse(K), K)
+    return _Factor(_cholesky(K), K)
 
 
-def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver):
+def _zero_factor(n, dtype, linear_solver, tail=0, tail_nnz=0):
+    """A factor of the shapes :func:`_factor` returns, filled with zeros (the state before the first one)."""
+    if tail > 0:
+        h = n - tail
+        k = min(int(tail_nnz), h) if tail_nnz > 0 else h
+        cols = jnp.zeros((tail, k), jnp.int32) if tail_nnz > 0 else None
+        return _TailFactor(jnp.zeros((h, h), dtype), jnp.zeros((tail, k), dtype), cols, jnp.ones((tail,), dtype),
+                           jnp.zeros((n, n), dtype))
+    return _Factor(jnp.zeros((n, n), dtype), jnp.zeros((n, n), dtype))
+
+
+def _factor_solve(F, b, linear_solver):
+    """K⁻¹ b (n,) for the factor ``F`` of :func:`_factor`."""
+    if isinstance(F, _Factor):
+        return _lin_solve(F.F, b, linear_solver)
+    h = F.S_inv.shape[0]
+    b_h, b_t = b[:h], b[h:]
+    t = b_t / F.d
+    if F.cols is None:
+        r = b_h - F.coupling.T @ t
+    else:
+        r = b_h - jax.ops.segment_sum((F.coupling * t[:, None]).reshape(-1), F.cols.reshape(-1), num_segments=h)
+    x_h = F.S_inv @ r
+    K_th_x = F.coupling @ x_h if F.cols is None else jnp.sum(F.coupling * x_h[F.cols], axis=1)
+    return jnp.concatenate([x_h, (b_t - K_th_x) / F.d])
+
+
+def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_nnz=0):
     """``F`` refactorised with ``rho`` if ``pred`` (one problem: a ``lax.cond``).
 
     Under ``jax.vmap`` a ``lax.cond`` with a batched predicate becomes a
@@ -639,16 +753,16 @@ def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver):
     ``lax.cond`` gives it.
 
     Args:
-        pred: () bool. sc: scaled problem. rho: () step. F: (2, n, n) factor
-        and K. sigma, linear_solver: static.
+        pred: () bool. sc: scaled problem. rho: () step. F: the current
+        factor (:func:`_factor`). sigma, linear_solver, tail, tail_nnz: static.
 
     Returns:
-        (2, n, n).
+        the factor, with F's structure.
     """
 
     @jax.custom_batching.custom_vmap
     def refactor(pred, sc, rho, F):
-        return lax.cond(pred, lambda: _factor(sc, rho, sigma, linear_solver).astype(F.dtype), lambda: F)
+        return lax.cond(pred, lambda: _factor(sc, rho, sigma, linear_solver, tail, tail_nnz), lambda: F)
 
     @refactor.def_vmap
     def _rule(axis_size, in_batched, pred, sc, rho, F):
@@ -658,10 +772,11 @@ def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver):
         pred, sc, rho, F = jax.tree_util.tree_map(bcast, (pred, sc, rho, F), tuple(in_batched))
 
         def refactor_batch():
-            new = jax.vmap(lambda s, r: _factor(s, r, sigma, linear_solver))(sc, rho).astype(F.dtype)
-            return jnp.where(pred[:, None, None, None], new, F)
+            new = jax.vmap(lambda s, r: _factor(s, r, sigma, linear_solver, tail, tail_nnz))(sc, rho)
+            return jax.tree_util.tree_map(lambda a, b: jnp.where(pred.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, F)
 
-        return lax.cond(jnp.any(pred), refactor_batch, lambda: F), True
+        out = lax.cond(jnp.any(pred), refactor_batch, lambda: F)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
 
     return refactor(pred, sc, rho, F)
 
@@ -677,17 +792,16 @@ def _cho_solve(L, b):
     return jax.scipy.linalg.solve_triangular(L, w, lower=True, trans=1)
 
 
-def _admm_step(sc: _Scaled, L, rho_vec, sigma, alpha, x, z, y, linear_solver="cholesky", refine=True):
-    """One iteration of OSQP Algorithm 1 (lines numbered as in the paper)."""
+def _admm_step(sc: _Scaled, F, rho_vec, sigma, alpha, x, z, y, linear_solver="cholesky", refine=True):
+    """One iteration of OSQP Algorithm 1 (lines numbered as in the paper); ``F`` from :func:`_factor`."""
     # line 3: (x̃, ν) from the KKT system, here in its reduced (quasi-definite
     #         eliminated) form  (P + σI + Aᵀ diag(ρ) A) x̃ = σx − q + Aᵀ(ρz − y)
     rhs = sigma * x - sc.q + _AT_mul(sc, rho_vec * z - y)
-    F, K = L  # (factor, K), split outside the iteration loop
-    x_t = _lin_solve(F, rhs, linear_solver)
+    x_t = _factor_solve(F, rhs, linear_solver)
     if linear_solver == "inverse" and refine:
         # one step of iterative refinement: an explicit float32 inverse of a
         # badly conditioned K is not backward stable, the refined solve is
-        x_t = x_t + F @ (rhs - K @ x_t)
+        x_t = x_t + _factor_solve(F, rhs - F.K @ x_t, linear_solver)
     # line 4: z̃ = z + ρ⁻¹(ν − y)  ==  A x̃ in the reduced form
     z_t = _A_mul(sc, x_t)
     # line 5: x ← α x̃ + (1 − α) x
@@ -781,25 +895,26 @@ def _infeasibility(sc: _Scaled, settings: ADMMSettings, l, u, dx_s, dy_s):
     return prim_inf, dual_inf, dy
 
 
-def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, early_exit: bool) -> _State:
-    """``check_every`` ADMM iterations with one factorisation, then the checks."""
+def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, early_exit: bool, tail=0) -> _State:
+    """``check_every`` ADMM iterations with one factorisation, then the checks (``tail``: static, the
+    number of eliminated tail variables, 0 for none)."""
     alpha = settings.alpha
     ls = "inverse" if settings.linear_solver == "auto" else settings.linear_solver
+    tnnz = int(settings.tail_coupling_nnz)
     # refactorise only when ρ changed since the last factorisation (one QP /
     # lax.map: a lax.cond; under vmap: only in segments where some problem of
     # the batch changed ρ, see _refactor_if)
     if early_exit:
-        L = _refactor_if(state.rho != state.F_rho, sc, state.rho, state.F, sigma, ls)
+        L = _refactor_if(state.rho != state.F_rho, sc, state.rho, state.F, sigma, ls, tail, tnnz)
     else:  # unrolled (differentiated) solves keep the plain lax.cond
         L = lax.cond(
-            state.rho != state.F_rho, lambda: _factor(sc, state.rho, sigma, ls).astype(state.F.dtype), lambda: state.F
+            state.rho != state.F_rho, lambda: _factor(sc, state.rho, sigma, ls, tail, tnnz), lambda: state.F
         )
     rho_vec = state.rho * sc.rho_w
-    FK = (L[0], L[1])
 
     def body(_, c):
         x, z, y, _, _ = c
-        x1, z1, y1 = _admm_step(sc, FK, rho_vec, sigma, alpha, x, z, y, linear_solver=ls, refine=settings.inverse_refinement)
+        x1, z1, y1 = _admm_step(sc, L, rho_vec, sigma, alpha, x, z, y, linear_solver=ls, refine=settings.inverse_refinement)
         return x1, z1, y1, x, y
 
     x1, z1, y1, x, y = lax.fori_loop(
@@ -914,7 +1029,7 @@ def _prepare(P, q, A, l, u, init):
     return P, q, A, l, u, dtype
 
 
-def _init_state(sc: _Scaled, settings: ADMMSettings, init: Optional[QPInit], dtype) -> _State:
+def _init_state(sc: _Scaled, settings: ADMMSettings, init: Optional[QPInit], dtype, tail=0) -> _State:
     n, m = sc.q.shape[0], sc.l.shape[0]
     if init is None:
         x0 = jnp.zeros((n,), dtype)
@@ -930,7 +1045,8 @@ def _init_state(sc: _Scaled, settings: ADMMSettings, init: Optional[QPInit], dty
     return _State(
         x=x0, z=z0, y=y0, rho=rho, it=jnp.zeros((), jnp.int32), status=jnp.asarray(RUNNING, jnp.int32),
         dy=jnp.zeros((m,), dtype), prim_res=jnp.asarray(jnp.inf, dtype), dual_res=jnp.asarray(jnp.inf, dtype),
-        F=jnp.zeros((2, n, n), dtype), F_rho=jnp.asarray(jnp.nan, dtype),
+        F=_zero_factor(n, dtype, settings.linear_solver, tail, int(settings.tail_coupling_nnz)),
+        F_rho=jnp.asarray(jnp.nan, dtype),
     )
 
 
@@ -960,17 +1076,18 @@ def _convexity_ok(P, dtype):
     return lax.cond(gershgorin, lambda: jnp.asarray(True), factorise)
 
 
-def _run(P, q, A, l, u, init, settings: ADMMSettings, unroll: bool, rho_row_scale=None):
-    """Scale, iterate, polish; returns unscaled (x, z, y), the state and masks."""
+def _run(P, q, A, l, u, init, settings: ADMMSettings, unroll: bool, rho_row_scale=None, tail=0):
+    """Scale, iterate, polish; returns unscaled (x, z, y), the state and masks (``tail``: static, the
+    number of tail variables to eliminate, already resolved against the settings)."""
     dtype = q.dtype
     sigma = settings.sigma_for(dtype)
     sc = _scale(P, q, A, l, u, settings, rho_row_scale)
-    state = _init_state(sc, settings, init, dtype)
+    state = _init_state(sc, settings, init, dtype, tail)
     convex = _convexity_ok(P, dtype)
 
     if unroll:
         def seg(s, _):
-            return _segment(sc, settings, sigma, l, u, s, early_exit=False), None
+            return _segment(sc, settings, sigma, l, u, s, early_exit=False, tail=tail), None
 
         state, _ = lax.scan(seg, state, None, length=settings.num_segments)
         # final classification without early exit
@@ -984,7 +1101,7 @@ def _run(P, q, A, l, u, init, settings: ADMMSettings, unroll: bool, rho_row_scal
             return (s.status == RUNNING) & (s.it < max_it)
 
         def body(s):
-            return _segment(sc, settings, sigma, l, u, s, early_exit=True)
+            return _segment(sc, settings, sigma, l, u, s, early_exit=True, tail=tail)
 
         state = lax.while_loop(cond, body, state)
         state = state._replace(status=jnp.where(state.status == RUNNING, MAX_ITER, state.status).astype(jnp.int32))
@@ -1030,11 +1147,11 @@ def _run(P, q, A, l, u, init, settings: ADMMSettings, unroll: bool, rho_row_scal
     return x, z, y, status, state, prim, dual, polished, lower_s, upper_s
 
 
-def _run_batchable(settings: ADMMSettings):
+def _run_batchable(settings: ADMMSettings, tail=0):
     """``_run(P, q, A, l, u, init)`` (not unrolled) with the batching rule of ``settings.batching``."""
 
     def run(P, q, A, l, u, init, rho_row_scale):
-        return _run(P, q, A, l, u, init, settings, False, rho_row_scale)
+        return _run(P, q, A, l, u, init, settings, False, rho_row_scale, tail)
 
     if settings.batching_for_backend() == "sequential":
         return jax.custom_batching.sequential_vmap(run)
@@ -1073,7 +1190,8 @@ _attach.defvjp(_attach_fwd, _attach_bwd)
 
 
 def solve_qp(
-    P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optional[QPInit] = None, rho_row_scale=None
+    P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optional[QPInit] = None, rho_row_scale=None,
+    num_tail: int = 0,
 ) -> QPSolution:
     """Solve ``min ½ xᵀPx + qᵀx  s.t.  l ≤ Ax ≤ u`` by ADMM (OSQP Algorithm 1).
 
@@ -1097,6 +1215,12 @@ def solve_qp(
             their (scaled) constraint values, e.g. the rows behind an
             expensive ℓ1 slack (the planner's occlusion rows, see
             :mod:`croa_jax.planner`). ``None``: all factors 1.
+        num_tail: static ``t`` (0 ≤ t < n): the last t variables form a
+            *diagonal tail*: ``P``'s (t, t) tail block is diagonal and no row
+            of ``A`` holds two of them (slack variables typically). A fact
+            about the problem, used only with
+            ``settings.tail_elimination`` (see :class:`ADMMSettings`); checked
+            for a concrete QP, the caller's guarantee for a traced one.
 
     Returns:
         :class:`QPSolution` with x (n,), y (m,), z (m,), status (), iterations
@@ -1105,8 +1229,10 @@ def solve_qp(
 
     Raises:
         ValueError: eagerly (concrete inputs only) on mismatched shapes,
-            non-square P, NaN/inf in P, q, A, NaN in l, u, l > u, non-PSD P, or
-            a ``rho_row_scale`` of the wrong shape or not finite and positive.
+            non-square P, NaN/inf in P, q, A, NaN in l, u, l > u, non-PSD P,
+            a ``rho_row_scale`` of the wrong shape or not finite and positive,
+            or a ``num_tail`` out of range or (with ``tail_elimination``)
+            contradicted by the data.
     """
     settings = ADMMSettings() if settings is None else settings
     if not isinstance(settings, ADMMSettings):
@@ -1114,6 +1240,7 @@ def solve_qp(
     settings = settings.for_backend()
     validate_qp(P, q, A, l, u)
     _validate_sparsity(A, settings)
+    tail = _validate_tail(P, A, settings, num_tail)
     P, q, A, l, u, dtype = _prepare(P, q, A, l, u, init)
     m = l.shape[0]
     if rho_row_scale is None:
@@ -1134,11 +1261,11 @@ def solve_qp(
         unroll = settings.differentiation == "unroll"
         if unroll:
             x, z, y, status, state, prim, dual, polished, lower, upper = _run(
-                P, q, A, l, u, init, settings, True, jax.lax.stop_gradient(rho_row_scale)
+                P, q, A, l, u, init, settings, True, jax.lax.stop_gradient(rho_row_scale), tail
             )
         else:
             sg = jax.lax.stop_gradient
-            x, z, y, status, state, prim, dual, polished, lower, upper = _run_batchable(settings)(
+            x, z, y, status, state, prim, dual, polished, lower, upper = _run_batchable(settings, tail)(
                 sg(P), sg(q), sg(A), sg(l), sg(u), None if init is None else jax.tree_util.tree_map(sg, init),
                 sg(rho_row_scale),
             )
@@ -1164,7 +1291,7 @@ def solve_qp(
 
 def solve_qp_batch(
     P, q, A, l, u, settings: Optional[ADMMSettings] = None, init: Optional[QPInit] = None, strategy: str = "auto",
-    rho_row_scale=None, devices=None,
+    rho_row_scale=None, devices=None, num_tail: int = 0,
 ) -> QPSolution:
     """Solve a batch of same-shaped QPs (leading axis B on every argument).
 
@@ -1178,6 +1305,7 @@ def solve_qp_batch(
             where batched small linear algebra is poorly lowered), or
             ``"auto"`` (``"map"`` on CPU, ``"vmap"`` otherwise).
         rho_row_scale: optional (B, m) per-row step factors (see :func:`solve_qp`).
+        num_tail: static size of the diagonal tail (see :func:`solve_qp`).
         devices: optional sequence of devices to split the batch over (a
             ``shard_map`` on a 1-D mesh; the batch is padded to a multiple of
             the device count by repeating its last QP, and the padding is
@@ -1202,7 +1330,7 @@ def solve_qp_batch(
 
     def one(args):
         Pi, qi, Ai, li, ui, ii, si = args
-        return solve_qp(Pi, qi, Ai, li, ui, settings=settings, init=ii, rho_row_scale=si)
+        return solve_qp(Pi, qi, Ai, li, ui, settings=settings, init=ii, rho_row_scale=si, num_tail=num_tail)
 
     def local(args):
         if strategy == "vmap":

@@ -75,6 +75,11 @@ METHODS_MPC = ("croa", "rda", "ompc")
 # line-of-sight rows at most 3 + one slack. A structural bound, so
 # ``ADMMSettings(sparse_row_nnz=MAX_ROW_NNZ)`` is exact for the planners' traced A (test_planner).
 MAX_ROW_NNZ = 6
+# The variables after the 5H states and controls (collision slacks σ_h, then the method's own slacks) are
+# the QP's diagonal tail (``admm_qp.solve_qp(num_tail=...)``): P is zero there and every row holds at most
+# one of them. Each couples, through K = P + σI + ρAᵀWA, to at most 3 head variables: σ_h to s_h through
+# the collision rows of step h, CROA's ω and OMPC's line-of-sight slacks to the position p_h of their step.
+MAX_TAIL_COUPLING = 3
 _BIG = jnp.inf
 
 
@@ -101,6 +106,11 @@ def num_slacks(method: str, num_samples: int, num_obstacles: int, num_steps: int
     if method == "rda":
         return 0
     raise ValueError(f"unknown MPC method {method!r}; expected one of {METHODS_MPC}")
+
+
+def num_tail_variables(method: str, horizon: int, num_samples: int, num_obstacles: int, num_steps: int = 1) -> int:
+    """Static size of the QP's diagonal tail: the H collision slacks and the method's own slacks."""
+    return horizon + num_slacks(method, num_samples, num_obstacles, num_steps)
 
 
 def _shared_rows(horizon: int, num_obstacles: int) -> int:

@@ -342,6 +342,11 @@ class PlannerConfig:
             if 0 < k < mpc.MAX_ROW_NNZ:
                 raise ValueError(f"admm sparse_row_nnz = {k} is below the MPC QP's row bound "
                                  f"mpc.MAX_ROW_NNZ = {mpc.MAX_ROW_NNZ}; use 0 (dense) or ≥ {mpc.MAX_ROW_NNZ}")
+        for k in (self.admm.tail_coupling_nnz, dict(self.admm.accelerator_overrides).get("tail_coupling_nnz", 0)):
+            if 0 < k < mpc.MAX_TAIL_COUPLING:
+                raise ValueError(f"admm tail_coupling_nnz = {k} is below the MPC QP's coupling bound "
+                                 f"mpc.MAX_TAIL_COUPLING = {mpc.MAX_TAIL_COUPLING}; use 0 (dense) or "
+                                 f"≥ {mpc.MAX_TAIL_COUPLING}")
 
 
 @struct.dataclass
@@ -742,11 +747,12 @@ def _mpc_iterate(method: str, data: mpc.StepData, qp_y, qp_rho, config: PlannerC
     K = data.obstacles.yaw.shape[0]
     veh = config.vehicle
     row_scale = qp_row_scale(method, H, data.samples.shape[0], K, config)
+    num_tail = mpc.num_tail_variables(method, H, data.samples.shape[0], K, len(config.occlusion_steps))
 
     def body(carry, _):
         d, y, rho_admm = carry
         qp, init = _qp_and_init(method, d, y, rho_admm, config)
-        sol = admm_qp.solve_qp(*qp, settings=config.admm, init=init, rho_row_scale=row_scale)
+        sol = admm_qp.solve_qp(*qp, settings=config.admm, init=init, rho_row_scale=row_scale, num_tail=num_tail)
         _, U, _, _ = mpc.split_solution(sol.x, H)
         ok = jnp.all(jnp.isfinite(sol.x))
         U = jnp.where(ok, kinematics.clip_controls(U, veh), d.nominal_controls)

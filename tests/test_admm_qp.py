@@ -453,6 +453,110 @@ def test_sparse_rows_match_dense_and_reference(x64):
         ADMMSettings(sparse_row_nnz=-1)
 
 
+def tail_qp(rng, h, t, m, k):
+    """A random feasible QP whose last t variables form a diagonal tail (P's tail block diagonal and
+    PSD, one tail variable per row at most) and couple to at most k head variables each."""
+    n = h + t
+    M = rng.normal(size=(h, h))
+    P = np.zeros((n, n))
+    P[:h, :h] = M @ M.T / h + 0.1 * np.eye(h)
+    P[h:, h:] = np.diag(rng.uniform(0.0, 1.0, t) * (rng.random(t) < 0.5))  # zero (slack-like) or not
+    heads = [rng.choice(h, size=int(rng.integers(1, k + 1)), replace=False) for _ in range(t)]
+    A = np.zeros((m, n))
+    for i in range(m):
+        j = int(rng.integers(-1, t))
+        cols = heads[j] if j >= 0 else rng.choice(h, size=2, replace=False)
+        sub = rng.choice(cols, size=int(rng.integers(1, cols.size + 1)), replace=False)
+        A[i, sub] = rng.normal(size=sub.size)
+        if j >= 0:
+            A[i, h + j] = rng.normal()
+    x0 = rng.normal(size=n)
+    z0 = A @ x0
+    l = z0 - rng.uniform(0.0, 1.0, m)
+    u = z0 + rng.uniform(0.0, 1.0, m)
+    u[rng.random(m) < 0.2] = np.inf
+    e = rng.random(m) < 0.1
+    l[e] = u[e] = z0[e]
+    return P, rng.normal(size=n), A, l, u
+
+
+def test_tail_factor_solves_the_linear_system(x64):
+    """The eliminated-tail factor (Schur complement of the diagonal tail) solves K x = b as numpy does,
+    with the coupling dense or compressed to its k largest entries per tail variable."""
+    rng = np.random.default_rng(41)
+    h, t, k = 9, 6, 3
+    P, q, A, l, u = tail_qp(rng, h, t, 25, k)
+    settings = ADMMSettings(tail_elimination=True, tail_coupling_nnz=k)
+    sc = admm_qp._scale(*(jnp.asarray(a) for a in admm_qp._prepare(P, q, A, l, u, None)[:5]), settings)
+    K = np.asarray(sc.P + 1e-6 * np.eye(h + t) + 0.3 * sc.M)
+    b = rng.normal(size=h + t)
+    for nnz in (0, k):
+        F = jax.jit(lambda sc, nnz=nnz: admm_qp._factor(sc, 0.3, 1e-6, "inverse", t, nnz))(sc)
+        chex.assert_shape(F.S_inv, (h, h))
+        chex.assert_shape(F.coupling, (t, k if nnz else h))
+        x = jax.jit(lambda F, b: admm_qp._factor_solve(F, b, "inverse"))(F, b)
+        chex.assert_shape(x, (h + t,))
+        np.testing.assert_allclose(np.asarray(x), np.linalg.solve(K, b), rtol=1e-9, atol=1e-10)
+
+
+@pytest.mark.timeout(300)
+def test_tail_elimination_matches_full_inverse_and_reference(x64):
+    """tail_elimination with num_tail = t solves the same QPs as the full K⁻¹ (iterate for iterate)
+    and as Clarabel, batched under jit + vmap with traced data; a concrete QP that contradicts the
+    tail structure is refused."""
+    rng = np.random.default_rng(43)
+    h, t, m, k = 10, 5, 24, 3
+    probs = [tail_qp(rng, h, t, m, k) for _ in range(6)]
+    batch = [np.stack(a) for a in zip(*probs)]
+    tight = ADMMSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=20000, polish=False)
+    out = {}
+    for name, s, nt in (
+        ("full", tight, 0),
+        ("dense", dataclasses.replace(tight, tail_elimination=True), t),
+        ("k", dataclasses.replace(tight, tail_elimination=True, tail_coupling_nnz=k, sparse_row_nnz=4), t),
+    ):
+        out[name] = jax.jit(jax.vmap(lambda *a, s=s, nt=nt: solve_qp(*a, settings=s, num_tail=nt)))(*batch)
+        chex.assert_shape(out[name].x, (6, h + t))
+        chex.assert_shape(out[name].y, (6, m))
+        assert np.all(np.asarray(out[name].status) == admm_qp.SOLVED), name
+    for name in ("dense", "k"):
+        np.testing.assert_array_equal(np.asarray(out[name].iterations), np.asarray(out["full"].iterations))
+        np.testing.assert_allclose(np.asarray(out[name].x), np.asarray(out["full"].x), rtol=1e-7, atol=1e-7)
+    for i, p in enumerate(probs):
+        xr, fr, st = clarabel_solve(*p)
+        assert st == "Solved"
+        assert np.abs(np.asarray(out["k"].x[i]) - xr).max() <= 1e-6 * max(1.0, np.abs(xr).max())
+    # one QP, sequential rule and the unrolled differentiation take the same path
+    P, q, A, l, u = probs[0]
+    one = dataclasses.replace(tight, tail_elimination=True, tail_coupling_nnz=k, batching="sequential")
+    np.testing.assert_allclose(np.asarray(solve_qp(P, q, A, l, u, settings=one, num_tail=t).x),
+                               np.asarray(out["full"].x[0]), rtol=1e-7, atol=1e-7)
+    unrolled = dataclasses.replace(tight, differentiation="unroll", max_iter=200, tail_elimination=True)
+    g = jax.grad(lambda q, s: jnp.sum(solve_qp(P, q, A, l, u, settings=s, num_tail=t).x ** 2))
+    np.testing.assert_allclose(np.asarray(g(q, unrolled)), np.asarray(g(q, dataclasses.replace(unrolled, tail_elimination=False))),
+                               rtol=1e-8, atol=1e-10)
+    # bad input
+    on = dataclasses.replace(tight, tail_elimination=True)
+    A2 = A.copy()
+    A2[0, h:h + 2] = 1.0
+    with pytest.raises(ValueError, match="two tail variables"):
+        solve_qp(P, q, A2, l, u, settings=on, num_tail=t)
+    P2 = P.copy()
+    P2[h, h + 1] = P2[h + 1, h] = 0.01
+    P2[h, h] = P2[h + 1, h + 1] = 1.0
+    with pytest.raises(ValueError, match="not diagonal"):
+        solve_qp(P2, q, A, l, u, settings=on, num_tail=t)
+    with pytest.raises(ValueError, match="couples to"):
+        solve_qp(P, q, A, l, u, settings=dataclasses.replace(on, tail_coupling_nnz=1), num_tail=t)
+    for bad in (-1, h + t, 2.5, True):
+        with pytest.raises(ValueError, match="num_tail"):
+            solve_qp(P, q, A, l, u, settings=on, num_tail=bad)
+    with pytest.raises(ValueError, match="tail_elimination"):
+        ADMMSettings(tail_elimination=True, linear_solver="cholesky")
+    with pytest.raises(ValueError, match="tail_coupling_nnz"):
+        ADMMSettings(tail_coupling_nnz=-1)
+
+
 def test_accelerator_overrides_apply_off_the_cpu_only(monkeypatch):
     """ADMMSettings.accelerator_overrides replace fields when the default backend is not the CPU
     (resolved at trace time): on the CPU a solve is unchanged; with the backend reported as "gpu" the

@@ -234,6 +234,43 @@ def test_max_row_nnz_bounds_every_mpc_qp(croa_qp):
         assert 4 <= nnz.max() <= mpc.MAX_ROW_NNZ, (name, nnz.max())
 
 
+def test_max_tail_coupling_bounds_every_mpc_qp(croa_qp):
+    """The slacks after the states and controls are every MPC method's diagonal tail
+    (mpc.num_tail_variables) and couple to at most mpc.MAX_TAIL_COUPLING head variables: the
+    solver's concrete check accepts the real QPs at that bound and refuses one below it, and the
+    eliminated solve gives the full-inverse solution (in float64: float32 solves of these QPs
+    differ by ~0.3 % in objective with any rounding change, e.g. sparse_row_nnz)."""
+    sc = scenarios.multilane_nominal()
+    obs = planner.oracle_observation(sc, sc.ego)
+    qps = {"croa": croa_qp}
+    for name in ("rda", "ompc"):
+        state = planner.get_planner(name).init(sc, CFG, key=jax.random.PRNGKey(2))
+        qps[name] = jax.jit(planner.planning_qp)(state, obs)
+    k = mpc.MAX_TAIL_COUPLING
+    on = dataclasses.replace(CFG.admm, tail_elimination=True, tail_coupling_nnz=k)
+    for name, qp in qps.items():
+        t = mpc.num_tail_variables(name, CFG.horizon, CFG.num_samples, sc.num_obstacles, len(CFG.occlusion_steps))
+        assert t == qp.q.shape[0] - 5 * CFG.horizon
+        with jax.enable_x64(True):
+            qp64 = [np.asarray(a, np.float64) for a in qp]
+            full = admm_qp.solve_qp(*qp64, settings=CFG.admm)
+            sol = admm_qp.solve_qp(*qp64, settings=on, num_tail=t)
+        assert int(sol.status) == int(full.status), name
+        assert int(sol.iterations) == int(full.iterations), name
+        np.testing.assert_allclose(np.asarray(sol.x), np.asarray(full.x), rtol=1e-7, atol=1e-7, err_msg=name)
+        P, A = np.asarray(qp.P), np.abs(np.asarray(qp.A))
+        h = P.shape[0] - t
+        coupling = (np.abs(P[h:, :h]) + A[:, h:].T @ A[:, :h]) != 0
+        worst = int(coupling.sum(axis=1).max())
+        assert worst <= k, name  # OMPC's disc half-spaces have no θ part: 2
+        assert worst == k or name == "ompc", name
+        if worst == k:
+            with pytest.raises(ValueError, match=f"couples to {k}"):
+                admm_qp.solve_qp(*qp, settings=dataclasses.replace(on, tail_coupling_nnz=k - 1), num_tail=t)
+    with pytest.raises(ValueError, match="MAX_TAIL_COUPLING"):
+        PlannerConfig(admm=dataclasses.replace(CFG.admm, tail_coupling_nnz=2))
+
+
 def test_ompc_and_pf_steps_shapes():
     sc = scenarios.multilane_nominal()
     for name in ("ompc", "pf"):
