@@ -219,37 +219,39 @@ def test_mpc_qp_tight_x64_matches_clarabel(croa_qp, x64):
     np.testing.assert_allclose(mpc.split_solution(np.asarray(sol_s.x), CFG.horizon)[1], U_ref, atol=1e-3)
 
 
-def test_max_row_nnz_bounds_every_mpc_qp(croa_qp):
-    """mpc.MAX_ROW_NNZ is the row bound of every MPC method's A (what makes
-    ``sparse_row_nnz=MAX_ROW_NNZ`` exact for the planners' traced A). The bicycle model's A_h, B_h
-    are sparse, so real rows hold at most 4 (the bound is the structural one of dense A_h, B_h)."""
+@pytest.fixture(scope="module")
+def mpc_qps(croa_qp):
+    """QP data of every MPC method on the nominal multilane scene: CROA's after 6 steps, RDA's and
+    OMPC's at the first step."""
     sc = scenarios.multilane_nominal()
     obs = planner.oracle_observation(sc, sc.ego)
     qps = {"croa": croa_qp}
     for name in ("rda", "ompc"):
         state = planner.get_planner(name).init(sc, CFG, key=jax.random.PRNGKey(2))
         qps[name] = jax.jit(planner.planning_qp)(state, obs)
-    for name, qp in qps.items():
+    return qps
+
+
+def test_max_row_nnz_bounds_every_mpc_qp(mpc_qps):
+    """mpc.MAX_ROW_NNZ is the row bound of every MPC method's A (what makes
+    ``sparse_row_nnz=MAX_ROW_NNZ`` exact for the planners' traced A). The bicycle model's A_h, B_h
+    are sparse, so real rows hold at most 4 (the bound is the structural one of dense A_h, B_h)."""
+    for name, qp in mpc_qps.items():
         nnz = (np.asarray(qp.A) != 0).sum(axis=1)
         assert 4 <= nnz.max() <= mpc.MAX_ROW_NNZ, (name, nnz.max())
 
 
-def test_max_tail_coupling_bounds_every_mpc_qp(croa_qp):
+def test_max_tail_coupling_bounds_every_mpc_qp(mpc_qps):
     """The slacks after the states and controls are every MPC method's diagonal tail
     (mpc.num_tail_variables) and couple to at most mpc.MAX_TAIL_COUPLING head variables: the
     solver's concrete check accepts the real QPs at that bound and refuses one below it, and the
     eliminated solve gives the full-inverse solution (in float64: float32 solves of these QPs
     differ by ~0.3 % in objective with any rounding change, e.g. sparse_row_nnz)."""
-    sc = scenarios.multilane_nominal()
-    obs = planner.oracle_observation(sc, sc.ego)
-    qps = {"croa": croa_qp}
-    for name in ("rda", "ompc"):
-        state = planner.get_planner(name).init(sc, CFG, key=jax.random.PRNGKey(2))
-        qps[name] = jax.jit(planner.planning_qp)(state, obs)
+    num_obstacles = scenarios.multilane_nominal().num_obstacles
     k = mpc.MAX_TAIL_COUPLING
     on = dataclasses.replace(CFG.admm, tail_elimination=True, tail_coupling_nnz=k)
-    for name, qp in qps.items():
-        t = mpc.num_tail_variables(name, CFG.horizon, CFG.num_samples, sc.num_obstacles, len(CFG.occlusion_steps))
+    for name, qp in mpc_qps.items():
+        t = mpc.num_tail_variables(name, CFG.horizon, CFG.num_samples, num_obstacles, len(CFG.occlusion_steps))
         assert t == qp.q.shape[0] - 5 * CFG.horizon
         with jax.enable_x64(True):
             qp64 = [np.asarray(a, np.float64) for a in qp]
