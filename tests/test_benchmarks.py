@@ -337,3 +337,35 @@ def test_collision_details_name_the_runs_and_what_the_planner_had():
     assert out[0]["pose"] == frames["pose"][1, 3].tolist()
     assert len(out[0]["memory"]) == 1 and len(out[0]["obstacles"]) == K
     json.dumps(out)
+
+
+# ------------------------------------------------------------------ paired comparison of evaluate runs
+def test_per_run_summary_and_paired_comparison(tmp_path):
+    """benchmarks/per_run_summary.py counts a frames.csv (evaluation.CSV_COLUMNS) per method and run,
+    and benchmarks/paired_runs.py gives the paired occlusion difference computed by hand."""
+    from benchmarks import paired_runs, per_run_summary
+    from croa_jax.evaluation import CSV_COLUMNS
+
+    def frames(path, rows):  # rows: (method, run, detectable, occluded, collision_risk)
+        with open(path, "w") as fh:
+            fh.write(",".join(CSV_COLUMNS) + "\n")
+            for m, r, det, occ, risk in rows:
+                rec = dict.fromkeys(CSV_COLUMNS, "0")
+                rec.update(method=m, run=str(r), detectable=str(det), occluded=str(occ), collision_risk=str(risk))
+                fh.write(",".join(rec[c] for c in CSV_COLUMNS) + "\n")
+
+    base = [("croa", 0, 0, 1, 0), ("croa", 0, 1, 0, 1), ("croa", 1, 0, 1, 0), ("croa", 1, 0, 1, 0), ("pf", 0, 0, 1, 0)]
+    other = [("croa", 0, 1, 0, 0), ("croa", 0, 1, 0, 0), ("croa", 1, 0, 1, 0), ("croa", 1, 0, 1, 0), ("rda", 0, 0, 1, 0)]
+    frames(tmp_path / "a.csv", base)
+    frames(tmp_path / "b.csv", other)
+    assert per_run_summary.summarise(str(tmp_path / "a.csv"), str(tmp_path / "a.per_run.csv")) == 3
+    per_run_summary.summarise(str(tmp_path / "b.csv"), str(tmp_path / "b.per_run.csv"))
+    a = paired_runs.load(str(tmp_path / "a.per_run.csv"))
+    assert a[("croa", 0)] == {"frames": 2, "detectable": 1, "occluded": 1, "collision_risk": 1}
+    (rec,) = paired_runs.compare(a, paired_runs.load(str(tmp_path / "b.per_run.csv")), resamples=200)
+    assert rec["method"] == "croa" and rec["runs"] == 2 and rec["identical_runs"] == 1
+    # run 0: 0.5 → 0.0, run 1: 1.0 → 1.0
+    assert rec["occlusion_base"] == pytest.approx(0.75) and rec["occlusion_other"] == pytest.approx(0.5)
+    assert rec["difference"] == pytest.approx(-0.25)
+    assert rec["ci95"][0] == pytest.approx(-0.5) and rec["ci95"][1] == pytest.approx(0.0)
+    assert (rec["detectable_base"], rec["detectable_other"]) == (1, 2)
