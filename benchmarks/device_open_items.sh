@@ -2,24 +2,26 @@
 # One device call for the GPU figures of issues 3 and 4 (see benchmarks/report_notes.md): the real CROA QP
 # rate at B = 4,096 (BATCH) (`bench_admm_qp.py --croa-rate`, several ADMM variants) and planner variants at
 # B = 4,096 against the default on the same card. Since session 13 the planners' default off the CPU is
-# row-compressed A without the refinement step; "accelerator_overrides=()" is the dense variant.
+# row-compressed A without the refinement step; "accelerator_overrides=()" is the dense variant. Session 14
+# added the diagonal-tail elimination (tail_elimination=True, tail_coupling_nnz=3), not yet measured on a GPU.
 # Needs the wheels of benchmarks/fetch_device_wheels.sh (carry ".whl"). Run from the repository root:
 #   ADMM_T=150 TOTAL=560 bash benchmarks/device_open_items.sh
 #   BATCH   batch size of both modules (default 4096)
 #   ADMM_T  seconds for the QP-rate module (default 150; 0 skips it)
 #   ADMM_VARIANTS  ';'-separated ADMMSettings overrides of the QP-rate module ('planner' = the planner's own)
 #   TOTAL   seconds for everything; a planner variant is skipped when < 40 s are left (default 560)
-#   VARIANTS  space-separated name:admm_overrides (default: base, dense, iteration caps 250 and 100)
+#   VARIANTS  space-separated name:admm_overrides (default: base, the tail elimination with compressed
+#             and dense coupling, the iteration cap 250)
 # Output ($OUT): log.txt, admm_rate.jsonl/.err, planner.jsonl/.err (one JSON entry per line).
 set -u
 source benchmarks/device_setup.sh
 B=${BATCH:-4096}
-QPV="planner;accelerator_overrides=();max_iter=250;max_iter=100"
+QPV="planner;tail_elimination=True,tail_coupling_nnz=3;tail_elimination=True;max_iter=250"
 if [ "${ADMM_T:-150}" -gt 0 ]; then
   timeout "${ADMM_T:-150}" python3 benchmarks/bench_admm_qp.py --croa-rate "$B" --croa-variants "${ADMM_VARIANTS:-$QPV}" \
     > "$OUT/admm_rate.jsonl" 2> "$OUT/admm_rate.err"; echo "admm rc=$? $(( $(date +%s) - t0 ))s" >> "$L"
 fi
-DEFAULT="base: dense:accelerator_overrides=() it250:max_iter=250 it100:max_iter=100"
+DEFAULT="base: tail3:tail_elimination=True,tail_coupling_nnz=3 taild:tail_elimination=True it250:max_iter=250"
 for v in ${VARIANTS:-$DEFAULT}; do
   name=${v%%:*}; over=${v#*:}
   left=$(( ${TOTAL:-560} - ($(date +%s) - t0) ))

@@ -243,7 +243,12 @@ class PlannerConfig:
             solve: 1.9× the batched steps on an H100 (12.7k → 24.3k
             scenario-steps/s at B = 4,096), the same closed loop over 1,000
             detector runs (occlusion 64.8 % vs 64.7 %, 121 stuck runs each);
-            ``accelerator_overrides=()`` gives the dense products there.
+            ``accelerator_overrides=()`` gives the dense products there. The
+            QPs are solved with their diagonal tail (the slacks,
+            ``mpc.num_tail_variables``), so ``tail_elimination=True,
+            tail_coupling_nnz=mpc.MAX_TAIL_COUPLING`` eliminates it from the
+            iteration's solve (opt-in; on the 2-core CPU it is slower: 277 →
+            215 scenario-steps/s at B = 64).
         ref_speed: reference speed of the straight-line waypoints (m/s).
         initial_speed: speed of the ego at t = 0 (the first u_{-1}).
         standoff: the waypoints stop this far (m) from the target mean.
