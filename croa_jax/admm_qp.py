@@ -23,7 +23,9 @@ for quadratic programs", Math. Prog. Comp. 2020, Algorithm 1, with
   iterates, not the solution);
 * over-relaxation ``α``;
 * the reduced linear system ``(P + σI + Aᵀ diag(ρ) A) x̃ = σx − q + Aᵀ(ρz − y)``,
-  factorised densely by Cholesky (right for n ≤ ~200);
+  factorised densely by Cholesky (right for n ≤ ~200), or optionally
+  (``tail_elimination``) through the Schur complement of a *diagonal tail*
+  of slack variables that the caller declares (``solve_qp(num_tail=...)``);
 * termination on the unscaled residuals (paper §3.4, eq. 24) and primal / dual
   infeasibility certificates (paper §3.4, eqs. 25–26);
 * adaptive ρ (paper §5.2) applied between fixed-length *segments* of
@@ -714,7 +716,7 @@ def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse", tail=0, tail_nnz=0
     return _Factor(_cholesky(K), K)
 
 
-def _zero_factor(n, dtype, linear_solver, tail=0, tail_nnz=0):
+def _zero_factor(n, dtype, tail=0, tail_nnz=0):
     """A factor of the shapes :func:`_factor` returns, filled with zeros (the state before the first one)."""
     if tail > 0:
         h = n - tail
@@ -1045,7 +1047,7 @@ def _init_state(sc: _Scaled, settings: ADMMSettings, init: Optional[QPInit], dty
     return _State(
         x=x0, z=z0, y=y0, rho=rho, it=jnp.zeros((), jnp.int32), status=jnp.asarray(RUNNING, jnp.int32),
         dy=jnp.zeros((m,), dtype), prim_res=jnp.asarray(jnp.inf, dtype), dual_res=jnp.asarray(jnp.inf, dtype),
-        F=_zero_factor(n, dtype, settings.linear_solver, tail, int(settings.tail_coupling_nnz)),
+        F=_zero_factor(n, dtype, tail, int(settings.tail_coupling_nnz)),
         F_rho=jnp.asarray(jnp.nan, dtype),
     )
 
