@@ -399,13 +399,6 @@ class _Scaled(NamedTuple):
     ell_cols: Optional[jax.Array] = None  # (m, k) int32 their column indices
 
 
-class _Factor(NamedTuple):
-    """Factor of the iteration's matrix ``K = P̂ + σI + ρ ÂᵀWÂ``."""
-
-    F: jax.Array  # (n, n) Cholesky factor L, or K⁻¹
-    K: jax.Array  # (n, n)
-
-
 class _TailFactor(NamedTuple):
     """``K`` with its diagonal tail eliminated (``ADMMSettings.tail_elimination``); h = n − t head variables."""
 
@@ -428,7 +421,7 @@ class _State(NamedTuple):
     dy: jax.Array  # (m,) last δy (unscaled)
     prim_res: jax.Array  # () unscaled primal residual
     dual_res: jax.Array  # () unscaled dual residual
-    F: "_Factor | _TailFactor"  # factor of K made with ρ = F_rho
+    F: "jax.Array | _TailFactor"  # factor of K made with ρ = F_rho: (2, n, n) [Cholesky L or K⁻¹, K], or a _TailFactor
     F_rho: jax.Array  # () ρ of the current factor (NaN: none yet)
 
 
@@ -698,8 +691,8 @@ def _spd_inverse(K):
 
 
 def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse", tail=0, tail_nnz=0):
-    """Factor of ``K = P̂ + σI + ρ M``: a :class:`_Factor` (Cholesky L, or K⁻¹), or with ``tail`` > 0
-    (static; the inverse only) a :class:`_TailFactor` (``tail_nnz``: see ``ADMMSettings.tail_coupling_nnz``)."""
+    """Factor of ``K = P̂ + σI + ρ M``: (2, n, n) [Cholesky L or K⁻¹, K], or with ``tail`` > 0 (static;
+    the inverse only) a :class:`_TailFactor` (``tail_nnz``: see ``ADMMSettings.tail_coupling_nnz``)."""
     n = sc.q.shape[0]
     K = sc.P + sigma * jnp.eye(n, dtype=sc.q.dtype) + rho * sc.M
     if tail > 0:
@@ -712,8 +705,8 @@ def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse", tail=0, tail_nnz=0
             return _TailFactor(S_inv, jnp.take_along_axis(K_th, cols, axis=1), cols.astype(jnp.int32), d, K)
         return _TailFactor(S_inv, K_th, None, d, K)
     if linear_solver == "inverse":
-        return _Factor(_spd_inverse(K), K)
-    return _Factor(_cholesky(K), K)
+        return jnp.stack([_spd_inverse(K), K])
+    return jnp.stack([_cholesky(K), K])
 
 
 def _zero_factor(n, dtype, tail=0, tail_nnz=0):
@@ -724,13 +717,13 @@ def _zero_factor(n, dtype, tail=0, tail_nnz=0):
         cols = jnp.zeros((tail, k), jnp.int32) if tail_nnz > 0 else None
         return _TailFactor(jnp.zeros((h, h), dtype), jnp.zeros((tail, k), dtype), cols, jnp.ones((tail,), dtype),
                            jnp.zeros((n, n), dtype))
-    return _Factor(jnp.zeros((n, n), dtype), jnp.zeros((n, n), dtype))
+    return jnp.zeros((2, n, n), dtype)
 
 
 def _factor_solve(F, b, linear_solver):
-    """K⁻¹ b (n,) for the factor ``F`` of :func:`_factor`."""
-    if isinstance(F, _Factor):
-        return _lin_solve(F.F, b, linear_solver)
+    """K⁻¹ b (n,) for ``F``: a (factor, K) pair split from :func:`_factor`'s array, or a :class:`_TailFactor`."""
+    if not isinstance(F, _TailFactor):
+        return _lin_solve(F[0], b, linear_solver)
     h = F.S_inv.shape[0]
     b_h, b_t = b[:h], b[h:]
     t = b_t / F.d
@@ -795,7 +788,8 @@ def _cho_solve(L, b):
 
 
 def _admm_step(sc: _Scaled, F, rho_vec, sigma, alpha, x, z, y, linear_solver="cholesky", refine=True):
-    """One iteration of OSQP Algorithm 1 (lines numbered as in the paper); ``F`` from :func:`_factor`."""
+    """One iteration of OSQP Algorithm 1 (lines numbered as in the paper); ``F``: the (factor, K) pair
+    or the :class:`_TailFactor` of :func:`_factor`."""
     # line 3: (x̃, ν) from the KKT system, here in its reduced (quasi-definite
     #         eliminated) form  (P + σI + Aᵀ diag(ρ) A) x̃ = σx − q + Aᵀ(ρz − y)
     rhs = sigma * x - sc.q + _AT_mul(sc, rho_vec * z - y)
@@ -803,7 +797,8 @@ def _admm_step(sc: _Scaled, F, rho_vec, sigma, alpha, x, z, y, linear_solver="ch
     if linear_solver == "inverse" and refine:
         # one step of iterative refinement: an explicit float32 inverse of a
         # badly conditioned K is not backward stable, the refined solve is
-        x_t = x_t + _factor_solve(F, rhs - F.K @ x_t, linear_solver)
+        K = F.K if isinstance(F, _TailFactor) else F[1]
+        x_t = x_t + _factor_solve(F, rhs - K @ x_t, linear_solver)
     # line 4: z̃ = z + ρ⁻¹(ν − y)  ==  A x̃ in the reduced form
     z_t = _A_mul(sc, x_t)
     # line 5: x ← α x̃ + (1 − α) x
@@ -913,10 +908,11 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
             state.rho != state.F_rho, lambda: _factor(sc, state.rho, sigma, ls, tail, tnnz), lambda: state.F
         )
     rho_vec = state.rho * sc.rho_w
+    FK = L if isinstance(L, _TailFactor) else (L[0], L[1])  # (factor, K), split outside the iteration loop
 
     def body(_, c):
         x, z, y, _, _ = c
-        x1, z1, y1 = _admm_step(sc, L, rho_vec, sigma, alpha, x, z, y, linear_solver=ls, refine=settings.inverse_refinement)
+        x1, z1, y1 = _admm_step(sc, FK, rho_vec, sigma, alpha, x, z, y, linear_solver=ls, refine=settings.inverse_refinement)
         return x1, z1, y1, x, y
 
     x1, z1, y1, x, y = lax.fori_loop(
