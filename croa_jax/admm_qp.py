@@ -496,7 +496,11 @@ def _validate_tail(P, A, settings: ADMMSettings, num_tail) -> int:
     = k > 0) a tail variable couples to more than k head variables.
     """
     n = int(np.shape(P)[-1])
-    if isinstance(num_tail, bool) or int(num_tail) != num_tail or not 0 <= num_tail < max(n, 1):
+    try:
+        ok = not isinstance(num_tail, bool) and int(num_tail) == num_tail and 0 <= num_tail < max(n, 1)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
         raise ValueError(f"num_tail must be an integer in [0, n) = [0, {n}), got {num_tail!r}")
     t = int(num_tail)
     if not settings.tail_elimination or t == 0:
@@ -1325,6 +1329,7 @@ def solve_qp_batch(
     validate_qp(P, q, A, l, u)
     if rho_row_scale is not None:
         _validate_rho_row_scale(rho_row_scale, np.shape(l))
+    _validate_tail(P, A, (ADMMSettings() if settings is None else settings).for_backend(), num_tail)
 
     def one(args):
         Pi, qi, Ai, li, ui, ii, si = args

@@ -548,9 +548,13 @@ def test_tail_elimination_matches_full_inverse_and_reference(x64):
         solve_qp(P2, q, A, l, u, settings=on, num_tail=t)
     with pytest.raises(ValueError, match="couples to"):
         solve_qp(P, q, A, l, u, settings=dataclasses.replace(on, tail_coupling_nnz=1), num_tail=t)
-    for bad in (-1, h + t, 2.5, True):
+    for bad in (-1, h + t, 2.5, True, "3"):
         with pytest.raises(ValueError, match="num_tail"):
             solve_qp(P, q, A, l, u, settings=on, num_tail=bad)
+    # the batched entry point checks a concrete batch before tracing
+    bad_batch = [np.stack([a, b]) for a, b in zip((P, q, A2, l, u), probs[1])]
+    with pytest.raises(ValueError, match="two tail variables"):
+        admm_qp.solve_qp_batch(*bad_batch, settings=on, num_tail=t)
     with pytest.raises(ValueError, match="tail_elimination"):
         ADMMSettings(tail_elimination=True, linear_solver="cholesky")
     with pytest.raises(ValueError, match="tail_coupling_nnz"):
