@@ -422,7 +422,7 @@ class _State(NamedTuple):
     prim_res: jax.Array  # () unscaled primal residual
     dual_res: jax.Array  # () unscaled dual residual
     F: "jax.Array | _TailFactor"  # factor of K made with ρ = F_rho: (2, n, n) [Cholesky L or K⁻¹, K], or a _TailFactor
-    F_rho: jax.Array  # () ρ of the current factor (NaN: none yet)
+    F_rho: jax.Array  # () ρ of the current factor (−1: none yet; ρ > 0)
 
 
 # ----------------------------------------------------------------------------
@@ -586,9 +586,13 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None) -> _Scaled
         qs = c * D * q
         As = E[:, None] * A * D[None, :]
 
-    ls = jnp.where(l <= -_INF_BOUND, -jnp.inf, E * l)
-    us = jnp.where(u >= _INF_BOUND, jnp.inf, E * u)
-    free = (l <= -_INF_BOUND) & (u >= _INF_BOUND)
+    # infinite bounds stay infinite; E multiplies only the finite ones (a product E · ∞ left in the
+    # unselected branch of the where would give 0 · ∞ = NaN cotangents to E, so to q and P, when the
+    # solve is differentiated by unrolling)
+    l_inf, u_inf = l <= -_INF_BOUND, u >= _INF_BOUND
+    ls = jnp.where(l_inf, -jnp.inf, E * jnp.where(l_inf, 0.0, l))
+    us = jnp.where(u_inf, jnp.inf, E * jnp.where(u_inf, 0.0, u))
+    free = l_inf & u_inf
     eq = jnp.isfinite(l) & jnp.isfinite(u) & ((u - l) <= _RHO_TOL_EQ * jnp.maximum(1.0, jnp.abs(l)))
     eq_scale = settings.rho_eq_scale_for(dtype)
     rho_w = jnp.where(free, settings.rho_min / settings.rho, jnp.where(eq, eq_scale, 1.0)).astype(dtype)
@@ -1048,7 +1052,7 @@ def _init_state(sc: _Scaled, settings: ADMMSettings, init: Optional[QPInit], dty
         x=x0, z=z0, y=y0, rho=rho, it=jnp.zeros((), jnp.int32), status=jnp.asarray(RUNNING, jnp.int32),
         dy=jnp.zeros((m,), dtype), prim_res=jnp.asarray(jnp.inf, dtype), dual_res=jnp.asarray(jnp.inf, dtype),
         F=_zero_factor(n, dtype, tail, int(settings.tail_coupling_nnz)),
-        F_rho=jnp.asarray(jnp.nan, dtype),
+        F_rho=jnp.asarray(-1.0, dtype),
     )
 
 

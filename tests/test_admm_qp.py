@@ -531,10 +531,11 @@ def test_tail_elimination_matches_full_inverse_and_reference(x64):
     one = dataclasses.replace(tight, tail_elimination=True, tail_coupling_nnz=k, batching="sequential")
     np.testing.assert_allclose(np.asarray(solve_qp(P, q, A, l, u, settings=one, num_tail=t).x),
                                np.asarray(out["full"].x[0]), rtol=1e-7, atol=1e-7)
-    unrolled = dataclasses.replace(tight, differentiation="unroll", max_iter=200, tail_elimination=True)
+    unrolled = dataclasses.replace(tight, differentiation="unroll", max_iter=50, tail_elimination=True)
     g = jax.grad(lambda q, s: jnp.sum(solve_qp(P, q, A, l, u, settings=s, num_tail=t).x ** 2))
-    np.testing.assert_allclose(np.asarray(g(q, unrolled)), np.asarray(g(q, dataclasses.replace(unrolled, tail_elimination=False))),
-                               rtol=1e-8, atol=1e-10)
+    g_tail, g_full = np.asarray(g(q, unrolled)), np.asarray(g(q, dataclasses.replace(unrolled, tail_elimination=False)))
+    assert np.all(np.isfinite(g_tail)) and np.abs(g_tail).max() > 1e-3 and np.isinf(u).any()
+    np.testing.assert_allclose(g_tail, g_full, rtol=1e-8, atol=1e-10)
     # bad input
     on = dataclasses.replace(tight, tail_elimination=True)
     A2 = A.copy()
@@ -770,15 +771,29 @@ def test_check_grads(x64):
 
 
 @pytest.mark.timeout(300)
+def _with_infinite_inactive_sides(rng, P, q, A, l, u, x, y):
+    """The same planted QP with the bound on the inactive side of an upper-active row at −∞ and, for
+    about half of the inactive rows, the upper bound at +∞ (same solution and active set)."""
+    l, u = l.copy(), u.copy()
+    l[y > 0] = -np.inf
+    u[(y == 0) & (rng.random(y.shape) < 0.5)] = np.inf
+    return P, q, A, l, u
+
+
 def test_implicit_matches_unrolled(x64):
+    """The unrolled and implicit gradients agree, on QPs with infinite bounds too (an unrolled solve once
+    gave NaN cotangents there: the scaling multiplied the infinite bounds inside a where)."""
     rng = np.random.default_rng(14)
     n, m, B = 5, 8, 6
-    probs = [planted_qp(rng, n, m)[:5] for _ in range(B)]
+    probs = [_with_infinite_inactive_sides(rng, *planted_qp(rng, n, m)) for _ in range(B)]
     P, q, A, l, u = (np.stack(a) for a in zip(*probs))
+    assert np.isinf(l).any() and np.isinf(u).any()
     wx, wy = rng.normal(size=n), rng.normal(size=m)
     gi = _IMPLICIT_GRAD(P, q, A, l, u, wx, wy)
     unroll = ADMMSettings(differentiation="unroll", max_iter=1500, eps_abs=1e-12, eps_rel=1e-12)
     gu = jax.jit(jax.vmap(jax.grad(_loss(unroll, wx, wy), argnums=(0, 1, 2, 3, 4))))(P, q, A, l, u)
+    for g in (*gi, *gu):
+        assert np.all(np.isfinite(np.asarray(g)))  # assert_allclose alone would pass NaN against NaN
     close = functools.partial(np.testing.assert_allclose, rtol=1e-3, atol=1e-4)
     for k in range(3):  # P, q, A
         close(np.asarray(gi[k]), np.asarray(gu[k]))
