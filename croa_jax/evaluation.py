@@ -466,6 +466,11 @@ class EvaluationConfig:
         n_boot: bootstrap resamples for the CIs of the frame metrics.
         n_boot_ap: bootstrap resamples for the CIs of AP_R40 (0: no AP CI).
         ci_level: confidence level of every interval.
+        start_offset: (dx, dy, dθ) added to every run's initial ego pose after the
+            scenario draw (m, m, rad; default none). For sensitivity studies: the
+            closed loop amplifies differences at the level of float rounding, so
+            a shift of 10 µm already moves the 20-run Table 1 figures as much as
+            another CPU does (``benchmarks/table1_sensitivity.py``).
     """
 
     scenario: str = "multilane"
@@ -491,6 +496,7 @@ class EvaluationConfig:
     n_boot: int = 1000
     n_boot_ap: int = 200
     ci_level: float = 0.95
+    start_offset: tuple = (0.0, 0.0, 0.0)
 
     def __post_init__(self):
         from croa_jax import scenarios
@@ -542,6 +548,12 @@ class EvaluationConfig:
                 f"planner.dt ({self.planner.dt} s) must equal plan_every × tick_dt "
                 f"({self.plan_every} × {self.tick_dt} s)"
             )
+        offset = self.start_offset
+        if (not isinstance(offset, (tuple, list)) or len(offset) != 3
+                or not all(isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool)
+                           and math.isfinite(v) for v in offset)):
+            raise ValueError(f"start_offset must be three finite numbers (dx, dy, dθ), got {offset!r}")
+        object.__setattr__(self, "start_offset", tuple(float(v) for v in offset))
         if self.perception == "detector" and not self.run_detector:
             raise ValueError("run_detector=False is only allowed with oracle perception")
 
@@ -1265,6 +1277,26 @@ def parse_methods(text) -> tuple[str, ...]:
     return tuple(dict.fromkeys(names))
 
 
+def draw_scenarios(key, num_runs: int, config: EvaluationConfig) -> tuple[Scenario, jax.Array]:
+    """The ``num_runs`` scenarios and per-run keys :func:`evaluate` runs for ``key``.
+
+    ``key`` splits into the scenario key (``config.scenario``'s generator) and the
+    per-run sensing / planning keys; ``config.start_offset`` is then added to every
+    run's initial ego pose.
+
+    Returns:
+        (scenario, run_keys): Scenario with leading (num_runs,); run_keys (num_runs, 2).
+    """
+    from croa_jax import scenarios
+
+    k_scen, k_runs = jax.random.split(key)
+    scenario = scenarios.get_scenario(config.scenario)(k_scen, int(num_runs))
+    if any(config.start_offset):
+        offset = jnp.asarray(config.start_offset, scenario.ego.dtype)
+        scenario = scenario.replace(ego=scenario.ego + jnp.broadcast_to(offset, scenario.ego.shape))
+    return scenario, jax.random.split(k_runs, int(num_runs))
+
+
 def evaluate(key, methods, num_runs: int, config: EvaluationConfig | None = None, *,
              detector: Detector | None = None, devices=None, progress: bool = False) -> dict:
     """Run the closed loop for every method on the same ``num_runs`` jittered scenarios.
@@ -1288,7 +1320,6 @@ def evaluate(key, methods, num_runs: int, config: EvaluationConfig | None = None
     Raises:
         ValueError: unknown methods, ``num_runs ≤ 0``, or scenarios the planners cannot start from.
     """
-    from croa_jax import scenarios
     from croa_jax.lidar_mjx import build_scene
     from croa_jax.planner import validate_scenario
 
@@ -1302,10 +1333,8 @@ def evaluate(key, methods, num_runs: int, config: EvaluationConfig | None = None
         detector = load_detector()
     if not config.run_detector:
         detector = None
-    k_scen, k_runs = jax.random.split(key)
-    scenario = scenarios.get_scenario(config.scenario)(k_scen, int(num_runs))
+    scenario, run_keys = draw_scenarios(key, int(num_runs), config)
     validate_scenario(scenario, config.planner.vehicle)
-    run_keys = jax.random.split(k_runs, int(num_runs))
     scene = build_scene(scenario[0], config.planner.vehicle)
     mesh = batch_mesh(devices)
     n_dev = mesh.devices.size
@@ -1752,12 +1781,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="path prefix of other detector weights (<prefix>.msgpack/.json as written by "
                              "croa_jax.second.save_weights); default: the shipped weights")
     parser.add_argument("--qp-max-iter", type=int, default=None,
-                        help="ADMM iteration cap of the planners' QPs (default: the planner's, 400; lower is faster "
+                        help="ADMM iteration cap of the planners' QPs on every backend (default: the planner's, 400 on a "
+                             "CPU and 250 on accelerators; lower is faster "
                              "batched on a GPU and less accurate, figures in benchmarks/REPORT.md)")
     parser.add_argument("--admm", default=None, metavar="K=V[,K=V]",
                         help="ADMMSettings overrides of the planners' QPs on every backend, e.g. 'eps_rel=1e-4'. "
-                             "Off the CPU the planners default to sparse_row_nnz=6,inverse_refinement=False (1.9x "
-                             "faster batched on an H100); 'accelerator_overrides=()' turns that off. See "
+                             "Off the CPU the planners default to sparse_row_nnz=6,inverse_refinement=False,max_iter=250 "
+                             "(3x faster batched on an H100 / H200); 'accelerator_overrides=()' turns that off. See "
                              "croa_jax.admm_qp.ADMMSettings")
     parser.add_argument("--dead-end-penalty", type=float, default=None,
                         help="cost of a dead-end expansion point (default: the planner's, 10; 0 turns the "
@@ -1765,6 +1795,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planner-config", default=None, metavar="K=V[,K=V]",
                         help="PlannerConfig field overrides for every planner, e.g. 'heading_max=0.3,rho=0.005' "
                              "(scalar and tuple fields; see croa_jax.planner.PlannerConfig)")
+    parser.add_argument("--start-offset", default=None, metavar="DX,DY,DTHETA",
+                        help="shift every run's initial ego pose by this much (m, m, rad) after the scenario "
+                             "draw, for sensitivity studies: 1e-5,0,0 moves the 20-run Table 1 as much as "
+                             "another CPU does (benchmarks/table1_sensitivity.py); write --start-offset=-1e-5,0,0 when the "
+                             "first value is negative; default: none")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--compile-cache", default=None, metavar="DIR",
@@ -1936,9 +1971,28 @@ def config_from_args(args) -> EvaluationConfig:
         if not (math.isfinite(penalty) and penalty >= 0):
             raise ValueError(f"--dead-end-penalty must be a finite number ≥ 0, got {penalty}")
         planner_cfg = dataclasses.replace(planner_cfg, dead_end_penalty=float(penalty))
+    offset = parse_start_offset(getattr(args, "start_offset", None))
     return EvaluationConfig(perception=args.perception, time_limit=float(args.time_limit), lidar=lidar,
                             max_batch=int(args.max_batch), stuck_time=float(stuck), strategy=strategy,
-                            chunks=int(chunks), planner=planner_cfg)
+                            chunks=int(chunks), planner=planner_cfg, start_offset=offset)
+
+
+def parse_start_offset(text) -> tuple[float, float, float]:
+    """``"dx,dy,dθ"`` of ``--start-offset`` → three floats (``None`` → no offset).
+
+    Raises:
+        ValueError: not three comma-separated finite numbers.
+    """
+    if text is None:
+        return (0.0, 0.0, 0.0)
+    parts = [t.strip() for t in str(text).split(",")]
+    try:
+        values = tuple(float(t) for t in parts)
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"--start-offset takes three finite numbers DX,DY,DTHETA, got {text!r}")
+    return values
 
 
 def run(args) -> int:

@@ -369,3 +369,58 @@ def test_per_run_summary_and_paired_comparison(tmp_path):
     assert rec["difference"] == pytest.approx(-0.25)
     assert rec["ci95"][0] == pytest.approx(-0.5) and rec["ci95"][1] == pytest.approx(0.0)
     assert (rec["detectable_base"], rec["detectable_other"]) == (1, 2)
+
+
+def test_table1_sensitivity_aggregates_draws_by_hand():
+    """benchmarks/table1_sensitivity.py: spread and ordering counts of three synthetic results.json payloads."""
+    from benchmarks import table1_sensitivity as ts
+
+    def draw(croa_occ, rda_occ, croa_fr, rda_fr, excl, ap=None):
+        fig = lambda occ, fr, a: dict(detectable_frames=fr, occlusion_ratio=occ, ap_r40_moderate=a,  # noqa: E731
+                                      ap_r40_hard=a, stuck_runs=1, collisions=0)
+        comp = {"occlusion_ratio": {"excludes_zero": excl}, "detectable_frames": {"excludes_zero": False}}
+        return {"methods": {"croa": fig(croa_occ, croa_fr, ap), "rda": fig(rda_occ, rda_fr, 70.0)},
+                "comparisons": {"rda_minus_croa": comp}}
+
+    draws = [draw(0.6, 0.8, 700, 350, True, 50.0), draw(0.7, 0.65, 650, 360, False, 60.0),
+             draw(0.62, 0.81, 800, 340, True, None)]
+    agg = ts.aggregate(draws)
+    assert agg["draws"] == 3
+    occ = agg["methods"]["croa"]["occlusion_ratio"]
+    assert (occ["min"], occ["median"], occ["max"]) == (0.6, 0.62, 0.7)
+    ap = agg["methods"]["croa"]["ap_r40_moderate"]  # a missing AP (no detectable frame) is left out of the spread
+    assert (ap["min"], ap["median"], ap["max"]) == (50.0, 55.0, 60.0) and ap["values"] == [50.0, 60.0, None]
+    assert agg["orderings"]["rda"] == {"occlusion_lower": 2, "frames_higher": 3, "occlusion_ci_excludes_zero": 2,
+                                       "frames_ci_excludes_zero": 0}
+    text = ts.markdown(agg, [(0.0, 0.0, 0.0)] * 3)
+    assert "| croa | 700 [650, 800] | 62.0 % [60.0 %, 70.0 %]" in text and "lower occlusion in 2/3" in text
+    assert ts.parse_offsets("0,0,0; 1e-5,0,0;") == [(0.0, 0.0, 0.0), (1e-5, 0.0, 0.0)]
+    for bad in ("1,2", "a,b,c", ";", "inf,0,0"):
+        with pytest.raises(ValueError):
+            ts.parse_offsets(bad)
+    with pytest.raises(ValueError, match="no draws"):
+        ts.aggregate([])
+
+
+def test_table1_sensitivity_resumes_from_existing_draws(tmp_path, capsys):
+    """main() reuses the draws whose results.json exists (no evaluation run) and refuses a draw written
+    with another start offset."""
+    import json
+
+    from benchmarks import table1_sensitivity as ts
+
+    fig = dict(detectable_frames=10, occlusion_ratio=0.5, ap_r40_moderate=None, ap_r40_hard=None, stuck_runs=0,
+               collisions=0)
+    for k, off in enumerate(((0.0, 0.0, 0.0), (1e-5, 0.0, 0.0))):
+        (tmp_path / f"draw_{k}").mkdir()
+        payload = {"methods": {"croa": fig}, "comparisons": {}, "config": {"start_offset": list(off)}, "machine": "m",
+                   "runs": 20, "seed": 0}
+        (tmp_path / f"draw_{k}" / "results.json").write_text(json.dumps(payload))
+    assert ts.main(["--out", str(tmp_path), "--offsets", "0,0,0;1e-5,0,0"]) == 0
+    rec = json.loads((tmp_path / "sensitivity.json").read_text())
+    assert rec["draws"] == 2 and rec["methods"]["croa"]["detectable_frames"]["values"] == [10, 10]
+    assert "| croa | 10 [10, 10]" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="another start offset"):
+        ts.main(["--out", str(tmp_path), "--offsets", "0,0,0;2e-5,0,0"])
+    with pytest.raises(SystemExit, match="runs / seed"):
+        ts.main(["--out", str(tmp_path), "--offsets", "0,0,0", "--runs", "5"])

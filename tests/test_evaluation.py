@@ -217,6 +217,9 @@ def _cli_main(argv, monkeypatch):
         (["--dead-end-penalty", "nan"], "--dead-end-penalty"),
         (["--planner-config", "heading_max=0"], "--planner-config"),
         (["--admm", "sparse_row_nnz=3"], "--admm"),
+        (["--start-offset", "1e-5,0"], "--start-offset"),
+        (["--start-offset", "nan,0,0"], "--start-offset"),
+        (["--start-offset", "a,b,c"], "--start-offset"),
         (["--out", "FILE/sub"], "not a directory"),
         (["--out", "FILE"], "not a directory"),
         (["--out", "/proc/croa-jax-test/out"], "not writable"),
@@ -244,7 +247,9 @@ def test_cli_planner_levers_reach_the_config():
     assert default.planner == PlannerConfig()
     cfg = evaluation.config_from_args(parser.parse_args(["--qp-max-iter", "100", "--dead-end-penalty", "0"]))
     assert cfg.planner.admm.max_iter == 100 and cfg.planner.dead_end_penalty == 0.0
-    assert cfg.planner.admm == dataclasses.replace(PlannerConfig().admm, max_iter=100)
+    # (a cap given on the command line holds on every backend: the accelerator cap 250 is dropped)
+    assert cfg.planner.admm == dataclasses.replace(PlannerConfig().admm, max_iter=100, accelerator_overrides=(
+        ("inverse_refinement", False), ("sparse_row_nnz", 6)))
     assert cfg.to_dict()["planner"]["dead_end_penalty"] == 0.0  # recorded in results.json's config
     cfg = evaluation.config_from_args(parser.parse_args(["--planner-config", "heading_max=0.3, occlusion_steps=(4, 10)"]))
     assert cfg.planner == dataclasses.replace(PlannerConfig(), heading_max=0.3, occlusion_steps=(4, 10))
@@ -260,11 +265,13 @@ def test_cli_planner_levers_reach_the_config():
     cfg = evaluation.config_from_args(parser.parse_args(["--admm", "sparse_row_nnz=6,inverse_refinement=False"]))
     # (both fields set on every backend, so the planners' accelerator overrides of them are dropped)
     want = dataclasses.replace(PlannerConfig().admm, sparse_row_nnz=6, inverse_refinement=False,
-                               accelerator_overrides=())
+                               accelerator_overrides=(("max_iter", 250),))
     assert cfg.planner == dataclasses.replace(PlannerConfig(), admm=want)
     assert cfg.to_dict()["planner"]["admm"]["sparse_row_nnz"] == 6
     cfg = evaluation.config_from_args(parser.parse_args(["--admm", "inverse_refinement=True"]))
-    assert cfg.planner.admm.accelerator_overrides == (("sparse_row_nnz", 6),)
+    assert cfg.planner.admm.accelerator_overrides == (("max_iter", 250), ("sparse_row_nnz", 6))
+    cfg = evaluation.config_from_args(parser.parse_args(["--qp-max-iter", "300"]))  # every backend: replaces the 250
+    assert cfg.planner.admm.max_iter == 300 and "max_iter" not in dict(cfg.planner.admm.accelerator_overrides)
     cfg = evaluation.config_from_args(parser.parse_args(["--admm", "accelerator_overrides=()"]))
     assert cfg.planner.admm == dataclasses.replace(PlannerConfig().admm, accelerator_overrides=())
     cfg = evaluation.config_from_args(parser.parse_args(["--admm", "batching=vmap", "--qp-max-iter", "100"]))
@@ -520,6 +527,24 @@ def test_vmap_strategy_equals_map_strategy_with_ended_runs(tiny):
         np.testing.assert_allclose(got["pose"][b][~act[b]], idle, atol=1e-3)
     with pytest.raises(ValueError, match="strategy"):
         evaluation.EvaluationConfig(strategy="pmap")
+    # start_offset shifts every run's initial ego pose after the draw (the sensitivity studies' lever)
+    # (evaluate runs draw_scenarios: the unshifted draw is the scenario recorded above, first pose included)
+    np.testing.assert_allclose(ref["pose"][:, 0], np.asarray(sc.ego), atol=1e-6)
+    off = (0.25, -0.125, 0.01)
+    for cfg, want in ((base, np.asarray(sc.ego)), (dataclasses.replace(base, start_offset=off), np.asarray(sc.ego) + off)):
+        drawn, run_keys = evaluation.draw_scenarios(key, 2, cfg)
+        chex.assert_shape([drawn.ego, run_keys], [(2, 3), (2, 2)])
+        np.testing.assert_allclose(np.asarray(drawn.ego), want, rtol=0, atol=1e-7)
+        np.testing.assert_array_equal(np.asarray(drawn.target.center), np.asarray(sc.target.center))
+        np.testing.assert_array_equal(np.asarray(run_keys), np.asarray(jax.random.split(jax.random.split(key)[1], 2)))
+    assert evaluation.EvaluationConfig(start_offset=[1, 0, 0]).start_offset == (1.0, 0.0, 0.0)  # hashable tuple
+    for bad in ((0.0, 0.0), (0.0, float("nan"), 0.0), (True, 0.0, 0.0), "1,0,0"):
+        with pytest.raises(ValueError, match="start_offset"):
+            evaluation.EvaluationConfig(start_offset=bad)
+    parser = argparse.ArgumentParser()
+    evaluation.add_arguments(parser)
+    assert evaluation.config_from_args(parser.parse_args(["--start-offset=-1e-5, 0,2e-6"])).start_offset == (-1e-5, 0.0, 2e-6)
+    assert evaluation.config_from_args(parser.parse_args([])).start_offset == (0.0, 0.0, 0.0)
     # on an accelerator backend "auto" senses in chunks (the planner then runs with "vmap")
     from unittest import mock
 
