@@ -243,7 +243,11 @@ class PlannerConfig:
             solve: 1.9× the batched steps on an H100 (12.7k → 24.3k
             scenario-steps/s at B = 4,096), the same closed loop over 1,000
             detector runs (occlusion 64.8 % vs 64.7 %, 121 stuck runs each);
-            ``accelerator_overrides=()`` gives the dense products there. The
+            and the iteration cap 250 instead of 400: 1.56× again (H200,
+            27.8k → 43.3k scenario-steps/s at B = 4,096), the same closed loop
+            over 1,000 detector runs (paired occlusion difference CROA −0.2 pp
+            [−1.1, +0.6], RDA −0.3 pp [−0.7, +0.05]; session 15).
+            ``accelerator_overrides=()`` gives session 12's settings there. The
             QPs are solved with their diagonal tail (the slacks,
             ``mpc.num_tail_variables``), so ``tail_elimination=True,
             tail_coupling_nnz=mpc.MAX_TAIL_COUPLING`` eliminates it from the
@@ -294,7 +298,7 @@ class PlannerConfig:
     outer_iterations: int = 1
     admm: admm_qp.ADMMSettings = admm_qp.ADMMSettings(
         eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5, batching="auto",
-        accelerator_overrides=(("inverse_refinement", False), ("sparse_row_nnz", mpc.MAX_ROW_NNZ)),
+        accelerator_overrides=(("inverse_refinement", False), ("max_iter", 250), ("sparse_row_nnz", mpc.MAX_ROW_NNZ)),
     )
     ref_speed: float = 4.5
     initial_speed: float = 4.5

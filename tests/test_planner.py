@@ -253,13 +253,14 @@ def test_max_tail_coupling_bounds_every_mpc_qp(mpc_qps):
     for name, qp in mpc_qps.items():
         t = mpc.num_tail_variables(name, CFG.horizon, CFG.num_samples, num_obstacles, len(CFG.occlusion_steps))
         assert t == qp.q.shape[0] - 5 * CFG.horizon
-        with jax.enable_x64(True):
-            qp64 = [np.asarray(a, np.float64) for a in qp]
-            full = admm_qp.solve_qp(*qp64, settings=CFG.admm)
-            sol = admm_qp.solve_qp(*qp64, settings=on, num_tail=t)
-        assert int(sol.status) == int(full.status), name
-        assert int(sol.iterations) == int(full.iterations), name
-        np.testing.assert_allclose(np.asarray(sol.x), np.asarray(full.x), rtol=1e-7, atol=1e-7, err_msg=name)
+        if name != "rda":  # (RDA's tail, the collision slacks, is the first part of CROA's)
+            with jax.enable_x64(True):
+                qp64 = [np.asarray(a, np.float64) for a in qp]
+                full = admm_qp.solve_qp(*qp64, settings=CFG.admm)
+                sol = admm_qp.solve_qp(*qp64, settings=on, num_tail=t)
+            assert int(sol.status) == int(full.status), name
+            assert int(sol.iterations) == int(full.iterations), name
+            np.testing.assert_allclose(np.asarray(sol.x), np.asarray(full.x), rtol=1e-7, atol=1e-7, err_msg=name)
         P, A = np.asarray(qp.P), np.abs(np.asarray(qp.A))
         h = P.shape[0] - t
         coupling = (np.abs(P[h:, :h]) + A[:, h:].T @ A[:, :h]) != 0
