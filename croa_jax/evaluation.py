@@ -1787,7 +1787,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--admm", default=None, metavar="K=V[,K=V]",
                         help="ADMMSettings overrides of the planners' QPs on every backend, e.g. 'eps_rel=1e-4'. "
                              "Off the CPU the planners default to sparse_row_nnz=6,inverse_refinement=False,max_iter=250 "
-                             "(3x faster batched on an H100 / H200); 'accelerator_overrides=()' turns that off. See "
+                             "(the first two 1.9x faster batched on an H100, the cap 1.56x more on an H200); "
+                             "'accelerator_overrides=()' turns that off. See "
                              "croa_jax.admm_qp.ADMMSettings")
     parser.add_argument("--dead-end-penalty", type=float, default=None,
                         help="cost of a dead-end expansion point (default: the planner's, 10; 0 turns the "
