@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
+import statistics
 import subprocess
 import sys
 import time
@@ -33,28 +33,21 @@ FIGURES = ("detectable_frames", "occlusion_ratio", "ap_r40_moderate", "ap_r40_ha
 
 
 def parse_offsets(text: str) -> list[tuple[float, float, float]]:
-    """``"dx,dy,dθ;dx,dy,dθ;..."`` → list of float triples (raises ``ValueError`` on a malformed item)."""
-    out = []
-    for item in filter(None, (t.strip() for t in text.split(";"))):
-        try:
-            vals = tuple(float(v) for v in item.split(","))
-        except ValueError:
-            vals = ()
-        if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
-            raise ValueError(f"--offsets items must be three finite numbers dx,dy,dθ, got {item!r}")
-        out.append(vals)
+    """``"dx,dy,dθ;dx,dy,dθ;..."`` → list of float triples, each read as ``--start-offset`` reads it
+    (:func:`croa_jax.evaluation.parse_start_offset`; ``ValueError`` on a malformed item)."""
+    from croa_jax.evaluation import parse_start_offset
+
+    out = [parse_start_offset(item) for item in filter(None, (t.strip() for t in text.split(";")))]
     if not out:
         raise ValueError("--offsets gave no offset")
     return out
 
 
 def _stats(values: list) -> dict:
-    vals = sorted(v for v in values if v is not None)
+    vals = [v for v in values if v is not None]
     if not vals:
         return {"values": values, "min": None, "median": None, "max": None}
-    n = len(vals)
-    med = vals[n // 2] if n % 2 else 0.5 * (vals[n // 2 - 1] + vals[n // 2])
-    return {"values": values, "min": vals[0], "median": med, "max": vals[-1]}
+    return {"values": values, "min": min(vals), "median": statistics.median(vals), "max": max(vals)}
 
 
 def aggregate(draws: list[dict], reference: str = "croa") -> dict:
