@@ -24,6 +24,12 @@ reference_value, ratio, goal, met}``:
   B = 1024: a batch in well under a second, i.e. ≥ 1024 scenario-steps/s.
   The entry also records the mean / max ADMM iterations per scenario-step and
   the ADMM batching and sparsity used (``--qp-batching``, ``--sparse-rows``).
+  These scenario-steps are the first of each closed loop (the planner's cold
+  start).
+* ``planner_throughput_warm/<method>/B=<B>``: the same after ``--warm-steps``
+  closed-loop steps of the batch (default 6; oracle observations, the
+  kinematics applied), i.e. warm-started QPs as inside a rollout; not a goal
+  entry.
 """
 
 from __future__ import annotations
@@ -112,10 +118,14 @@ def main(argv=None):
                     help="override ADMMSettings.sparse_row_nnz (0: dense A products; 6 bounds the planner QP's rows)")
     ap.add_argument("--admm", default="", help="more ADMMSettings overrides, e.g. 'adaptive_rho=False,max_iter=200'")
     ap.add_argument("--config", default="", help="PlannerConfig overrides, e.g. 'occlusion_rho_scale=1.0'")
+    ap.add_argument("--warm-steps", type=int, default=6,
+                    help="closed-loop steps before the warm throughput entries (0 skips them)")
     ap.add_argument("--host-devices", type=int, default=1,
                     help="XLA:CPU devices (set before JAX starts); with N > 1 the throughput is also measured with the "
                          "batch split over the N devices (shard_map, as croa-jax evaluate does)")
     args = ap.parse_args(argv)
+    if args.warm_steps < 0:
+        ap.error(f"--warm-steps must be >= 0, got {args.warm_steps}")
     if args.host_devices > 1:  # before JAX starts its CPU backend, as the console script does
         from croa_jax import cli
 
@@ -156,22 +166,46 @@ def main(argv=None):
             states = jax.vmap(lambda s, k: pl.init(s, cfg, key=k))(batch, jax.random.split(jax.random.PRNGKey(1), B))
             obs = jax.vmap(lambda s: planner.oracle_observation(s, s.ego))(batch)
             fn = jax.jit(jax.vmap(pl.step))
-            timing = common.time_call(fn, states, obs, repeats=max(2, args.repeats // 2))
-            info = fn(states, obs)[2]
-            goal = ">= 1024 scenario-steps/s" if (name == "croa" and B == 1024) else None
-            common.emit(common.make_entry(f"planner_throughput/{name}/B={B}", B / timing.median_s, "scenario-steps/s",
-                                          goal=goal, met="auto" if goal else None, machine=machine,
-                                          batch_time_s=timing.median_s, compile_s=timing.compile_s,
-                                          qp_iterations_mean=float(np.mean(np.asarray(info.qp_iterations))),
-                                          qp_iterations_max=int(np.max(np.asarray(info.qp_iterations))), **variant))
             devs = jax.devices("cpu") if jax.default_backend() == "cpu" else []
-            if len(devs) > 1 and B % len(devs) == 0:
-                sharded = jax.jit(sharding.split_batch(jax.vmap(pl.step), devs))
-                t_sh = common.time_call(sharded, states, obs, repeats=max(2, args.repeats // 2))
-                common.emit(common.make_entry(f"planner_throughput/{name}/B={B} [{len(devs)} CPU devices]",
-                                              B / t_sh.median_s, "scenario-steps/s", goal=goal,
-                                              met="auto" if goal else None, machine=machine,
-                                              batch_time_s=t_sh.median_s, compile_s=t_sh.compile_s, **variant))
+            sharded = jax.jit(sharding.split_batch(jax.vmap(pl.step), devs)) if len(devs) > 1 and B % len(devs) == 0 else None
+            goal = ">= 1024 scenario-steps/s" if (name == "croa" and B == 1024) else None
+            _emit_throughput(f"planner_throughput/{name}/B={B}", fn, sharded, states, obs, args.repeats, goal,
+                             machine, variant)
+            if args.warm_steps:
+                states, obs = _closed_loop(fn, batch, states, cfg, args.warm_steps)
+                _emit_throughput(f"planner_throughput_warm/{name}/B={B}", fn, sharded, states, obs, args.repeats,
+                                 None, machine, dict(variant, warm_steps=args.warm_steps))
+
+
+def _closed_loop(step, batch, states, cfg, steps):
+    """The batch's planner states and observations after ``steps`` closed-loop steps (oracle
+    observations; each scenario's first control applied through the kinematics)."""
+    observe = jax.jit(jax.vmap(planner.oracle_observation))
+    move = jax.jit(jax.vmap(lambda p, u: kinematics.step(p, u, cfg.dt, cfg.vehicle)))
+    pose = batch.ego
+    for _ in range(steps):
+        u, states, _ = step(states, observe(batch, pose))
+        pose = move(pose, u)
+    return states, observe(batch, pose)
+
+
+def _emit_throughput(name, fn, sharded, states, obs, repeats, goal, machine, variant):
+    """Time ``fn`` (jit(vmap(step))) on one batch and emit its scenario-steps/s entry, and, with
+    ``sharded`` (the same split over the XLA:CPU devices), the sharded entry."""
+    B = int(np.shape(obs.target_mean)[0])
+    timing = common.time_call(fn, states, obs, repeats=max(2, repeats // 2))
+    info = fn(states, obs)[2]
+    common.emit(common.make_entry(name, B / timing.median_s, "scenario-steps/s",
+                                  goal=goal, met="auto" if goal else None, machine=machine,
+                                  batch_time_s=timing.median_s, compile_s=timing.compile_s,
+                                  qp_iterations_mean=float(np.mean(np.asarray(info.qp_iterations))),
+                                  qp_iterations_max=int(np.max(np.asarray(info.qp_iterations))), **variant))
+    if sharded is not None:
+        t_sh = common.time_call(sharded, states, obs, repeats=max(2, repeats // 2))
+        common.emit(common.make_entry(f"{name} [{len(jax.devices('cpu'))} CPU devices]",
+                                      B / t_sh.median_s, "scenario-steps/s", goal=goal,
+                                      met="auto" if goal else None, machine=machine,
+                                      batch_time_s=t_sh.median_s, compile_s=t_sh.compile_s, **variant))
 
 
 if __name__ == "__main__":
