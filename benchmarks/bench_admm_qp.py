@@ -301,20 +301,16 @@ def clarabel_x(P, q, A, l, u):
 def croa_qps(B, steps=6):
     """B real CROA planner QPs after ``steps`` closed-loop steps on jittered multilane scenarios:
     ``(qp, init, rho_row_scale (B, m), config)``, each QP with the warm start the planner gives it."""
-    from croa_jax import kinematics, planner, scenarios
+    from benchmarks import common
+    from croa_jax import planner, scenarios
 
     cfg = planner.PlannerConfig()
     pl = planner.get_planner("croa")
     sc = scenarios.get_scenario("multilane")(jax.random.PRNGKey(B), B)
     states = jax.vmap(lambda s, k: pl.init(s, cfg, key=k))(sc, jax.random.split(jax.random.PRNGKey(1), B))
-    step, problem = jax.jit(jax.vmap(pl.step)), jax.jit(jax.vmap(planner.planning_problem))
-    observe = jax.jit(jax.vmap(planner.oracle_observation))
-    move = jax.jit(jax.vmap(lambda p, u: kinematics.step(p, u, cfg.dt, cfg.vehicle)))
-    pose = sc.ego
-    for _ in range(steps):
-        u, states, _ = step(states, observe(sc, pose))
-        pose = move(pose, u)
-    qp, init = problem(states, observe(sc, pose))
+    problem = jax.jit(jax.vmap(planner.planning_problem))
+    states, obs = common.closed_loop(jax.jit(jax.vmap(pl.step)), sc, states, cfg, steps)
+    qp, init = problem(states, obs)
     scale = planner.qp_row_scale("croa", cfg.horizon, cfg.num_samples, sc.obstacles.yaw.shape[-1], cfg)
     return qp, init, jnp.asarray(np.broadcast_to(scale, (B, scale.shape[0])), qp.q.dtype), cfg
 

@@ -172,21 +172,9 @@ def main(argv=None):
             _emit_throughput(f"planner_throughput/{name}/B={B}", fn, sharded, states, obs, args.repeats, goal,
                              machine, variant)
             if args.warm_steps:
-                states, obs = _closed_loop(fn, batch, states, cfg, args.warm_steps)
+                states, obs = common.closed_loop(fn, batch, states, cfg, args.warm_steps)
                 _emit_throughput(f"planner_throughput_warm/{name}/B={B}", fn, sharded, states, obs, args.repeats,
                                  None, machine, dict(variant, warm_steps=args.warm_steps))
-
-
-def _closed_loop(step, batch, states, cfg, steps):
-    """The batch's planner states and observations after ``steps`` closed-loop steps (oracle
-    observations; each scenario's first control applied through the kinematics)."""
-    observe = jax.jit(jax.vmap(planner.oracle_observation))
-    move = jax.jit(jax.vmap(lambda p, u: kinematics.step(p, u, cfg.dt, cfg.vehicle)))
-    pose = batch.ego
-    for _ in range(steps):
-        u, states, _ = step(states, observe(batch, pose))
-        pose = move(pose, u)
-    return states, observe(batch, pose)
 
 
 def _emit_throughput(name, fn, sharded, states, obs, repeats, goal, machine, variant):

@@ -106,6 +106,30 @@ def block(x):
     return jax.block_until_ready(x)
 
 
+def closed_loop(step, batch, states, cfg, steps: int):
+    """A batch's planner states and observations after ``steps`` closed-loop steps.
+
+    Args:
+        step: ``jit(vmap(planner.step))``; batch: the (B,) scenarios; states: their planner
+        states; cfg: the ``PlannerConfig`` (``dt``, ``vehicle``); steps: how many steps.
+
+    Returns:
+        ``(states, observations)``: oracle observations at the poses reached, each scenario's
+        first control applied through the kinematics at every step.
+    """
+    import jax
+
+    from croa_jax import kinematics, planner
+
+    observe = jax.jit(jax.vmap(planner.oracle_observation))
+    move = jax.jit(jax.vmap(lambda p, u: kinematics.step(p, u, cfg.dt, cfg.vehicle)))
+    pose = batch.ego
+    for _ in range(steps):
+        u, states, _ = step(states, observe(batch, pose))
+        pose = move(pose, u)
+    return states, observe(batch, pose)
+
+
 def time_call(fn, *args, repeats: int = 5, min_time_s: float = 0.0, max_repeats: int = 1000,
               fresh_compile: bool = True) -> Timing:
     """Time ``fn(*args)``: compile separately, then the median of ``repeats`` blocked calls.
