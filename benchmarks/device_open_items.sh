@@ -10,10 +10,13 @@
 #   BATCH   batch size of both modules (default 4096)
 #   ADMM_T  seconds for the QP-rate module (default 150; 0 skips it)
 #   ADMM_VARIANTS  ';'-separated ADMMSettings overrides of the QP-rate module ('planner' = the planner's own)
+#   AT_T    seconds for profile_at_products.py (the batched Âᵀy product in four formulations, session 16's
+#           lead; default 0: skipped)
 #   TOTAL   seconds for everything; a planner variant is skipped when < 40 s are left (default 560)
 #   VARIANTS  space-separated name:admm_overrides (default: base, the tail elimination with compressed
 #             and dense coupling, the former cap 400)
-# Output ($OUT): log.txt, admm_rate.jsonl/.err, planner.jsonl/.err (one JSON entry per line).
+# Output ($OUT): log.txt, admm_rate.jsonl/.err, at_products.jsonl/.err, planner.jsonl/.err (one JSON entry
+# per line).
 set -u
 source benchmarks/device_setup.sh
 B=${BATCH:-4096}
@@ -21,6 +24,10 @@ QPV="planner;tail_elimination=True,tail_coupling_nnz=3;tail_elimination=True;max
 if [ "${ADMM_T:-150}" -gt 0 ]; then
   timeout "${ADMM_T:-150}" python3 benchmarks/bench_admm_qp.py --croa-rate "$B" --croa-variants "${ADMM_VARIANTS:-$QPV}" \
     > "$OUT/admm_rate.jsonl" 2> "$OUT/admm_rate.err"; echo "admm rc=$? $(( $(date +%s) - t0 ))s" >> "$L"
+fi
+if [ "${AT_T:-0}" -gt 0 ]; then
+  timeout "$AT_T" python3 benchmarks/profile_at_products.py --batch "$B" > "$OUT/at_products.jsonl" 2> "$OUT/at_products.err"
+  echo "at_products rc=$? $(( $(date +%s) - t0 ))s" >> "$L"
 fi
 DEFAULT="base: tail3:tail_elimination=True,tail_coupling_nnz=3 taild:tail_elimination=True it400:max_iter=400"
 for v in ${VARIANTS:-$DEFAULT}; do
