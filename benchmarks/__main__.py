@@ -95,7 +95,7 @@ PLANS: dict[str, Plan] = {
                     ["--methods", "croa", "--throughput-methods", "croa", "--batches", "1,64", "--repeats", "3"],
                     ["--host-devices", HOST_CORES],
                     ["--methods", "croa", "--throughput-methods", "croa", "--batches", "1,256,4096",
-                     "--repeats", "5"],
+                     "--repeats", "5", "--warm-steps", "0"],
                     timeout_quick=240, timeout_full=1800, timeout_device=130,
                     doc="CROA / RDA / OMPC / PF planner step (issue 4)"),
     "tuning": Plan("bench_tuning", ["--batch", "64", "--time-limit", "0.3", "--repeats", "1"], [],

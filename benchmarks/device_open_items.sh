@@ -34,7 +34,7 @@ for v in ${VARIANTS:-$DEFAULT}; do
   name=${v%%:*}; over=${v#*:}
   left=$(( ${TOTAL:-560} - ($(date +%s) - t0) ))
   [ "$left" -lt 40 ] && { echo "skip $name (time)" >> "$L"; continue; }
-  timeout "$left" python3 benchmarks/bench_planner.py --batches "$B" --methods= --throughput-methods croa \
+  timeout "$left" python3 benchmarks/bench_planner.py --batches "$B" --methods= --throughput-methods croa --warm-steps 0 \
     --admm "$over" >> "$OUT/planner.jsonl" 2>> "$OUT/planner.err"
   echo "planner $name rc=$? $(( $(date +%s) - t0 ))s" >> "$L"
 done
