@@ -770,7 +770,6 @@ def test_check_grads(x64):
     check_grads(jax.jit(f), (P, q, A, l, u), order=1, modes=["rev"], eps=1e-6, atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.timeout(300)
 def _with_infinite_inactive_sides(rng, P, q, A, l, u, x, y):
     """The same planted QP with the bound on the inactive side of an upper-active row at −∞ and, for
     about half of the inactive rows, the upper bound at +∞ (same solution and active set)."""
@@ -780,6 +779,7 @@ def _with_infinite_inactive_sides(rng, P, q, A, l, u, x, y):
     return P, q, A, l, u
 
 
+@pytest.mark.timeout(300)
 def test_implicit_matches_unrolled(x64):
     """The unrolled and implicit gradients agree, on QPs with infinite bounds too (an unrolled solve once
     gave NaN cotangents there: the scaling multiplied the infinite bounds inside a where)."""
