@@ -14,7 +14,8 @@ that every ADMM iteration computes, in four exact formulations of the same ``Â�
   (a static bound), and a gather of ``y``: no scatter at all, but CROA's position columns at the
   occlusion steps hold ~105 entries, so this reads the most bytes;
 * ``hybrid``: the ``heavy`` columns with the most non-zeros as a dense (m, heavy) block, the other
-  columns column-compressed with ``kc`` = the most non-zeros among them.
+  columns column-compressed with ``kc`` = the most non-zeros among them (the dense block's ``heavy``
+  results go in with a scatter of ``heavy`` entries, nothing like the row form's m·6).
 
 Each is run as ``--chain`` chained products in one ``lax.fori_loop`` (so launch overhead is
 amortised as inside the solver), vmapped over the batch, and checked against the dense product.
