@@ -246,13 +246,16 @@ class PlannerConfig:
             and the iteration cap 250 instead of 400: 1.56× again (H200,
             27.8k → 43.3k scenario-steps/s at B = 4,096), the same closed loop
             over 1,000 detector runs (paired occlusion difference CROA −0.2 pp
-            [−1.1, +0.6], RDA −0.3 pp [−0.7, +0.05]; session 15).
-            ``accelerator_overrides=()`` gives session 12's settings there. The
-            QPs are solved with their diagonal tail (the slacks,
-            ``mpc.num_tail_variables``), so ``tail_elimination=True,
-            tail_coupling_nnz=mpc.MAX_TAIL_COUPLING`` eliminates it from the
-            iteration's solve (opt-in; on the 2-core CPU it is slower: 277 →
-            215 scenario-steps/s at B = 64).
+            [−1.1, +0.6], RDA −0.3 pp [−0.7, +0.05]; session 15); and the
+            elimination of the QP's diagonal tail (the slacks,
+            ``mpc.num_tail_variables``) from the iteration's solve
+            (``tail_elimination=True, tail_coupling_nnz=mpc.MAX_TAIL_COUPLING``):
+            1.22× again (H200, 42.8k → 52.3k scenario-steps/s at B = 4,096),
+            the same closed loop over 1,000 detector runs (paired occlusion
+            difference CROA +0.2 pp [−0.6, +1.1], RDA +0.3 pp [−0.05, +0.6];
+            session 17). On the 2-core CPU the elimination is slower (277 →
+            215 scenario-steps/s at B = 64), so the CPU keeps the full inverse.
+            ``accelerator_overrides=()`` gives session 12's settings there.
         ref_speed: reference speed of the straight-line waypoints (m/s).
         initial_speed: speed of the ego at t = 0 (the first u_{-1}).
         standoff: the waypoints stop this far (m) from the target mean.
@@ -298,7 +301,8 @@ class PlannerConfig:
     outer_iterations: int = 1
     admm: admm_qp.ADMMSettings = admm_qp.ADMMSettings(
         eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5, batching="auto",
-        accelerator_overrides=(("inverse_refinement", False), ("max_iter", 250), ("sparse_row_nnz", mpc.MAX_ROW_NNZ)),
+        accelerator_overrides=(("inverse_refinement", False), ("max_iter", 250), ("sparse_row_nnz", mpc.MAX_ROW_NNZ),
+                               ("tail_coupling_nnz", mpc.MAX_TAIL_COUPLING), ("tail_elimination", True)),
     )
     ref_speed: float = 4.5
     initial_speed: float = 4.5
