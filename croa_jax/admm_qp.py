@@ -186,6 +186,25 @@ class ADMMSettings:
             caller must guarantee it (e.g. by the QP's structure). Worth it
             for sparse QPs whose dense ``A`` dominates the memory traffic (the
             planner's A is ~3 % non-zero, ≤ 6 per row).
+        sparse_col_nnz: ``0`` (default): ``Âᵀ y`` as ``sparse_row_nnz``
+            says (dense, or a segment sum over the row-compressed entries,
+            which under ``vmap`` is a batched scatter-add). ``k > 0``: ``Âᵀ``
+            is also stored column-compressed with ``k`` entries per column
+            (the ``k`` largest ``|Â_ij|`` of column j and their rows, taken
+            once per solve), and ``Âᵀ y`` is a gather of ``y`` and a row sum:
+            no scatter. ``dense_columns`` = d > 0 keeps the d columns of ``A``
+            with the most non-zeros out of that form, as a dense (m, d) block
+            (their d results are written in with a d-entry scatter), so that
+            ``k`` only has to bound the other columns (the planner's CROA QP:
+            the 4 position columns of the occlusion steps hold ~105
+            non-zeros, every other column ≤ 11). Exact only if, after the d
+            fullest columns, no column of ``A`` has more than ``k``
+            non-zeros: a concrete ``A`` with more raises ``ValueError``; for a
+            traced ``A`` the caller must guarantee it (the planners:
+            ``mpc.max_col_nnz``). On an H200 at B = 4,096 real CROA QPs, the
+            batched ``Âᵀ y`` took 37 µs this way against 99 µs as the row
+            segment sum (``benchmarks/profile_at_products.py``).
+        dense_columns: see ``sparse_col_nnz`` (0 without it).
         inverse_refinement: with the explicit inverse (``linear_solver``
             ``"inverse"`` / ``"auto"``), refine each solve by one step
             ``x̃ += K⁻¹(rhs − K x̃)`` (default; keeps a float32 solve backward
@@ -245,6 +264,8 @@ class ADMMSettings:
     linear_solver: str = "auto"
     batching: str = "vmap"
     sparse_row_nnz: int = 0
+    sparse_col_nnz: int = 0
+    dense_columns: int = 0
     inverse_refinement: bool = True
     tail_elimination: bool = False
     tail_coupling_nnz: int = 0
@@ -301,6 +322,12 @@ class ADMMSettings:
             raise ValueError(f"adaptive_rho_tolerance must be ≥ 1, got {self.adaptive_rho_tolerance}")
         if int(self.sparse_row_nnz) != self.sparse_row_nnz or self.sparse_row_nnz < 0:
             raise ValueError(f"sparse_row_nnz must be an integer ≥ 0, got {self.sparse_row_nnz}")
+        for name in ("sparse_col_nnz", "dense_columns"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 0:
+                raise ValueError(f"{name} must be an integer ≥ 0, got {v!r}")
+        if self.dense_columns and not self.sparse_col_nnz:
+            raise ValueError("dense_columns needs sparse_col_nnz > 0 (the other columns' compressed form)")
         if self.differentiation not in ("implicit", "unroll"):
             raise ValueError(f"differentiation must be 'implicit' or 'unroll', got {self.differentiation!r}")
         if not isinstance(self.tail_elimination, (bool, np.bool_)):
@@ -407,6 +434,10 @@ class _Scaled(NamedTuple):
     AT: jax.Array  # (n, m) Âᵀ, materialised once (XLA:CPU otherwise transposes Â in every iteration)
     ell_vals: Optional[jax.Array] = None  # (m, k) row-compressed Â (settings.sparse_row_nnz = k > 0)
     ell_cols: Optional[jax.Array] = None  # (m, k) int32 their column indices
+    col_vals: Optional[jax.Array] = None  # (n, kc) column-compressed Âᵀ (settings.sparse_col_nnz = kc > 0)
+    col_rows: Optional[jax.Array] = None  # (n, kc) int32 their row indices
+    heavy_cols: Optional[jax.Array] = None  # (d,) int32 the dense columns (settings.dense_columns = d > 0)
+    heavy_block: Optional[jax.Array] = None  # (m, d) Â[:, heavy_cols]
 
 
 class _TailFactor(NamedTuple):
@@ -488,13 +519,22 @@ def validate_qp(P, q, A, l, u, *, psd_tol: float = 1e-9) -> None:
 
 
 def _validate_sparsity(A, settings: ADMMSettings) -> None:
-    """``ValueError`` if a concrete ``A`` has a row with more than ``settings.sparse_row_nnz`` non-zeros."""
-    k = int(settings.sparse_row_nnz)
-    if k == 0 or _is_traced(A):
+    """``ValueError`` if a concrete ``A`` has a row with more than ``settings.sparse_row_nnz`` non-zeros,
+    or (``sparse_col_nnz`` = k > 0) a column outside its ``dense_columns`` fullest ones with more than k."""
+    if _is_traced(A):
         return
-    nnz = np.count_nonzero(np.asarray(A), axis=-1)
-    if nnz.size and nnz.max() > k:
-        raise ValueError(f"A has a row with {int(nnz.max())} non-zeros, more than sparse_row_nnz = {k}")
+    k = int(settings.sparse_row_nnz)
+    if k > 0:
+        nnz = np.count_nonzero(np.asarray(A), axis=-1)
+        if nnz.size and nnz.max() > k:
+            raise ValueError(f"A has a row with {int(nnz.max())} non-zeros, more than sparse_row_nnz = {k}")
+    kc, d = int(settings.sparse_col_nnz), int(settings.dense_columns)
+    if kc > 0:
+        cnt = np.sort(np.count_nonzero(np.asarray(A), axis=-2), axis=-1)[..., ::-1]  # (…, n) fullest first
+        light = cnt[..., d:]
+        if light.size and light.max() > kc:
+            raise ValueError(f"A has a column with {int(light.max())} non-zeros outside its {d} fullest "
+                             f"(dense_columns), more than sparse_col_nnz = {kc}")
 
 
 def _validate_tail(P, A, settings: ADMMSettings, num_tail) -> int:
@@ -617,7 +657,22 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None) -> _Scaled
         _, ell_cols = lax.top_k(jnp.abs(As), k)
         ell_vals = jnp.take_along_axis(As, ell_cols, axis=1)
         ell_cols = ell_cols.astype(jnp.int32)
-    return _Scaled(P=Ps, q=qs, A=As, l=ls, u=us, D=D, E=E, c=c, rho_w=rho_w, M=M, AT=AT, ell_vals=ell_vals, ell_cols=ell_cols)
+    col_vals = col_rows = heavy_cols = heavy_block = None
+    kc, d = int(settings.sparse_col_nnz), min(int(settings.dense_columns), n)
+    if kc > 0 and m > 0 and n > 0:
+        AT_light = As.T
+        if d > 0:
+            # the d columns with the most (structural) non-zeros; zero patterns are those of A (E, D > 0)
+            _, heavy_cols = lax.top_k(jnp.sum(As != 0, axis=0).astype(jnp.int32), d)
+            heavy_cols = heavy_cols.astype(jnp.int32)
+            heavy_block = As[:, heavy_cols]
+            AT_light = AT_light.at[heavy_cols].set(0.0)
+        _, col_rows = lax.top_k(jnp.abs(AT_light), min(kc, m))
+        col_vals = jnp.take_along_axis(AT_light, col_rows, axis=1)
+        col_rows = col_rows.astype(jnp.int32)
+    return _Scaled(P=Ps, q=qs, A=As, l=ls, u=us, D=D, E=E, c=c, rho_w=rho_w, M=M, AT=AT, ell_vals=ell_vals,
+                   ell_cols=ell_cols, col_vals=col_vals, col_rows=col_rows, heavy_cols=heavy_cols,
+                   heavy_block=heavy_block)
 
 
 def _A_mul(sc: _Scaled, x):
@@ -628,7 +683,13 @@ def _A_mul(sc: _Scaled, x):
 
 
 def _AT_mul(sc: _Scaled, y):
-    """Âᵀ y (n,) for y (m,): dense, or a segment sum over the row-compressed entries."""
+    """Âᵀ y (n,) for y (m,): a gather over the column-compressed entries (plus the dense columns),
+    dense, or a segment sum over the row-compressed entries."""
+    if sc.col_vals is not None:
+        out = jnp.sum(sc.col_vals * y[sc.col_rows], axis=1)
+        if sc.heavy_cols is not None:
+            out = out.at[sc.heavy_cols].add(sc.heavy_block.T @ y)
+        return out
     if sc.ell_vals is None:
         return sc.AT @ y
     n = sc.q.shape[0]

@@ -83,6 +83,24 @@ MAX_TAIL_COUPLING = 3
 _BIG = jnp.inf
 
 
+def column_nnz_bound(method: str, horizon: int, num_samples: int, num_obstacles: int,
+                     num_steps: int = 1) -> tuple[int, int]:
+    """Structural column bound ``(d, k)`` of the method's A: at most ``d`` columns hold more than ``k``
+    non-zeros (what makes ``ADMMSettings(sparse_col_nnz=k, dense_columns=d)`` exact for the planners'
+    traced A; the planner raises those settings to this bound, see ``PlannerConfig.admm``).
+
+    A state column of ``s_h`` holds its own dynamics row (1), the next step's three (h < H), its state
+    box row (1) and the K collision rows of step h: ≤ 5 + K. A control column: 3 dynamics rows, its
+    bound and 2 rate rows: 6. ``σ_h`` and CROA's ``ω``: K rows and their bound. The only fuller
+    columns are the positions (x, y) that carry the method's own rows: CROA's at each of its
+    ``num_steps`` occlusion steps (+ M·K CCP rows), OMPC's at step H (+ K line-of-sight rows).
+    """
+    num_slacks(method, num_samples, num_obstacles, num_steps)  # validates the method
+    light = max(6, 5 + int(num_obstacles))
+    heavy = {"croa": 2 * int(num_steps), "ompc": 2, "rda": 0}[method]
+    return heavy, light
+
+
 class QPData(NamedTuple):
     """One MPC quadratic programme ``min ½xᵀPx + qᵀx, l ≤ Ax ≤ u``.
 

@@ -745,6 +745,24 @@ def qp_row_scale(method: str, horizon: int, num_samples: int, num_obstacles: int
     return np.where(mask, float(config.occlusion_rho_scale), 1.0)
 
 
+def qp_settings(method: str, horizon: int, num_samples: int, num_obstacles: int,
+                config: PlannerConfig) -> admm_qp.ADMMSettings:
+    """The ADMM settings the method's QPs are solved with, for the default backend.
+
+    ``config.admm`` with its ``accelerator_overrides`` resolved; where those ask
+    for column-compressed ``Âᵀ`` (``sparse_col_nnz > 0``), ``sparse_col_nnz``
+    and ``dense_columns`` are raised to the QP's structural bound
+    (:func:`croa_jax.mpc.column_nnz_bound`, which depends on the obstacle count),
+    so any ``sparse_col_nnz > 0`` is exact for every scene.
+    """
+    settings = config.admm.for_backend()
+    if settings.sparse_col_nnz > 0:
+        d, k = mpc.column_nnz_bound(method, horizon, num_samples, num_obstacles, len(config.occlusion_steps))
+        settings = dataclasses.replace(settings, sparse_col_nnz=max(int(settings.sparse_col_nnz), k),
+                                       dense_columns=max(int(settings.dense_columns), d))
+    return settings
+
+
 def _qp_and_init(method: str, d: mpc.StepData, y, rho_admm, config: PlannerConfig):
     """The QP around ``d``'s nominal and its warm start (nominal states and controls, slacks guessed)."""
     H, K = config.horizon, d.obstacles.yaw.shape[0]
@@ -762,10 +780,12 @@ def _mpc_iterate(method: str, data: mpc.StepData, qp_y, qp_rho, config: PlannerC
     row_scale = qp_row_scale(method, H, data.samples.shape[0], K, config)
     num_tail = mpc.num_tail_variables(method, H, data.samples.shape[0], K, len(config.occlusion_steps))
 
+    settings = qp_settings(method, H, data.samples.shape[0], K, config)
+
     def body(carry, _):
         d, y, rho_admm = carry
         qp, init = _qp_and_init(method, d, y, rho_admm, config)
-        sol = admm_qp.solve_qp(*qp, settings=config.admm, init=init, rho_row_scale=row_scale, num_tail=num_tail)
+        sol = admm_qp.solve_qp(*qp, settings=settings, init=init, rho_row_scale=row_scale, num_tail=num_tail)
         _, U, _, _ = mpc.split_solution(sol.x, H)
         ok = jnp.all(jnp.isfinite(sol.x))
         U = jnp.where(ok, kinematics.clip_controls(U, veh), d.nominal_controls)

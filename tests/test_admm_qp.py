@@ -395,14 +395,17 @@ def test_batching_rules_match_loop(x64):
         ADMMSettings(batching="pmap")
 
 
-def sparse_qp(rng, n, m, k):
-    """A random feasible QP whose A has at most k non-zeros per row (random columns)."""
+def sparse_qp(rng, n, m, k, full_cols=()):
+    """A random feasible QP whose A has at most k non-zeros per row (random columns), plus, for the
+    j-th entry c of ``full_cols``, column c filled in every (j + 1)-th row."""
     M = rng.normal(size=(n, n))
     P = M @ M.T / n + 0.1 * np.eye(n)
     A = np.zeros((m, n))
     for i in range(m):
         cols = rng.choice(n, size=int(rng.integers(1, k + 1)), replace=False)
         A[i, cols] = rng.normal(size=cols.size)
+    for j, c in enumerate(full_cols):
+        A[:: j + 1, c] = rng.normal(size=A[:: j + 1, c].shape)
     x0 = rng.normal(size=n)
     z0 = A @ x0
     l = z0 - rng.uniform(0.0, 1.0, m)
@@ -452,6 +455,43 @@ def test_sparse_rows_match_dense_and_reference(x64):
         solve_qp(P, q, A, l, u, settings=dataclasses.replace(tight, sparse_row_nnz=k))
     with pytest.raises(ValueError, match="sparse_row_nnz"):
         ADMMSettings(sparse_row_nnz=-1)
+
+
+@pytest.mark.timeout(300)
+def test_sparse_columns_match_dense_and_reference(x64):
+    """sparse_col_nnz = kc with dense_columns = d (Âᵀ y as a gather over column-compressed entries, the
+    d fullest columns dense) solves the same QPs as the dense products, alone and with row-compressed
+    Â x, batched under jit + vmap with traced A: against Clarabel at tight tolerance; a concrete A
+    that breaks the column bound is refused."""
+    rng = np.random.default_rng(37)
+    # two full columns, like CROA's occlusion-step positions
+    probs = [sparse_qp(rng, 12, 30, 3, full_cols=(4, 9)) for _ in range(4)]
+    batch = [np.stack(a) for a in zip(*probs)]
+    counts = np.sort((batch[2] != 0).sum(axis=1), axis=1)[:, ::-1]
+    kc = int(counts[:, 2:].max())
+    assert counts[:, :2].min() > kc  # the dense columns matter: without them kc would not do
+    tight = ADMMSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=20000, polish=False)
+    solve = lambda s: jax.jit(jax.vmap(lambda *a: solve_qp(*a, settings=s)))(*batch)  # noqa: E731
+    dense = solve(tight)
+    assert np.all(np.asarray(dense.status) == admm_qp.SOLVED)
+    for over in (dict(sparse_col_nnz=kc, dense_columns=2), dict(sparse_col_nnz=kc, dense_columns=2, sparse_row_nnz=5),
+                 dict(sparse_col_nnz=int(counts.max()))):
+        sol = solve(dataclasses.replace(tight, **over))
+        chex.assert_shape(sol.x, (4, 12))
+        chex.assert_shape(sol.y, (4, 30))
+        assert np.all(np.asarray(sol.status) == admm_qp.SOLVED), over
+        np.testing.assert_allclose(np.asarray(sol.x), np.asarray(dense.x), rtol=1e-7, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(sol.y), np.asarray(dense.y), rtol=1e-6, atol=1e-6)
+        for i, p in enumerate(probs):
+            xr, fr, st = clarabel_solve(*p)
+            assert st == "Solved"
+            assert np.abs(np.asarray(sol.x[i]) - xr).max() <= 1e-6 * max(1.0, np.abs(xr).max())
+    P, q, A, l, u = probs[0]
+    with pytest.raises(ValueError, match="sparse_col_nnz"):
+        solve_qp(P, q, A, l, u, settings=dataclasses.replace(tight, sparse_col_nnz=kc, dense_columns=1))
+    for bad in (dict(dense_columns=2), dict(sparse_col_nnz=-1), dict(sparse_col_nnz=True)):
+        with pytest.raises(ValueError):
+            ADMMSettings(**bad)
 
 
 def tail_qp(rng, h, t, m, k):

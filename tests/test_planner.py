@@ -241,6 +241,38 @@ def test_max_row_nnz_bounds_every_mpc_qp(mpc_qps):
         assert 4 <= nnz.max() <= mpc.MAX_ROW_NNZ, (name, nnz.max())
 
 
+def test_column_nnz_bound_every_mpc_qp(mpc_qps):
+    """mpc.column_nnz_bound is a column bound of every MPC method's A: outside its d fullest columns
+    no column holds more than k non-zeros (tight for CROA: its 4 occlusion-step positions need the
+    dense block, the other columns reach k); planner.qp_settings raises sparse_col_nnz and
+    dense_columns to it, and the column-compressed solve of the real QPs gives the dense one's
+    solution (float64)."""
+    K = scenarios.multilane_nominal().num_obstacles
+    T = len(CFG.occlusion_steps)
+    for name, qp in mpc_qps.items():
+        d, k = mpc.column_nnz_bound(name, CFG.horizon, CFG.num_samples, K, T)
+        counts = np.sort((np.asarray(qp.A) != 0).sum(axis=0))[::-1]
+        assert counts[d:].max() <= k, (name, counts[:8])
+        if name == "croa":
+            assert (d, k) == (4, 11) and counts[d - 1] > k and counts[d:].max() == k
+        settings = planner.qp_settings(name, CFG.horizon, CFG.num_samples, K,
+                                       dataclasses.replace(CFG, admm=dataclasses.replace(CFG.admm, sparse_col_nnz=1)))
+        assert (settings.dense_columns, settings.sparse_col_nnz) == (d, k)
+        assert planner.qp_settings(name, CFG.horizon, CFG.num_samples, K, CFG).sparse_col_nnz == 0
+        with jax.enable_x64(True):
+            qp64 = [np.asarray(a, np.float64) for a in qp]
+            full = admm_qp.solve_qp(*qp64, settings=CFG.admm)
+            sol = jax.jit(lambda *a: admm_qp.solve_qp(*a, settings=settings))(*qp64)  # traced A: no check
+            admm_qp.solve_qp(*qp64, settings=settings)  # the concrete check accepts the bound
+        assert int(sol.status) == int(full.status), name
+        np.testing.assert_allclose(np.asarray(sol.x), np.asarray(full.x), rtol=1e-7, atol=1e-7, err_msg=name)
+        if d:
+            with pytest.raises(ValueError, match="sparse_col_nnz"):
+                admm_qp.solve_qp(*qp, settings=dataclasses.replace(settings, dense_columns=d - 1))
+    with pytest.raises(ValueError, match="unknown MPC method"):
+        mpc.column_nnz_bound("pf", CFG.horizon, CFG.num_samples, K)
+
+
 def test_max_tail_coupling_bounds_every_mpc_qp(mpc_qps):
     """The slacks after the states and controls are every MPC method's diagonal tail
     (mpc.num_tail_variables) and couple to at most mpc.MAX_TAIL_COUPLING head variables: the
