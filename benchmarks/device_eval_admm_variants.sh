@@ -4,15 +4,16 @@
 # changes the closed-loop outcome. Needs the wheels of benchmarks/fetch_device_wheels.sh (carry ".whl").
 #   RUNS=1000 METHODS=croa,rda bash benchmarks/device_eval_admm_variants.sh
 #   VARIANTS  space-separated name:admm_overrides ("base:" = the defaults; default: base and the
-#             diagonal-tail elimination, the open lead of session 15; session 13 ran
-#             "base: sp6_noref:sparse_row_nnz=6,inverse_refinement=False" and session 15
-#             "base: it250:max_iter=250" before those became the GPU defaults)
+#             column-compressed Âᵀ, the open lead of session 17; session 13 ran
+#             "base: sp6_noref:sparse_row_nnz=6,inverse_refinement=False", session 15
+#             "base: it250:max_iter=250" and session 17 "tail3:tail_elimination=True,tail_coupling_nnz=3"
+#             before those became the GPU defaults)
 # Output ($OUT): log.txt, <name>.results.json (results.json of each run) and <name>.per_run.csv (per method
 # and run: frames, detectable, occluded, collision_risk counts, for paired comparisons; frames.csv itself
 # is dropped: too big to bring back).
 set -u
 source benchmarks/device_setup.sh
-for v in ${VARIANTS:-base: tail3:tail_elimination=True,tail_coupling_nnz=3}; do
+for v in ${VARIANTS:-base: hyb:sparse_col_nnz=1}; do
   name=${v%%:*}; over=${v#*:}
   args=(--runs "${RUNS:-1000}" --max-batch "${RUNS:-1000}" --methods "${METHODS:-croa,rda}" --seed 0
         --out "/tmp/ev_$name" --no-plots --no-progress)

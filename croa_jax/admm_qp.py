@@ -190,7 +190,7 @@ class ADMMSettings:
             says (dense, or a segment sum over the row-compressed entries,
             which under ``vmap`` is a batched scatter-add). ``k > 0``: ``Âᵀ``
             is also stored column-compressed with ``k`` entries per column
-            (the ``k`` largest ``|Â_ij|`` of column j and their rows, taken
+            (the first ``k`` non-zeros of column j and their rows, taken
             once per solve), and ``Âᵀ y`` is a gather of ``y`` and a row sum:
             no scatter. ``dense_columns`` = d > 0 keeps the d columns of ``A``
             with the most non-zeros out of that form, as a dense (m, d) block
@@ -667,9 +667,17 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None) -> _Scaled
             heavy_cols = heavy_cols.astype(jnp.int32)
             heavy_block = As[:, heavy_cols]
             AT_light = AT_light.at[heavy_cols].set(0.0)
-        _, col_rows = lax.top_k(jnp.abs(AT_light), min(kc, m))
-        col_vals = jnp.take_along_axis(AT_light, col_rows, axis=1)
-        col_rows = col_rows.astype(jnp.int32)
+        # each column's non-zeros in row order, by their rank among the column's non-zeros (a one-off
+        # scatter; lax.top_k would sort n·m entries, which costs more than the loop saves on a GPU);
+        # entries past kc (none if the bound holds) go to a dropped slot
+        kc = min(kc, m)
+        nz = AT_light != 0
+        rank = jnp.cumsum(nz, axis=1, dtype=jnp.int32) - 1
+        slot = jnp.where(nz & (rank < kc), rank, kc)
+        col = jnp.arange(n)[:, None]
+        col_vals = jnp.zeros((n, kc + 1), As.dtype).at[col, slot].set(AT_light)[:, :kc]
+        col_rows = jnp.zeros((n, kc + 1), jnp.int32).at[col, slot].set(
+            jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32), (n, m)))[:, :kc]
     return _Scaled(P=Ps, q=qs, A=As, l=ls, u=us, D=D, E=E, c=c, rho_w=rho_w, M=M, AT=AT, ell_vals=ell_vals,
                    ell_cols=ell_cols, col_vals=col_vals, col_rows=col_rows, heavy_cols=heavy_cols,
                    heavy_block=heavy_block)
