@@ -130,13 +130,6 @@ class ADMMSettings:
             more than this factor.
         check_every: segment length: iterations between termination checks,
             ρ updates and refactorisations.
-        iteration_unroll: how many ADMM iterations of a segment one trip of
-            its loop runs (``lax.fori_loop(unroll=...)``; ``1``, default: a
-            loop of ``check_every`` trips). Larger values give the compiler
-            straight-line code across iterations (fusion between one
-            iteration's ``z, y`` update and the next one's right-hand side,
-            fewer loop trips on a GPU) at the price of a longer compile; the
-            iterates are the same.
         scaling: number of Ruiz equilibration passes (0 disables scaling).
         polish: polish the solution on the guessed active set.
         polish_delta: regularisation of the polishing / gradient KKT solves;
@@ -255,7 +248,6 @@ class ADMMSettings:
     adaptive_rho: bool = True
     adaptive_rho_tolerance: float = 5.0
     check_every: int = 25
-    iteration_unroll: int = 1
     scaling: int = 10
     polish: bool = True
     polish_delta: Optional[float] = None
@@ -312,8 +304,6 @@ class ADMMSettings:
             raise ValueError(f"max_iter must be a positive integer, got {self.max_iter}")
         if int(self.check_every) != self.check_every or self.check_every < 1:
             raise ValueError(f"check_every must be a positive integer, got {self.check_every}")
-        if int(self.iteration_unroll) != self.iteration_unroll or not 1 <= self.iteration_unroll <= self.check_every:
-            raise ValueError(f"iteration_unroll must be an integer in [1, check_every], got {self.iteration_unroll}")
         if int(self.scaling) != self.scaling or self.scaling < 0:
             raise ValueError(f"scaling must be an integer ≥ 0, got {self.scaling}")
         if int(self.polish_refine_iter) != self.polish_refine_iter or self.polish_refine_iter < 0:
@@ -1003,8 +993,7 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
         return x1, z1, y1, x, y
 
     x1, z1, y1, x, y = lax.fori_loop(
-        0, int(settings.check_every), body, (state.x, state.z, state.y, state.x, state.y),
-        unroll=int(settings.iteration_unroll),
+        0, int(settings.check_every), body, (state.x, state.z, state.y, state.x, state.y)
     )
     prim, dual, converged, ratio = _residuals(sc, settings, x1, z1, y1)
     prim_inf, dual_inf, dy = _infeasibility(sc, settings, l, u, x1 - x, y1 - y)

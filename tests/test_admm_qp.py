@@ -366,9 +366,8 @@ def test_batching_rules_match_loop(x64):
     rho_final = np.array([float(s.rho) for s in singles])
     # the batch mixes problems that changed ρ and problems that did not
     assert np.any(rho_final != base.rho) and len(np.unique(rho_final)) > 2
-    # iteration_unroll=4 (a 10-iteration segment: two full trips and a remainder) runs the same iterates
-    for batching, unroll in (("vmap", 1), ("sequential", 1), ("vmap", 4)):
-        settings = dataclasses.replace(base, batching=batching, iteration_unroll=unroll)
+    for batching in ("vmap", "sequential"):
+        settings = dataclasses.replace(base, batching=batching)
         lowered = jax.jit(jax.vmap(lambda *a, s=settings: solve_qp(*a, settings=s))).lower(*batch)
         if batching == "vmap":
             # the refactorisation stays a real conditional (not a select that runs every segment)
@@ -680,8 +679,7 @@ def test_bad_inputs_raise():
         with pytest.raises(ValueError, match="finite and positive"):
             solve_qp(P, q, A, l, u, rho_row_scale=bad)
     for bad in (dict(alpha=2.0), dict(eps_abs=-1.0), dict(max_iter=0), dict(rho=0.0),
-                dict(check_every=0), dict(differentiation="magic"), dict(eps_abs=0.0, eps_rel=0.0),
-                dict(iteration_unroll=0), dict(iteration_unroll=26), dict(check_every=10, iteration_unroll=11)):
+                dict(check_every=0), dict(differentiation="magic"), dict(eps_abs=0.0, eps_rel=0.0)):
         with pytest.raises(ValueError):
             ADMMSettings(**bad)
 
