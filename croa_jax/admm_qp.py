@@ -194,7 +194,8 @@ class ADMMSettings:
             fullest columns, no column of ``A`` has more than ``k``
             non-zeros: a concrete ``A`` with more raises ``ValueError``; for a
             traced ``A`` the caller must guarantee it (the planners:
-            ``mpc.max_col_nnz``). On an H200 at B = 4,096 real CROA QPs, the
+            ``croa_jax.mpc.column_nnz_bound``, applied by
+            ``croa_jax.planner.qp_settings``). On an H200 at B = 4,096 real CROA QPs, the
             batched ``Âᵀ y`` took 37 µs this way against 99 µs as the row
             segment sum (``benchmarks/profile_at_products.py``).
         dense_columns: see ``sparse_col_nnz`` (0 without it).

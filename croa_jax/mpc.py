@@ -87,7 +87,7 @@ def column_nnz_bound(method: str, horizon: int, num_samples: int, num_obstacles:
                      num_steps: int = 1) -> tuple[int, int]:
     """Structural column bound ``(d, k)`` of the method's A: at most ``d`` columns hold more than ``k``
     non-zeros (what makes ``ADMMSettings(sparse_col_nnz=k, dense_columns=d)`` exact for the planners'
-    traced A; the planner raises those settings to this bound, see ``PlannerConfig.admm``).
+    traced A; :func:`croa_jax.planner.qp_settings` raises those settings to this bound).
 
     A state column of ``s_h`` holds its own dynamics row (1), the next step's three (h < H), its state
     box row (1) and the K collision rows of step h: ≤ 5 + K. A control column: 3 dynamics rows, its

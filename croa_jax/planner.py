@@ -256,6 +256,10 @@ class PlannerConfig:
             session 17). On the 2-core CPU the elimination is slower (277 →
             215 scenario-steps/s at B = 64), so the CPU keeps the full inverse.
             ``accelerator_overrides=()`` gives session 12's settings there.
+            ``sparse_col_nnz > 0`` (opt-in, e.g. ``--admm sparse_col_nnz=1``)
+            computes ``Âᵀ y`` from column-compressed entries with the fullest
+            columns dense, both raised to the QP's exact bound
+            (:func:`qp_settings`).
         ref_speed: reference speed of the straight-line waypoints (m/s).
         initial_speed: speed of the ego at t = 0 (the first u_{-1}).
         standoff: the waypoints stop this far (m) from the target mean.
@@ -779,7 +783,6 @@ def _mpc_iterate(method: str, data: mpc.StepData, qp_y, qp_rho, config: PlannerC
     veh = config.vehicle
     row_scale = qp_row_scale(method, H, data.samples.shape[0], K, config)
     num_tail = mpc.num_tail_variables(method, H, data.samples.shape[0], K, len(config.occlusion_steps))
-
     settings = qp_settings(method, H, data.samples.shape[0], K, config)
 
     def body(carry, _):

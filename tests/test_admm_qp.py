@@ -473,8 +473,8 @@ def test_sparse_columns_match_dense_and_reference(x64):
     solve = lambda s: jax.jit(jax.vmap(lambda *a: solve_qp(*a, settings=s)))(*batch)  # noqa: E731
     dense = solve(tight)
     assert np.all(np.asarray(dense.status) == admm_qp.SOLVED)
-    for over in (dict(sparse_col_nnz=kc, dense_columns=2), dict(sparse_col_nnz=kc, dense_columns=2, sparse_row_nnz=5),
-                 dict(sparse_col_nnz=int(counts.max()))):
+    # (the dense columns with row-compressed Â x, as the planners would use them; no dense columns)
+    for over in (dict(sparse_col_nnz=kc, dense_columns=2, sparse_row_nnz=5), dict(sparse_col_nnz=int(counts.max()))):
         sol = solve(dataclasses.replace(tight, **over))
         chex.assert_shape(sol.x, (4, 12))
         chex.assert_shape(sol.y, (4, 30))

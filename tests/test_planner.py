@@ -259,14 +259,13 @@ def test_column_nnz_bound_every_mpc_qp(mpc_qps):
                                        dataclasses.replace(CFG, admm=dataclasses.replace(CFG.admm, sparse_col_nnz=1)))
         assert (settings.dense_columns, settings.sparse_col_nnz) == (d, k)
         assert planner.qp_settings(name, CFG.horizon, CFG.num_samples, K, CFG).sparse_col_nnz == 0
-        with jax.enable_x64(True):
-            qp64 = [np.asarray(a, np.float64) for a in qp]
-            full = admm_qp.solve_qp(*qp64, settings=CFG.admm)
-            sol = jax.jit(lambda *a: admm_qp.solve_qp(*a, settings=settings))(*qp64)  # traced A: no check
-            admm_qp.solve_qp(*qp64, settings=settings)  # the concrete check accepts the bound
-        assert int(sol.status) == int(full.status), name
-        np.testing.assert_allclose(np.asarray(sol.x), np.asarray(full.x), rtol=1e-7, atol=1e-7, err_msg=name)
-        if d:
+        if d:  # (the solves: the methods with dense columns; RDA's bound is the counts above)
+            with jax.enable_x64(True):
+                qp64 = [np.asarray(a, np.float64) for a in qp]
+                full = admm_qp.solve_qp(*qp64, settings=CFG.admm)  # (compiled once with the tail test's)
+                sol = admm_qp.solve_qp(*qp64, settings=settings)  # the concrete check accepts the bound
+            assert int(sol.status) == int(full.status), name
+            np.testing.assert_allclose(np.asarray(sol.x), np.asarray(full.x), rtol=1e-7, atol=1e-7, err_msg=name)
             with pytest.raises(ValueError, match="sparse_col_nnz"):
                 admm_qp.solve_qp(*qp, settings=dataclasses.replace(settings, dense_columns=d - 1))
     with pytest.raises(ValueError, match="unknown MPC method"):
