@@ -26,6 +26,9 @@ for quadratic programs", Math. Prog. Comp. 2020, Algorithm 1, with
   factorised densely by Cholesky (right for n ≤ ~200), or optionally
   (``tail_elimination``) through the Schur complement of a *diagonal tail*
   of slack variables that the caller declares (``solve_qp(num_tail=...)``);
+  the products with ``Â`` and ``Âᵀ`` dense, or over row- / column-compressed
+  entries (``sparse_row_nnz``, ``sparse_col_nnz``, ``dense_columns``) for
+  sparse ``A`` under ``vmap`` on an accelerator;
 * termination on the unscaled residuals (paper §3.4, eq. 24) and primal / dual
   infeasibility certificates (paper §3.4, eqs. 25–26);
 * adaptive ρ (paper §5.2) applied between fixed-length *segments* of

@@ -94,6 +94,16 @@ def column_nnz_bound(method: str, horizon: int, num_samples: int, num_obstacles:
     bound and 2 rate rows: 6. ``σ_h`` and CROA's ``ω``: K rows and their bound. The only fuller
     columns are the positions (x, y) that carry the method's own rows: CROA's at each of its
     ``num_steps`` occlusion steps (+ M·K CCP rows), OMPC's at step H (+ K line-of-sight rows).
+
+    Args:
+        method: ``"croa"``, ``"rda"`` or ``"ompc"``.
+        horizon, num_samples, num_obstacles, num_steps: H, M, K and the number T of occlusion steps.
+
+    Returns:
+        ``(d, k)``, two Python ints.
+
+    Raises:
+        ValueError: an unknown method.
     """
     num_slacks(method, num_samples, num_obstacles, num_steps)  # validates the method
     light = max(6, 5 + int(num_obstacles))

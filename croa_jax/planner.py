@@ -758,6 +758,14 @@ def qp_settings(method: str, horizon: int, num_samples: int, num_obstacles: int,
     and ``dense_columns`` are raised to the QP's structural bound
     (:func:`croa_jax.mpc.column_nnz_bound`, which depends on the obstacle count),
     so any ``sparse_col_nnz > 0`` is exact for every scene.
+
+    Args:
+        method: ``"croa"``, ``"rda"`` or ``"ompc"``.
+        horizon, num_samples, num_obstacles: H, M and K of the QP (static).
+        config: the planner configuration.
+
+    Returns:
+        The :class:`~croa_jax.admm_qp.ADMMSettings` to pass to ``solve_qp``.
     """
     settings = config.admm.for_backend()
     if settings.sparse_col_nnz > 0:

@@ -272,6 +272,27 @@ def test_column_nnz_bound_every_mpc_qp(mpc_qps):
         mpc.column_nnz_bound("pf", CFG.horizon, CFG.num_samples, K)
 
 
+def test_step_with_column_compression_uses_the_bound(croa_after_steps):
+    """A CROA step whose config asks for column-compressed Âᵀ (``--admm sparse_col_nnz=1``) solves its
+    QP with planner.qp_settings' bound (d = 4, k = 11 here): the standalone solve of the step's own QP
+    and warm start with those settings gives the step's iterations and planned states."""
+    sc, state, obs, _ = croa_after_steps
+    cfg = dataclasses.replace(CFG, admm=dataclasses.replace(CFG.admm, sparse_col_nnz=1))
+    state = state.replace(config=cfg)
+    settings = planner.qp_settings("croa", CFG.horizon, CFG.num_samples, sc.num_obstacles, cfg)
+    assert (settings.dense_columns, settings.sparse_col_nnz) == (4, 11)
+    info = jax.jit(planner.get_planner("croa").step)(state, obs)[2]
+    qp, init = jax.jit(planner.planning_problem)(state, obs)
+    scale = planner.qp_row_scale("croa", CFG.horizon, CFG.num_samples, sc.num_obstacles, cfg)
+    # (jitted as in the step: an eager float32 solve rounds differently and can take other iterations)
+    sol = jax.jit(lambda *a: admm_qp.solve_qp(*a[:5], settings=settings, init=a[5], rho_row_scale=scale))(*qp, init)
+    chex.assert_shape(sol.x, qp.q.shape)
+    assert int(sol.iterations) == int(info.qp_iterations)
+    U = kinematics.clip_controls(mpc.split_solution(sol.x, CFG.horizon)[1], CFG.vehicle)
+    np.testing.assert_allclose(np.asarray(kinematics.rollout(obs.ego, U, CFG.dt, CFG.vehicle)),
+                               np.asarray(info.planned_states), atol=1e-4)
+
+
 def test_max_tail_coupling_bounds_every_mpc_qp(mpc_qps):
     """The slacks after the states and controls are every MPC method's diagonal tail
     (mpc.num_tail_variables) and couple to at most mpc.MAX_TAIL_COUPLING head variables: the
