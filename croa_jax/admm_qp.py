@@ -174,7 +174,7 @@ class ADMMSettings:
         sparse_row_nnz: ``0`` (default): the iteration's products with the
             scaled ``Â`` and ``Âᵀ`` are dense mat-vecs. ``k > 0``: ``Â`` is
             also stored row-compressed with ``k`` entries per row (ELLPACK:
-            the ``k`` largest ``|Â_ij|`` of row i and their columns, taken once
+            the first ``k`` non-zeros of row i and their columns, taken once
             per solve), and every product with ``Â`` / ``Âᵀ`` inside the ADMM
             loop is a gather / a segment sum over those ``m·k`` entries. Exact
             only if no row of ``A`` has more than ``k`` non-zeros: a concrete
@@ -647,10 +647,11 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None) -> _Scaled
     ell_vals = ell_cols = None
     k = int(settings.sparse_row_nnz)
     if k > 0 and m > 0 and n > 0:
+        # each row's non-zeros in column order, by their rank among the row's non-zeros (one scatter, as
+        # for the columns below; a lax.top_k sort of the m·n entries cost 4 ms of a 77 ms H200 step);
+        # entries past k (none if the bound holds) go to a dropped slot
         k = min(k, n)
-        _, ell_cols = lax.top_k(jnp.abs(As), k)
-        ell_vals = jnp.take_along_axis(As, ell_cols, axis=1)
-        ell_cols = ell_cols.astype(jnp.int32)
+        ell_vals, ell_cols = _compress_rows(As, k)
     col_vals = col_rows = heavy_cols = heavy_block = None
     kc, d = int(settings.sparse_col_nnz), min(int(settings.dense_columns), n)
     if kc > 0 and m > 0 and n > 0:
@@ -661,20 +662,28 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None) -> _Scaled
             heavy_cols = heavy_cols.astype(jnp.int32)
             heavy_block = As[:, heavy_cols]
             AT_light = AT_light.at[heavy_cols].set(0.0)
-        # each column's non-zeros in row order, by their rank among the column's non-zeros (a one-off
-        # scatter; lax.top_k would sort n·m entries, which costs more than the loop saves on a GPU);
-        # entries past kc (none if the bound holds) go to a dropped slot
+        # each column's non-zeros in row order (the rows of Âᵀ, compressed as those of Â above)
         kc = min(kc, m)
-        nz = AT_light != 0
-        rank = jnp.cumsum(nz, axis=1, dtype=jnp.int32) - 1
-        slot = jnp.where(nz & (rank < kc), rank, kc)
-        col = jnp.arange(n)[:, None]
-        col_vals = jnp.zeros((n, kc + 1), As.dtype).at[col, slot].set(AT_light)[:, :kc]
-        col_rows = jnp.zeros((n, kc + 1), jnp.int32).at[col, slot].set(
-            jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32), (n, m)))[:, :kc]
+        col_vals, col_rows = _compress_rows(AT_light, kc)
     return _Scaled(P=Ps, q=qs, A=As, l=ls, u=us, D=D, E=E, c=c, rho_w=rho_w, M=M, AT=AT, ell_vals=ell_vals,
                    ell_cols=ell_cols, col_vals=col_vals, col_rows=col_rows, heavy_cols=heavy_cols,
                    heavy_block=heavy_block)
+
+
+def _compress_rows(X, k):
+    """ELLPACK form of X (r, c): ``(vals (r, k), cols (r, k) int32)``, row i's first k non-zeros in column
+    order and their columns (zero-padded: value 0, column 0). Built by each entry's rank among its row's
+    non-zeros with one scatter; entries past the k-th go to a dropped slot, so the form is exact iff no row
+    has more than k non-zeros (checked for a concrete A by ``_validate_sparsity``)."""
+    r, c = X.shape
+    nz = X != 0
+    rank = jnp.cumsum(nz, axis=1, dtype=jnp.int32) - 1
+    slot = jnp.where(nz & (rank < k), rank, k)
+    row = jnp.arange(r)[:, None]
+    vals = jnp.zeros((r, k + 1), X.dtype).at[row, slot].set(X)[:, :k]
+    cols = jnp.zeros((r, k + 1), jnp.int32).at[row, slot].set(
+        jnp.broadcast_to(jnp.arange(c, dtype=jnp.int32), (r, c)))[:, :k]
+    return vals, cols
 
 
 def _A_mul(sc: _Scaled, x):
