@@ -300,7 +300,8 @@ def clarabel_x(P, q, A, l, u):
 
 def croa_qps(B, steps=6):
     """B real CROA planner QPs after ``steps`` closed-loop steps on jittered multilane scenarios:
-    ``(qp, init, rho_row_scale (B, m), config)``, each QP with the warm start the planner gives it."""
+    ``(qp, init, rho_row_scale (B, m), config, K)``, each QP with the warm start the planner gives it (K: the
+    scenes' obstacle count, for :func:`croa_settings`)."""
     from benchmarks import common
     from croa_jax import planner, scenarios
 
@@ -312,7 +313,19 @@ def croa_qps(B, steps=6):
     states, obs = common.closed_loop(jax.jit(jax.vmap(pl.step)), sc, states, cfg, steps)
     qp, init = problem(states, obs)
     scale = planner.qp_row_scale("croa", cfg.horizon, cfg.num_samples, sc.obstacles.yaw.shape[-1], cfg)
-    return qp, init, jnp.asarray(np.broadcast_to(scale, (B, scale.shape[0])), qp.q.dtype), cfg
+    K = sc.obstacles.yaw.shape[-1]
+    return qp, init, jnp.asarray(np.broadcast_to(scale, (B, scale.shape[0])), qp.q.dtype), cfg, K
+
+
+def croa_settings(cfg, K, settings=None):
+    """The ADMM settings the planner solves its CROA QPs with (:func:`croa_jax.planner.qp_settings`: the
+    accelerator overrides resolved, a column-compressed ``Âᵀ`` raised to the QP's bound), for ``settings``
+    (default: ``cfg.admm``)."""
+    from croa_jax import planner
+
+    if settings is not None:
+        cfg = dataclasses.replace(cfg, admm=settings)
+    return planner.qp_settings("croa", cfg.horizon, cfg.num_samples, K, cfg)
 
 
 def bench_croa_rate(B, variants, n_ref=64):
@@ -322,7 +335,7 @@ def bench_croa_rate(B, variants, n_ref=64):
     from croa_jax import mpc
     from croa_jax.evaluation import override_admm_settings
 
-    qp, init, ws, cfg = croa_qps(B)
+    qp, init, ws, cfg, K = croa_qps(B)
     H = cfg.horizon
     # the QP's diagonal tail (collision slacks and ω), used by variants with tail_elimination=True as the
     # planner uses it (CROA's tail does not depend on the obstacle count)
@@ -334,7 +347,7 @@ def bench_croa_rate(B, variants, n_ref=64):
     except ImportError:
         u_ref = None
     for v in (x.strip() for x in variants.split(";") if x.strip()):
-        st = cfg.admm if v == "planner" else override_admm_settings(cfg.admm, v)
+        st = croa_settings(cfg, K, None if v == "planner" else override_admm_settings(cfg.admm, v))
         f = jax.jit(lambda ini, *a, st=st: solve_qp_batch(*a, settings=st, init=ini, rho_row_scale=ws, num_tail=tail))
         t0 = time.perf_counter()
         jax.block_until_ready(f(init, *qp))
@@ -350,6 +363,7 @@ def bench_croa_rate(B, variants, n_ref=64):
         emit(f"admm_qp/planner_croa/batched_warm_rate/B={B} [{v}]", B / t, "QPs/s", None, None,
              goal=None if capped else ">= 1e5 (H100)", met=None if capped else bool(B / t >= 1e5),
              counts_for_goal=not capped, sparse_row_nnz=st.for_backend().sparse_row_nnz,
+             sparse_col_nnz=st.sparse_col_nnz, dense_columns=st.dense_columns,
              inverse_refinement=st.for_backend().inverse_refinement, batch=B, batch_time_s=t, compile_s=compile_s,
              iterations_mean=float(np.mean(np.asarray(sol.iterations))),
              iterations_max=int(np.max(np.asarray(sol.iterations))),
@@ -363,7 +377,8 @@ def bench_croa_qps(B, steps=6):
     ``admm_qp`` with the planner's settings and occlusion-row steps (``lax.map``, the CPU strategy; and
     with equal row steps for comparison) against OSQP sequential warm solve-only at the same eps
     (polishing off, float64); accuracy of both: max |U − U*| over the controls against Clarabel."""
-    qp, init, ws_planner, cfg = croa_qps(B, steps)
+    qp, init, ws_planner, cfg, K = croa_qps(B, steps)
+    settings = croa_settings(cfg, K)
     H = cfg.horizon
     scale = np.asarray(ws_planner[0])
     qps = [tuple(np.asarray(a[i], np.float64) for a in qp) for i in range(B)]
@@ -380,7 +395,7 @@ def bench_croa_qps(B, steps=6):
     os_its = float(np.mean([it for _, _, it in os_sol]))
     for name, w in (("planner_croa", scale), ("planner_croa_equal_row_rho", np.ones_like(scale))):
         ws = jnp.asarray(np.broadcast_to(w, (B, w.shape[0])), qp.q.dtype)
-        f = jax.jit(lambda ini, *a: solve_qp_batch(*a, settings=cfg.admm, init=ini, strategy="map", rho_row_scale=ws))
+        f = jax.jit(lambda ini, *a: solve_qp_batch(*a, settings=settings, init=ini, strategy="map", rho_row_scale=ws))
         t, sol = timeit(f, init, *qp)
         err = u_err(sol.x)
         emit(f"admm_qp/{name}/batched_warm_lax_map", B / t, "QP/s",
@@ -388,7 +403,7 @@ def bench_croa_qps(B, steps=6):
              goal=">= osqp", met=bool(t <= os_solve), batch=B, occlusion_rho_scale=float(w.max()),
              iterations_mean=float(np.mean(np.asarray(sol.iterations))), osqp_iterations_mean=os_its,
              u_err_median=err[0], u_err_p90=err[1], osqp_u_err_median=os_err[0], osqp_u_err_p90=os_err[1])
-    accuracy_matched(qp, init, jnp.asarray(np.broadcast_to(scale, (B, scale.shape[0])), qp.q.dtype), qps, cfg.admm,
+    accuracy_matched(qp, init, jnp.asarray(np.broadcast_to(scale, (B, scale.shape[0])), qp.q.dtype), qps, settings,
                      u_err)
 
 
@@ -479,13 +494,14 @@ def bench_qp_cost(iterations=(25, 50, 100, 200, 400)):
     from benchmarks import common
     from croa_jax import admm_qp
 
-    qp, init, ws, cfg = croa_qps(2)
+    qp, init, ws, cfg, K = croa_qps(2)
+    settings = croa_settings(cfg, K)
     one = tuple(a[0] for a in qp)
     init0 = jax.tree_util.tree_map(lambda a: a[0], init)
     row = ws[0]
     times = []
     for it in iterations:
-        s = dataclasses.replace(cfg.admm, eps_abs=1e-12, eps_rel=0.0, max_iter=int(it))
+        s = dataclasses.replace(settings, eps_abs=1e-12, eps_rel=0.0, max_iter=int(it))
         f = jax.jit(lambda qp_, init_, s=s: admm_qp.solve_qp(*qp_, settings=s, init=init_, rho_row_scale=row))
         times.append(common.time_call(f, one, init0, repeats=7, min_time_s=1.0).median_s)
         emit(f"admm_qp/planner_croa/solve_ms_at_{it}_iterations", 1e3 * times[-1], "ms", n=int(one[1].shape[0]),
@@ -494,12 +510,12 @@ def bench_qp_cost(iterations=(25, 50, 100, 200, 400)):
     emit("admm_qp/planner_croa/fixed_part_ms", 1e3 * fixed, "ms", fit="least squares over " + str(list(iterations)))
     emit("admm_qp/planner_croa/per_iteration_us", 1e6 * slope, "us")
     P, q, A, l, u, dtype = admm_qp._prepare(*one, init0)
-    sc = jax.jit(lambda *a: admm_qp._scale(*a, cfg.admm, row))(P, q, A, l, u)
+    sc = jax.jit(lambda *a: admm_qp._scale(*a, settings, row))(P, q, A, l, u)
     pieces = {
-        "scaling": (lambda *a: admm_qp._scale(*a, cfg.admm, row), (P, q, A, l, u)),
+        "scaling": (lambda *a: admm_qp._scale(*a, settings, row), (P, q, A, l, u)),
         "convexity_check": (lambda P_: admm_qp._convexity_ok(P_, dtype), (P,)),
-        "first_factorisation": (lambda sc_: admm_qp._factor(sc_, jnp.asarray(cfg.admm.rho, dtype),
-                                                            cfg.admm.sigma_for(dtype), "inverse"), (sc,)),
+        "first_factorisation": (lambda sc_: admm_qp._factor(sc_, jnp.asarray(settings.rho, dtype),
+                                                            settings.sigma_for(dtype), "inverse"), (sc,)),
     }
     for name, (fn, args) in pieces.items():
         emit(f"admm_qp/planner_croa/setup_{name}_ms", 1e3 * common.time_call(jax.jit(fn), *args, repeats=7,

@@ -3,17 +3,16 @@
 # and with `--admm` variants on the same card, same scenarios and seed, to see whether a faster variant
 # changes the closed-loop outcome. Needs the wheels of benchmarks/fetch_device_wheels.sh (carry ".whl").
 #   RUNS=1000 METHODS=croa,rda bash benchmarks/device_eval_admm_variants.sh
-#   VARIANTS  space-separated name:admm_overrides ("base:" = the defaults; default: base and the
-#             column-compressed Âᵀ, the open lead of session 17; session 13 ran
+#   VARIANTS  space-separated name:admm_overrides ("base:" = the defaults, the default); session 13 ran
 #             "base: sp6_noref:sparse_row_nnz=6,inverse_refinement=False", session 15
-#             "base: it250:max_iter=250" and session 17 "tail3:tail_elimination=True,tail_coupling_nnz=3"
-#             before those became the GPU defaults)
+#             "base: it250:max_iter=250", session 17 "tail3:tail_elimination=True,tail_coupling_nnz=3" and
+#             session 18 "hyb:sparse_col_nnz=1" before those became the GPU defaults
 # Output ($OUT): log.txt, <name>.results.json (results.json of each run) and <name>.per_run.csv (per method
 # and run: frames, detectable, occluded, collision_risk counts, for paired comparisons; frames.csv itself
 # is dropped: too big to bring back).
 set -u
 source benchmarks/device_setup.sh
-for v in ${VARIANTS:-base: hyb:sparse_col_nnz=1}; do
+for v in ${VARIANTS:-base:}; do
   name=${v%%:*}; over=${v#*:}
   args=(--runs "${RUNS:-1000}" --max-batch "${RUNS:-1000}" --methods "${METHODS:-croa,rda}" --seed 0
         --out "/tmp/ev_$name" --no-plots --no-progress)

@@ -4,8 +4,9 @@
 # B = 4,096 against the default on the same card. Since session 13 the planners' default off the CPU is
 # row-compressed A without the refinement step, and since session 15 the iteration cap 250;
 # "accelerator_overrides=()" is session 12's dense variant; since session 17 also the diagonal-tail
-# elimination (tail_elimination=True, tail_coupling_nnz=3). Session 17's lead: Âᵀy column-compressed
-# (sparse_col_nnz=1: the planner raises it to the QP's structural bound, with the 4 fullest columns dense).
+# elimination (tail_elimination=True, tail_coupling_nnz=3); since session 18 Âᵀy column-compressed
+# (sparse_col_nnz=1: the planner raises it to the QP's structural bound, with the 4 fullest columns dense)
+# and the row-ELL form built by rank (no top_k sort).
 # Needs the wheels of benchmarks/fetch_device_wheels.sh (carry ".whl"). Run from the repository root:
 #   ADMM_T=150 TOTAL=560 bash benchmarks/device_open_items.sh
 #   BATCH   batch size of both modules (default 4096)
@@ -14,14 +15,13 @@
 #   AT_T    seconds for profile_at_products.py (the batched Âᵀy product in four formulations, session 16's
 #           lead; default 0: skipped)
 #   TOTAL   seconds for everything; a planner variant is skipped when < 40 s are left (default 560)
-#   VARIANTS  space-separated name:admm_overrides (default: base, the column-compressed Âᵀ, the full
-#             inverse instead of the tail elimination, the former cap 400)
+#   VARIANTS  space-separated name:admm_overrides (default: base and the scatter-add Âᵀy of session 17)
 # Output ($OUT): log.txt, admm_rate.jsonl/.err, at_products.jsonl/.err, planner.jsonl/.err (one JSON entry
 # per line).
 set -u
 source benchmarks/device_setup.sh
 B=${BATCH:-4096}
-QPV="planner;sparse_col_nnz=11,dense_columns=4;tail_elimination=False;max_iter=400"
+QPV="planner;sparse_col_nnz=0"
 if [ "${ADMM_T:-150}" -gt 0 ]; then
   timeout "${ADMM_T:-150}" python3 benchmarks/bench_admm_qp.py --croa-rate "$B" --croa-variants "${ADMM_VARIANTS:-$QPV}" \
     > "$OUT/admm_rate.jsonl" 2> "$OUT/admm_rate.err"; echo "admm rc=$? $(( $(date +%s) - t0 ))s" >> "$L"
@@ -30,7 +30,7 @@ if [ "${AT_T:-0}" -gt 0 ]; then
   timeout "$AT_T" python3 benchmarks/profile_at_products.py --batch "$B" > "$OUT/at_products.jsonl" 2> "$OUT/at_products.err"
   echo "at_products rc=$? $(( $(date +%s) - t0 ))s" >> "$L"
 fi
-DEFAULT="base: hyb:sparse_col_nnz=1 notail:tail_elimination=False it400:max_iter=400"
+DEFAULT="base: scatter:sparse_col_nnz=0"
 for v in ${VARIANTS:-$DEFAULT}; do
   name=${v%%:*}; over=${v#*:}
   left=$(( ${TOTAL:-560} - ($(date +%s) - t0) ))

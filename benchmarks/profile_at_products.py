@@ -114,7 +114,7 @@ def main(argv=None):
     from benchmarks.bench_admm_qp import croa_qps
     from croa_jax import mpc
 
-    qp, _, _, _ = croa_qps(args.batch)
+    qp, _, _, _, _ = croa_qps(args.batch)
     A = qp.A  # (B, m, n)
     B, m, n = A.shape
     nz = np.asarray(A) != 0

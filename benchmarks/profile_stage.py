@@ -134,6 +134,8 @@ def _planner_stage(batch: int, linear_solver: str | None = None, sparse_rows: in
 
 def _qp_stage(batch: int, linear_solver: str | None = None, sparse_rows: int = 0, admm: str = ""):
     """B planner-sized QPs (the first CROA QP of B jittered multilane scenarios), solved cold, batched."""
+    import dataclasses
+
     from croa_jax import admm_qp
     from croa_jax import planner as P
     from croa_jax import scenarios
@@ -141,7 +143,9 @@ def _qp_stage(batch: int, linear_solver: str | None = None, sparse_rows: int = 0
     sc = scenarios.get_scenario("multilane")(jax.random.PRNGKey(0), batch)
     pl = P.get_planner("croa")
     cfg = P.PlannerConfig()
-    settings = _stage_admm(cfg.admm, linear_solver, sparse_rows, admm)
+    # the planner's settings for the default backend (a column-compressed Âᵀ raised to the QP's bound)
+    settings = P.qp_settings("croa", cfg.horizon, cfg.num_samples, sc.obstacles.yaw.shape[-1],
+                             dataclasses.replace(cfg, admm=_stage_admm(cfg.admm, linear_solver, sparse_rows, admm)))
     keys = jax.random.split(jax.random.PRNGKey(1), batch)
     state = jax.jit(jax.vmap(lambda s, k: pl.init(s, cfg, key=k)))(sc, keys)
     obs = jax.vmap(P.oracle_observation)(sc, sc.ego)

@@ -255,11 +255,14 @@ class PlannerConfig:
             difference CROA +0.2 pp [−0.6, +1.1], RDA +0.3 pp [−0.05, +0.6];
             session 17). On the 2-core CPU the elimination is slower (277 →
             215 scenario-steps/s at B = 64), so the CPU keeps the full inverse.
+            And ``sparse_col_nnz=1``: ``Âᵀ y`` from column-compressed entries
+            (a gather, no scatter) with the fullest columns dense, both raised
+            to the QP's exact bound (:func:`qp_settings`): 1.35× again (H200,
+            42.6k → 57.5k scenario-steps/s at B = 4,096, same call), the same
+            closed loop over 1,000 detector runs (paired occlusion difference
+            CROA −0.1 pp [−0.8, +0.7], RDA +0.0 pp [−0.4, +0.4]; session 18;
+            no change on the CPU, so the CPU leaves it off).
             ``accelerator_overrides=()`` gives session 12's settings there.
-            ``sparse_col_nnz > 0`` (opt-in, e.g. ``--admm sparse_col_nnz=1``)
-            computes ``Âᵀ y`` from column-compressed entries with the fullest
-            columns dense, both raised to the QP's exact bound
-            (:func:`qp_settings`).
         ref_speed: reference speed of the straight-line waypoints (m/s).
         initial_speed: speed of the ego at t = 0 (the first u_{-1}).
         standoff: the waypoints stop this far (m) from the target mean.
@@ -305,8 +308,9 @@ class PlannerConfig:
     outer_iterations: int = 1
     admm: admm_qp.ADMMSettings = admm_qp.ADMMSettings(
         eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5, batching="auto",
-        accelerator_overrides=(("inverse_refinement", False), ("max_iter", 250), ("sparse_row_nnz", mpc.MAX_ROW_NNZ),
-                               ("tail_coupling_nnz", mpc.MAX_TAIL_COUPLING), ("tail_elimination", True)),
+        accelerator_overrides=(("inverse_refinement", False), ("max_iter", 250), ("sparse_col_nnz", 1),
+                               ("sparse_row_nnz", mpc.MAX_ROW_NNZ), ("tail_coupling_nnz", mpc.MAX_TAIL_COUPLING),
+                               ("tail_elimination", True)),
     )
     ref_speed: float = 4.5
     initial_speed: float = 4.5
@@ -851,7 +855,7 @@ def planning_problem(state: PlannerState, obs: Observation) -> tuple[mpc.QPData,
 
     Same samples, same expansion point (:func:`select_nominal` when
     ``config.candidates``), same :class:`~croa_jax.admm_qp.QPInit` as the
-    step; the step solves it with ``settings=config.admm`` and
+    step; the step solves it with ``settings=qp_settings(...)`` and
     ``rho_row_scale=qp_row_scale(...)``.
     """
     if state.method not in mpc.METHODS_MPC:

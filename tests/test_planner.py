@@ -1,6 +1,7 @@
 """Planner interface, MPC QP vs a reference solver, shapes under jit, bad input (issue 4)."""
 
 import dataclasses
+from unittest import mock
 
 import chex
 import cvxpy as cp
@@ -245,7 +246,8 @@ def test_column_nnz_bound_every_mpc_qp(mpc_qps):
     """mpc.column_nnz_bound is a column bound of every MPC method's A: outside its d fullest columns
     no column holds more than k non-zeros (tight for CROA: its 4 occlusion-step positions need the
     dense block, the other columns reach k); planner.qp_settings raises sparse_col_nnz and
-    dense_columns to it, and the column-compressed solve of the real QPs gives the dense one's
+    dense_columns to it (also for the shipped accelerator default, sparse_col_nnz=1), and the
+    column-compressed solve of the real QPs gives the dense one's
     solution (float64)."""
     K = scenarios.multilane_nominal().num_obstacles
     T = len(CFG.occlusion_steps)
@@ -258,7 +260,10 @@ def test_column_nnz_bound_every_mpc_qp(mpc_qps):
         settings = planner.qp_settings(name, CFG.horizon, CFG.num_samples, K,
                                        dataclasses.replace(CFG, admm=dataclasses.replace(CFG.admm, sparse_col_nnz=1)))
         assert (settings.dense_columns, settings.sparse_col_nnz) == (d, k)
-        assert planner.qp_settings(name, CFG.horizon, CFG.num_samples, K, CFG).sparse_col_nnz == 0
+        assert planner.qp_settings(name, CFG.horizon, CFG.num_samples, K, CFG).sparse_col_nnz == 0  # (CPU)
+        with mock.patch.object(jax, "default_backend", return_value="gpu"):  # the shipped accelerator default
+            acc = planner.qp_settings(name, CFG.horizon, CFG.num_samples, K, CFG)
+        assert (acc.dense_columns, acc.sparse_col_nnz, acc.accelerator_overrides) == (d, k, ()), name
         if d:  # (the solves: the methods with dense columns; RDA's bound is the counts above)
             with jax.enable_x64(True):
                 qp64 = [np.asarray(a, np.float64) for a in qp]
