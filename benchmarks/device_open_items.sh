@@ -14,9 +14,11 @@
 #   ADMM_VARIANTS  ';'-separated ADMMSettings overrides of the QP-rate module ('planner' = the planner's own)
 #   AT_T    seconds for profile_at_products.py (the batched Âᵀy product in four formulations, session 16's
 #           lead; default 0: skipped)
+#   ELL_T   seconds for profile_ell_build.py (the once-a-solve builds of the compressed forms: top_k, rank
+#           scatter, count gather; session 18's open question; default 0: skipped)
 #   TOTAL   seconds for everything; a planner variant is skipped when < 40 s are left (default 560)
 #   VARIANTS  space-separated name:admm_overrides (default: base and the scatter-add Âᵀy of session 17)
-# Output ($OUT): log.txt, admm_rate.jsonl/.err, at_products.jsonl/.err, planner.jsonl/.err (one JSON entry
+# Output ($OUT): log.txt, admm_rate.jsonl/.err, at_products.jsonl/.err, ell_build.jsonl/.err, planner.jsonl/.err (one JSON entry
 # per line).
 set -u
 source benchmarks/device_setup.sh
@@ -29,6 +31,10 @@ fi
 if [ "${AT_T:-0}" -gt 0 ]; then
   timeout "$AT_T" python3 benchmarks/profile_at_products.py --batch "$B" > "$OUT/at_products.jsonl" 2> "$OUT/at_products.err"
   echo "at_products rc=$? $(( $(date +%s) - t0 ))s" >> "$L"
+fi
+if [ "${ELL_T:-0}" -gt 0 ]; then
+  timeout "$ELL_T" python3 benchmarks/profile_ell_build.py --batch "$B" > "$OUT/ell_build.jsonl" 2> "$OUT/ell_build.err"
+  echo "ell_build rc=$? $(( $(date +%s) - t0 ))s" >> "$L"; tail -c 1000 "$OUT/ell_build.err" >> "$L"
 fi
 DEFAULT="base: scatter:sparse_col_nnz=0"
 for v in ${VARIANTS:-$DEFAULT}; do

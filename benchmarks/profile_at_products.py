@@ -8,14 +8,15 @@ of a vmapped ``segment_sum``, jax-ml/jax#39959). This script times, at one batch
 that every ADMM iteration computes, in four exact formulations of the same ``Âᵀ y``:
 
 * ``dense``: ``Âᵀ y`` with the dense (n, m) ``Âᵀ`` (session 12's default);
-* ``row_segment_sum``: the row-compressed entries and ``jax.ops.segment_sum`` (today's default off
-  the CPU);
+* ``row_segment_sum``: the row-compressed entries and ``jax.ops.segment_sum`` (the default off the
+  CPU in sessions 13–17);
 * ``col_gather``: ``Âᵀ`` column-compressed, ``kc`` = the most non-zeros of any column of the batch
   (a static bound), and a gather of ``y``: no scatter at all, but CROA's position columns at the
   occlusion steps hold ~105 entries, so this reads the most bytes;
 * ``hybrid``: the ``heavy`` columns with the most non-zeros as a dense (m, heavy) block, the other
   columns column-compressed with ``kc`` = the most non-zeros among them (the dense block's ``heavy``
-  results go in with a scatter of ``heavy`` entries, nothing like the row form's m·6).
+  results go in with a scatter of ``heavy`` entries, nothing like the row form's m·6); the default
+  off the CPU since session 18 (``ADMMSettings(sparse_col_nnz=..., dense_columns=...)``).
 
 Each is run as ``--chain`` chained products in one ``lax.fori_loop`` (so launch overhead is
 amortised as inside the solver), vmapped over the batch, and checked against the dense product.
@@ -25,8 +26,7 @@ Prints one JSON entry per formulation (microseconds per batched product and per 
 largest deviation from the dense product; exits non-zero if a formulation deviates by more than
 1e-5 relative (they are the same sum, in another order). The QPs are :func:`bench_admm_qp.croa_qps` (B jittered
 multilane scenarios after 6 closed-loop steps), scaled by nothing: the sparsity pattern is what
-matters here. The timings are of the product alone, not of a solve: the next step, if one
-formulation wins clearly on a GPU, is to make it an ``ADMMSettings`` option.
+matters here. The timings are of the product alone, not of a solve.
 
 Usage: python benchmarks/profile_at_products.py [--batch 4096] [--chain 100] [--heavy 4] [--repeats 5]
 """

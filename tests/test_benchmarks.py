@@ -424,3 +424,35 @@ def test_table1_sensitivity_resumes_from_existing_draws(tmp_path, capsys):
         ts.main(["--out", str(tmp_path), "--offsets", "0,0,0;2e-5,0,0"])
     with pytest.raises(SystemExit, match="runs / seed"):
         ts.main(["--out", str(tmp_path), "--offsets", "0,0,0", "--runs", "5"])
+
+
+def test_ell_builds_match_brute_force():
+    """The compressed-form builds of ``admm_qp`` (rank scatter) and of ``profile_ell_build`` (count
+    gather, top_k) against a NumPy loop: each row's first k non-zeros in column order, zero-padded
+    (rows with fewer, none, or more than k non-zeros); top_k holds the same entries where a row has ≤ k."""
+    import chex
+    import jax
+
+    from benchmarks import profile_ell_build as peb
+
+    rng = np.random.default_rng(5)
+    k = 4
+    X = (rng.normal(size=(12, 9)) * (rng.random((12, 9)) < 0.35)).astype(np.float32)
+    X[0] = 0.0  # an empty row
+    X[1] = rng.normal(size=9)  # a row with more than k non-zeros
+    ref_vals, ref_cols = np.zeros((12, k), np.float32), np.zeros((12, k), np.int32)
+    for i, row in enumerate(X):
+        cols = np.flatnonzero(row)[:k]
+        ref_cols[i, : cols.size], ref_vals[i, : cols.size] = cols, row[cols]
+    out = {}
+    for name, build in peb.BUILDS.items():
+        vals, cols = jax.jit(build, static_argnums=1)(X, k)
+        chex.assert_shape((vals, cols), (12, k))
+        out[name] = (np.asarray(vals), np.asarray(cols))
+    for name in ("rank_scatter", "count_gather"):
+        np.testing.assert_array_equal(out[name][0], ref_vals, err_msg=name)
+        np.testing.assert_array_equal(out[name][1], ref_cols, err_msg=name)
+    short = (X != 0).sum(axis=1) <= k
+    assert short[1] == False and short.sum() >= 8  # noqa: E712
+    assert peb.same_sets(tuple(a[short] for a in out["topk"]), (ref_vals[short], ref_cols[short]))
+    assert not peb.same_sets(tuple(a[~short] for a in out["topk"]), (ref_vals[~short], ref_cols[~short]))
