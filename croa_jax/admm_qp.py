@@ -647,9 +647,9 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None) -> _Scaled
     ell_vals = ell_cols = None
     k = int(settings.sparse_row_nnz)
     if k > 0 and m > 0 and n > 0:
-        # each row's non-zeros in column order, by their rank among the row's non-zeros (one scatter, as
-        # for the columns below; a lax.top_k sort of the m·n entries cost 4 ms of a 77 ms H200 step);
-        # entries past k (none if the bound holds) go to a dropped slot
+        # each row's first k non-zeros in column order (one scatter by rank, as for the columns below,
+        # instead of session 17's lax.top_k sort; which is cheaper on a GPU is open:
+        # benchmarks/profile_ell_build.py)
         k = min(k, n)
         ell_vals, ell_cols = _compress_rows(As, k)
     col_vals = col_rows = heavy_cols = heavy_block = None

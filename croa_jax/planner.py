@@ -263,6 +263,10 @@ class PlannerConfig:
             CROA −0.1 pp [−0.8, +0.7], RDA +0.0 pp [−0.4, +0.4]; session 18;
             no change on the CPU, so the CPU leaves it off).
             ``accelerator_overrides=()`` gives session 12's settings there.
+            To solve a planner's QP outside a step (e.g. one from
+            :func:`planning_problem`), pass ``qp_settings(...)``, not
+            ``config.admm``: off the CPU only the former holds the QP's
+            column bound (``sparse_col_nnz=1`` alone truncates a traced A).
         ref_speed: reference speed of the straight-line waypoints (m/s).
         initial_speed: speed of the ego at t = 0 (the first u_{-1}).
         standoff: the waypoints stop this far (m) from the target mean.

@@ -147,13 +147,14 @@ def test_mpc_qp_matches_clarabel(croa_after_steps, croa_qp):
     _, U_ref, _, _ = mpc.split_solution(x_ref, CFG.horizon)
     # planner settings (float32, loose tolerance, iteration cap; the planner uses the result
     # whether or not the cap was hit): objective within 1 %, controls within 0.1
-    sol = jax.jit(lambda *a: admm_qp.solve_qp(*a, settings=CFG.admm))(*qp)
+    settings = planner.qp_settings("croa", CFG.horizon, CFG.num_samples, sc.num_obstacles, CFG)  # (any backend)
+    sol = jax.jit(lambda *a: admm_qp.solve_qp(*a, settings=settings))(*qp)
     assert int(sol.status) in (admm_qp.SOLVED, admm_qp.MAX_ITER)
     assert float(sol.objective) == pytest.approx(obj_ref, rel=1e-2, abs=1e-2)
     _, U, _, _ = mpc.split_solution(np.asarray(sol.x), CFG.horizon)
     np.testing.assert_allclose(U, U_ref, atol=0.1)
     # the same tolerances without the cap: the solver reports convergence, to the same solution
-    uncapped = dataclasses.replace(CFG.admm, max_iter=4000)
+    uncapped = dataclasses.replace(settings, max_iter=4000)
     sol = jax.jit(lambda *a: admm_qp.solve_qp(*a, settings=uncapped))(*qp)
     assert int(sol.status) == admm_qp.SOLVED
     assert float(sol.objective) == pytest.approx(obj_ref, rel=1e-2, abs=1e-2)
@@ -178,7 +179,8 @@ def test_occlusion_rho_scale_fewer_iterations_same_solution(croa_after_steps, cr
     assert not mpc.occlusion_row_mask("rda", CFG.horizon, CFG.num_samples, sc.num_obstacles).any()
     x_ref, obj_ref = _solve_reference(qp)
     U_ref = mpc.split_solution(x_ref, CFG.horizon)[1]
-    uncapped = dataclasses.replace(CFG.admm, max_iter=4000)
+    settings = planner.qp_settings("croa", CFG.horizon, CFG.num_samples, sc.num_obstacles, CFG)  # (any backend)
+    uncapped = dataclasses.replace(settings, max_iter=4000)
     solve = jax.jit(lambda s, *a: admm_qp.solve_qp(*a, settings=uncapped, rho_row_scale=s))
     sol_eq, sol = solve(jnp.ones(qp.l.shape), *qp), solve(jnp.asarray(scale, jnp.float32), *qp)
     assert int(sol_eq.status) == admm_qp.SOLVED and int(sol.status) == admm_qp.SOLVED
@@ -192,7 +194,7 @@ def test_occlusion_rho_scale_fewer_iterations_same_solution(croa_after_steps, cr
     chex.assert_shape((init.x, init.z, init.y), ((qp.q.shape[0],), qp.l.shape, qp.l.shape))
     np.testing.assert_array_equal(np.asarray(qp2.A), np.asarray(qp.A))
     info = jax.jit(planner.get_planner("croa").step)(state, obs)[2]
-    sol_step = jax.jit(lambda *a: admm_qp.solve_qp(*a[:5], settings=CFG.admm, init=a[5], rho_row_scale=scale))(*qp2, init)
+    sol_step = jax.jit(lambda *a: admm_qp.solve_qp(*a[:5], settings=settings, init=a[5], rho_row_scale=scale))(*qp2, init)
     assert int(sol_step.iterations) == int(info.qp_iterations)
     # ... and the same solution: the step's planned states are the rollout of this solve's controls
     U_step = kinematics.clip_controls(mpc.split_solution(sol_step.x, CFG.horizon)[1], CFG.vehicle)
