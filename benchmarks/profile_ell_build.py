@@ -17,7 +17,8 @@ script times, at one batch size, the build of both forms three ways:
 
 ``rank_scatter`` and ``count_gather`` give identical arrays (the first k non-zeros of each row, in
 column order; the script checks it, bit for bit); ``topk`` gives the same entries in another order
-(checked as sets). For the column form the 4 fullest columns are zeroed first, as the solver does.
+(checked as sets). For the column form the fullest columns (CROA: 4, ``mpc.column_nnz_bound``) are
+zeroed first, as the solver does.
 
 The QPs: :func:`bench_admm_qp.croa_qps` of ``--distinct`` scenarios, tiled to ``--batch`` (only the
 sparsity pattern matters, and building 4,096 QPs on a GPU takes longer than the timing). Prints one
@@ -63,11 +64,10 @@ def build_count(X, k):
 BUILDS = {"topk": build_topk, "rank_scatter": admm_qp._compress_rows, "count_gather": build_count}
 
 
-def forms(A, heavy):
-    """The two matrices the solver compresses: Â (m, n) and Âᵀ (n, m) with its ``heavy`` fullest
-    columns zeroed (the dense block of the column form)."""
-    _, heavy_cols = lax.top_k(jnp.sum(A != 0, axis=0).astype(jnp.int32), heavy)
-    return {"row": A, "col": A.T.at[heavy_cols].set(0.0)}
+def forms(A, d):
+    """The two matrices the solver compresses: Â (m, n) and Âᵀ (n, m) with its d fullest columns zeroed
+    (the dense block of the column form), as ``admm_qp._scale`` builds them."""
+    return {"row": A, "col": admm_qp._split_heavy_columns(A, d)[2]}
 
 
 def same_sets(a, b):
@@ -82,10 +82,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=4096)
     ap.add_argument("--distinct", type=int, default=16, help="real CROA QPs built, tiled to --batch")
-    ap.add_argument("--heavy", type=int, default=4, help="dense columns of the column form (CROA: 2T = 4)")
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
-    for name in ("batch", "distinct", "heavy", "repeats"):
+    for name in ("batch", "distinct", "repeats"):
         if getattr(args, name) < 1:
             ap.error(f"--{name} must be >= 1, got {getattr(args, name)}")
 
@@ -93,10 +92,10 @@ def main(argv=None):
 
     qp, _, _, cfg, K = croa_qps(min(args.distinct, args.batch))
     A = jnp.tile(qp.A, (-(-args.batch // qp.A.shape[0]), 1, 1))[: args.batch]  # (B, m, n)
+    # the planner's sizes (planner.qp_settings): 6 entries a row; the bound's d dense columns, kc entries a column
     d, kc = mpc.column_nnz_bound("croa", cfg.horizon, cfg.num_samples, K, len(cfg.occlusion_steps))
-    heavy = min(args.heavy, A.shape[2])
     sizes = {"row": mpc.MAX_ROW_NNZ, "col": kc}
-    mats = jax.jit(jax.vmap(lambda a: forms(a, heavy)))(A)
+    mats = jax.jit(jax.vmap(lambda a: forms(a, d)))(A)
     machine = common.machine_label()
     ok = True
     for form, k in sizes.items():

@@ -657,17 +657,22 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None) -> _Scaled
     if kc > 0 and m > 0 and n > 0:
         AT_light = As.T
         if d > 0:
-            # the d columns with the most (structural) non-zeros; zero patterns are those of A (E, D > 0)
-            _, heavy_cols = lax.top_k(jnp.sum(As != 0, axis=0).astype(jnp.int32), d)
-            heavy_cols = heavy_cols.astype(jnp.int32)
-            heavy_block = As[:, heavy_cols]
-            AT_light = AT_light.at[heavy_cols].set(0.0)
+            heavy_cols, heavy_block, AT_light = _split_heavy_columns(As, d)
         # each column's non-zeros in row order (the rows of Âᵀ, compressed as those of Â above)
         kc = min(kc, m)
         col_vals, col_rows = _compress_rows(AT_light, kc)
     return _Scaled(P=Ps, q=qs, A=As, l=ls, u=us, D=D, E=E, c=c, rho_w=rho_w, M=M, AT=AT, ell_vals=ell_vals,
                    ell_cols=ell_cols, col_vals=col_vals, col_rows=col_rows, heavy_cols=heavy_cols,
                    heavy_block=heavy_block)
+
+
+def _split_heavy_columns(A, d):
+    """``(heavy_cols (d,) int32, heavy_block (r, d), AT_light (c, r))`` for A (r, c): the d columns with
+    the most (structural) non-zeros, A's block of them, and Aᵀ with their rows zeroed (the part that
+    ``_compress_rows`` compresses). Zero patterns of the scaled Â are those of A (E, D > 0)."""
+    _, heavy_cols = lax.top_k(jnp.sum(A != 0, axis=0).astype(jnp.int32), d)
+    heavy_cols = heavy_cols.astype(jnp.int32)
+    return heavy_cols, A[:, heavy_cols], A.T.at[heavy_cols].set(0.0)
 
 
 def _compress_rows(X, k):
