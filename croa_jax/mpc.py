@@ -187,20 +187,25 @@ def occlusion_row_mask(method: str, horizon: int, num_samples: int, num_obstacle
 # ----------------------------------------------------------------------------- geometry helpers
 
 
-def _point_segment_distance(q: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
-    d = b - a
-    t = jnp.clip(jnp.dot(q - a, d) / jnp.maximum(jnp.dot(d, d), 1e-12), 0.0, 1.0)
-    r = q - (a + t * d)
-    return jnp.sqrt(jnp.dot(r, r))
+def _point_box_distance(point: jax.Array, box: Box) -> jax.Array:
+    """() distance from a world point (2,) to a box footprint as a solid rectangle (0 inside): the norm
+    of the box-frame coordinates' excess over the half extents. A double ``where`` keeps the gradient
+    finite at 0."""
+    excess = jnp.maximum(jnp.abs(geometry.to_box_frame(point, box)) - 0.5 * box.size[:2], 0.0)
+    sq = jnp.dot(excess, excess)
+    return jnp.where(sq > 0.0, jnp.sqrt(jnp.where(sq > 0.0, sq, 1.0)), 0.0)
 
 
 def box_clearance(box_a: Box, box_b: Box) -> jax.Array:
     """Exact planar distance between two box footprints (0 if they overlap or touch).
 
-    The minimum over the 32 vertex–edge distances of two disjoint convex
-    polygons; :func:`croa_jax.geometry.boxes_overlap` decides overlap. Used for
-    the planner's safety check and the rollout's clearance record (independent
-    of the ADMM-based ``collision.box_distance``).
+    Two disjoint convex polygons are closest at a vertex of one of them, so
+    the distance is the least of the 8 distances from one box's vertices to
+    the other box as a solid rectangle (each a norm in that box's frame);
+    :func:`croa_jax.geometry.boxes_overlap` decides overlap. Used for the
+    planner's safety check, its candidate scoring and dead-end test, and the
+    rollout's clearance record (independent of the ADMM-based
+    ``collision.box_distance``).
 
     Args:
         box_a, box_b: one box each.
@@ -208,14 +213,8 @@ def box_clearance(box_a: Box, box_b: Box) -> jax.Array:
     Returns:
         () distance in metres (≥ 0).
     """
-    va, vb = geometry.box_vertices(box_a), geometry.box_vertices(box_b)
-    ea = jnp.roll(va, -1, axis=0)
-    eb = jnp.roll(vb, -1, axis=0)
-    def vertex_to_edges(q, starts, ends):
-        return jax.vmap(lambda a, b: _point_segment_distance(q, a, b))(starts, ends)
-
-    d_ab = jax.vmap(lambda q: vertex_to_edges(q, vb, eb))(va)  # A's vertices to B's edges
-    d_ba = jax.vmap(lambda q: vertex_to_edges(q, va, ea))(vb)
+    d_ab = jax.vmap(lambda v: _point_box_distance(v, box_b))(geometry.box_vertices(box_a))
+    d_ba = jax.vmap(lambda v: _point_box_distance(v, box_a))(geometry.box_vertices(box_b))
     dist = jnp.minimum(jnp.min(d_ab), jnp.min(d_ba))
     return jnp.where(geometry.boxes_overlap(box_a, box_b), 0.0, dist)
 

@@ -394,10 +394,11 @@ def test_validation_of_a_closed_over_scenario_under_jit():
 def test_box_clearance_matches_shapely():
     shapely = pytest.importorskip("shapely.geometry")
     rng = np.random.default_rng(3)
-    n = 300
+    n = 400
     ca, cb = rng.uniform(-6, 6, (n, 2)), rng.uniform(-6, 6, (n, 2))
     sa, sb = rng.uniform(0.5, 5, (n, 2)), rng.uniform(0.5, 5, (n, 2))
     ya, yb = rng.uniform(-np.pi, np.pi, n), rng.uniform(-np.pi, np.pi, n)
+    yb[:100] = ya[:100] + rng.choice([0.0, 0.5 * np.pi, np.pi], 100)  # parallel edges: edge-edge closest pairs
 
     def box(c, s, y):
         return geometry.Box(center=jnp.concatenate([c, jnp.ones(1)]), size=jnp.concatenate([s, jnp.ones(1)]), yaw=y)
@@ -411,6 +412,21 @@ def test_box_clearance_matches_shapely():
     want = np.array([shapely.Polygon(a).distance(shapely.Polygon(b)) for a, b in zip(va, vb)])
     np.testing.assert_allclose(got, want, atol=2e-4)
     assert (want == 0).any() and (want > 0).any()
+    # the gradient in the first box's centre: finite everywhere (overlap included), central differences
+    # where the boxes are apart
+    g = jax.jit(jax.vmap(jax.grad(lambda c1, s1, y1, c2, s2, y2: mpc.box_clearance(box(c1, s1, y1), box(c2, s2, y2)))))
+    with jax.enable_x64(True):
+        args64 = [jnp.asarray(a, jnp.float64) for a in (ca, sa, ya, cb, sb, yb)]
+        grad = np.asarray(g(*args64))
+        chex.assert_shape(grad, (n, 2))
+        assert np.all(np.isfinite(grad))
+        h = 1e-6
+        for j in range(2):
+            e = np.zeros(2)
+            e[j] = h
+            fd = (np.asarray(f(args64[0] + e[None], *args64[1:])) - np.asarray(f(args64[0] - e[None], *args64[1:]))) / (2 * h)
+            apart = want > 1e-2
+            np.testing.assert_allclose(grad[apart, j], fd[apart], atol=1e-5)
 
 
 def _pocket_scene():
