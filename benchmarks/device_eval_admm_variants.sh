@@ -6,7 +6,8 @@
 #   VARIANTS  space-separated name:admm_overrides ("base:" = the defaults, the default); session 13 ran
 #             "base: sp6_noref:sparse_row_nnz=6,inverse_refinement=False", session 15
 #             "base: it250:max_iter=250", session 17 "tail3:tail_elimination=True,tail_coupling_nnz=3" and
-#             session 18 "hyb:sparse_col_nnz=1" before those became the GPU defaults
+#             session 18 "hyb:sparse_col_nnz=1" before those became the GPU defaults; the open one (session
+#             19): "base: topk:sparse_build=top_k"
 # Output ($OUT): log.txt, <name>.results.json (results.json of each run) and <name>.per_run.csv (per method
 # and run: frames, detectable, occluded, collision_risk counts, for paired comparisons; frames.csv itself
 # is dropped: too big to bring back).

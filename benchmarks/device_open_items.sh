@@ -17,7 +17,8 @@
 #   ELL_T   seconds for profile_ell_build.py (the once-a-solve builds of the compressed forms: top_k, rank
 #           scatter, count gather; session 18's open question; default 0: skipped)
 #   TOTAL   seconds for everything; a planner variant is skipped when < 40 s are left (default 560)
-#   VARIANTS  space-separated name:admm_overrides (default: base and the scatter-add Âᵀy of session 17)
+#   VARIANTS  space-separated name:admm_overrides (default: base and both compressed forms built by
+#             lax.top_k, session 19's open question; session 18 ran "scatter:sparse_col_nnz=0")
 # Output ($OUT): log.txt, admm_rate.jsonl/.err, at_products.jsonl/.err, ell_build.jsonl/.err, planner.jsonl/.err (one JSON entry
 # per line).
 set -u
@@ -36,7 +37,7 @@ if [ "${ELL_T:-0}" -gt 0 ]; then
   timeout "$ELL_T" python3 benchmarks/profile_ell_build.py --batch "$B" > "$OUT/ell_build.jsonl" 2> "$OUT/ell_build.err"
   echo "ell_build rc=$? $(( $(date +%s) - t0 ))s" >> "$L"; tail -c 1000 "$OUT/ell_build.err" >> "$L"
 fi
-DEFAULT="base: scatter:sparse_col_nnz=0"
+DEFAULT="base: topk:sparse_build=top_k"
 for v in ${VARIANTS:-$DEFAULT}; do
   name=${v%%:*}; over=${v#*:}
   left=$(( ${TOTAL:-560} - ($(date +%s) - t0) ))

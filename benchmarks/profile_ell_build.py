@@ -9,8 +9,9 @@ rank (``admm_qp._compress_rows``), in which every zero entry of a row lands in t
 slot. Session 18's H200 call could not tell whether that scatter is cheaper than the sort. This
 script times, at one batch size, the build of both forms three ways:
 
-* ``topk``: ``lax.top_k`` of ``|Â|`` per row and ``take_along_axis`` (the row form until session 17);
-* ``rank_scatter``: ``admm_qp._compress_rows`` (today's);
+* ``topk``: ``lax.top_k`` of ``|Â|`` per row and ``take_along_axis`` (the row form until session 17;
+  ``ADMMSettings(sparse_build="top_k")``);
+* ``rank_scatter``: ``admm_qp._compress_rows`` by rank (the default, ``sparse_build="rank"``);
 * ``count_gather``: no sort, no scatter: slot s of row i holds the column of the row's (s + 1)-th
   non-zero, which is the number of entries whose running non-zero count is ≤ s (a compare and a
   sum over (r, k, c)), and a ``take_along_axis`` of the values.
@@ -30,6 +31,7 @@ Usage: python benchmarks/profile_ell_build.py [--batch 4096] [--distinct 16] [--
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 
@@ -38,16 +40,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from jax import lax  # noqa: E402
 
 from benchmarks import common  # noqa: E402
 from croa_jax import admm_qp, mpc  # noqa: E402
-
-
-def build_topk(X, k):
-    """(vals (r, k), cols (r, k)): the k largest |X_ij| of each row of X (r, c) and their columns."""
-    _, cols = lax.top_k(jnp.abs(X), k)
-    return jnp.take_along_axis(X, cols, axis=1), cols.astype(jnp.int32)
 
 
 def build_count(X, k):
@@ -61,7 +56,8 @@ def build_count(X, k):
     return jnp.where(found, jnp.take_along_axis(X, cols, axis=1), 0), cols
 
 
-BUILDS = {"topk": build_topk, "rank_scatter": admm_qp._compress_rows, "count_gather": build_count}
+BUILDS = {"topk": functools.partial(admm_qp._compress_rows, build="top_k"),
+          "rank_scatter": functools.partial(admm_qp._compress_rows, build="rank"), "count_gather": build_count}
 
 
 def forms(A, d):

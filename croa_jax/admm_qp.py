@@ -202,6 +202,14 @@ class ADMMSettings:
             batched ``Âᵀ y`` took 37 µs this way against 99 µs as the row
             segment sum (``benchmarks/profile_at_products.py``).
         dense_columns: see ``sparse_col_nnz`` (0 without it).
+        sparse_build: how the row- and column-compressed forms are built,
+            once a solve: ``"rank"`` (default; each entry's rank among its
+            row's non-zeros, one scatter, entries in column order) or
+            ``"top_k"`` (``lax.top_k`` of each row's magnitudes, a sort,
+            entries by decreasing magnitude; the build until session 18).
+            The same entries whenever the form is exact, summed in another
+            order; which is cheaper on a GPU is open
+            (``benchmarks/profile_ell_build.py``; on the 2-core CPU ``top_k``).
         inverse_refinement: with the explicit inverse (``linear_solver``
             ``"inverse"`` / ``"auto"``), refine each solve by one step
             ``x̃ += K⁻¹(rhs − K x̃)`` (default; keeps a float32 solve backward
@@ -262,6 +270,7 @@ class ADMMSettings:
     sparse_row_nnz: int = 0
     sparse_col_nnz: int = 0
     dense_columns: int = 0
+    sparse_build: str = "rank"
     inverse_refinement: bool = True
     tail_elimination: bool = False
     tail_coupling_nnz: int = 0
@@ -286,6 +295,8 @@ class ADMMSettings:
             dataclasses.replace(self, accelerator_overrides=(), **dict(over))  # validates the overridden values
         if self.batching not in ("vmap", "sequential", "auto"):
             raise ValueError(f"batching must be 'vmap', 'sequential' or 'auto', got {self.batching!r}")
+        if self.sparse_build not in ("rank", "top_k"):
+            raise ValueError(f"sparse_build must be 'rank' or 'top_k', got {self.sparse_build!r}")
         if self.linear_solver not in ("auto", "inverse", "cholesky"):
             raise ValueError(f"linear_solver must be 'auto', 'inverse' or 'cholesky', got {self.linear_solver!r}")
         for name in ("eps_abs", "eps_rel"):
@@ -647,11 +658,9 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None) -> _Scaled
     ell_vals = ell_cols = None
     k = int(settings.sparse_row_nnz)
     if k > 0 and m > 0 and n > 0:
-        # each row's first k non-zeros in column order (one scatter by rank, as for the columns below,
-        # instead of session 17's lax.top_k sort; which is cheaper on a GPU is open:
-        # benchmarks/profile_ell_build.py)
+        # each row's non-zeros (settings.sparse_build: by rank in column order, or by lax.top_k)
         k = min(k, n)
-        ell_vals, ell_cols = _compress_rows(As, k)
+        ell_vals, ell_cols = _compress_rows(As, k, settings.sparse_build)
     col_vals = col_rows = heavy_cols = heavy_block = None
     kc, d = int(settings.sparse_col_nnz), min(int(settings.dense_columns), n)
     if kc > 0 and m > 0 and n > 0:
@@ -660,7 +669,7 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None) -> _Scaled
             heavy_cols, heavy_block, AT_light = _split_heavy_columns(As, d)
         # each column's non-zeros in row order (the rows of Âᵀ, compressed as those of Â above)
         kc = min(kc, m)
-        col_vals, col_rows = _compress_rows(AT_light, kc)
+        col_vals, col_rows = _compress_rows(AT_light, kc, settings.sparse_build)
     return _Scaled(P=Ps, q=qs, A=As, l=ls, u=us, D=D, E=E, c=c, rho_w=rho_w, M=M, AT=AT, ell_vals=ell_vals,
                    ell_cols=ell_cols, col_vals=col_vals, col_rows=col_rows, heavy_cols=heavy_cols,
                    heavy_block=heavy_block)
@@ -675,11 +684,16 @@ def _split_heavy_columns(A, d):
     return heavy_cols, A[:, heavy_cols], A.T.at[heavy_cols].set(0.0)
 
 
-def _compress_rows(X, k):
-    """ELLPACK form of X (r, c): ``(vals (r, k), cols (r, k) int32)``, row i's first k non-zeros in column
-    order and their columns (zero-padded: value 0, column 0). Built by each entry's rank among its row's
-    non-zeros with one scatter; entries past the k-th go to a dropped slot, so the form is exact iff no row
-    has more than k non-zeros (checked for a concrete A by ``_validate_sparsity``)."""
+def _compress_rows(X, k, build="rank"):
+    """ELLPACK form of X (r, c): ``(vals (r, k), cols (r, k) int32)``, k entries of each row and their
+    columns, exact iff no row has more than k non-zeros (checked for a concrete A by
+    ``_validate_sparsity``). ``build="rank"``: row i's first k non-zeros in column order (zero-padded: value
+    0, column 0), by each entry's rank among its row's non-zeros with one scatter (entries past the k-th go
+    to a dropped slot). ``"top_k"``: its k entries of largest magnitude (``lax.top_k``, a sort), the
+    padding zeros at arbitrary columns."""
+    if build == "top_k":
+        _, cols = lax.top_k(jnp.abs(X), k)
+        return jnp.take_along_axis(X, cols, axis=1), cols.astype(jnp.int32)
     r, c = X.shape
     nz = X != 0
     rank = jnp.cumsum(nz, axis=1, dtype=jnp.int32) - 1

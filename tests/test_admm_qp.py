@@ -460,8 +460,8 @@ def test_sparse_rows_match_dense_and_reference(x64):
 def test_sparse_columns_match_dense_and_reference(x64):
     """sparse_col_nnz = kc with dense_columns = d (Âᵀ y as a gather over column-compressed entries, the
     d fullest columns dense) solves the same QPs as the dense products, alone and with row-compressed
-    Â x, batched under jit + vmap with traced A: against Clarabel at tight tolerance; a concrete A
-    that breaks the column bound is refused."""
+    Â x (both forms built by rank or by top_k), batched under jit + vmap with traced A: against
+    Clarabel at tight tolerance; a concrete A that breaks the column bound is refused."""
     rng = np.random.default_rng(37)
     # two full columns, like CROA's occlusion-step positions
     probs = [sparse_qp(rng, 12, 30, 3, full_cols=(4, 9)) for _ in range(4)]
@@ -474,7 +474,9 @@ def test_sparse_columns_match_dense_and_reference(x64):
     dense = solve(tight)
     assert np.all(np.asarray(dense.status) == admm_qp.SOLVED)
     # (the dense columns with row-compressed Â x, as the planners would use them; no dense columns)
-    for over in (dict(sparse_col_nnz=kc, dense_columns=2, sparse_row_nnz=5), dict(sparse_col_nnz=int(counts.max()))):
+    # (and both forms built by lax.top_k instead of by rank)
+    for over in (dict(sparse_col_nnz=kc, dense_columns=2, sparse_row_nnz=5), dict(sparse_col_nnz=int(counts.max())),
+                 dict(sparse_col_nnz=kc, dense_columns=2, sparse_row_nnz=5, sparse_build="top_k")):
         sol = solve(dataclasses.replace(tight, **over))
         chex.assert_shape(sol.x, (4, 12))
         chex.assert_shape(sol.y, (4, 30))
@@ -488,7 +490,7 @@ def test_sparse_columns_match_dense_and_reference(x64):
     P, q, A, l, u = probs[0]
     with pytest.raises(ValueError, match="sparse_col_nnz"):
         solve_qp(P, q, A, l, u, settings=dataclasses.replace(tight, sparse_col_nnz=kc, dense_columns=1))
-    for bad in (dict(dense_columns=2), dict(sparse_col_nnz=-1), dict(sparse_col_nnz=True)):
+    for bad in (dict(dense_columns=2), dict(sparse_col_nnz=-1), dict(sparse_col_nnz=True), dict(sparse_build="sort")):
         with pytest.raises(ValueError):
             ADMMSettings(**bad)
 
