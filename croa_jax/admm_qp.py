@@ -206,10 +206,10 @@ class ADMMSettings:
             once a solve: ``"rank"`` (default; each entry's rank among its
             row's non-zeros, one scatter, entries in column order) or
             ``"top_k"`` (``lax.top_k`` of each row's magnitudes, a sort,
-            entries by decreasing magnitude; the build until session 18).
-            The same entries whenever the form is exact, summed in another
-            order; which is cheaper on a GPU is open
-            (``benchmarks/profile_ell_build.py``; on the 2-core CPU ``top_k``).
+            entries by decreasing magnitude; the row form's build until
+            session 17). The same entries whenever the form is exact, summed
+            in another order. On the 2-core CPU ``top_k`` builds faster; on a
+            GPU it is not measured yet (``benchmarks/profile_ell_build.py``).
         inverse_refinement: with the explicit inverse (``linear_solver``
             ``"inverse"`` / ``"auto"``), refine each solve by one step
             ``x̃ += K⁻¹(rhs − K x̃)`` (default; keeps a float32 solve backward
