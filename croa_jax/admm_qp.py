@@ -174,7 +174,7 @@ class ADMMSettings:
         sparse_row_nnz: ``0`` (default): the iteration's products with the
             scaled ``Â`` and ``Âᵀ`` are dense mat-vecs. ``k > 0``: ``Â`` is
             also stored row-compressed with ``k`` entries per row (ELLPACK:
-            the first ``k`` non-zeros of row i and their columns, taken once
+            ``k`` non-zeros of row i and their columns, see ``sparse_build``; taken once
             per solve), and every product with ``Â`` / ``Âᵀ`` inside the ADMM
             loop is a gather / a segment sum over those ``m·k`` entries. Exact
             only if no row of ``A`` has more than ``k`` non-zeros: a concrete
@@ -239,11 +239,12 @@ class ADMMSettings:
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the
             solve is traced (:meth:`for_backend`, as ``batching="auto"``).
-            ``()`` (default): the same settings everywhere. The planners use
-            ``(("inverse_refinement", False), ("sparse_row_nnz", 6))``: on an
-            H100 their batched QPs run 1.9× faster that way at the same
-            iteration counts, and a 1,000-run closed loop gave the same
-            outcome (benchmarks/REPORT.md), while on the CPU neither helps.
+            ``()`` (default): the same settings everywhere. The planners'
+            pairs (row- and column-compressed ``Â``, no refinement step, the
+            tail elimination, the cap 250) and what each gained on a GPU at
+            the same closed-loop outcome are in
+            ``croa_jax.planner.PlannerConfig.admm`` and benchmarks/REPORT.md;
+            on the CPU none of them helps.
     """
 
     eps_abs: float = 1e-5

@@ -126,6 +126,24 @@ def point_in_box(point: jax.Array, box: Box) -> jax.Array:
     return jnp.all(jnp.abs(q) <= 0.5 * box.size[:2])
 
 
+def point_box_distance(point: jax.Array, box: Box) -> jax.Array:
+    """Planar distance from a point to a box footprint as a solid rectangle (0 on or inside it).
+
+    The norm of the point's box-frame coordinates' excess over the half
+    extents. A double ``where`` keeps the gradient finite where it is 0.
+
+    Args:
+        point: (2,) world point.
+        box: one box.
+
+    Returns:
+        () distance in metres (≥ 0).
+    """
+    excess = jnp.maximum(jnp.abs(to_box_frame(point, box)) - 0.5 * box.size[:2], 0.0)
+    sq = jnp.dot(excess, excess)
+    return jnp.where(sq > 0.0, jnp.sqrt(jnp.where(sq > 0.0, sq, 1.0)), 0.0)
+
+
 def segment_intersects_box(p: jax.Array, z: jax.Array, box: Box) -> jax.Array:
     """Exact test: does the closed segment p→z meet the box footprint?
 

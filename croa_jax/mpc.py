@@ -187,21 +187,12 @@ def occlusion_row_mask(method: str, horizon: int, num_samples: int, num_obstacle
 # ----------------------------------------------------------------------------- geometry helpers
 
 
-def _point_box_distance(point: jax.Array, box: Box) -> jax.Array:
-    """() distance from a world point (2,) to a box footprint as a solid rectangle (0 inside): the norm
-    of the box-frame coordinates' excess over the half extents. A double ``where`` keeps the gradient
-    finite at 0."""
-    excess = jnp.maximum(jnp.abs(geometry.to_box_frame(point, box)) - 0.5 * box.size[:2], 0.0)
-    sq = jnp.dot(excess, excess)
-    return jnp.where(sq > 0.0, jnp.sqrt(jnp.where(sq > 0.0, sq, 1.0)), 0.0)
-
-
 def box_clearance(box_a: Box, box_b: Box) -> jax.Array:
     """Exact planar distance between two box footprints (0 if they overlap or touch).
 
     Two disjoint convex polygons are closest at a vertex of one of them, so
     the distance is the least of the 8 distances from one box's vertices to
-    the other box as a solid rectangle (each a norm in that box's frame);
+    the other box as a solid rectangle (:func:`croa_jax.geometry.point_box_distance`);
     :func:`croa_jax.geometry.boxes_overlap` decides overlap. Used for the
     planner's safety check, its candidate scoring and dead-end test, and the
     rollout's clearance record (independent of the ADMM-based
@@ -213,8 +204,8 @@ def box_clearance(box_a: Box, box_b: Box) -> jax.Array:
     Returns:
         () distance in metres (≥ 0).
     """
-    d_ab = jax.vmap(lambda v: _point_box_distance(v, box_b))(geometry.box_vertices(box_a))
-    d_ba = jax.vmap(lambda v: _point_box_distance(v, box_a))(geometry.box_vertices(box_b))
+    d_ab = jax.vmap(lambda v: geometry.point_box_distance(v, box_b))(geometry.box_vertices(box_a))
+    d_ba = jax.vmap(lambda v: geometry.point_box_distance(v, box_a))(geometry.box_vertices(box_b))
     dist = jnp.minimum(jnp.min(d_ab), jnp.min(d_ba))
     return jnp.where(geometry.boxes_overlap(box_a, box_b), 0.0, dist)
 

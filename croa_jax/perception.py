@@ -107,7 +107,7 @@ import numpy as np
 from flax import struct
 
 from croa_jax import metrics
-from croa_jax.geometry import box_vertices, point_in_box, rotation, to_box_frame
+from croa_jax.geometry import box_vertices, point_box_distance, point_in_box, rotation, to_box_frame
 from croa_jax.types import Box
 
 # Placeholder for an empty / unconfirmed obstacle slot: a 0.1 m cube this far
@@ -559,9 +559,7 @@ def point_clearance(points: jax.Array, valid: jax.Array, box: Box, min_height) -
     Returns:
         () the distance (m); +inf when no point counts.
     """
-    local = jax.vmap(lambda p: to_box_frame(p, box))(points[:, :2])  # (R, 2)
-    excess = jnp.maximum(jnp.abs(local) - 0.5 * box.size[None, :2], 0.0)
-    dist = jnp.sqrt(jnp.sum(excess * excess, axis=-1))
+    dist = jax.vmap(lambda p: point_box_distance(p, box))(points[:, :2])  # (R,)
     counts = valid & (points[:, 2] >= min_height)
     return jnp.min(jnp.where(counts, dist, jnp.inf))
 

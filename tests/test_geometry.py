@@ -50,6 +50,8 @@ def fns():
         "polytope": jax.jit(jax.vmap(geometry.box_polytope)),
         "vertices": jax.jit(jax.vmap(geometry.box_vertices)),
         "inside": jax.jit(jax.vmap(geometry.point_in_box)),
+        "distance": jax.jit(jax.vmap(geometry.point_box_distance)),
+        "distance_grad": jax.jit(jax.vmap(jax.grad(geometry.point_box_distance))),
         "overlap": jax.jit(jax.vmap(geometry.boxes_overlap)),
         "radius": jax.jit(jax.vmap(geometry.disc_radius)),
     }
@@ -74,6 +76,31 @@ def test_polytope_and_point_membership_match_shapely(x64, fns):
     np.testing.assert_array_equal(inside[~near], ref[~near])
     # the polytope is exactly the shapely polygon: same area, no symmetric difference
     np.testing.assert_allclose(shapely.area(polys), lw[:, 0] * lw[:, 1], rtol=1e-12)
+
+
+def test_point_box_distance_matches_shapely(x64, fns):
+    """Distance to the solid footprint (0 inside) against shapely; its gradient in the point is finite
+    everywhere and equals central differences outside."""
+    rng = np.random.default_rng(5)
+    n = 2000
+    centers, lw, yaw, box = _random_boxes(rng, n)
+    polys = _shapely_boxes(centers, lw, yaw)
+    pts = centers + rng.uniform(-3, 3, (n, 2))
+    d = np.asarray(fns["distance"](jnp.asarray(pts), box))
+    chex.assert_shape(d, (n,))
+    ref = shapely.distance(polys, shapely.points(pts))
+    assert 0.1 < np.mean(ref == 0) < 0.6
+    np.testing.assert_allclose(d, ref, atol=1e-9)
+    g = np.asarray(fns["distance_grad"](jnp.asarray(pts), box))
+    chex.assert_shape(g, (n, 2))
+    assert np.all(np.isfinite(g))
+    np.testing.assert_array_equal(g[ref == 0], 0.0)
+    h, out = 1e-6, ref > 1e-3
+    for j in range(2):
+        e = np.zeros(2)
+        e[j] = h
+        fd = (np.asarray(fns["distance"](jnp.asarray(pts + e), box)) - np.asarray(fns["distance"](jnp.asarray(pts - e), box))) / (2 * h)
+        np.testing.assert_allclose(g[out, j], fd[out], atol=1e-6)
 
 
 def test_vertices_match_shapely(x64, fns):
