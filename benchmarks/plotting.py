@@ -4,11 +4,23 @@ Curves (one line per machine and series, log-log axes):
 
 * ``planner_latency_vs_batch.png``: per-step planner latency (one batched
   call, ms) vs batch size B, from ``planner`` entries whose name carries
-  ``B=<n>`` (a rate in scenario-steps/s is turned into ``B / rate``);
+  ``B=<n>`` (a rate in scenario-steps/s is turned into ``B / rate``): one
+  curve per machine, method and device split, the best figure measured at
+  each B over every run of that series (a trailing ``[label]`` other than the
+  device split, e.g. ``[after: 0428cd6, pair 1]`` or ``[base]``, names one run
+  of the series); ``planner_throughput_variant/`` and ``profile/planner``
+  entries, which measure settings other than the default, are left out;
+* ``planner_variants.png``: every labelled planner run, variant and profile
+  as one bar (ms per batched step), grouped by machine and batch size, so
+  that runs of one machine and batch are read side by side;
 * ``lidar_rays_vs_scenes.png``: rays/s vs scenes, from
   ``lidar_rays_per_s/<backend>/scenes=<n>/boxes=<m>``;
 * ``qp_solves_vs_batch.png``: QP solves/s vs batch size, from ``admm_qp``
-  entries with ``B=<n>`` and a unit ending in ``/s``;
+  entries with ``B=<n>`` and a unit ending in ``/s`` and no ``[label]`` (the
+  device split aside), ``profile/qp`` entries left out;
+* ``qp_variants.png``: the labelled QP-rate runs (``[planner]``,
+  ``[max_iter=250]``, ...) and the QP profiles as bars of QP solves/s, grouped by machine and
+  batch size, fastest first;
 * ``evaluation_runs_vs_devices.png``: evaluation runs/s (methods × runs / wall
   s) vs the number of devices of the machine;
 * ``qp_accuracy_vs_rate.png``: QP solves/s vs accuracy (median max |U − U*|
@@ -39,6 +51,23 @@ def _series_name(name: str) -> str:
     return s.strip("/_ ,")
 
 
+_DEVICES_LABEL_RE = re.compile(r"^\d+ CPU devices$")
+_LABEL_RE = re.compile(r"\s*\[([^\[\]]*)\]\s*$")
+
+
+def _split_label(name: str):
+    """``(curve series, run label)`` of an entry name with its batch field removed.
+
+    The device split (``[2 CPU devices]``) stays in the series; any other trailing ``[label]`` is the
+    run's label (``None`` when there is none).
+    """
+    s, label = _series_name(name), None
+    m = _LABEL_RE.search(s)
+    if m and not _DEVICES_LABEL_RE.match(m.group(1)):
+        s, label = s[: m.start()], m.group(1)
+    return s.strip(), label
+
+
 def _devices_of(machine: str) -> int:
     m = re.match(r"^[A-Z]+: (\d+)x ", machine or "")
     if m:
@@ -48,14 +77,22 @@ def _devices_of(machine: str) -> int:
 
 
 def _short_machine(machine: str) -> str:
+    """The machine without its trailing ``(...)`` and XLA host-device count (the series carry the split)."""
     m = machine or "?"
-    m = re.sub(r"\s*\(.*\)$", "", m)
+    m = re.sub(r"\s*\([^()]*\)$", "", m)
+    m = re.sub(r",\s*\d+ XLA host devices?$", "", m)
     return m[:40]
 
 
 def curves(entries: list) -> dict:
-    """``{plot: {(machine, series): [(x, y), ...]}}`` for the four scaling plots."""
-    out = {"planner": {}, "lidar": {}, "qp": {}, "evaluation": {}, "qp_accuracy": {}}
+    """``{plot: {(machine, series): [(x, y), ...]}}`` for the scaling plots.
+
+    ``"planner_variants"`` and ``"qp_variants"`` are ``{(machine, B): [(label, y), ...]}`` instead: the
+    bars of ``planner_variants.png`` (ms) and ``qp_variants.png`` (QP solves/s), fastest first.
+    """
+    out = {"planner": {}, "lidar": {}, "qp": {}, "evaluation": {}, "qp_accuracy": {}, "planner_variants": {},
+           "qp_variants": {}}
+    best = {}
     for e in entries:
         name, v, unit = str(e.get("name", "")), e.get("value"), e.get("unit") or ""
         if e.get("error") or e.get("lower_bound") or not isinstance(v, (int, float)) or v <= 0:
@@ -80,25 +117,45 @@ def curves(entries: list) -> dict:
                 y = 1e3 * b / v
             else:
                 continue
-            out["planner"].setdefault((mach, _series_name(name)), []).append((b, y))
+            series, label = _split_label(name)
+            variant = name.startswith(("planner_throughput_variant/", "profile/"))
+            if label is not None or variant:
+                bar = f"{series} [{label}]" if label is not None else series
+                out["planner_variants"].setdefault((mach, b), []).append((bar, y))
+            if not variant:
+                key = (mach, series, b)
+                best[key] = min(best.get(key, y), y)
         elif (name.startswith("admm_qp") or name.startswith("profile/qp")) and b is not None and unit.endswith("/s") \
                 and not re.search(r"matched_to_|/vs_cvxpy", name):  # one-batch comparisons: REPORT's tables
-            out["qp"].setdefault((mach, _series_name(name)), []).append((b, v))
+            series, label = _split_label(name)
+            if label is None and not name.startswith("profile/"):
+                out["qp"].setdefault((mach, series), []).append((b, v))
+            else:
+                bar = f"{series} [{label}]" if label is not None else series
+                out["qp_variants"].setdefault((mach, b), []).append((bar, v))
         elif name.startswith("evaluate_wall_s (") and unit == "s":
             m = re.search(r"(\d+) methods x (\d+) runs", name)
             if m:
                 runs = int(m.group(1)) * int(m.group(2))
                 out["evaluation"].setdefault((mach, "runs/s"), []).append((_devices_of(e.get("machine")),
                                                                            runs / v))
-    for plot in out.values():
+    for (mach, series, b), y in best.items():
+        out["planner"].setdefault((mach, series), []).append((b, y))
+    for key, plot in out.items():
         for k in plot:
-            plot[k] = sorted(set(plot[k]))
+            if key.endswith("_variants"):  # bars: fastest first
+                plot[k] = sorted(set(plot[k]), key=lambda p: (p[1] if key == "planner_variants" else -p[1], p[0]))
+            else:
+                plot[k] = sorted(set(plot[k]))
     return out
 
 
 _META = {
-    "planner": ("planner_latency_vs_batch.png", "Planner: latency of one batched step", "batch size B",
-                "ms per batched step"),
+    "planner": ("planner_latency_vs_batch.png", "Planner: latency of one batched step (best measured at each B)",
+                "batch size B", "ms per batched step"),
+    "planner_variants": ("planner_variants.png", "Planner runs, variants and profiles at one batch size",
+                         "ms per batched step", None),
+    "qp_variants": ("qp_variants.png", "ADMM QP: labelled runs at one batch size", "QP solves/s", None),
     "lidar": ("lidar_rays_vs_scenes.png", "Lidar: rays per second vs scenes", "scenes", "rays/s"),
     "qp": ("qp_solves_vs_batch.png", "ADMM QP: solves per second vs batch size", "batch size B", "QP solves/s"),
     "evaluation": ("evaluation_runs_vs_devices.png", "Evaluation: runs per second vs devices", "devices",
@@ -122,6 +179,9 @@ def write_plots(entries: list, folder) -> list:
         if not data:
             continue
         fname, title, xlabel, ylabel = _META[key]
+        if key.endswith("_variants"):
+            written.append(_write_bars(plt, data, folder / fname, title, xlabel))
+            continue
         fig, ax = plt.subplots(figsize=(7, 4.5))
         colours = plt.get_cmap("tab20" if len(data) > 10 else "tab10")
         for i, ((mach, series), pts) in enumerate(sorted(data.items())):
@@ -149,3 +209,32 @@ def write_plots(entries: list, folder) -> list:
         plt.close(fig)
         written.append(path)
     return written
+
+
+def _write_bars(plt, data: dict, path: Path, title: str, xlabel: str) -> Path:
+    """Horizontal bars, one per ``(label, value)`` of ``data``, in blocks of ``(machine, B)``, in the given order."""
+    rows, colours, ticks = [], [], []
+    cmap = plt.get_cmap("tab10")
+    for i, ((mach, b), bars) in enumerate(sorted(data.items())):
+        if rows:
+            rows.append(None)  # a gap between blocks
+        ticks.append((len(rows), f"{mach}, B = {b:,}"))
+        for label, ms in bars:
+            rows.append((textwrap.shorten(label, 95, placeholder=" …"), ms))
+            colours.append(cmap(i % cmap.N))
+    ys = [j for j, r in enumerate(rows) if r is not None]
+    fig, ax = plt.subplots(figsize=(9, 1.2 + 0.24 * len(rows)))
+    ax.barh(ys, [rows[j][1] for j in ys], color=colours, height=0.7)
+    for j in ys:
+        ax.text(rows[j][1], j, f" {rows[j][1]:,.0f}" if rows[j][1] >= 100 else f" {rows[j][1]:.3g}", va="center", fontsize=6)
+    ax.set_yticks(ys, [rows[j][0] for j in ys], fontsize=6)
+    for j, block in ticks:  # the block's machine and batch above its first bar
+        ax.text(0.0, j - 0.65, block, transform=ax.get_yaxis_transform(), fontsize=7, fontweight="bold")
+    ax.set_ylim(len(rows) - 0.4, -1.4)
+    ax.set_xscale("log")
+    ax.set_title(title)
+    ax.set_xlabel(xlabel)
+    ax.grid(True, axis="x", which="both", alpha=0.3)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path

@@ -296,7 +296,47 @@ def test_plots_and_report(tmp_path):
     assert "planted note" in text and "## Issue 9 goals" in text and "lidar_rays_vs_scenes.png" in text
     assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
         "evaluation_runs_vs_devices.png", "lidar_rays_vs_scenes.png", "planner_latency_vs_batch.png",
-        "qp_accuracy_vs_rate.png", "qp_solves_vs_batch.png"]
+        "qp_accuracy_vs_rate.png", "qp_solves_vs_batch.png"]  # no labelled planner run: no planner_variants.png
+
+
+def test_scaling_plots_move_labelled_runs_to_bars(tmp_path):
+    """Planner: one curve per machine and device split (best ms at each B); labelled runs, variants and profiles
+    as bars. QP rates: the same split, curves keeping every unlabelled point."""
+    amd = "CPU: AMD EPYC, 2 cores, 2 XLA host devices (jax 0)"
+    entries = [
+        _e("planner_throughput/croa/B=1024 [before: abc, pair 1]", 512.0, "scenario-steps/s", amd),  # 2,000 ms
+        _e("planner_throughput/croa/B=1024 [after: def, pair 1]", 1024.0, "scenario-steps/s", amd),  # 1,000 ms
+        _e("planner_throughput/croa/B=1024 [2 CPU devices] [after: def, pair 1]", 2048.0, "scenario-steps/s", amd),
+        _e("planner_throughput/croa/B=1", 200.0, "scenario-steps/s", amd),  # 5 ms, no label
+        _e("planner_throughput_variant/croa/B=1024 [admm max_iter=100]", 4096.0, "scenario-steps/s", amd),
+        _e("profile/planner_tail3_B1024", 8192.0, "scenario-steps/s", amd),
+    ]
+    c = plotting.curves(entries)
+    mach = plotting._short_machine(amd)
+    assert mach == "CPU: AMD EPYC, 2 cores"  # the device split lives in the series, not the machine
+    assert c["planner"] == {
+        (mach, "planner_throughput/croa"): [(1, pytest.approx(5.0)), (1024, pytest.approx(1000.0))],
+        (mach, "planner_throughput/croa [2 CPU devices]"): [(1024, pytest.approx(500.0))],
+    }  # the variant (250 ms) and the profile (125 ms) are faster but are not the default: no curve point
+    bars = c["planner_variants"]
+    assert list(bars) == [(mach, 1024)]  # the unlabelled B = 1 run is a curve point only
+    assert [label for label, _ in bars[(mach, 1024)]] == [
+        "profile/planner_tail3", "planner_throughput_variant/croa [admm max_iter=100]",
+        "planner_throughput/croa [2 CPU devices] [after: def, pair 1]", "planner_throughput/croa [after: def, pair 1]",
+        "planner_throughput/croa [before: abc, pair 1]"]  # fastest first
+    qp = [_e("admm_qp/planner_croa/batched_warm_rate/B=4096 [planner]", 5e4, "QP/s", MACHINE_GPU),
+          _e("admm_qp/planner_croa/batched_warm_rate/B=4096 [max_iter=250]", 6e4, "QP/s", MACHINE_GPU),
+          _e("profile/qp_cholesky_B4096", 1e4, "QP/s", MACHINE_GPU),
+          _e("admm_qp/random_n40_m60/batched_cold/B=4096", 9e3, "QP/s", MACHINE_GPU)]
+    c = plotting.curves(entries + qp)
+    gpu = plotting._short_machine(MACHINE_GPU)
+    assert c["qp"] == {(gpu, "admm_qp/random_n40_m60/batched_cold"): [(4096, 9e3)]}
+    assert c["qp_variants"] == {(gpu, 4096): [("admm_qp/planner_croa/batched_warm_rate [max_iter=250]", 6e4),
+                                              ("admm_qp/planner_croa/batched_warm_rate [planner]", 5e4),
+                                              ("profile/qp_cholesky", 1e4)]}  # fastest first
+    paths = plotting.write_plots(entries + qp, tmp_path)
+    assert sorted(p.name for p in paths) == ["planner_latency_vs_batch.png", "planner_variants.png",
+                                             "qp_solves_vs_batch.png", "qp_variants.png"]
 
 
 def test_cli_wrapper_parses_and_lists(capsys):
