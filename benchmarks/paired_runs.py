@@ -3,13 +3,16 @@
 Usage::
 
     python benchmarks/paired_runs.py BASE.per_run.csv OTHER.per_run.csv [--resamples 2000]
+    python benchmarks/paired_runs.py BASE_SEED0 OTHER_SEED0 BASE_SEED1 OTHER_SEED1 ...  # pooled too
 
 Inputs are the per-run summaries of :mod:`benchmarks.per_run_summary` (or of a ``frames.csv``
 directly: a file named ``frames.csv`` is summarised first). For every method present in both, prints
 one JSON line: the per-run mean occlusion (occluded / recorded frames) of each, the mean paired
 difference OTHER − BASE with its 95 % percentile-bootstrap CI over runs
 (:func:`croa_jax.rollout.bootstrap_ci`, key 0), the detectable frames of each and the number of runs
-whose occlusion is identical.
+whose occlusion is identical. Several BASE OTHER pairs (e.g. the same comparison on other seeds, whose
+run numbers repeat) give one line per pair (``"pair": i``) and then one line per method over all their
+runs together (``"pair": "pooled"``).
 """
 from __future__ import annotations
 
@@ -61,14 +64,32 @@ def compare(base: dict, other: dict, resamples: int = 2000) -> list[dict]:
     return out
 
 
+def pool(pairs: list) -> tuple[dict, dict]:
+    """``(base, other)`` of several ``(base, other)`` summaries, pair i's runs renumbered ``(i, run)``."""
+    base, other = {}, {}
+    for i, (b, o) in enumerate(pairs):
+        base.update({(m, (i, r)): v for (m, r), v in b.items()})
+        other.update({(m, (i, r)): v for (m, r), v in o.items()})
+    return base, other
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("base")
-    ap.add_argument("other")
+    ap.add_argument("files", nargs="+", metavar="BASE OTHER", help="per-run summaries (or frames.csv), in pairs")
     ap.add_argument("--resamples", type=int, default=2000)
     args = ap.parse_args(argv)
-    for rec in compare(load(args.base), load(args.other), args.resamples):
-        print(json.dumps(rec))
+    if len(args.files) % 2:
+        ap.error(f"files come in BASE OTHER pairs, got {len(args.files)}")
+    pairs = [(load(b), load(o)) for b, o in zip(args.files[::2], args.files[1::2])]
+    if len(pairs) == 1:
+        for rec in compare(*pairs[0], args.resamples):
+            print(json.dumps(rec))
+        return 0
+    for i, pair in enumerate(pairs):
+        for rec in compare(*pair, args.resamples):
+            print(json.dumps({"pair": i, **rec}))
+    for rec in compare(*pool(pairs), args.resamples):
+        print(json.dumps({"pair": "pooled", **rec}))
     return 0
 
 

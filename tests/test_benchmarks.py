@@ -409,6 +409,11 @@ def test_per_run_summary_and_paired_comparison(tmp_path):
     assert rec["difference"] == pytest.approx(-0.25)
     assert rec["ci95"][0] == pytest.approx(-0.5) and rec["ci95"][1] == pytest.approx(0.0)
     assert (rec["detectable_base"], rec["detectable_other"]) == (1, 2)
+    # two pairs whose run numbers repeat (other seeds): pooled over all four runs, not merged by run number
+    pooled = paired_runs.compare(*paired_runs.pool([(a, paired_runs.load(str(tmp_path / "b.per_run.csv")))] * 2),
+                                 resamples=200)
+    assert pooled[0]["runs"] == 4 and pooled[0]["difference"] == pytest.approx(-0.25)
+    assert pooled[0]["detectable_other"] == 4
 
 
 def test_table1_sensitivity_aggregates_draws_by_hand():
