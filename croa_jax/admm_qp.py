@@ -215,7 +215,10 @@ class ADMMSettings:
             ``x̃ += K⁻¹(rhs − K x̃)`` (default; keeps a float32 solve backward
             stable). ``False`` drops it: one n×n mat-vec per iteration
             instead of three (less memory traffic per batched iteration on a
-            GPU), at the accuracy of the explicit inverse.
+            GPU, fewer kernels per iteration on XLA:CPU), at the accuracy of
+            the explicit inverse: enough for a well-conditioned ``K`` (the
+            planners' QPs, which set it on every backend, see
+            ``croa_jax.planner.PlannerConfig.admm``).
         tail_elimination: with the explicit inverse, solve the iteration's
             linear system by eliminating the problem's *diagonal tail* (the
             last ``num_tail`` variables of :func:`solve_qp`, e.g. slacks):
@@ -240,8 +243,8 @@ class ADMMSettings:
             values when the default backend is not the CPU, resolved when the
             solve is traced (:meth:`for_backend`, as ``batching="auto"``).
             ``()`` (default): the same settings everywhere. The planners'
-            pairs (row- and column-compressed ``Â``, no refinement step, the
-            tail elimination, the cap 250) and what each gained on a GPU at
+            pairs (row- and column-compressed ``Â``, the tail elimination,
+            the cap 250) and what each gained on a GPU at
             the same closed-loop outcome are in
             ``croa_jax.planner.PlannerConfig.admm`` and benchmarks/REPORT.md;
             on the CPU none of them helps.

@@ -1786,10 +1786,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "batched on a GPU and less accurate, figures in benchmarks/REPORT.md)")
     parser.add_argument("--admm", default=None, metavar="K=V[,K=V]",
                         help="ADMMSettings overrides of the planners' QPs on every backend, e.g. 'eps_rel=1e-4'. "
-                             "Off the CPU the planners default to sparse_row_nnz=6,inverse_refinement=False,max_iter=250,"
-                             "tail_elimination=True,tail_coupling_nnz=3,sparse_col_nnz=1 (the first two 1.9x faster "
-                             "batched on an H100, the cap 1.56x more, the tail elimination 1.22x more and the "
-                             "column-compressed transpose 1.35x more on an H200); "
+                             "The planners solve without the refinement step (inverse_refinement=False) on every "
+                             "backend, and off the CPU default to sparse_row_nnz=6,max_iter=250,"
+                             "tail_elimination=True,tail_coupling_nnz=3,sparse_col_nnz=1 (the sparse rows and the "
+                             "unrefined solve 1.9x faster batched on an H100, the cap 1.56x more, the tail "
+                             "elimination 1.22x more and the column-compressed transpose 1.35x more on an H200); "
                              "'accelerator_overrides=()' turns that off. See "
                              "croa_jax.admm_qp.ADMMSettings")
     parser.add_argument("--dead-end-penalty", type=float, default=None,

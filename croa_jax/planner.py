@@ -237,10 +237,24 @@ class PlannerConfig:
             with its own early exit; 64 scenario-steps 1.70 s → 0.37 s on the
             2-core CPU) and as one batched loop on accelerators
             (:attr:`croa_jax.admm_qp.ADMMSettings.batching`); the result of
-            each scenario is the same either way. ``accelerator_overrides``:
+            each scenario is the same either way. ``inverse_refinement=False``
+            (on every backend since session 20; off the CPU since session 13):
+            the iteration's solve is one product with the explicit inverse,
+            without the refinement step. The planners' ``K`` is well
+            conditioned (cond 300–530 at the adaptive ρ reached, 0.001–0.1),
+            so the float32 inverse leaves ‖I − K K⁻¹‖ ≈ 2e-5, ten times below
+            ``eps_rel``. On the 2-core CPU it made batched CROA steps at
+            B = 1,024 on two devices 755–812 → 819–1,047 scenario-steps/s
+            (four interleaved pairs; three more on a slower host, saved in
+            benchmarks/results_cpu_session20.json: 522–705 → 669–761), and
+            800 paired oracle runs (seeds 0–3,
+            CROA and RDA) gave occlusion differences of CROA +0.35 pp [−0.28,
+            +1.06] and RDA +0.07 pp [−0.24, +0.38], 0 collisions (sessions 13
+            and 16 had seen +0.8 and +2.1 pp on 100 runs each, together with
+            row-compressed products). ``accelerator_overrides``:
             off the CPU, row-compressed products of A (``sparse_row_nnz =
-            mpc.MAX_ROW_NNZ``) and no refinement step of the explicit-inverse
-            solve: 1.9× the batched steps on an H100 (12.7k → 24.3k
+            mpc.MAX_ROW_NNZ``), with the unrefined solve
+            1.9× the batched steps on an H100 (12.7k → 24.3k
             scenario-steps/s at B = 4,096), the same closed loop over 1,000
             detector runs (occlusion 64.8 % vs 64.7 %, 121 stuck runs each);
             and the iteration cap 250 instead of 400: 1.56× again (H200,
@@ -312,9 +326,9 @@ class PlannerConfig:
     outer_iterations: int = 1
     admm: admm_qp.ADMMSettings = admm_qp.ADMMSettings(
         eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5, batching="auto",
-        accelerator_overrides=(("inverse_refinement", False), ("max_iter", 250), ("sparse_col_nnz", 1),
-                               ("sparse_row_nnz", mpc.MAX_ROW_NNZ), ("tail_coupling_nnz", mpc.MAX_TAIL_COUPLING),
-                               ("tail_elimination", True)),
+        inverse_refinement=False,
+        accelerator_overrides=(("max_iter", 250), ("sparse_col_nnz", 1), ("sparse_row_nnz", mpc.MAX_ROW_NNZ),
+                               ("tail_coupling_nnz", mpc.MAX_TAIL_COUPLING), ("tail_elimination", True)),
     )
     ref_speed: float = 4.5
     initial_speed: float = 4.5

@@ -249,8 +249,8 @@ def test_cli_planner_levers_reach_the_config():
     assert cfg.planner.admm.max_iter == 100 and cfg.planner.dead_end_penalty == 0.0
     # (a cap given on the command line holds on every backend: the accelerator cap 250 is dropped)
     assert cfg.planner.admm == dataclasses.replace(PlannerConfig().admm, max_iter=100, accelerator_overrides=(
-        ("inverse_refinement", False), ("sparse_col_nnz", 1), ("sparse_row_nnz", 6), ("tail_coupling_nnz", 3),
-        ("tail_elimination", True)))
+        ("sparse_col_nnz", 1), ("sparse_row_nnz", 6), ("tail_coupling_nnz", 3), ("tail_elimination", True)))
+    assert not cfg.planner.admm.inverse_refinement  # the planners' solve, on every backend
     assert cfg.to_dict()["planner"]["dead_end_penalty"] == 0.0  # recorded in results.json's config
     cfg = evaluation.config_from_args(parser.parse_args(["--planner-config", "heading_max=0.3, occlusion_steps=(4, 10)"]))
     assert cfg.planner == dataclasses.replace(PlannerConfig(), heading_max=0.3, occlusion_steps=(4, 10))
@@ -264,13 +264,14 @@ def test_cli_planner_levers_reach_the_config():
             evaluation.config_from_args(parser.parse_args(["--planner-config", bad]))
     # --admm: ADMMSettings overrides of the planners' QPs, recorded in results.json's config
     cfg = evaluation.config_from_args(parser.parse_args(["--admm", "sparse_row_nnz=6,inverse_refinement=False"]))
-    # (both fields set on every backend, so the planners' accelerator overrides of them are dropped)
+    # (set on every backend, so the planners' accelerator override of sparse_row_nnz is dropped)
     want = dataclasses.replace(PlannerConfig().admm, sparse_row_nnz=6, inverse_refinement=False,
                                accelerator_overrides=(("max_iter", 250), ("sparse_col_nnz", 1), ("tail_coupling_nnz", 3),
                                                       ("tail_elimination", True)))
     assert cfg.planner == dataclasses.replace(PlannerConfig(), admm=want)
     assert cfg.to_dict()["planner"]["admm"]["sparse_row_nnz"] == 6
     cfg = evaluation.config_from_args(parser.parse_args(["--admm", "inverse_refinement=True"]))
+    assert cfg.planner.admm.inverse_refinement  # the refined solve back, on every backend
     assert cfg.planner.admm.accelerator_overrides == (("max_iter", 250), ("sparse_col_nnz", 1), ("sparse_row_nnz", 6),
                                                       ("tail_coupling_nnz", 3), ("tail_elimination", True))
     cfg = evaluation.config_from_args(parser.parse_args(["--qp-max-iter", "300"]))  # every backend: replaces the 250
