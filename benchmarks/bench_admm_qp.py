@@ -412,9 +412,9 @@ OUR_SWEEP = (
     ("planner", {}),
     ("max_iter=800", {"max_iter": 800}),
     ("max_iter=1600,eps/2", {"max_iter": 1600, "eps_scale": 0.5}),
-    ("max_iter=1600,eps/2,no refinement", {"max_iter": 1600, "eps_scale": 0.5, "inverse_refinement": False}),
+    ("max_iter=1600,eps/2,refined", {"max_iter": 1600, "eps_scale": 0.5, "inverse_refinement": True}),
     ("max_iter=1600,eps/3", {"max_iter": 1600, "eps_scale": 1 / 3}),
-    ("max_iter=1600,eps/3,no refinement", {"max_iter": 1600, "eps_scale": 1 / 3, "inverse_refinement": False}),
+    ("max_iter=1600,eps/3,refined", {"max_iter": 1600, "eps_scale": 1 / 3, "inverse_refinement": True}),
     ("max_iter=1600,eps/4", {"max_iter": 1600, "eps_scale": 0.25}),
 )
 OSQP_EPS_SCALES = (8.0, 4.0, 2.0, 1.0, 0.5, 0.25)  # × the planner's (eps_abs, eps_rel)
@@ -538,9 +538,10 @@ def main(argv=None):
                     help="only: QPs/s of B real CROA QPs batched (the GPU goal), per --croa-variants")
     ap.add_argument("--qp-cost", action="store_true",
                     help="only: fixed part and per-iteration cost of one real CROA QP solve, and its set-up pieces")
-    ap.add_argument("--croa-variants", default="planner;sparse_row_nnz=6;inverse_refinement=False;"
-                                               "sparse_row_nnz=6,inverse_refinement=False",
-                    help="';'-separated ADMMSettings overrides for --croa-rate ('planner' = the planner's own)")
+    ap.add_argument("--croa-variants", default="planner;inverse_refinement=True;sparse_build=top_k",
+                    help="';'-separated ADMMSettings overrides for --croa-rate ('planner' = the planner's own; "
+                         "default: it, the refined solve it dropped in session 20, and the compressed forms built "
+                         "by lax.top_k, session 18's open GPU question)")
     args = ap.parse_args(argv)
     if args.host_devices > 1:  # before JAX starts its CPU backend, as the console script does
         from croa_jax import cli
