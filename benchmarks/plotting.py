@@ -68,6 +68,11 @@ def _split_label(name: str):
     return s.strip(), label
 
 
+def _bar_label(series: str, label) -> str:
+    """A bar's label: the series with its run label (if any) put back."""
+    return f"{series} [{label}]" if label is not None else series
+
+
 def _devices_of(machine: str) -> int:
     m = re.match(r"^[A-Z]+: (\d+)x ", machine or "")
     if m:
@@ -120,8 +125,7 @@ def curves(entries: list) -> dict:
             series, label = _split_label(name)
             variant = name.startswith(("planner_throughput_variant/", "profile/"))
             if label is not None or variant:
-                bar = f"{series} [{label}]" if label is not None else series
-                out["planner_variants"].setdefault((mach, b), []).append((bar, y))
+                out["planner_variants"].setdefault((mach, b), []).append((_bar_label(series, label), y))
             if not variant:
                 key = (mach, series, b)
                 best[key] = min(best.get(key, y), y)
@@ -131,8 +135,7 @@ def curves(entries: list) -> dict:
             if label is None and not name.startswith("profile/"):
                 out["qp"].setdefault((mach, series), []).append((b, v))
             else:
-                bar = f"{series} [{label}]" if label is not None else series
-                out["qp_variants"].setdefault((mach, b), []).append((bar, v))
+                out["qp_variants"].setdefault((mach, b), []).append((_bar_label(series, label), v))
         elif name.startswith("evaluate_wall_s (") and unit == "s":
             m = re.search(r"(\d+) methods x (\d+) runs", name)
             if m:
@@ -219,8 +222,8 @@ def _write_bars(plt, data: dict, path: Path, title: str, xlabel: str) -> Path:
         if rows:
             rows.append(None)  # a gap between blocks
         ticks.append((len(rows), f"{mach}, B = {b:,}"))
-        for label, ms in bars:
-            rows.append((textwrap.shorten(label, 95, placeholder=" …"), ms))
+        for label, value in bars:
+            rows.append((textwrap.shorten(label, 95, placeholder=" …"), value))
             colours.append(cmap(i % cmap.N))
     ys = [j for j, r in enumerate(rows) if r is not None]
     fig, ax = plt.subplots(figsize=(9, 1.2 + 0.24 * len(rows)))
