@@ -67,17 +67,19 @@ def test_register_planner_adds_a_usable_planner():
 
 @pytest.fixture(scope="module")
 def croa_after_steps():
-    """CROA state and observation after 6 closed-loop MPC steps on the nominal multilane scene."""
+    """CROA state and observation after 6 closed-loop MPC steps on the nominal multilane scene; ``outs`` holds
+    each step's (control, info, QP data)."""
     sc = scenarios.multilane_nominal()
     croa = planner.get_planner("croa")
-    step = jax.jit(croa.step)
+    step, planning_qp = jax.jit(croa.step), jax.jit(planner.planning_qp)
     state = croa.init(sc, CFG, key=jax.random.PRNGKey(0))
     pose = sc.ego
     outs = []
     for _ in range(6):
         obs = planner.oracle_observation(sc, pose)
+        qp = planning_qp(state, obs)
         u, state, info = step(state, obs)
-        outs.append((u, info))
+        outs.append((u, info, qp))
         pose = kinematics.step(pose, u, CFG.dt, CFG.vehicle)
     return sc, state, planner.oracle_observation(sc, pose), outs
 
@@ -85,7 +87,7 @@ def croa_after_steps():
 def test_step_shapes_and_traced_leaves(croa_after_steps):
     sc, state, obs, outs = croa_after_steps
     H, M, K = CFG.horizon, CFG.num_samples, sc.num_obstacles
-    u, info = outs[-1]
+    u, info, _ = outs[-1]
     chex.assert_shape(u, (2,))
     chex.assert_shape(info.planned_states, (H + 1, 3))
     chex.assert_shape((info.collision_risk, info.planned_clearance, info.qp_status, info.predicted_occlusion), ())
@@ -97,8 +99,8 @@ def test_step_shapes_and_traced_leaves(croa_after_steps):
     leaves = jax.tree_util.tree_leaves(state)
     assert any(leaf is state.rho for leaf in leaves) and any(leaf is state.d0 for leaf in leaves)
     # every planned first step kept the safety distance (no fallback on this scene)
-    assert not any(bool(i.collision_risk) for _, i in outs)
-    for _, i in outs:
+    assert not any(bool(i.collision_risk) for _, i, _ in outs)
+    for _, i, _ in outs:
         assert float(i.planned_clearance) >= CFG.d0 - CFG.safety_tol
     # control bounds respected
     us = np.stack([np.asarray(o[0]) for o in outs])
@@ -163,9 +165,10 @@ def test_mpc_qp_matches_clarabel(croa_after_steps, croa_qp):
 
 def test_occlusion_rho_scale_fewer_iterations_same_solution(croa_after_steps, croa_qp):
     """The planner's larger ADMM step on the occlusion rows (PlannerConfig.occlusion_rho_scale): on the real
-    CROA QP, uncapped at the planner's tolerances, it converges in far fewer iterations than equal row
-    steps, at least as close to Clarabel's solution (controls, objective)."""
-    sc, _, _, _ = croa_after_steps
+    CROA QPs of seven closed-loop steps, uncapped at the planner's tolerances, it converges in far fewer
+    iterations than equal row steps (median and total at most half; one QP's ratio varies with the host's
+    float32 rounding: 0.3–0.7 seen), at least as close to Clarabel's solution (controls, objective)."""
+    sc, _, _, outs = croa_after_steps
     qp = croa_qp
     scale = planner.qp_row_scale("croa", CFG.horizon, CFG.num_samples, sc.num_obstacles, CFG)
     chex.assert_shape(scale, qp.l.shape)
@@ -182,9 +185,14 @@ def test_occlusion_rho_scale_fewer_iterations_same_solution(croa_after_steps, cr
     settings = planner.qp_settings("croa", CFG.horizon, CFG.num_samples, sc.num_obstacles, CFG)  # (any backend)
     uncapped = dataclasses.replace(settings, max_iter=4000)
     solve = jax.jit(lambda s, *a: admm_qp.solve_qp(*a, settings=uncapped, rho_row_scale=s))
-    sol_eq, sol = solve(jnp.ones(qp.l.shape), *qp), solve(jnp.asarray(scale, jnp.float32), *qp)
-    assert int(sol_eq.status) == admm_qp.SOLVED and int(sol.status) == admm_qp.SOLVED
-    assert int(sol.iterations) <= 0.5 * int(sol_eq.iterations), (int(sol.iterations), int(sol_eq.iterations))
+    iters = []
+    for step_qp in [o[2] for o in outs] + [qp]:
+        sol_eq, sol = solve(jnp.ones(qp.l.shape), *step_qp), solve(jnp.asarray(scale, jnp.float32), *step_qp)
+        assert int(sol_eq.status) == admm_qp.SOLVED and int(sol.status) == admm_qp.SOLVED
+        iters.append((int(sol_eq.iterations), int(sol.iterations)))
+    eq_iters, scaled_iters = np.asarray(iters).T
+    assert np.median(scaled_iters) <= 0.5 * np.median(eq_iters), iters
+    assert scaled_iters.sum() <= 0.5 * eq_iters.sum(), iters
     err = lambda s: np.abs(mpc.split_solution(np.asarray(s.x), CFG.horizon)[1] - U_ref).max()  # noqa: E731
     assert err(sol) <= max(err(sol_eq), 0.02), (err(sol), err(sol_eq))
     assert abs(float(sol.objective) - obj_ref) <= abs(float(sol_eq.objective) - obj_ref) + 1e-3 * abs(obj_ref)
