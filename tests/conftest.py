@@ -3,7 +3,16 @@
 XLA:CPU's multi-threaded Eigen pool can wedge on batched (vmap) while-loop
 programmes with every thread waiting (seen with JAX 0.10.2 on 2 cores; see
 the README's troubleshooting note), so the suite runs with single-threaded
-Eigen. The flag must be set before JAX creates its CPU backend.
+Eigen. The flags must be set before JAX creates its CPU backend.
+
+The suite also compiles with XLA:CPU's classic (non-"fusion emitter")
+codegen, ``--xla_cpu_use_fusion_emitters=false``: JAX compile time dominates
+the suite, and this halves the XLA compile of the largest programme (the
+closed-loop value-and-grad of test_tuning: 49 s → 26 s, session 21, 2-core
+AMD EPYC). It is a code-generation choice, not a numerical setting: both
+paths emit IEEE float arithmetic without fast-math, and every test compares
+against an independent reference with its own tolerance. The package itself
+(and the CLI) keeps XLA's default; see docs/performance_history.md.
 
 The suite runs on two pytest-xdist workers (``addopts`` in pyproject.toml);
 ``pytest_collection_modifyitems`` below puts the longest modules first.
@@ -11,9 +20,9 @@ The suite runs on two pytest-xdist workers (``addopts`` in pyproject.toml);
 
 import os
 
-_FLAG = "--xla_cpu_multi_thread_eigen=false"
-if _FLAG not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
+for _flag in ("--xla_cpu_multi_thread_eigen=false", "--xla_cpu_use_fusion_emitters=false"):
+    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
 
 import jax  # noqa: E402
 import pytest
