@@ -167,7 +167,7 @@ def test_occlusion_rho_scale_fewer_iterations_same_solution(croa_after_steps, cr
     """The planner's larger ADMM step on the occlusion rows (PlannerConfig.occlusion_rho_scale): on the real
     CROA QPs of seven closed-loop steps, uncapped at the planner's tolerances, it converges in far fewer
     iterations than equal row steps (median and total at most half; one QP's ratio varies with the host's
-    float32 rounding: 0.3–0.7 seen), at least as close to Clarabel's solution (controls, objective)."""
+    float32 rounding: 0.16–0.73 seen), at least as close to Clarabel's solution (controls, objective)."""
     sc, _, _, outs = croa_after_steps
     qp = croa_qp
     scale = planner.qp_row_scale("croa", CFG.horizon, CFG.num_samples, sc.num_obstacles, CFG)
@@ -193,6 +193,7 @@ def test_occlusion_rho_scale_fewer_iterations_same_solution(croa_after_steps, cr
     eq_iters, scaled_iters = np.asarray(iters).T
     assert np.median(scaled_iters) <= 0.5 * np.median(eq_iters), iters
     assert scaled_iters.sum() <= 0.5 * eq_iters.sum(), iters
+    # accuracy on the last of them, croa_qp (sol_eq, sol are its two solves)
     err = lambda s: np.abs(mpc.split_solution(np.asarray(s.x), CFG.horizon)[1] - U_ref).max()  # noqa: E731
     assert err(sol) <= max(err(sol_eq), 0.02), (err(sol), err(sol_eq))
     assert abs(float(sol.objective) - obj_ref) <= abs(float(sol_eq.objective) - obj_ref) + 1e-3 * abs(obj_ref)
