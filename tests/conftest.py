@@ -14,13 +14,31 @@ paths emit IEEE float arithmetic without fast-math, and every test compares
 against an independent reference with its own tolerance. The package itself
 (and the CLI) keeps XLA's default; see docs/performance_history.md.
 
+And it compiles at LLVM optimisation level 1 (``--xla_backend_optimization_level=1``;
+XLA's default is 2). Its own HLO passes are the same; only LLVM's
+machine-code optimisation is lighter. On the classic generator the default
+level spends most of a compile on threefry-heavy programmes (the detector's
+random layouts: 15 s for one ``vmap`` of ``random_layout``, 1 s at level 0),
+and level 1 took the suite from 16 min 10 s to 12 min 54 s, all 371 tests
+passing (test_train_detector 283 s → 86 s; session 22, same Zen 1 host).
+Levels 1 and 2 both contract ``a * b + c`` into one fused multiply-add
+(checked on 1e5 float32 triples: all rounded once, as an FMA), but they are
+not bit for bit the same: the 20-run main job at level 1 gave another Table 1
+draw (CROA 603 detectable frames against 778 at level 2), as another machine
+does. It took 351 s against 380–414 s at level 2: one run, inside this shared
+host's spread, so the package keeps XLA's default here too. Level 0 is not
+used: it emits no FMAs, which changes the float32 rounding, and four tests
+that compare two compiled programmes iterate for iterate (or hold an
+iteration-count bound) failed with it.
+
 The suite runs on two pytest-xdist workers (``addopts`` in pyproject.toml);
 ``pytest_collection_modifyitems`` below puts the longest modules first.
 """
 
 import os
 
-for _flag in ("--xla_cpu_multi_thread_eigen=false", "--xla_cpu_use_fusion_emitters=false"):
+for _flag in ("--xla_cpu_multi_thread_eigen=false", "--xla_cpu_use_fusion_emitters=false",
+              "--xla_backend_optimization_level=1"):
     if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
 
