@@ -25,8 +25,8 @@ Levels 1 and 2 both contract ``a * b + c`` into one fused multiply-add
 (checked on 1e5 float32 triples: all rounded once, as an FMA), but they are
 not bit for bit the same: the 20-run main job at level 1 gave another Table 1
 draw (CROA 603 detectable frames against 778 at level 2), as another machine
-does. It took 351 s against 380–414 s at level 2: one run, inside this shared
-host's spread, so the package keeps XLA's default here too. Level 0 is not
+does. It took 351 s, and 340 s at level 2 from a clean clone the same session:
+no gain, so the package keeps XLA's default here too. Level 0 is not
 used: it emits no FMAs, which changes the float32 rounding, and four tests
 that compare two compiled programmes iterate for iterate (or hold an
 iteration-count bound) failed with it.
