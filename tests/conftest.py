@@ -29,7 +29,10 @@ does. It took 351 s, and 340 s at level 2 from a clean clone the same session:
 no gain, so the package keeps XLA's default here too. Level 0 is not
 used: it emits no FMAs, which changes the float32 rounding, and four tests
 that compare two compiled programmes iterate for iterate (or hold an
-iteration-count bound) failed with it.
+iteration-count bound) failed with it. On top of level 1,
+``--xla_llvm_disable_expensive_passes=true`` took the suite to 11 min 21 s
+(against 12 min 30 s and 12 min 54 s in two runs without it; tuning 239 →
+203 s, admm_qp 244 → 197 s), all 371 passing.
 
 The suite runs on two pytest-xdist workers (``addopts`` in pyproject.toml);
 ``pytest_collection_modifyitems`` below puts the longest modules first.
@@ -38,7 +41,7 @@ The suite runs on two pytest-xdist workers (``addopts`` in pyproject.toml);
 import os
 
 for _flag in ("--xla_cpu_multi_thread_eigen=false", "--xla_cpu_use_fusion_emitters=false",
-              "--xla_backend_optimization_level=1"):
+              "--xla_backend_optimization_level=1", "--xla_llvm_disable_expensive_passes=true"):
     if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
 
