@@ -15,8 +15,8 @@ against an independent reference with its own tolerance. The package itself
 (and the CLI) keeps XLA's default; see docs/performance_history.md.
 
 And it compiles at LLVM optimisation level 1 (``--xla_backend_optimization_level=1``;
-XLA's default is 2). Its own HLO passes are the same; only LLVM's
-machine-code optimisation is lighter. On the classic generator the default
+XLA's default is 2), the level XLA:CPU asks LLVM to optimise the code it
+emits at. On the classic generator the default
 level spends most of a compile on threefry-heavy programmes (the detector's
 random layouts: 15 s for one ``vmap`` of ``random_layout``, 1 s at level 0),
 and level 1 took the suite from 16 min 10 s to 12 min 54 s, all 371 tests
