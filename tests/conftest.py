@@ -5,34 +5,26 @@ programmes with every thread waiting (seen with JAX 0.10.2 on 2 cores; see
 the README's troubleshooting note), so the suite runs with single-threaded
 Eigen. The flags must be set before JAX creates its CPU backend.
 
-The suite also compiles with XLA:CPU's classic (non-"fusion emitter")
-codegen, ``--xla_cpu_use_fusion_emitters=false``: JAX compile time dominates
-the suite, and this halves the XLA compile of the largest programme (the
-closed-loop value-and-grad of test_tuning: 49 s → 26 s, session 21, 2-core
-AMD EPYC). It is a code-generation choice, not a numerical setting: both
-paths emit IEEE float arithmetic without fast-math, and every test compares
-against an independent reference with its own tolerance. The package itself
-(and the CLI) keeps XLA's default; see docs/performance_history.md.
+Compile time dominates the suite, so it also compiles with three
+code-generation settings, none of them fast-math:
 
-And it compiles at LLVM optimisation level 1 (``--xla_backend_optimization_level=1``;
-XLA's default is 2), the level XLA:CPU asks LLVM to optimise the code it
-emits at. On the classic generator the default
-level spends most of a compile on threefry-heavy programmes (the detector's
-random layouts: 15 s for one ``vmap`` of ``random_layout``, 1 s at level 0),
-and level 1 took the suite from 16 min 10 s to 12 min 54 s, all 371 tests
-passing (test_train_detector 283 s → 86 s; session 22, same Zen 1 host).
-Levels 1 and 2 both contract ``a * b + c`` into one fused multiply-add
-(checked on 1e5 float32 triples: all rounded once, as an FMA), but they are
-not bit for bit the same: the 20-run main job at level 1 gave another Table 1
-draw (CROA 603 detectable frames against 778 at level 2), as another machine
-does. It took 351 s, and 340 s at level 2 from a clean clone the same session:
-no gain, so the package keeps XLA's default here too. Level 0 is not
-used: it emits no FMAs, which changes the float32 rounding, and four tests
-that compare two compiled programmes iterate for iterate (or hold an
-iteration-count bound) failed with it. On top of level 1,
-``--xla_llvm_disable_expensive_passes=true`` took the suite to 11 min 21 s
-(against 12 min 30 s and 12 min 54 s in two runs without it; tuning 239 →
-203 s, admm_qp 244 → 197 s), all 371 passing.
+- ``--xla_cpu_use_fusion_emitters=false``: XLA:CPU's classic generator. It
+  halves the XLA compile of the largest programme (test_tuning's closed-loop
+  value-and-grad: 49 s → 26 s).
+- ``--xla_backend_optimization_level=1`` (XLA's default is 2): the level LLVM
+  optimises the emitted code at. On the classic generator level 2 spends most
+  of a threefry-heavy compile in LLVM (one ``vmap`` of the detector's
+  ``random_layout``: 15 s to compile, 0.03 s to run). Levels 1 and 2 both form
+  fused multiply-adds; level 0 does not, and four tests that compare two
+  compiled programmes iterate for iterate failed with it, so it is not used.
+- ``--xla_llvm_disable_expensive_passes=true``.
+
+Together they took the suite from 20 min to about 11 min on a 2-core Zen 1
+host, all tests passing (figures per setting: docs/performance_history.md,
+sessions 21 and 22). They change float rounding at most (like another
+machine), and every test compares against an independent reference with its
+own tolerance. The package and the CLI keep XLA's defaults: the main job was
+no faster with these settings.
 
 The suite runs on two pytest-xdist workers (``addopts`` in pyproject.toml);
 ``pytest_collection_modifyitems`` below puts the longest modules first.
