@@ -76,6 +76,7 @@ Status codes are module constants: ``SOLVED``, ``MAX_ITER``,
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple, Optional
 
 import jax
@@ -108,6 +109,109 @@ _INF_BOUND = 1e20  # |bound| ≥ this counts as infinite
 _MIN_SCALING = 1e-4
 _MAX_SCALING = 1e4
 _RHO_TOL_EQ = 1e-6  # u − l below this (relative) marks an equality row
+
+
+@dataclasses.dataclass(frozen=True)
+class SparsityPattern:
+    """A structural non-zero pattern of ``A`` (m, n), fixed at trace time (``ADMMSettings.sparsity_pattern``).
+
+    With it the compressed forms of ``Â`` and ``Âᵀ`` (``sparse_row_nnz``, ``sparse_col_nnz``,
+    ``dense_columns``) and the tail coupling (``tail_coupling_nnz``) take their indices from this
+    pattern instead of finding each problem's non-zeros once a solve: no sort or scatter to build them,
+    and under ``vmap`` every problem gathers at the same static indices. Exact iff every non-zero of
+    ``A`` lies in the pattern (entries of the pattern may be zero); checked for a concrete ``A``, the
+    caller's guarantee for a traced one (the planners: :func:`croa_jax.mpc.structural_pattern`).
+    Hashable (nested tuples), so settings holding it stay static.
+
+    Attributes:
+        shape: ``(m, n)``.
+        rows: m tuples, the sorted column indices of each row's structural non-zeros.
+    """
+
+    shape: tuple
+    rows: tuple
+
+    def __post_init__(self):
+        try:
+            m, n = (int(v) for v in self.shape)
+            rows = tuple(tuple(sorted({int(c) for c in r})) for r in self.rows)
+        except (TypeError, ValueError):
+            raise ValueError(f"SparsityPattern needs shape (m, n) and m rows of column indices, got "
+                             f"shape {self.shape!r}") from None
+        if m < 0 or n < 0 or len(rows) != m:
+            raise ValueError(f"SparsityPattern: {len(rows)} rows for shape {(m, n)}")
+        if any(c < 0 or c >= n for r in rows for c in r):
+            raise ValueError(f"SparsityPattern: a column index outside [0, {n})")
+        object.__setattr__(self, "shape", (m, n))
+        object.__setattr__(self, "rows", rows)
+
+    @classmethod
+    def from_mask(cls, mask) -> "SparsityPattern":
+        """The pattern of a boolean (m, n) mask (or of any array's non-zeros)."""
+        mask = np.asarray(mask) != 0
+        if mask.ndim != 2:
+            raise ValueError(f"SparsityPattern.from_mask needs a 2-D mask, got shape {mask.shape}")
+        return cls(mask.shape, tuple(tuple(np.flatnonzero(r).tolist()) for r in mask))
+
+    def mask(self) -> np.ndarray:
+        """(m, n) bool: True on the pattern."""
+        out = np.zeros(self.shape, bool)
+        for i, r in enumerate(self.rows):
+            out[i, list(r)] = True
+        return out
+
+
+def _ell_of(mask: np.ndarray, k: int, what: str):
+    """``(idx (r, k) int32, valid (r, k) bool)``: each row's pattern entries of a (r, c) mask in column
+    order, padded with index 0 (``valid`` False); ``ValueError`` if a row holds more than k."""
+    counts = mask.sum(axis=1)
+    if counts.size and counts.max() > k:
+        raise ValueError(f"sparsity_pattern has a {what} with {int(counts.max())} entries, more than {k}")
+    idx = np.zeros((mask.shape[0], k), np.int32)
+    for i, row in enumerate(mask):
+        c = np.flatnonzero(row)
+        idx[i, : len(c)] = c
+    return idx, np.arange(k)[None, :] < counts[:, None]
+
+
+@functools.lru_cache(maxsize=64)
+def _pattern_rows(pattern: SparsityPattern, k: int):
+    """Row form of ``pattern`` with k slots: ``(cols (m, k), valid (m, k))`` (see :func:`_ell_of`)."""
+    return _ell_of(pattern.mask(), k, "row")
+
+
+@functools.lru_cache(maxsize=64)
+def _pattern_columns(pattern: SparsityPattern, k: int, d: int):
+    """Column form of ``pattern``: ``(heavy (d,) int32, rows (n, k), valid (n, k))``, the d columns with
+    the most entries (ties by index) kept out of the k-slot form."""
+    mask = pattern.mask()
+    heavy = np.argsort(-mask.sum(axis=0), kind="stable")[:d].astype(np.int32)
+    light = mask.T.copy()
+    light[heavy] = False
+    return (heavy,) + _ell_of(light, k, "column (outside the dense_columns)")
+
+
+@functools.lru_cache(maxsize=64)
+def _pattern_tail(pattern: SparsityPattern, tail: int, k: int):
+    """Tail coupling form: ``(cols (t, k), valid (t, k))``, per tail variable the head variables it shares
+    a row of ``A`` with (the pattern of ``K_th`` when ``P``'s tail-head block is zero)."""
+    mask = pattern.mask().astype(np.int32)
+    h = mask.shape[1] - tail
+    return _ell_of((mask[:, h:].T @ mask[:, :h]) > 0, k, "tail variable's coupling")
+
+
+@functools.lru_cache(maxsize=64)
+def _pattern_fanin(pattern: SparsityPattern, tail: int, k: int):
+    """The tail form of :func:`_pattern_tail` transposed: ``(pos (h, f), valid (h, f))``, per head variable
+    the flat positions (i·k + s) of the slots that couple it to a tail variable, f the largest fan-in."""
+    cols, valid = _pattern_tail(pattern, tail, k)
+    h = pattern.shape[1] - tail
+    owners = [np.flatnonzero((cols == j) & valid) for j in range(h)]  # flat slot positions of head j
+    f = max((len(o) for o in owners), default=0)
+    pos = np.zeros((h, max(f, 1)), np.int32)
+    for j, o in enumerate(owners):
+        pos[j, : len(o)] = o
+    return pos, np.arange(max(f, 1))[None, :] < np.array([len(o) for o in owners])[:, None]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -208,8 +312,10 @@ class ADMMSettings:
             ``"top_k"`` (``lax.top_k`` of each row's magnitudes, a sort,
             entries by decreasing magnitude; the row form's build until
             session 17). The same entries whenever the form is exact, summed
-            in another order. On the 2-core CPU ``top_k`` builds faster; on a
-            GPU it is not measured yet (``benchmarks/profile_ell_build.py``).
+            in another order. On the 2-core CPU ``top_k`` builds faster; on an
+            H100 at B = 4,096 real CROA QPs the rank build takes 2.8 ms per
+            form against 5.4–6.2 ms (``benchmarks/profile_ell_build.py``,
+            session 23). Not used with a ``sparsity_pattern``.
         inverse_refinement: with the explicit inverse (``linear_solver``
             ``"inverse"`` / ``"auto"``), refine each solve by one step
             ``x̃ += K⁻¹(rhs − K x̃)`` (default; keeps a float32 solve backward
@@ -238,6 +344,19 @@ class ADMMSettings:
             couples to more than ``k`` head variables (through ``P`` or a
             shared row of ``A``): checked for a concrete QP, guaranteed by the
             caller for a traced one (the planners: 3, ``mpc.MAX_TAIL_COUPLING``).
+        sparsity_pattern: ``None`` (default), or a :class:`SparsityPattern`
+            of ``A`` fixed at trace time. With it the compressed forms above
+            (``sparse_row_nnz``, ``sparse_col_nnz`` and ``dense_columns``,
+            ``tail_coupling_nnz``) hold the pattern's entries (zero where
+            ``A`` is) instead of each problem's own non-zeros: no build per
+            solve or factorisation (``sparse_build`` is not used), and under
+            ``vmap`` one set of static indices for the whole batch. The
+            ``dense_columns`` are then the pattern's fullest columns. Exact iff
+            every non-zero of ``A`` lies in the pattern and the pattern fits
+            the slot counts (a row with more than ``sparse_row_nnz`` entries
+            raises ``ValueError`` when the solve is traced); a concrete ``A``
+            outside it raises ``ValueError``. No effect on dense products. The
+            planners set it off the CPU (``croa_jax.planner.qp_settings``).
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the
@@ -278,6 +397,7 @@ class ADMMSettings:
     inverse_refinement: bool = True
     tail_elimination: bool = False
     tail_coupling_nnz: int = 0
+    sparsity_pattern: Optional[SparsityPattern] = None
     accelerator_overrides: tuple = ()
 
     def __post_init__(self):
@@ -345,6 +465,9 @@ class ADMMSettings:
             raise ValueError("tail_elimination needs linear_solver 'inverse' or 'auto' (it inverts the Schur complement)")
         if int(self.tail_coupling_nnz) != self.tail_coupling_nnz or self.tail_coupling_nnz < 0:
             raise ValueError(f"tail_coupling_nnz must be an integer ≥ 0, got {self.tail_coupling_nnz}")
+        if self.sparsity_pattern is not None and not isinstance(self.sparsity_pattern, SparsityPattern):
+            raise ValueError(f"sparsity_pattern must be None or a SparsityPattern, got "
+                             f"{type(self.sparsity_pattern).__name__}")
 
     @property
     def num_segments(self) -> int:
@@ -443,10 +566,15 @@ class _Scaled(NamedTuple):
     AT: jax.Array  # (n, m) Âᵀ, materialised once (XLA:CPU otherwise transposes Â in every iteration)
     ell_vals: Optional[jax.Array] = None  # (m, k) row-compressed Â (settings.sparse_row_nnz = k > 0)
     ell_cols: Optional[jax.Array] = None  # (m, k) int32 their column indices
-    col_vals: Optional[jax.Array] = None  # (n, kc) column-compressed Âᵀ (settings.sparse_col_nnz = kc > 0)
+    col_vals: Optional[jax.Array] = None  # (n, kc) column-compressed Âᵀ (sparse_col_nnz = kc > 0)
     col_rows: Optional[jax.Array] = None  # (n, kc) int32 their row indices
     heavy_cols: Optional[jax.Array] = None  # (d,) int32 the dense columns (settings.dense_columns = d > 0)
     heavy_block: Optional[jax.Array] = None  # (m, d) Â[:, heavy_cols]
+    # with a sparsity_pattern and a compressed tail coupling: its static indices (constants shared by a batch)
+    tail_cols: Optional[np.ndarray] = None  # (t, k) int32 head indices of each tail variable's couplings
+    tail_valid: Optional[np.ndarray] = None  # (t, k) bool
+    tail_fanin: Optional[np.ndarray] = None  # (h, f) int32 flat (t·k) positions of the couplings of head j
+    tail_fanin_valid: Optional[np.ndarray] = None  # (h, f) bool
 
 
 class _TailFactor(NamedTuple):
@@ -532,6 +660,14 @@ def _validate_sparsity(A, settings: ADMMSettings) -> None:
     or (``sparse_col_nnz`` = k > 0) a column outside its ``dense_columns`` fullest ones with more than k."""
     if _is_traced(A):
         return
+    pat = settings.sparsity_pattern
+    if pat is not None and (settings.sparse_row_nnz or settings.sparse_col_nnz or settings.tail_coupling_nnz):
+        if tuple(np.shape(A)[-2:]) != pat.shape:
+            raise ValueError(f"sparsity_pattern has shape {pat.shape}, A has {tuple(np.shape(A)[-2:])}")
+        outside = (np.asarray(A) != 0) & ~pat.mask()
+        if np.any(outside):
+            i, j = np.argwhere(outside)[0][-2:]
+            raise ValueError(f"A has a non-zero at ({int(i)}, {int(j)}) outside its sparsity_pattern")
     k = int(settings.sparse_row_nnz)
     if k > 0:
         nnz = np.count_nonzero(np.asarray(A), axis=-1)
@@ -580,6 +716,14 @@ def _validate_tail(P, A, settings: ADMMSettings, num_tail) -> int:
         worst = int(np.count_nonzero(coupling, axis=-1).max())
         if worst > k:
             raise ValueError(f"a tail variable couples to {worst} head variables, more than tail_coupling_nnz = {k}")
+        pat = settings.sparsity_pattern
+        if pat is not None:
+            cols, valid = _pattern_tail(pat, t, min(k, h))
+            allowed = np.zeros((t, h), bool)
+            allowed[np.nonzero(valid)[0], cols[valid]] = True
+            if np.any((coupling != 0) & ~allowed):
+                raise ValueError("a tail variable couples (through P or A) to a head variable outside the "
+                                 "sparsity_pattern's tail coupling")
     return t
 
 
@@ -596,11 +740,11 @@ def _validate_rho_row_scale(rho_row_scale, shape) -> None:
 # ----------------------------------------------------------------------------
 # Scaling
 # ----------------------------------------------------------------------------
-def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None) -> _Scaled:
+def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None, tail=0) -> _Scaled:
     """Ruiz equilibration of [[P, Aᵀ], [A, 0]] and cost scaling (OSQP §5.1).
 
     ``rho_row_scale`` (m,) or None multiplies the per-row ρ weights (see
-    :func:`solve_qp`)."""
+    :func:`solve_qp`); ``tail`` (static): the number of eliminated tail variables."""
     n, m = q.shape[0], l.shape[0]
     dtype = q.dtype
     D = jnp.ones((n,), dtype)
@@ -660,23 +804,37 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None) -> _Scaled
     M = As.T @ (rho_w[:, None] * As)
     AT = lax.optimization_barrier(As.T)
     ell_vals = ell_cols = None
+    pat = settings.sparsity_pattern
     k = int(settings.sparse_row_nnz)
     if k > 0 and m > 0 and n > 0:
-        # each row's non-zeros (settings.sparse_build: by rank in column order, or by lax.top_k)
         k = min(k, n)
-        ell_vals, ell_cols = _compress_rows(As, k, settings.sparse_build)
+        if pat is not None:  # the pattern's entries at static indices
+            ell_vals, ell_cols = _gather_pattern(As, *_pattern_rows(pat, k))
+        else:  # each row's non-zeros (settings.sparse_build: by rank in column order, or by lax.top_k)
+            ell_vals, ell_cols = _compress_rows(As, k, settings.sparse_build)
     col_vals = col_rows = heavy_cols = heavy_block = None
     kc, d = int(settings.sparse_col_nnz), min(int(settings.dense_columns), n)
     if kc > 0 and m > 0 and n > 0:
-        AT_light = As.T
-        if d > 0:
-            heavy_cols, heavy_block, AT_light = _split_heavy_columns(As, d)
-        # each column's non-zeros in row order (the rows of Âᵀ, compressed as those of Â above)
         kc = min(kc, m)
-        col_vals, col_rows = _compress_rows(AT_light, kc, settings.sparse_build)
+        if pat is not None:
+            heavy, rows, valid = _pattern_columns(pat, kc, d)
+            col_vals, col_rows = _gather_pattern(As.T, rows, valid)
+            if d > 0:
+                heavy_cols, heavy_block = heavy, As[:, heavy]
+        else:
+            AT_light = As.T
+            if d > 0:
+                heavy_cols, heavy_block, AT_light = _split_heavy_columns(As, d)
+            # each column's non-zeros in row order (the rows of Âᵀ, compressed as those of Â above)
+            col_vals, col_rows = _compress_rows(AT_light, kc, settings.sparse_build)
+    tail_forms = {}
+    if pat is not None and tail > 0 and int(settings.tail_coupling_nnz) > 0:
+        tc, tv = _pattern_tail(pat, tail, min(int(settings.tail_coupling_nnz), n - tail))
+        fi, fv = _pattern_fanin(pat, tail, tc.shape[1])
+        tail_forms = dict(tail_cols=tc, tail_valid=tv, tail_fanin=fi, tail_fanin_valid=fv)
     return _Scaled(P=Ps, q=qs, A=As, l=ls, u=us, D=D, E=E, c=c, rho_w=rho_w, M=M, AT=AT, ell_vals=ell_vals,
                    ell_cols=ell_cols, col_vals=col_vals, col_rows=col_rows, heavy_cols=heavy_cols,
-                   heavy_block=heavy_block)
+                   heavy_block=heavy_block, **tail_forms)
 
 
 def _split_heavy_columns(A, d):
@@ -686,6 +844,13 @@ def _split_heavy_columns(A, d):
     _, heavy_cols = lax.top_k(jnp.sum(A != 0, axis=0).astype(jnp.int32), d)
     heavy_cols = heavy_cols.astype(jnp.int32)
     return heavy_cols, A[:, heavy_cols], A.T.at[heavy_cols].set(0.0)
+
+
+def _gather_pattern(X, idx, valid):
+    """``(vals (r, k), idx (r, k) int32)``: X (r, c) at the static pattern ``idx`` (r, k), zero where
+    ``valid`` (r, k) is False (the same form as :func:`_compress_rows`, indices shared by a batch)."""
+    idx = jnp.asarray(idx)
+    return jnp.where(valid, jnp.take_along_axis(X, idx, axis=1), jnp.zeros((), X.dtype)), idx
 
 
 def _compress_rows(X, k, build="rank"):
@@ -805,7 +970,8 @@ def _spd_inverse(K):
 
 def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse", tail=0, tail_nnz=0):
     """Factor of ``K = P̂ + σI + ρ M``: (2, n, n) [Cholesky L or K⁻¹, K], or with ``tail`` > 0 (static;
-    the inverse only) a :class:`_TailFactor` (``tail_nnz``: see ``ADMMSettings.tail_coupling_nnz``)."""
+    the inverse only) a :class:`_TailFactor` (``tail_nnz``: see ``ADMMSettings.tail_coupling_nnz``; the
+    coupling's indices are ``sc.tail_cols`` where a sparsity pattern gave them, else its largest entries)."""
     n = sc.q.shape[0]
     K = sc.P + sigma * jnp.eye(n, dtype=sc.q.dtype) + rho * sc.M
     if tail > 0:
@@ -814,8 +980,13 @@ def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse", tail=0, tail_nnz=0
         K_th = K[h:, :h]
         S_inv = _spd_inverse(K[:h, :h] - K_th.T @ (K_th / d[:, None]))
         if tail_nnz > 0:
-            _, cols = lax.top_k(jnp.abs(K_th), min(int(tail_nnz), h))
-            return _TailFactor(S_inv, jnp.take_along_axis(K_th, cols, axis=1), cols.astype(jnp.int32), d, K)
+            k = min(int(tail_nnz), h)
+            if sc.tail_cols is not None:  # the sparsity pattern's static indices
+                coupling, cols = _gather_pattern(K_th, sc.tail_cols, sc.tail_valid)
+                return _TailFactor(S_inv, coupling, cols, d, K)
+            _, cols = lax.top_k(jnp.abs(K_th), k)
+            return _TailFactor(S_inv, jnp.take_along_axis(K_th, cols, axis=1), cols.astype(jnp.int32), d,
+                               K)
         return _TailFactor(S_inv, K_th, None, d, K)
     if linear_solver == "inverse":
         return jnp.stack([_spd_inverse(K), K])
@@ -833,19 +1004,28 @@ def _zero_factor(n, dtype, tail=0, tail_nnz=0):
     return jnp.zeros((2, n, n), dtype)
 
 
-def _factor_solve(F, b, linear_solver):
-    """K⁻¹ b (n,) for ``F``: a (factor, K) pair split from :func:`_factor`'s array, or a :class:`_TailFactor`."""
+def _factor_solve(F, b, linear_solver, sc: Optional[_Scaled] = None):
+    """K⁻¹ b (n,) for ``F``: a (factor, K) pair split from :func:`_factor`'s array, or a :class:`_TailFactor`
+    (its coupling at the static indices of ``sc.tail_cols`` / ``sc.tail_fanin`` where ``sc`` has them:
+    gathers shared by a batch instead of a scatter)."""
     if not isinstance(F, _TailFactor):
         return _lin_solve(F[0], b, linear_solver)
     h = F.S_inv.shape[0]
     b_h, b_t = b[:h], b[h:]
     t = b_t / F.d
+    static = sc is not None and sc.tail_cols is not None
     if F.cols is None:
         r = b_h - F.coupling.T @ t
+    elif static:  # K_htᵀ t by head variable: a gather of the (t·k) products at the fan-in positions
+        prod = (F.coupling * t[:, None]).reshape(-1)
+        r = b_h - jnp.sum(jnp.where(sc.tail_fanin_valid, prod[jnp.asarray(sc.tail_fanin)], 0.0), axis=1)
     else:
         r = b_h - jax.ops.segment_sum((F.coupling * t[:, None]).reshape(-1), F.cols.reshape(-1), num_segments=h)
     x_h = F.S_inv @ r
-    K_th_x = F.coupling @ x_h if F.cols is None else jnp.sum(F.coupling * x_h[F.cols], axis=1)
+    if F.cols is None:
+        K_th_x = F.coupling @ x_h
+    else:
+        K_th_x = jnp.sum(F.coupling * x_h[jnp.asarray(sc.tail_cols) if static else F.cols], axis=1)
     return jnp.concatenate([x_h, (b_t - K_th_x) / F.d])
 
 
@@ -906,12 +1086,12 @@ def _admm_step(sc: _Scaled, F, rho_vec, sigma, alpha, x, z, y, linear_solver="ch
     # line 3: (x̃, ν) from the KKT system, here in its reduced (quasi-definite
     #         eliminated) form  (P + σI + Aᵀ diag(ρ) A) x̃ = σx − q + Aᵀ(ρz − y)
     rhs = sigma * x - sc.q + _AT_mul(sc, rho_vec * z - y)
-    x_t = _factor_solve(F, rhs, linear_solver)
+    x_t = _factor_solve(F, rhs, linear_solver, sc)
     if linear_solver == "inverse" and refine:
         # one step of iterative refinement: an explicit float32 inverse of a
         # badly conditioned K is not backward stable, the refined solve is
         K = F.K if isinstance(F, _TailFactor) else F[1]
-        x_t = x_t + _factor_solve(F, rhs - K @ x_t, linear_solver)
+        x_t = x_t + _factor_solve(F, rhs - K @ x_t, linear_solver, sc)
     # line 4: z̃ = z + ρ⁻¹(ν − y)  ==  A x̃ in the reduced form
     z_t = _A_mul(sc, x_t)
     # line 5: x ← α x̃ + (1 − α) x
@@ -1192,7 +1372,7 @@ def _run(P, q, A, l, u, init, settings: ADMMSettings, unroll: bool, rho_row_scal
     number of tail variables to eliminate, already resolved against the settings)."""
     dtype = q.dtype
     sigma = settings.sigma_for(dtype)
-    sc = _scale(P, q, A, l, u, settings, rho_row_scale)
+    sc = _scale(P, q, A, l, u, settings, rho_row_scale, tail)
     state = _init_state(sc, settings, init, dtype, tail)
     convex = _convexity_ok(P, dtype)
 

@@ -60,13 +60,14 @@ Every function is written for one scenario; batch with ``jax.vmap``.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from croa_jax import ccp, collision, geometry, kinematics
+from croa_jax import admm_qp, ccp, collision, geometry, kinematics
 from croa_jax.types import Box, VehicleParams
 
 METHODS_MPC = ("croa", "rda", "ompc")
@@ -109,6 +110,71 @@ def column_nnz_bound(method: str, horizon: int, num_samples: int, num_obstacles:
     light = max(6, 5 + int(num_obstacles))
     heavy = {"croa": 2 * int(num_steps), "ompc": 2, "rda": 0}[method]
     return heavy, light
+
+
+@functools.lru_cache(maxsize=32)
+def structural_pattern(method: str, horizon: int, num_samples: int, num_obstacles: int,
+                       occlusion_steps: tuple = ()) -> admm_qp.SparsityPattern:
+    """The structural non-zero pattern of :func:`build_qp`'s ``A`` (every entry that can be non-zero for
+    some scene), block by block as in the module docstring: what ``ADMMSettings(sparsity_pattern=...)``
+    needs to build the solver's compressed forms at static indices (:func:`croa_jax.planner.qp_settings`).
+
+    Row by row: a dynamics row of ``s_h`` holds ``s_h``'s own entry, the three of ``s_{h−1}`` (h > 1)
+    and ``u_{h−1}``'s two; a rate row ``u_h`` and ``u_{h−1}`` (h > 0); a bound or box row its variable;
+    a collision row of step h the three entries of ``s_h`` and ``σ_h``; CROA's CCP rows of occlusion
+    step h the position ``p_h`` and their sample's ``ω``; OMPC's line-of-sight rows ``p_H`` and their
+    slack. At most :data:`MAX_ROW_NNZ` a row.
+
+    Args:
+        method: ``"croa"``, ``"rda"`` or ``"ompc"``.
+        horizon, num_samples, num_obstacles: H, M and K.
+        occlusion_steps: CROA's occlusion steps (``PlannerConfig.occlusion_steps``, each in 1..H).
+
+    Returns:
+        An :class:`~croa_jax.admm_qp.SparsityPattern` of shape :func:`qp_sizes`.
+
+    Raises:
+        ValueError: an unknown method, or an occlusion step outside 1..H.
+    """
+    H, M, K = int(horizon), int(num_samples), int(num_obstacles)
+    steps = tuple(int(h) for h in occlusion_steps)
+    if method == "croa" and any(not 1 <= h <= H for h in steps):
+        raise ValueError(f"occlusion steps must lie in 1..{H}, got {steps}")
+    n, m = qp_sizes(method, H, M, K, len(steps))
+
+    def s(h):  # the 3 columns of s_h, h = 1..H
+        return list(range(3 * (h - 1), 3 * h))
+
+    def u(h, j=None):  # the 2 columns of u_h (or its j-th), h = 0..H-1
+        return [3 * H + 2 * h + j] if j is not None else [3 * H + 2 * h, 3 * H + 2 * h + 1]
+
+    def sigma(h):  # σ_h, h = 1..H
+        return [5 * H + h - 1]
+
+    rows = []
+    for h in range(1, H + 1):  # 1. dynamics: s_h − A s_{h−1} − B u_{h−1}
+        for i in range(3):
+            rows.append([3 * (h - 1) + i] + (s(h - 1) if h > 1 else []) + u(h - 1))
+    rows += [[3 * H + j] for j in range(2 * H)]  # 2. control bounds
+    for h in range(H):  # 3. rate limits
+        for j in range(2):
+            rows.append(u(h, j) + (u(h - 1, j) if h > 0 else []))
+    rows += [[i] for i in range(3 * H)]  # 4. state box
+    for h in range(1, H + 1):  # 5. collision rows, then σ ≥ 0
+        rows += [s(h) + sigma(h) for _ in range(K)]
+    rows += [sigma(h) for h in range(1, H + 1)]
+    own0 = 6 * H  # the method's own slacks
+    if method == "croa":  # 6. CCP rows (sample-major, K per sample) and 0 ≤ ω ≤ 1, per occlusion step
+        for j, hh in enumerate(steps):
+            p = s(hh)[:2]
+            rows += [p + [own0 + j * M + i] for i in range(M) for _ in range(K)]
+            rows += [[own0 + j * M + i] for i in range(M)]
+    elif method == "ompc":  # line of sight at p_H and its slack, then the slacks ≥ 0
+        rows += [s(H)[:2] + [own0 + k] for k in range(K)]
+        rows += [[own0 + k] for k in range(K)]
+    if len(rows) != m:  # the blocks above and qp_sizes disagree: a bug here
+        raise AssertionError(f"structural_pattern built {len(rows)} rows, qp_sizes says {m}")
+    return admm_qp.SparsityPattern((m, n), tuple(tuple(r) for r in rows))
 
 
 class QPData(NamedTuple):

@@ -275,7 +275,12 @@ class PlannerConfig:
             42.6k → 57.5k scenario-steps/s at B = 4,096, same call), the same
             closed loop over 1,000 detector runs (paired occlusion difference
             CROA −0.1 pp [−0.8, +0.7], RDA +0.0 pp [−0.4, +0.4]; session 18;
-            no change on the CPU, so the CPU leaves it off).
+            no change on the CPU, so the CPU leaves it off). Every compressed
+            form then takes its indices from the QP's structural pattern
+            (:attr:`structural_pattern`): 1.50× again (H100, 49.4k → 74.1k
+            scenario-steps/s at B = 4,096, same call), the same closed loop
+            over 1,000 detector runs (paired occlusion difference CROA
+            +0.2 pp [−0.6, +0.9], RDA +0.2 pp [−0.2, +0.6]; session 23).
             ``accelerator_overrides=()`` gives session 12's settings there.
             To solve a planner's QP outside a step (e.g. one from
             :func:`planning_problem`), pass ``qp_settings(...)``, not
@@ -315,6 +320,13 @@ class PlannerConfig:
             as the SPEC §5 distance QP at a fraction of the cost; ``"qp"`` solves
             the distance QPs with ``admm_qp``).
         vehicle: ego vehicle parameters.
+        structural_pattern: where the resolved ADMM settings compress ``Â``,
+            ``Âᵀ`` or the tail coupling (off the CPU), give the solver the QP's
+            structural pattern (:func:`croa_jax.mpc.structural_pattern`,
+            ``ADMMSettings.sparsity_pattern``): the compressed forms at static
+            indices shared by the batch, no build per solve (default). The
+            same entries as without it, summed in another order. ``False``:
+            session 18's per-problem builds.
     """
 
     horizon: int = 10
@@ -355,6 +367,7 @@ class PlannerConfig:
     pf_decel: float = 2.0
     collision: collision.CollisionSettings = collision.CollisionSettings(method="exact")
     vehicle: VehicleParams = VehicleParams()
+    structural_pattern: bool = True
 
     def __post_init__(self):
         if int(self.horizon) != self.horizon or self.horizon < 2:
@@ -794,6 +807,11 @@ def qp_settings(method: str, horizon: int, num_samples: int, num_obstacles: int,
         d, k = mpc.column_nnz_bound(method, horizon, num_samples, num_obstacles, len(config.occlusion_steps))
         settings = dataclasses.replace(settings, sparse_col_nnz=max(int(settings.sparse_col_nnz), k),
                                        dense_columns=max(int(settings.dense_columns), d))
+    compressed = settings.sparse_row_nnz or settings.sparse_col_nnz or (
+        settings.tail_elimination and settings.tail_coupling_nnz)
+    if compressed and config.structural_pattern and settings.sparsity_pattern is None:
+        settings = dataclasses.replace(settings, sparsity_pattern=mpc.structural_pattern(
+            method, horizon, num_samples, num_obstacles, tuple(config.occlusion_steps)))
     return settings
 
 

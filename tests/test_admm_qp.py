@@ -495,6 +495,53 @@ def test_sparse_columns_match_dense_and_reference(x64):
             ADMMSettings(**bad)
 
 
+def test_sparsity_pattern_forms_match_brute_force():
+    """SparsityPattern's static forms against NumPy loops: the row form (each row's pattern columns in
+    order, zero-padded and marked invalid), the column form (the d fullest columns out, the others'
+    rows), the tail coupling (the head variables a tail variable shares a row with) and its transpose
+    (per head variable the flat slots that couple it); a row over the slots is refused."""
+    rng = np.random.default_rng(47)
+    m, n, t = 14, 10, 3
+    mask = rng.random((m, n)) < 0.25
+    mask[:, 2] = True  # a full column (the dense one)
+    mask[3] = False  # an empty row
+    pat = admm_qp.SparsityPattern.from_mask(mask)
+    np.testing.assert_array_equal(pat.mask(), mask)
+    assert pat == admm_qp.SparsityPattern.from_mask(mask.astype(float)) and hash(pat) == hash(admm_qp.SparsityPattern(
+        (m, n), tuple(tuple(np.flatnonzero(r)[::-1]) for r in mask)))  # (rows sorted on construction)
+
+    def check(idx, valid, lists):
+        for i, want in enumerate(lists):
+            assert list(idx[i][valid[i]]) == list(want) and np.all(idx[i][~valid[i]] == 0), i
+
+    k = int(mask.sum(axis=1).max())
+    idx, valid = admm_qp._pattern_rows(pat, k)
+    chex.assert_shape((idx, valid), (m, k))
+    check(idx, valid, [np.flatnonzero(r) for r in mask])
+    counts = mask.sum(axis=0)
+    heavy, rows, valid = admm_qp._pattern_columns(pat, int(np.sort(counts)[::-1][1:].max()), 1)
+    assert list(heavy) == [2]
+    check(rows, valid, [[] if j == 2 else np.flatnonzero(mask[:, j]) for j in range(n)])
+    h = n - t
+    one_tail = mask.copy()
+    one_tail[:, h:] = False
+    for i in range(m):  # at most one tail variable a row, as the tail elimination needs
+        one_tail[i, h + i % t] = mask[i, h:].any()
+    tp = admm_qp.SparsityPattern.from_mask(one_tail)
+    want = [sorted({j for i in range(m) if one_tail[i, h + v] for j in np.flatnonzero(one_tail[i, :h])})
+            for v in range(t)]
+    kt = max(len(w) for w in want)
+    cols, valid = admm_qp._pattern_tail(tp, t, kt)
+    chex.assert_shape((cols, valid), (t, kt))
+    check(cols, valid, want)
+    pos, fvalid = admm_qp._pattern_fanin(tp, t, kt)
+    for j in range(h):
+        got = sorted(int(p) for p in pos[j][fvalid[j]])
+        assert got == sorted(v * kt + s for v in range(t) for s in range(kt) if valid[v, s] and cols[v, s] == j), j
+    with pytest.raises(ValueError, match="more than"):
+        admm_qp._pattern_rows(pat, k - 1)
+
+
 def tail_qp(rng, h, t, m, k):
     """A random feasible QP whose last t variables form a diagonal tail (P's tail block diagonal and
     PSD, one tail variable per row at most) and couple to at most k head variables each."""
@@ -529,14 +576,22 @@ def test_tail_factor_solves_the_linear_system(x64):
     h, t, k = 9, 6, 3
     P, q, A, l, u = tail_qp(rng, h, t, 25, k)
     settings = ADMMSettings(tail_elimination=True, tail_coupling_nnz=k)
-    sc = admm_qp._scale(*(jnp.asarray(a) for a in admm_qp._prepare(P, q, A, l, u, None)[:5]), settings)
+    data = [jnp.asarray(a) for a in admm_qp._prepare(P, q, A, l, u, None)[:5]]
+    sc = admm_qp._scale(*data, settings)
     K = np.asarray(sc.P + 1e-6 * np.eye(h + t) + 0.3 * sc.M)
     b = rng.normal(size=h + t)
-    for nnz in (0, k):
-        F = jax.jit(lambda sc, nnz=nnz: admm_qp._factor(sc, 0.3, 1e-6, "inverse", t, nnz))(sc)
+    # (and the coupling at the static indices of a sparsity pattern: A's own, with two extra entries)
+    mask = A != 0
+    mask[0, :2] = True
+    pattern = admm_qp.SparsityPattern.from_mask(mask)
+    kp = int(((mask[:, h:].T.astype(int) @ mask[:, :h]) > 0).sum(axis=1).max())
+    sc_p = admm_qp._scale(*data, dataclasses.replace(settings, tail_coupling_nnz=kp, sparsity_pattern=pattern), tail=t)
+    chex.assert_shape((sc_p.tail_cols, sc_p.tail_valid), ((t, kp), (t, kp)))
+    for nnz, s in ((0, sc), (k, sc), (kp, sc_p)):
+        F = jax.jit(lambda s, nnz=nnz: admm_qp._factor(s, 0.3, 1e-6, "inverse", t, nnz))(s)
         chex.assert_shape(F.S_inv, (h, h))
-        chex.assert_shape(F.coupling, (t, k if nnz else h))
-        x = jax.jit(lambda F, b: admm_qp._factor_solve(F, b, "inverse"))(F, b)
+        chex.assert_shape(F.coupling, (t, nnz if nnz else h))
+        x = jax.jit(lambda F, b, s=s: admm_qp._factor_solve(F, b, "inverse", s))(F, b)
         chex.assert_shape(x, (h + t,))
         np.testing.assert_allclose(np.asarray(x), np.linalg.solve(K, b), rtol=1e-9, atol=1e-10)
 
@@ -551,17 +606,27 @@ def test_tail_elimination_matches_full_inverse_and_reference(x64):
     probs = [tail_qp(rng, h, t, m, k) for _ in range(6)]
     batch = [np.stack(a) for a in zip(*probs)]
     tight = ADMMSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=20000, polish=False)
+    # every compressed form at the static indices of one pattern for the batch (the union of its
+    # non-zeros, so each problem's A has zeros in it), slot counts from the union
+    union = np.any(batch[2] != 0, axis=0)
+    pattern = admm_qp.SparsityPattern.from_mask(union)
+    col_counts = np.sort(union.sum(axis=0))[::-1]
+    pattern_settings = dataclasses.replace(
+        tight, tail_elimination=True, sparsity_pattern=pattern, sparse_row_nnz=int(union.sum(axis=1).max()),
+        sparse_col_nnz=int(col_counts[2]), dense_columns=2,
+        tail_coupling_nnz=int(((union[:, h:].T.astype(int) @ union[:, :h]) > 0).sum(axis=1).max()))
     out = {}
     for name, s, nt in (
         ("full", tight, 0),
         ("dense", dataclasses.replace(tight, tail_elimination=True), t),
         ("k", dataclasses.replace(tight, tail_elimination=True, tail_coupling_nnz=k, sparse_row_nnz=4), t),
+        ("pattern", pattern_settings, t),
     ):
         out[name] = jax.jit(jax.vmap(lambda *a, s=s, nt=nt: solve_qp(*a, settings=s, num_tail=nt)))(*batch)
         chex.assert_shape(out[name].x, (6, h + t))
         chex.assert_shape(out[name].y, (6, m))
         assert np.all(np.asarray(out[name].status) == admm_qp.SOLVED), name
-    for name in ("dense", "k"):
+    for name in ("dense", "k", "pattern"):
         np.testing.assert_array_equal(np.asarray(out[name].iterations), np.asarray(out["full"].iterations))
         np.testing.assert_allclose(np.asarray(out[name].x), np.asarray(out["full"].x), rtol=1e-7, atol=1e-7)
     for i, p in enumerate(probs):
@@ -602,6 +667,22 @@ def test_tail_elimination_matches_full_inverse_and_reference(x64):
         ADMMSettings(tail_elimination=True, linear_solver="cholesky")
     with pytest.raises(ValueError, match="tail_coupling_nnz"):
         ADMMSettings(tail_coupling_nnz=-1)
+    # a sparsity pattern: a concrete A outside it, of another shape, or with a row over the slots
+    with pytest.raises(ValueError, match="outside its sparsity_pattern"):
+        solve_qp(P, q, np.where(union, 0.0, 1.0) + A, l, u, settings=pattern_settings, num_tail=t)
+    with pytest.raises(ValueError, match="shape"):
+        solve_qp(P, q, A, l, u, num_tail=t, settings=dataclasses.replace(
+            pattern_settings, sparsity_pattern=admm_qp.SparsityPattern.from_mask(union[1:])))
+    with pytest.raises(ValueError, match="more than"):
+        jax.jit(lambda A: solve_qp(P, q, A, l, u, num_tail=t, settings=dataclasses.replace(
+            pattern_settings, sparse_row_nnz=pattern_settings.sparse_row_nnz - 1)).x)(A)
+    for bad in (dict(sparsity_pattern=union), dict(sparsity_pattern="rows")):
+        with pytest.raises(ValueError, match="sparsity_pattern"):
+            ADMMSettings(**bad)
+    with pytest.raises(ValueError, match="outside"):
+        admm_qp.SparsityPattern((2, 3), ((0, 3), ()))
+    with pytest.raises(ValueError, match="rows"):
+        admm_qp.SparsityPattern((2, 3), ((0,),))
 
 
 def test_accelerator_overrides_apply_off_the_cpu_only(monkeypatch):

@@ -486,3 +486,43 @@ def test_dead_end_pocket_open_road_and_near_target():
 def test_dead_end_penalty_validation():
     with pytest.raises(ValueError, match="dead_end_penalty"):
         PlannerConfig(dead_end_penalty=-1.0)
+
+
+def test_structural_pattern_covers_every_mpc_qp(mpc_qps):
+    """mpc.structural_pattern holds every non-zero of every MPC method's real A, within the row bound
+    MAX_ROW_NNZ, the column bound column_nnz_bound and the tail coupling bound MAX_TAIL_COUPLING (the
+    slot counts the planners give the solver); planner.qp_settings hands it to the solver exactly where
+    the resolved settings compress a form (off the CPU), and the pattern-indexed solve of the real QPs
+    gives the dense one's solution (float64)."""
+    K = scenarios.multilane_nominal().num_obstacles
+    steps = tuple(CFG.occlusion_steps)
+    for name, qp in mpc_qps.items():
+        pattern = mpc.structural_pattern(name, CFG.horizon, CFG.num_samples, K, steps)
+        chex.assert_equal(pattern.shape, np.shape(qp.A))
+        mask, nz = pattern.mask(), np.asarray(qp.A) != 0
+        assert not np.any(nz & ~mask), name
+        assert mask.sum(axis=1).max() == mpc.MAX_ROW_NNZ and mask.sum(axis=1).min() >= 1, name
+        d, k = mpc.column_nnz_bound(name, CFG.horizon, CFG.num_samples, K, len(steps))
+        assert np.sort(mask.sum(axis=0))[::-1][d:].max() <= k, name
+        t = mpc.num_tail_variables(name, CFG.horizon, CFG.num_samples, K, len(steps))
+        h = mask.shape[1] - t
+        coupling = (mask[:, h:].T.astype(int) @ mask[:, :h]) > 0  # (t, h): the tail-head pattern of K
+        assert coupling.sum(axis=1).max() <= mpc.MAX_TAIL_COUPLING, name
+        assert planner.qp_settings(name, CFG.horizon, CFG.num_samples, K, CFG).sparsity_pattern is None  # (CPU)
+        with mock.patch.object(jax, "default_backend", return_value="gpu"):
+            acc = planner.qp_settings(name, CFG.horizon, CFG.num_samples, K, CFG)
+            off = planner.qp_settings(name, CFG.horizon, CFG.num_samples, K,
+                                      dataclasses.replace(CFG, structural_pattern=False))
+        assert acc.sparsity_pattern == pattern and off.sparsity_pattern is None, name
+        if name == "croa":  # every form at the pattern's indices (rows, columns, tail coupling)
+            with jax.enable_x64(True):
+                qp64 = [np.asarray(a, np.float64) for a in qp]
+                full = admm_qp.solve_qp(*qp64, settings=CFG.admm)  # (compiled once with the column test's)
+                sol = admm_qp.solve_qp(*qp64, settings=dataclasses.replace(acc, max_iter=CFG.admm.max_iter),
+                                       num_tail=t)  # the concrete checks accept the pattern
+            assert int(sol.status) == int(full.status) and int(sol.iterations) == int(full.iterations)
+            np.testing.assert_allclose(np.asarray(sol.x), np.asarray(full.x), rtol=1e-7, atol=1e-7)
+    with pytest.raises(ValueError, match="occlusion steps"):
+        mpc.structural_pattern("croa", CFG.horizon, CFG.num_samples, K, (0,))
+    with pytest.raises(ValueError, match="unknown MPC method"):
+        mpc.structural_pattern("pf", CFG.horizon, CFG.num_samples, K)
