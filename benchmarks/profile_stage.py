@@ -10,7 +10,8 @@ callbacks/transfers and float64 ops); (2) times a few blocked calls; (3) traces
 summarises the Perfetto trace: the busy time of the device (GPU) timeline vs
 wall time (idle gaps = launch / host round-trip overhead), and the top
 kernels / ops by total duration. Writes ``profile_<stage>.json`` (summary) and
-``profile_<stage>.tar.gz`` (raw trace + HLO) into ``--out``, and prints one
+``profile_<stage>.tar.gz`` (raw trace + HLO; with ``--no-trace`` the HLO alone as
+``<stage>.hlo.txt.gz``) into ``--out``, and prints one
 benchmark entry line per headline figure.
 
 Stages:
@@ -253,6 +254,9 @@ def main(argv=None) -> int:
 
         shutil.rmtree(tdir, ignore_errors=True)  # keep the output folder to a few files
     if hlo_path.exists():
+        if args.no_trace:  # no archive: keep the optimised HLO itself, compressed
+            with gzip.open(out / f"{tag}.hlo.txt.gz", "wt") as f:
+                f.write(hlo_path.read_text())
         hlo_path.unlink()
     (out / f"profile_{tag}.json").write_text(json.dumps(summary, indent=1, default=str))
     extra = {"median_s": t.median_s, "compile_s": summary.get("compile_s", summary.get("compile_and_first_run_s"))}
