@@ -174,6 +174,52 @@ def _ell_of(mask: np.ndarray, k: int, what: str):
     return idx, np.arange(k)[None, :] < counts[:, None]
 
 
+_MAX_RUNS = 16  # most runs of rows a pattern's compressed form is split into
+
+
+def _runs_of(mask: np.ndarray, k: int, what: str):
+    """The rows of a (r, c) mask as runs of consecutive rows, each with its own slot count:
+    ``((start, stop, idx (stop − start, k_run), valid), ...)`` (see :func:`_ell_of`), runs of equal counts
+    merged while there are more than ``_MAX_RUNS`` (the pair whose merge adds the fewest padded slots
+    first). A structured QP's blocks hold rows of one count each, so this drops most of a single
+    k-slot form's padding. ``ValueError`` if a row holds more than k."""
+    counts = mask.sum(axis=1)
+    if counts.size and counts.max() > k:
+        raise ValueError(f"sparsity_pattern has a {what} with {int(counts.max())} entries, more than {k}")
+    runs = []  # [start, stop, slots]
+    for i, c in enumerate(counts):
+        c = max(int(c), 1)
+        if runs and runs[-1][2] == c:
+            runs[-1][1] = i + 1
+        else:
+            runs.append([i, i + 1, c])
+    while len(runs) > _MAX_RUNS:
+        cost = [(max(a[2], b[2]) * (b[1] - a[0]) - a[2] * (a[1] - a[0]) - b[2] * (b[1] - b[0]), j)
+                for j, (a, b) in enumerate(zip(runs, runs[1:]))]
+        j = min(cost)[1]
+        runs[j:j + 2] = [[runs[j][0], runs[j + 1][1], max(runs[j][2], runs[j + 1][2])]]
+    return tuple((a, b, *_ell_of(mask[a:b], kr, what)) for a, b, kr in runs)
+
+
+@functools.lru_cache(maxsize=64)
+def _pattern_row_runs(pattern: SparsityPattern, k: int):
+    """The row form of ``pattern`` as runs of rows (:func:`_runs_of`), at most k slots a row."""
+    return _runs_of(pattern.mask(), k, "row")
+
+
+@functools.lru_cache(maxsize=64)
+def _pattern_column_runs(pattern: SparsityPattern, k: int, d: int):
+    """The column form of ``pattern`` as runs (:func:`_runs_of`) beside its d fullest columns:
+    ``(heavy (d,) int32, heavy_rows (d, kh), heavy_valid (d, kh), runs)``; the dense columns hold their
+    pattern rows too (kh: the most of them), the other columns at most k."""
+    heavy, _, _ = _pattern_columns(pattern, k, d)
+    mask = pattern.mask()
+    light = mask.T.copy()
+    light[heavy] = False
+    hr, hv = _ell_of(mask[:, heavy].T, max(1, int(mask[:, heavy].sum(axis=0).max(initial=0))), "dense column")
+    return heavy, hr, hv, _runs_of(light, k, "column (outside the dense_columns)")
+
+
 @functools.lru_cache(maxsize=64)
 def _pattern_rows(pattern: SparsityPattern, k: int):
     """Row form of ``pattern`` with k slots: ``(cols (m, k), valid (m, k))`` (see :func:`_ell_of`)."""
@@ -351,7 +397,11 @@ class ADMMSettings:
             ``A`` is) instead of each problem's own non-zeros: no build per
             solve or factorisation (``sparse_build`` is not used), and under
             ``vmap`` one set of static indices for the whole batch. The
-            ``dense_columns`` are then the pattern's fullest columns. Exact iff
+            row and column forms are split into at most 16 runs of
+            consecutive rows (columns), each with its own slot count, so a
+            structured QP's blocks carry little padding; the
+            ``dense_columns`` are then the pattern's fullest columns, held at
+            their pattern rows. Exact iff
             every non-zero of ``A`` lies in the pattern and the pattern fits
             the slot counts (a row with more than ``sparse_row_nnz`` entries
             raises ``ValueError`` when the solve is traced); a concrete ``A``
@@ -564,12 +614,15 @@ class _Scaled(NamedTuple):
     rho_w: jax.Array  # (m,) per-row ρ weight (1 ineq, eq_scale eq, tiny free)
     M: jax.Array  # (n, n) Âᵀ diag(rho_w) Â
     AT: jax.Array  # (n, m) Âᵀ, materialised once (XLA:CPU otherwise transposes Â in every iteration)
-    ell_vals: Optional[jax.Array] = None  # (m, k) row-compressed Â (settings.sparse_row_nnz = k > 0)
+    # row-compressed Â (settings.sparse_row_nnz = k > 0): (m, k), or with a sparsity_pattern a tuple of
+    # (r_g, k_g) runs of consecutive rows and their static indices (ell_cols: a tuple of numpy arrays)
+    ell_vals: Optional[jax.Array] = None
     ell_cols: Optional[jax.Array] = None  # (m, k) int32 their column indices
-    col_vals: Optional[jax.Array] = None  # (n, kc) column-compressed Âᵀ (sparse_col_nnz = kc > 0)
+    col_vals: Optional[jax.Array] = None  # (n, kc) column-compressed Âᵀ (sparse_col_nnz = kc > 0), or runs as ell_vals
     col_rows: Optional[jax.Array] = None  # (n, kc) int32 their row indices
     heavy_cols: Optional[jax.Array] = None  # (d,) int32 the dense columns (settings.dense_columns = d > 0)
-    heavy_block: Optional[jax.Array] = None  # (m, d) Â[:, heavy_cols]
+    heavy_block: Optional[jax.Array] = None  # (m, d) Â[:, heavy_cols], or with heavy_rows (d, kh) their entries
+    heavy_rows: Optional[np.ndarray] = None  # (d, kh) int32 static rows of the dense columns' entries (a pattern)
     # with a sparsity_pattern and a compressed tail coupling: its static indices (constants shared by a batch)
     tail_cols: Optional[np.ndarray] = None  # (t, k) int32 head indices of each tail variable's couplings
     tail_valid: Optional[np.ndarray] = None  # (t, k) bool
@@ -584,7 +637,7 @@ class _TailFactor(NamedTuple):
     coupling: jax.Array  # (t, h) K_th dense, or (t, k) its k largest entries per tail variable
     cols: Optional[jax.Array]  # None (dense coupling), or (t, k) int32 head indices of those entries
     d: jax.Array  # (t,) diagonal of K_tt
-    K: jax.Array  # (n, n)
+    K: Optional[jax.Array]  # (n, n), or None where no refinement step reads it
 
 
 class _State(NamedTuple):
@@ -808,19 +861,20 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None, tail=0) ->
     k = int(settings.sparse_row_nnz)
     if k > 0 and m > 0 and n > 0:
         k = min(k, n)
-        if pat is not None:  # the pattern's entries at static indices
-            ell_vals, ell_cols = _gather_pattern(As, *_pattern_rows(pat, k))
+        if pat is not None:  # the pattern's entries at static indices, in runs of rows
+            ell_vals, ell_cols = _gather_runs(As, _pattern_row_runs(pat, k))
         else:  # each row's non-zeros (settings.sparse_build: by rank in column order, or by lax.top_k)
             ell_vals, ell_cols = _compress_rows(As, k, settings.sparse_build)
-    col_vals = col_rows = heavy_cols = heavy_block = None
+    col_vals = col_rows = heavy_cols = heavy_block = heavy_rows = None
     kc, d = int(settings.sparse_col_nnz), min(int(settings.dense_columns), n)
     if kc > 0 and m > 0 and n > 0:
         kc = min(kc, m)
         if pat is not None:
-            heavy, rows, valid = _pattern_columns(pat, kc, d)
-            col_vals, col_rows = _gather_pattern(As.T, rows, valid)
+            heavy, hrows, hvalid, runs = _pattern_column_runs(pat, kc, d)
+            col_vals, col_rows = _gather_runs(As.T, runs)
             if d > 0:
-                heavy_cols, heavy_block = heavy, As[:, heavy]
+                heavy_cols = heavy
+                heavy_block, heavy_rows = _gather_pattern(As.T[heavy], hrows, hvalid)[0], hrows
         else:
             AT_light = As.T
             if d > 0:
@@ -834,7 +888,7 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None, tail=0) ->
         tail_forms = dict(tail_cols=tc, tail_valid=tv, tail_fanin=fi, tail_fanin_valid=fv)
     return _Scaled(P=Ps, q=qs, A=As, l=ls, u=us, D=D, E=E, c=c, rho_w=rho_w, M=M, AT=AT, ell_vals=ell_vals,
                    ell_cols=ell_cols, col_vals=col_vals, col_rows=col_rows, heavy_cols=heavy_cols,
-                   heavy_block=heavy_block, **tail_forms)
+                   heavy_block=heavy_block, heavy_rows=heavy_rows, **tail_forms)
 
 
 def _split_heavy_columns(A, d):
@@ -851,6 +905,21 @@ def _gather_pattern(X, idx, valid):
     ``valid`` (r, k) is False (the same form as :func:`_compress_rows`, indices shared by a batch)."""
     idx = jnp.asarray(idx)
     return jnp.where(valid, jnp.take_along_axis(X, idx, axis=1), jnp.zeros((), X.dtype)), idx
+
+
+def _gather_runs(X, runs):
+    """``(vals, idx)``: X (r, c) at the static runs of :func:`_runs_of`, as two tuples (a (r_g, k_g)
+    value array and its numpy indices per run)."""
+    vals = tuple(_gather_pattern(X[a:b], idx, valid)[0] for a, b, idx, valid in runs)
+    return vals, tuple(idx for _, _, idx, _ in runs)
+
+
+def _ell_mul(vals, idx, v):
+    """``Σ_s vals[i, s] v[idx[i, s]]`` for every row i: one (r, k) form, or runs of them (tuples, rows in
+    order, concatenated)."""
+    if isinstance(vals, tuple):
+        return jnp.concatenate([jnp.sum(a * v[jnp.asarray(c)], axis=1) for a, c in zip(vals, idx)])
+    return jnp.sum(vals * v[idx], axis=1)
 
 
 def _compress_rows(X, k, build="rank"):
@@ -878,21 +947,25 @@ def _A_mul(sc: _Scaled, x):
     """Â x (m,) for x (n,): dense, or a gather over the row-compressed entries."""
     if sc.ell_vals is None:
         return sc.A @ x
-    return jnp.sum(sc.ell_vals * x[sc.ell_cols], axis=1)
+    return _ell_mul(sc.ell_vals, sc.ell_cols, x)
 
 
 def _AT_mul(sc: _Scaled, y):
     """Âᵀ y (n,) for y (m,): a gather over the column-compressed entries (plus the dense columns),
     dense, or a segment sum over the row-compressed entries."""
     if sc.col_vals is not None:
-        out = jnp.sum(sc.col_vals * y[sc.col_rows], axis=1)
+        out = _ell_mul(sc.col_vals, sc.col_rows, y)
         if sc.heavy_cols is not None:
-            out = out.at[sc.heavy_cols].add(sc.heavy_block.T @ y)
+            heavy = sc.heavy_block.T @ y if sc.heavy_rows is None else _ell_mul(sc.heavy_block, sc.heavy_rows, y)
+            out = out.at[sc.heavy_cols].add(heavy)
         return out
     if sc.ell_vals is None:
         return sc.AT @ y
     n = sc.q.shape[0]
-    return jax.ops.segment_sum((sc.ell_vals * y[:, None]).reshape(-1), sc.ell_cols.reshape(-1), num_segments=n)
+    vals, cols = (sc.ell_vals, sc.ell_cols) if isinstance(sc.ell_vals, tuple) else ((sc.ell_vals,), (sc.ell_cols,))
+    bounds = np.cumsum([0] + [a.shape[0] for a in vals])
+    return sum(jax.ops.segment_sum((a * y[b0:b1, None]).reshape(-1), jnp.asarray(c).reshape(-1), num_segments=n)
+               for a, c, b0, b1 in zip(vals, cols, bounds[:-1], bounds[1:]))
 
 
 # ----------------------------------------------------------------------------
@@ -958,20 +1031,23 @@ def _cholesky(K):
     return jnp.linalg.cholesky(K)
 
 
-def _spd_inverse(K):
-    """K⁻¹ of an SPD (n, n) matrix: the sweep operator on XLA:CPU, Cholesky and
-    two triangular solves elsewhere (batched cuBLAS/cuSOLVER kernels on GPU,
-    where n sequential sweep kernels would be slower). Resolved at trace time."""
-    if jax.default_backend() == "cpu":
+def _spd_inverse(K, backend=None):
+    """K⁻¹ of an SPD (n, n) matrix: the sweep operator on XLA:CPU, elsewhere Cholesky ``K = L Lᵀ``,
+    one triangular solve ``L⁻¹`` and ``K⁻¹ = L⁻ᵀ L⁻¹`` (LAPACK's ``potri`` order: batched cuSOLVER /
+    cuBLAS kernels on a GPU, where n sequential sweep kernels would be slower; one solve and a product
+    instead of two solves took half the factorisation's triangular-solve time on an H100). ``backend``:
+    ``None`` resolves ``jax.default_backend()`` at trace time."""
+    if (jax.default_backend() if backend is None else backend) == "cpu":
         return _sweep_inverse(K)
-    L = jnp.linalg.cholesky(K)
-    return _cho_solve(L, jnp.eye(K.shape[0], dtype=K.dtype))
+    L_inv = jax.scipy.linalg.solve_triangular(jnp.linalg.cholesky(K), jnp.eye(K.shape[0], dtype=K.dtype), lower=True)
+    return L_inv.T @ L_inv
 
 
-def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse", tail=0, tail_nnz=0):
+def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse", tail=0, tail_nnz=0, keep_K=True):
     """Factor of ``K = P̂ + σI + ρ M``: (2, n, n) [Cholesky L or K⁻¹, K], or with ``tail`` > 0 (static;
     the inverse only) a :class:`_TailFactor` (``tail_nnz``: see ``ADMMSettings.tail_coupling_nnz``; the
-    coupling's indices are ``sc.tail_cols`` where a sparsity pattern gave them, else its largest entries)."""
+    coupling's indices are ``sc.tail_cols`` where a sparsity pattern gave them, else its largest entries;
+    ``keep_K`` False: no ``K`` in it, for solves without the refinement step, the only reader of ``K``)."""
     n = sc.q.shape[0]
     K = sc.P + sigma * jnp.eye(n, dtype=sc.q.dtype) + rho * sc.M
     if tail > 0:
@@ -983,24 +1059,29 @@ def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse", tail=0, tail_nnz=0
             k = min(int(tail_nnz), h)
             if sc.tail_cols is not None:  # the sparsity pattern's static indices
                 coupling, cols = _gather_pattern(K_th, sc.tail_cols, sc.tail_valid)
-                return _TailFactor(S_inv, coupling, cols, d, K)
+                return _TailFactor(S_inv, coupling, cols, d, K if keep_K else None)
             _, cols = lax.top_k(jnp.abs(K_th), k)
             return _TailFactor(S_inv, jnp.take_along_axis(K_th, cols, axis=1), cols.astype(jnp.int32), d,
-                               K)
-        return _TailFactor(S_inv, K_th, None, d, K)
+                               K if keep_K else None)
+        return _TailFactor(S_inv, K_th, None, d, K if keep_K else None)
     if linear_solver == "inverse":
         return jnp.stack([_spd_inverse(K), K])
     return jnp.stack([_cholesky(K), K])
 
 
-def _zero_factor(n, dtype, tail=0, tail_nnz=0):
+def _keeps_K(settings: ADMMSettings) -> bool:
+    """Whether a tail factor keeps ``K``: only the refinement step of the explicit inverse reads it."""
+    return bool(settings.inverse_refinement) and settings.linear_solver in ("inverse", "auto")
+
+
+def _zero_factor(n, dtype, tail=0, tail_nnz=0, keep_K=True):
     """A factor of the shapes :func:`_factor` returns, filled with zeros (the state before the first one)."""
     if tail > 0:
         h = n - tail
         k = min(int(tail_nnz), h) if tail_nnz > 0 else h
         cols = jnp.zeros((tail, k), jnp.int32) if tail_nnz > 0 else None
         return _TailFactor(jnp.zeros((h, h), dtype), jnp.zeros((tail, k), dtype), cols, jnp.ones((tail,), dtype),
-                           jnp.zeros((n, n), dtype))
+                           jnp.zeros((n, n), dtype) if keep_K else None)
     return jnp.zeros((2, n, n), dtype)
 
 
@@ -1029,7 +1110,7 @@ def _factor_solve(F, b, linear_solver, sc: Optional[_Scaled] = None):
     return jnp.concatenate([x_h, (b_t - K_th_x) / F.d])
 
 
-def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_nnz=0):
+def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_nnz=0, keep_K=True):
     """``F`` refactorised with ``rho`` if ``pred`` (one problem: a ``lax.cond``).
 
     Under ``jax.vmap`` a ``lax.cond`` with a batched predicate becomes a
@@ -1042,7 +1123,7 @@ def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_n
 
     Args:
         pred: () bool. sc: scaled problem. rho: () step. F: the current
-        factor (:func:`_factor`). sigma, linear_solver, tail, tail_nnz: static.
+        factor (:func:`_factor`). sigma, linear_solver, tail, tail_nnz, keep_K: static.
 
     Returns:
         the factor, with F's structure.
@@ -1050,7 +1131,7 @@ def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_n
 
     @jax.custom_batching.custom_vmap
     def refactor(pred, sc, rho, F):
-        return lax.cond(pred, lambda: _factor(sc, rho, sigma, linear_solver, tail, tail_nnz), lambda: F)
+        return lax.cond(pred, lambda: _factor(sc, rho, sigma, linear_solver, tail, tail_nnz, keep_K), lambda: F)
 
     @refactor.def_vmap
     def _rule(axis_size, in_batched, pred, sc, rho, F):
@@ -1060,7 +1141,7 @@ def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_n
         pred, sc, rho, F = jax.tree_util.tree_map(bcast, (pred, sc, rho, F), tuple(in_batched))
 
         def refactor_batch():
-            new = jax.vmap(lambda s, r: _factor(s, r, sigma, linear_solver, tail, tail_nnz))(sc, rho)
+            new = jax.vmap(lambda s, r: _factor(s, r, sigma, linear_solver, tail, tail_nnz, keep_K))(sc, rho)
             return jax.tree_util.tree_map(lambda a, b: jnp.where(pred.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, F)
 
         out = lax.cond(jnp.any(pred), refactor_batch, lambda: F)
@@ -1191,14 +1272,15 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
     alpha = settings.alpha
     ls = "inverse" if settings.linear_solver == "auto" else settings.linear_solver
     tnnz = int(settings.tail_coupling_nnz)
+    keep_K = _keeps_K(settings)
     # refactorise only when ρ changed since the last factorisation (one QP /
     # lax.map: a lax.cond; under vmap: only in segments where some problem of
     # the batch changed ρ, see _refactor_if)
     if early_exit:
-        L = _refactor_if(state.rho != state.F_rho, sc, state.rho, state.F, sigma, ls, tail, tnnz)
+        L = _refactor_if(state.rho != state.F_rho, sc, state.rho, state.F, sigma, ls, tail, tnnz, keep_K)
     else:  # unrolled (differentiated) solves keep the plain lax.cond
         L = lax.cond(
-            state.rho != state.F_rho, lambda: _factor(sc, state.rho, sigma, ls, tail, tnnz), lambda: state.F
+            state.rho != state.F_rho, lambda: _factor(sc, state.rho, sigma, ls, tail, tnnz, keep_K), lambda: state.F
         )
     rho_vec = state.rho * sc.rho_w
     FK = L if isinstance(L, _TailFactor) else (L[0], L[1])  # (factor, K), split outside the iteration loop
@@ -1336,7 +1418,7 @@ def _init_state(sc: _Scaled, settings: ADMMSettings, init: Optional[QPInit], dty
     return _State(
         x=x0, z=z0, y=y0, rho=rho, it=jnp.zeros((), jnp.int32), status=jnp.asarray(RUNNING, jnp.int32),
         dy=jnp.zeros((m,), dtype), prim_res=jnp.asarray(jnp.inf, dtype), dual_res=jnp.asarray(jnp.inf, dtype),
-        F=_zero_factor(n, dtype, tail, int(settings.tail_coupling_nnz)),
+        F=_zero_factor(n, dtype, tail, int(settings.tail_coupling_nnz), _keeps_K(settings)),
         F_rho=jnp.asarray(-1.0, dtype),
     )
 

@@ -495,6 +495,18 @@ def test_sparse_columns_match_dense_and_reference(x64):
             ADMMSettings(**bad)
 
 
+def test_spd_inverse_both_backends_match_numpy(x64):
+    """The explicit SPD inverse of both code paths (the sweep operator of XLA:CPU and the Cholesky path
+    of the accelerators, L⁻ᵀL⁻¹, run here on the CPU) against NumPy's inverse, batched under jit."""
+    rng = np.random.default_rng(53)
+    G = rng.normal(size=(4, 7, 7))
+    K = G @ np.swapaxes(G, 1, 2) + 0.5 * np.eye(7)
+    for backend in ("cpu", "gpu"):
+        inv = jax.jit(jax.vmap(functools.partial(admm_qp._spd_inverse, backend=backend)))(K)
+        chex.assert_shape(inv, (4, 7, 7))
+        np.testing.assert_allclose(np.asarray(inv), np.linalg.inv(K), rtol=1e-9, atol=1e-11, err_msg=backend)
+
+
 def test_sparsity_pattern_forms_match_brute_force():
     """SparsityPattern's static forms against NumPy loops: the row form (each row's pattern columns in
     order, zero-padded and marked invalid), the column form (the d fullest columns out, the others'
@@ -540,6 +552,46 @@ def test_sparsity_pattern_forms_match_brute_force():
         assert got == sorted(v * kt + s for v in range(t) for s in range(kt) if valid[v, s] and cols[v, s] == j), j
     with pytest.raises(ValueError, match="more than"):
         admm_qp._pattern_rows(pat, k - 1)
+
+
+def test_pattern_runs_cover_every_row_and_multiply_exactly():
+    """The run forms of a pattern (consecutive rows, each run with its own slot count, merged down to
+    _MAX_RUNS): the runs tile the rows in order, hold each row's pattern entries, and the products
+    Â x and Âᵀ y built on them (rows and columns, the dense columns apart) equal the dense ones, under jit."""
+    rng = np.random.default_rng(59)
+    m, n = 60, 12
+    counts = rng.integers(0, 6, size=m)  # blocks of rows with different counts, more runs than _MAX_RUNS
+    mask = np.zeros((m, n), bool)
+    for i, c in enumerate(np.repeat(counts[::3], 3)[:m]):
+        mask[i, rng.choice(n, size=c, replace=False)] = True
+    mask[:, 4] = True  # a dense column
+    pat = admm_qp.SparsityPattern.from_mask(mask)
+    k = int(mask.sum(axis=1).max())
+    runs = admm_qp._pattern_row_runs(pat, k)
+    assert 1 < len(runs) <= admm_qp._MAX_RUNS
+    assert runs[0][0] == 0 and runs[-1][1] == m and all(a[1] == b[0] for a, b in zip(runs, runs[1:]))
+    for a, b, idx, valid in runs:
+        chex.assert_shape((idx, valid), (b - a, idx.shape[1]))
+        for i in range(a, b):
+            assert list(idx[i - a][valid[i - a]]) == list(np.flatnonzero(mask[i])), i
+    assert sum((b - a) * idx.shape[1] for a, b, idx, _ in runs) < m * k  # less padding than one k-slot form
+    heavy, hrows, hvalid, cruns = admm_qp._pattern_column_runs(pat, m, 1)
+    assert list(heavy) == [4] and list(hrows[0][hvalid[0]]) == list(range(m))
+    A = np.where(mask, rng.normal(size=(m, n)), 0.0)
+    x, y = rng.normal(size=n), rng.normal(size=m)
+
+    @jax.jit
+    def products(A, x, y):
+        vals, idx = admm_qp._gather_runs(A, runs)
+        cvals, cidx = admm_qp._gather_runs(A.T, cruns)
+        hv = admm_qp._gather_pattern(A.T[heavy], hrows, hvalid)[0]
+        ATy = admm_qp._ell_mul(cvals, cidx, y).at[heavy].add(admm_qp._ell_mul(hv, hrows, y))
+        return admm_qp._ell_mul(vals, idx, x), ATy
+
+    Ax, ATy = products(A, x, y)
+    chex.assert_shape((Ax, ATy), [(m,), (n,)])
+    np.testing.assert_allclose(np.asarray(Ax), A @ x, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(ATy), A.T @ y, rtol=1e-5, atol=1e-5)
 
 
 def tail_qp(rng, h, t, m, k):
