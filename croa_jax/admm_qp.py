@@ -179,9 +179,9 @@ _MAX_RUNS = 16  # most runs of rows a pattern's compressed form is split into
 
 def _runs_of(mask: np.ndarray, k: int, what: str):
     """The rows of a (r, c) mask as runs of consecutive rows, each with its own slot count:
-    ``((start, stop, idx (stop − start, k_run), valid), ...)`` (see :func:`_ell_of`), runs of equal counts
-    merged while there are more than ``_MAX_RUNS`` (the pair whose merge adds the fewest padded slots
-    first). A structured QP's blocks hold rows of one count each, so this drops most of a single
+    ``((start, stop, idx (stop − start, k_run), valid), ...)`` (see :func:`_ell_of`): consecutive rows of
+    one count form a run, and adjacent runs are merged while there are more than ``_MAX_RUNS`` (first
+    the pair whose merge adds the fewest padded slots). A structured QP's blocks hold rows of one count each, so this drops most of a single
     k-slot form's padding. ``ValueError`` if a row holds more than k."""
     counts = mask.sum(axis=1)
     if counts.size and counts.max() > k:
