@@ -1790,7 +1790,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "backend, and off the CPU default to sparse_row_nnz=6,max_iter=250,"
                              "tail_elimination=True,tail_coupling_nnz=3,sparse_col_nnz=1 (the sparse rows and the "
                              "unrefined solve 1.9x faster batched on an H100, the cap 1.56x more, the tail "
-                             "elimination 1.22x more and the column-compressed transpose 1.35x more on an H200); "
+                             "elimination 1.22x more and the column-compressed transpose 1.35x more on an H200), "
+                             "every compressed form at the QP's structural pattern (1.50x more on an H100; "
+                             "--planner-config structural_pattern=False builds them per solve); "
                              "'accelerator_overrides=()' turns that off. See "
                              "croa_jax.admm_qp.ADMMSettings")
     parser.add_argument("--dead-end-penalty", type=float, default=None,
