@@ -17,9 +17,12 @@ tiled to ``--batch``):
   products, as in one ADMM iteration), with batched indices against static ones.
 
 The static pattern here is the union of the distinct QPs' non-zeros (an empirical stand-in for
-:func:`croa_jax.mpc.structural_pattern`), its forms built by ``admm_qp``'s own pattern helpers, which
-since session 23 the planners use off the CPU (``ADMMSettings.sparsity_pattern``). The script checks that both formulations give the same products (to float32
-rounding) and prints one JSON entry per figure.
+:func:`croa_jax.mpc.structural_pattern`), its forms built and multiplied by ``admm_qp``'s own pattern
+helpers, which since session 23 the planners use off the CPU (``ADMMSettings.sparsity_pattern``): since
+session 24 runs of rows with their own slot counts and the dense columns at their pattern rows
+(session 23's figures in ``results_gpu_session23.json`` are from one k-slot form and a dense column
+block). The script checks that both formulations give the same products (to float32 rounding) and
+prints one JSON entry per figure.
 
 Usage: python benchmarks/profile_static_pattern.py [--batch 4096] [--distinct 16] [--iters 250]
 """
@@ -55,8 +58,8 @@ def main(argv=None):
     A_np = np.asarray(qp.A)
     # the static forms as the solver builds them from a pattern (admm_qp.SparsityPattern), here the union
     pattern = admm_qp.SparsityPattern.from_mask(np.any(A_np != 0, axis=0))
-    row_cols, row_valid = admm_qp._pattern_rows(pattern, kr)
-    heavy, col_rows, col_valid = admm_qp._pattern_columns(pattern, kc, d)
+    row_runs = admm_qp._pattern_row_runs(pattern, kr)
+    heavy, heavy_rows, heavy_valid, col_runs = admm_qp._pattern_column_runs(pattern, kc, d)
     reps = -(-args.batch // A_np.shape[0])
     A = jnp.tile(qp.A, (reps, 1, 1))[: args.batch]
     m, n = A.shape[1:]
@@ -71,9 +74,9 @@ def main(argv=None):
         return rv, rc, cv, cr, hc, hb
 
     def build_static(a):
-        rv, _ = admm_qp._gather_pattern(a, row_cols, row_valid)
-        cv, _ = admm_qp._gather_pattern(a.T, col_rows, col_valid)
-        return rv, cv, a[:, jnp.asarray(heavy)]
+        rv, _ = admm_qp._gather_runs(a, row_runs)
+        cv, _ = admm_qp._gather_runs(a.T, col_runs)
+        return rv, cv, admm_qp._gather_pattern(a.T[heavy], heavy_rows, heavy_valid)[0]
 
     def loop_batched(forms, x0):
         rv, rc, cv, cr, hc, hb = forms
@@ -86,11 +89,11 @@ def main(argv=None):
 
     def loop_static(forms, x0):
         rv, cv, hb = forms
-        rcs, crs, hs = jnp.asarray(row_cols), jnp.asarray(col_rows), jnp.asarray(heavy)
+        rcs, crs = tuple(r[2] for r in row_runs), tuple(r[2] for r in col_runs)
 
-        def body(_, x):
-            y = jnp.sum(rv * x[rcs], axis=1)
-            z = jnp.sum(cv * y[crs], axis=1).at[hs].add(hb.T @ y)
+        def body(_, x):  # the solver's own products (admm_qp._A_mul / _AT_mul with a pattern)
+            y = admm_qp._ell_mul(rv, rcs, x)
+            z = admm_qp._ell_mul(cv, crs, y).at[heavy].add(admm_qp._ell_mul(hb, heavy_rows, y))
             return x0 + eps * z
         return jax.lax.fori_loop(0, args.iters, body, x0)
 

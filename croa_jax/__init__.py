@@ -39,6 +39,7 @@ from croa_jax import tuning
 from croa_jax import types
 from croa_jax.admm_qp import ADMMSettings
 from croa_jax.admm_qp import QPSolution
+from croa_jax.admm_qp import SparsityPattern
 from croa_jax.admm_qp import solve_qp
 from croa_jax.collision import box_distance
 from croa_jax.collision import collision_halfspace
@@ -77,6 +78,7 @@ __all__ = [
     "QPSolution",
     "Road",
     "Scenario",
+    "SparsityPattern",
     "VehicleParams",
     "admm_qp",
     "ap_r40",

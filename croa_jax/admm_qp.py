@@ -209,32 +209,15 @@ def _pattern_row_runs(pattern: SparsityPattern, k: int):
 
 @functools.lru_cache(maxsize=64)
 def _pattern_column_runs(pattern: SparsityPattern, k: int, d: int):
-    """The column form of ``pattern`` as runs (:func:`_runs_of`) beside its d fullest columns:
-    ``(heavy (d,) int32, heavy_rows (d, kh), heavy_valid (d, kh), runs)``; the dense columns hold their
-    pattern rows too (kh: the most of them), the other columns at most k."""
-    heavy, _, _ = _pattern_columns(pattern, k, d)
-    mask = pattern.mask()
-    light = mask.T.copy()
-    light[heavy] = False
-    hr, hv = _ell_of(mask[:, heavy].T, max(1, int(mask[:, heavy].sum(axis=0).max(initial=0))), "dense column")
-    return heavy, hr, hv, _runs_of(light, k, "column (outside the dense_columns)")
-
-
-@functools.lru_cache(maxsize=64)
-def _pattern_rows(pattern: SparsityPattern, k: int):
-    """Row form of ``pattern`` with k slots: ``(cols (m, k), valid (m, k))`` (see :func:`_ell_of`)."""
-    return _ell_of(pattern.mask(), k, "row")
-
-
-@functools.lru_cache(maxsize=64)
-def _pattern_columns(pattern: SparsityPattern, k: int, d: int):
-    """Column form of ``pattern``: ``(heavy (d,) int32, rows (n, k), valid (n, k))``, the d columns with
-    the most entries (ties by index) kept out of the k-slot form."""
+    """The column form of ``pattern`` as runs (:func:`_runs_of`) beside its d fullest columns (ties by
+    index): ``(heavy (d,) int32, heavy_rows (d, kh), heavy_valid (d, kh), runs)``; the dense columns hold
+    their pattern rows too (kh: the most of them), the other columns at most k."""
     mask = pattern.mask()
     heavy = np.argsort(-mask.sum(axis=0), kind="stable")[:d].astype(np.int32)
     light = mask.T.copy()
     light[heavy] = False
-    return (heavy,) + _ell_of(light, k, "column (outside the dense_columns)")
+    hr, hv = _ell_of(mask[:, heavy].T, max(1, int(mask[:, heavy].sum(axis=0).max(initial=0))), "dense column")
+    return heavy, hr, hv, _runs_of(light, k, "column (outside the dense_columns)")
 
 
 @functools.lru_cache(maxsize=64)

@@ -509,8 +509,8 @@ def test_spd_inverse_both_backends_match_numpy(x64):
 
 def test_sparsity_pattern_forms_match_brute_force():
     """SparsityPattern's static forms against NumPy loops: the row form (each row's pattern columns in
-    order, zero-padded and marked invalid), the column form (the d fullest columns out, the others'
-    rows), the tail coupling (the head variables a tail variable shares a row with) and its transpose
+    order, zero-padded and marked invalid), the column form (the d fullest columns out and held at their
+    rows, the others' rows), the tail coupling (the head variables a tail variable shares a row with) and its transpose
     (per head variable the flat slots that couple it); a row over the slots is refused."""
     rng = np.random.default_rng(47)
     m, n, t = 14, 10, 3
@@ -518,6 +518,7 @@ def test_sparsity_pattern_forms_match_brute_force():
     mask[:, 2] = True  # a full column (the dense one)
     mask[3] = False  # an empty row
     pat = admm_qp.SparsityPattern.from_mask(mask)
+    chex.assert_shape(pat.mask(), (m, n))
     np.testing.assert_array_equal(pat.mask(), mask)
     assert pat == admm_qp.SparsityPattern.from_mask(mask.astype(float)) and hash(pat) == hash(admm_qp.SparsityPattern(
         (m, n), tuple(tuple(np.flatnonzero(r)[::-1]) for r in mask)))  # (rows sorted on construction)
@@ -526,13 +527,22 @@ def test_sparsity_pattern_forms_match_brute_force():
         for i, want in enumerate(lists):
             assert list(idx[i][valid[i]]) == list(want) and np.all(idx[i][~valid[i]] == 0), i
 
+    def concat(runs):  # the runs' rows, in order
+        assert [a for a, *_ in runs[1:]] == [b for _, b, *_ in runs[:-1]]
+        k_all = max(r[2].shape[1] for r in runs)
+        pad = lambda a: np.pad(a, ((0, 0), (0, k_all - a.shape[1])))  # noqa: E731
+        return np.concatenate([pad(r[2]) for r in runs]), np.concatenate([pad(r[3]) for r in runs])
+
     k = int(mask.sum(axis=1).max())
-    idx, valid = admm_qp._pattern_rows(pat, k)
+    idx, valid = concat(admm_qp._pattern_row_runs(pat, k))
     chex.assert_shape((idx, valid), (m, k))
     check(idx, valid, [np.flatnonzero(r) for r in mask])
     counts = mask.sum(axis=0)
-    heavy, rows, valid = admm_qp._pattern_columns(pat, int(np.sort(counts)[::-1][1:].max()), 1)
+    heavy, hrows, hvalid, runs = admm_qp._pattern_column_runs(pat, int(np.sort(counts)[::-1][1:].max()), 1)
     assert list(heavy) == [2]
+    check(hrows, hvalid, [np.flatnonzero(mask[:, 2])])
+    rows, valid = concat(runs)
+    chex.assert_shape(rows, (n, rows.shape[1]))
     check(rows, valid, [[] if j == 2 else np.flatnonzero(mask[:, j]) for j in range(n)])
     h = n - t
     one_tail = mask.copy()
@@ -551,7 +561,7 @@ def test_sparsity_pattern_forms_match_brute_force():
         got = sorted(int(p) for p in pos[j][fvalid[j]])
         assert got == sorted(v * kt + s for v in range(t) for s in range(kt) if valid[v, s] and cols[v, s] == j), j
     with pytest.raises(ValueError, match="more than"):
-        admm_qp._pattern_rows(pat, k - 1)
+        admm_qp._pattern_row_runs(pat, k - 1)
 
 
 def test_pattern_runs_cover_every_row_and_multiply_exactly():
