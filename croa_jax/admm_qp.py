@@ -1015,15 +1015,18 @@ def _cholesky(K):
 
 
 def _spd_inverse(K, backend=None):
-    """K⁻¹ of an SPD (n, n) matrix: the sweep operator on XLA:CPU, elsewhere Cholesky ``K = L Lᵀ``,
-    one triangular solve ``L⁻¹`` and ``K⁻¹ = L⁻ᵀ L⁻¹`` (LAPACK's ``potri`` order: batched cuSOLVER /
-    cuBLAS kernels on a GPU, where n sequential sweep kernels would be slower; one solve and a product
-    instead of two solves took half the factorisation's triangular-solve time on an H100). ``backend``:
-    ``None`` resolves ``jax.default_backend()`` at trace time."""
+    """K⁻¹ of an SPD (n, n) matrix: the sweep operator on XLA:CPU, elsewhere Cholesky ``K = L Lᵀ`` and
+    two triangular solves against the identity (batched cuSOLVER / cuBLAS kernels on a GPU, where n
+    sequential sweep kernels would be slower). ``backend``: ``None`` resolves ``jax.default_backend()``
+    at trace time.
+
+    Not ``L⁻ᵀ L⁻¹`` (one solve and a product, LAPACK's ``potri`` order), although it is 1.04× faster a
+    CROA step on an H100: in float32 there the cold CROA step's QPs ran 246.6 iterations on average
+    instead of 219.6 (the cap is 250), and the 1,000-run closed loop moved (CROA occlusion −2.3 pp,
+    RDA +1.3 pp; session 25, ``docs/performance_history.md``)."""
     if (jax.default_backend() if backend is None else backend) == "cpu":
         return _sweep_inverse(K)
-    L_inv = jax.scipy.linalg.solve_triangular(jnp.linalg.cholesky(K), jnp.eye(K.shape[0], dtype=K.dtype), lower=True)
-    return L_inv.T @ L_inv
+    return _cho_solve(jnp.linalg.cholesky(K), jnp.eye(K.shape[0], dtype=K.dtype))
 
 
 def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse", tail=0, tail_nnz=0, keep_K=True):

@@ -281,10 +281,12 @@ class PlannerConfig:
             scenario-steps/s at B = 4,096, same call), the same closed loop
             over 1,000 detector runs (paired occlusion difference CROA
             +0.2 pp [−0.6, +0.9], RDA +0.2 pp [−0.2, +0.6]; session 23).
-            With the forms in runs of rows and the cheaper inverse of
-            session 24: 83.8k against 52.7k without the pattern (H100, same
-            call); that version's closed-loop check is not settled yet
-            (``docs/performance_history.md``, session 24).
+            With the forms in runs of rows (session 24): 79.6k (H100,
+            session 25), the same closed loop for CROA over 1,000 detector
+            runs (paired against session 23's code: −0.3 pp [−1.1, +0.5];
+            RDA −0.5 pp [−0.9, −0.2]). Session 24's cheaper inverse
+            (``L⁻ᵀL⁻¹``, 82.6k) moved it (CROA −2.3 pp, RDA +1.3 pp) and was
+            taken back (``docs/performance_history.md``, session 25).
             ``accelerator_overrides=()`` gives session 12's settings there.
             To solve a planner's QP outside a step (e.g. one from
             :func:`planning_problem`), pass ``qp_settings(...)``, not
