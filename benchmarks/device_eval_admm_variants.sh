@@ -10,7 +10,7 @@
 #             19): "base: topk:sparse_build=top_k"
 # Output ($OUT): log.txt, <name>.results.json (results.json of each run) and <name>.per_run.csv (per method
 # and run: frames, detectable, occluded, collision_risk counts, for paired comparisons; frames.csv itself
-# is dropped: too big to bring back).
+# is dropped: too big to bring back); all but log.txt packed into all.tar.gz (`bundle_out`).
 set -u
 source benchmarks/device_setup.sh
 for v in ${VARIANTS:-base:}; do
@@ -23,3 +23,4 @@ for v in ${VARIANTS:-base:}; do
   cp "/tmp/ev_$name/results.json" "$OUT/$name.results.json" 2>> "$L"
   python3 benchmarks/per_run_summary.py "/tmp/ev_$name/frames.csv" "$OUT/$name.per_run.csv" 2>> "$L"
 done
+bundle_out

@@ -20,7 +20,7 @@
 #   VARIANTS  space-separated name:admm_overrides (default: base and both compressed forms built by
 #             lax.top_k, session 19's open question; session 18 ran "scatter:sparse_col_nnz=0")
 # Output ($OUT): log.txt, admm_rate.jsonl/.err, at_products.jsonl/.err, ell_build.jsonl/.err, planner.jsonl/.err (one JSON entry
-# per line).
+# per line), all but log.txt packed into all.tar.gz (`bundle_out`).
 set -u
 source benchmarks/device_setup.sh
 B=${BATCH:-4096}
@@ -47,3 +47,4 @@ for v in ${VARIANTS:-$DEFAULT}; do
   echo "planner $name rc=$? $(( $(date +%s) - t0 ))s" >> "$L"
 done
 [ -f "$OUT/admm_rate.err" ] && tail -c 3000 "$OUT/admm_rate.err" >> "$L"; tail -c 2000 "$OUT/planner.err" >> "$L"
+bundle_out

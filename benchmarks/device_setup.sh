@@ -8,3 +8,9 @@ export PYTHONPATH=/tmp/site:$PWD
 L=$OUT/log.txt
 { date -u; nvidia-smi -L; python3 -c "import jax; print(jax.__version__, jax.devices())"; } >> "$L" 2>&1
 t0=$(date +%s)
+# A call brings back at most 8 files from $OUT: bundle_out packs all but log.txt into $OUT/all.tar.gz
+# (the scripts call it last; unpack with `tar xzf all.tar.gz` where the files came back).
+bundle_out() {
+  ( cd "$OUT" && files=$(ls -A | grep -v -x -e log.txt -e all.tar.gz) && [ -n "$files" ] \
+    && tar czf all.tar.gz $files && rm -f $files )
+}
