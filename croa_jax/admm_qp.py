@@ -1020,10 +1020,13 @@ def _spd_inverse(K, backend=None):
     sequential sweep kernels would be slower). ``backend``: ``None`` resolves ``jax.default_backend()``
     at trace time.
 
-    Not ``L⁻ᵀ L⁻¹`` (one solve and a product, LAPACK's ``potri`` order), although it is 1.04× faster a
-    CROA step on an H100: in float32 there the cold CROA step's QPs ran 246.6 iterations on average
+    Not ``L⁻ᵀ L⁻¹`` (one solve and a product, LAPACK's ``potri`` order) for now, although it made a
+    CROA step on an H100 1.04× faster: there the cold CROA step's QPs ran 246.6 iterations on average
     instead of 219.6 (the cap is 250), and the 1,000-run closed loop moved (CROA occlusion −2.3 pp,
-    RDA +1.3 pp; session 25, ``docs/performance_history.md``)."""
+    RDA +1.3 pp; session 25, ``docs/performance_history.md``). The likely cause, since fixed: in a
+    batched refactorisation that product ran at the default precision (TF32 on that card), outside
+    ``solve_qp``'s precision scope. Whether ``L⁻ᵀ L⁻¹`` at full precision keeps the closed loop is not
+    measured yet."""
     if (jax.default_backend() if backend is None else backend) == "cpu":
         return _sweep_inverse(K)
     return _cho_solve(jnp.linalg.cholesky(K), jnp.eye(K.shape[0], dtype=K.dtype))
@@ -1115,9 +1118,12 @@ def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_n
         the factor, with F's structure.
     """
 
+    # both functions set the products' precision themselves: the rule is traced when an outer vmap
+    # batches the solve, which can be after solve_qp (and its precision scope) has returned
     @jax.custom_batching.custom_vmap
     def refactor(pred, sc, rho, F):
-        return lax.cond(pred, lambda: _factor(sc, rho, sigma, linear_solver, tail, tail_nnz, keep_K), lambda: F)
+        with jax.default_matmul_precision("highest"):
+            return lax.cond(pred, lambda: _factor(sc, rho, sigma, linear_solver, tail, tail_nnz, keep_K), lambda: F)
 
     @refactor.def_vmap
     def _rule(axis_size, in_batched, pred, sc, rho, F):
@@ -1130,7 +1136,8 @@ def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_n
             new = jax.vmap(lambda s, r: _factor(s, r, sigma, linear_solver, tail, tail_nnz, keep_K))(sc, rho)
             return jax.tree_util.tree_map(lambda a, b: jnp.where(pred.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, F)
 
-        out = lax.cond(jnp.any(pred), refactor_batch, lambda: F)
+        with jax.default_matmul_precision("highest"):
+            out = lax.cond(jnp.any(pred), refactor_batch, lambda: F)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     return refactor(pred, sc, rho, F)
@@ -1510,7 +1517,10 @@ def _run_batchable(settings: ADMMSettings, tail=0):
     """``_run(P, q, A, l, u, init)`` (not unrolled) with the batching rule of ``settings.batching``."""
 
     def run(P, q, A, l, u, init, rho_row_scale):
-        return _run(P, q, A, l, u, init, settings, False, rho_row_scale, tail)
+        # full float32 products here too: sequential_vmap traces run again when an outer vmap batches
+        # the solve, possibly after solve_qp's precision scope has closed
+        with jax.default_matmul_precision("highest"):
+            return _run(P, q, A, l, u, init, settings, False, rho_row_scale, tail)
 
     if settings.batching_for_backend() == "sequential":
         return jax.custom_batching.sequential_vmap(run)
@@ -1632,7 +1642,7 @@ def solve_qp(
             x, y = _attach(x, y, P, q, A, l, u, lower.astype(dtype), upper.astype(dtype), delta)
             Ax = A @ x
             z = z + (Ax - jax.lax.stop_gradient(Ax))
-    objective = 0.5 * x @ (P @ x) + q @ x
+        objective = 0.5 * x @ (P @ x) + q @ x
     return QPSolution(
         x=x,
         y=y,

@@ -286,7 +286,9 @@ class PlannerConfig:
             runs (paired against session 23's code: −0.3 pp [−1.1, +0.5];
             RDA −0.5 pp [−0.9, −0.2]). Session 24's cheaper inverse
             (``L⁻ᵀL⁻¹``, 82.6k) moved it (CROA −2.3 pp, RDA +1.3 pp) and was
-            taken back (``docs/performance_history.md``, session 25).
+            taken back (``docs/performance_history.md``, session 25). Those
+            GPU figures predate session 25's fix of the batched
+            refactorisation's precision (TF32 before it; not measured since).
             ``accelerator_overrides=()`` gives session 12's settings there.
             To solve a planner's QP outside a step (e.g. one from
             :func:`planning_problem`), pass ``qp_settings(...)``, not

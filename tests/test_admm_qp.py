@@ -775,6 +775,41 @@ def test_accelerator_overrides_apply_off_the_cpu_only(monkeypatch):
             ADMMSettings(accelerator_overrides=bad)
 
 
+def _jaxpr_eqns(jaxpr):
+    """Every equation of a jaxpr and of the jaxprs nested in its equations' parameters."""
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (tuple, list)) else (value,):
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    yield from _jaxpr_eqns(sub.jaxpr)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    yield from _jaxpr_eqns(sub)
+
+
+@pytest.mark.parametrize("batching", ["vmap", "sequential"])
+def test_every_product_runs_at_full_precision_off_the_cpu(monkeypatch, batching):
+    """Traced as for a GPU (the default backend reported as "gpu"), every matrix product of a batched
+    float32 solve is at ``Precision.HIGHEST`` (a GPU would otherwise run it in TF32, a 10-bit
+    mantissa), also where ``jax.vmap`` reaches the solve through ``jax.jit`` and so batches it only
+    after ``solve_qp`` has returned: the custom batching rules (the refactorisation of ``vmap``, the
+    sequential loop) are traced then, outside ``solve_qp``'s precision scope."""
+    rng = np.random.default_rng(61)
+    h, t, m, k = 8, 4, 18, 3
+    batch = [np.stack(a).astype(np.float32) for a in zip(*[tail_qp(rng, h, t, m, k) for _ in range(3)])]
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    settings = ADMMSettings(batching=batching, max_iter=50, accelerator_overrides={
+        "tail_elimination": True, "tail_coupling_nnz": k, "sparse_row_nnz": 4, "inverse_refinement": False})
+    solve = jax.jit(lambda *a: solve_qp(*a, settings=settings, num_tail=t))
+    for f in (jax.vmap(solve), jax.vmap(lambda *a: solve(*a).x)):
+        jaxpr = jax.make_jaxpr(f)(*batch).jaxpr
+        dots = [e for e in _jaxpr_eqns(jaxpr) if e.primitive.name == "dot_general"]
+        assert len(dots) >= 8  # the products of scaling, iteration, factorisation and residuals
+        coarse = [(str(e.params["precision"]), [str(v.aval) for v in e.invars]) for e in dots
+                  if e.params["precision"] != (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)]
+        assert not coarse, coarse
+
+
 def test_float32_follows_inputs_and_warm_start():
     rng = np.random.default_rng(5)
     P, q, A, l, u = random_qp(rng, 12, 20, inf_frac=0.1)
