@@ -10,8 +10,13 @@
 #   RUNS       runs per evaluation, all in one batch (default 1000); METHODS (default croa,rda); SEED (default 0)
 #   EXTRA      more `croa-jax evaluate` arguments for every run (e.g. "--qp-max-iter 1000")
 #   EVAL_T     seconds per evaluation before it is stopped (default 240)
-# Output ($OUT): log.txt (with each run's Table 1 rows) and all.tar.gz holding, for run i of checkout NAME,
-# <i>_<NAME>.results.json, .per_run.csv (for benchmarks/paired_runs.py) and .stdout.
+#   STEP_BATCH then time B batched CROA steps with each distinct checkout's own bench_planner.py (cold steps,
+#              like the README's GPU figure; its mean QP iterations are the quickest sign of a numerical
+#              change; default 0: skipped); STEP_T seconds each (default 120); TOTAL seconds for the whole
+#              call, after which no timing starts (default 560)
+# Output ($OUT): log.txt (with each run's Table 1 rows and each timing's rate and mean QP iterations) and
+# all.tar.gz holding, for run i of checkout NAME, <i>_<NAME>.results.json, .per_run.csv (for
+# benchmarks/paired_runs.py) and .stdout, and step_<NAME>.jsonl / .err for the timings.
 set -u
 source benchmarks/device_setup.sh
 i=0
@@ -32,4 +37,21 @@ for dir in ${CHECKOUTS:-ctl .}; do
   python3 benchmarks/per_run_summary.py "/tmp/ev_$name/frames.csv" "$OUT/$name.per_run.csv" >> "$L" 2>&1
   rm -rf "/tmp/ev_$name"
 done
+if [ "${STEP_BATCH:-0}" -gt 0 ]; then
+  for dir in $(printf '%s\n' ${CHECKOUTS:-ctl .} | awk '!seen[$0]++'); do
+    name=$( [ "$dir" = "." ] && echo root || basename "$dir" )
+    left=$(( ${TOTAL:-560} - ($(date +%s) - t0) ))
+    [ "$left" -lt 60 ] && { echo "skip timing $name (time)" >> "$L"; continue; }
+    [ -f "$dir/benchmarks/bench_planner.py" ] || { echo "skip timing $name: no benchmarks/bench_planner.py" >> "$L"; continue; }
+    lim=$(( left < ${STEP_T:-120} ? left : ${STEP_T:-120} ))
+    ( cd "$dir" && PYTHONPATH=/tmp/site:$PWD timeout "$lim" python3 benchmarks/bench_planner.py --batches "$STEP_BATCH" \
+        --methods= --throughput-methods croa --warm-steps 0 > "$OUT/step_$name.jsonl" 2> "$OUT/step_$name.err" )
+    echo "timing $name rc=$? $(( $(date +%s) - t0 ))s" >> "$L"
+    python3 -c "import json, sys
+for line in open(sys.argv[1]):
+    e = json.loads(line)
+    print(' ', sys.argv[2], e['name'], round(e['value']), e.get('unit'), 'qp_iterations_mean', e.get('qp_iterations_mean'))
+" "$OUT/step_$name.jsonl" "$name" >> "$L" 2>&1
+  done
+fi
 bundle_out
