@@ -1023,10 +1023,11 @@ def _spd_inverse(K, backend=None):
     Not ``L⁻ᵀ L⁻¹`` (one solve and a product, LAPACK's ``potri`` order) for now, although it made a
     CROA step on an H100 1.04× faster: there the cold CROA step's QPs ran 246.6 iterations on average
     instead of 219.6 (the cap is 250), and the 1,000-run closed loop moved (CROA occlusion −2.3 pp,
-    RDA +1.3 pp; session 25, ``docs/performance_history.md``). The likely cause, since fixed: in a
-    batched refactorisation that product ran at the default precision (TF32 on that card), outside
-    ``solve_qp``'s precision scope. Whether ``L⁻ᵀ L⁻¹`` at full precision keeps the closed loop is not
-    measured yet."""
+    RDA +1.3 pp; session 25, ``docs/performance_history.md``). The cause, since fixed: in a batched
+    refactorisation that product ran at the default precision (TF32 on that card), outside
+    ``solve_qp``'s precision scope (``benchmarks/emulate_tf32_refactor.py`` reproduces the iteration
+    counts on the CPU). Whether ``L⁻ᵀ L⁻¹`` at full precision keeps the closed loop is not measured
+    on a GPU yet."""
     if (jax.default_backend() if backend is None else backend) == "cpu":
         return _sweep_inverse(K)
     return _cho_solve(jnp.linalg.cholesky(K), jnp.eye(K.shape[0], dtype=K.dtype))

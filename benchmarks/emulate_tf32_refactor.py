@@ -1,0 +1,99 @@
+"""The GPU's batched CROA step on the CPU, with the refactorisation's products rounded as TF32 would round them.
+
+Session 25 found that on a GPU the batched refactorisation's products (the tail's Schur complement
+``K_htᵀ D⁻¹ K_ht`` and, in session 24's code, the inverse's ``L⁻ᵀ L⁻¹``) had run at JAX's default
+precision, TF32 on an H100 (a 10-bit mantissa), and fixed it. This script shows the mechanism on the
+CPU: it solves the cold batched CROA step with the GPU's settings (``accelerator_overrides`` applied,
+``batching="vmap"``) and, per ``--mode``, rounds the operands of those products to TF32
+(``lax.reduce_precision(x, 8, 10)``) in a patched copy of ``admm_qp._factor``. The mean QP iterations
+to compare with the H100's (``bench_planner.py --batches 4096 --warm-steps 0``): 219.2–219.6 in
+sessions 18–25 (TF32 Schur complement, two triangular solves), 246.6 in session 24 (both products
+TF32).
+
+Usage::
+
+    python benchmarks/emulate_tf32_refactor.py --mode schur [--batch 256]
+
+Modes: ``fp32`` (the code as it is: every product at full float32), ``schur`` (the Schur complement
+in TF32: the GPU before session 25's fix), ``schur+potri`` (that and the inverse as ``L⁻ᵀ L⁻¹`` in
+TF32: session 24's GPU), ``potri`` (the inverse as ``L⁻ᵀ L⁻¹`` at full float32). Prints
+``bench_planner.py``'s JSON entry, its name tagged with the mode.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import inspect
+import io
+import json
+import os
+import runpy
+import sys
+import textwrap
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, _ROOT)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from croa_jax import admm_qp  # noqa: E402
+
+MODES = ("fp32", "schur", "schur+potri", "potri")
+# the planners' accelerator settings, spelled out so that they apply on the CPU (as `--admm` of bench_planner.py)
+GPU_ADMM = "accelerator_overrides=(),max_iter=250,sparse_row_nnz=6,sparse_col_nnz=1,tail_elimination=True,tail_coupling_nnz=3"
+_SCHUR = "K[:h, :h] - K_th.T @ (K_th / d[:, None])"
+
+
+def _tf32(a):
+    return jax.lax.reduce_precision(a, exponent_bits=8, mantissa_bits=10)
+
+
+def patch(mode: str) -> None:
+    """Replace ``admm_qp._factor`` / ``admm_qp._spd_inverse`` (module globals) for ``mode``."""
+    ns = admm_qp.__dict__
+    if "schur" in mode:
+        src = textwrap.dedent(inspect.getsource(admm_qp._factor))
+        if src.count(_SCHUR) != 1:
+            raise SystemExit(f"admm_qp._factor no longer computes the Schur complement as {_SCHUR!r}: update this script")
+        ns["_tf32_operand"] = _tf32
+        src = src.replace(_SCHUR, "K[:h, :h] - _tf32_operand(K_th.T) @ _tf32_operand(K_th / d[:, None])")
+        exec(compile(src, f"admm_qp._factor ({mode})", "exec"), ns)
+    if "potri" in mode:
+        rnd = _tf32 if "schur" in mode else (lambda a: a)
+
+        def inverse(K, backend=None):
+            L_inv = jax.scipy.linalg.solve_triangular(jnp.linalg.cholesky(K), jnp.eye(K.shape[0], dtype=K.dtype),
+                                                      lower=True)
+            return rnd(L_inv.T) @ rnd(L_inv)
+    else:
+        def inverse(K, backend=None):  # the accelerators' formula, here on the CPU too
+            return admm_qp._cho_solve(jnp.linalg.cholesky(K), jnp.eye(K.shape[0], dtype=K.dtype))
+    ns["_spd_inverse"] = inverse
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--mode", choices=MODES, required=True)
+    ap.add_argument("--batch", type=int, default=256)
+    args = ap.parse_args(argv)
+    if args.batch < 1:
+        raise SystemExit("--batch must be >= 1")
+    patch(args.mode)
+    sys.argv = ["bench_planner.py", "--batches", str(args.batch), "--methods=", "--throughput-methods", "croa",
+                "--warm-steps", "0", "--qp-batching", "vmap", "--admm", GPU_ADMM]
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        runpy.run_path(os.path.join(_ROOT, "benchmarks", "bench_planner.py"), run_name="__main__")
+    for line in out.getvalue().splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        entry["name"] += f" [GPU settings on the CPU, refactorisation products: {args.mode}]"
+        entry["tf32_emulation"] = args.mode
+        print(json.dumps(entry), flush=True)
+
+
+if __name__ == "__main__":
+    main()
