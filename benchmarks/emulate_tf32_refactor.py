@@ -17,7 +17,7 @@ Usage::
 Modes: ``fp32`` (the code as it is: every product at full float32), ``schur`` (the Schur complement
 in TF32: the GPU before session 25's fix), ``schur+potri`` (that and the inverse as ``L⁻ᵀ L⁻¹`` in
 TF32: session 24's GPU), ``potri`` (the inverse as ``L⁻ᵀ L⁻¹`` at full float32). Prints
-``bench_planner.py``'s JSON entry, its name tagged with the mode.
+``bench_planner.py``'s JSON entry as a ``planner_throughput_variant/`` entry tagged with the mode.
 """
 from __future__ import annotations
 
@@ -90,7 +90,9 @@ def main(argv=None) -> None:
             entry = json.loads(line)
         except json.JSONDecodeError:
             continue
-        entry["name"] += f" [GPU settings on the CPU, refactorisation products: {args.mode}]"
+        # a variant entry (not the CPU's default settings): left out of the latency-vs-batch curve
+        entry["name"] = entry["name"].replace("planner_throughput/", "planner_throughput_variant/", 1) + \
+            f" [GPU settings on the CPU, refactorisation products: {args.mode}]"
         entry["tf32_emulation"] = args.mode
         print(json.dumps(entry), flush=True)
 
