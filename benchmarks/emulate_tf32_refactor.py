@@ -13,6 +13,12 @@ TF32).
 Usage::
 
     python benchmarks/emulate_tf32_refactor.py --mode schur [--batch 256]
+    python benchmarks/emulate_tf32_refactor.py --mode schur --evaluate --perception oracle --runs 200 ...
+
+With ``--evaluate`` the rest of the command line goes to ``croa-jax evaluate`` instead, run with the
+same patch and the GPU's ADMM settings (``--admm``, vmapped batches): the closed loop as a GPU would
+run it, up to the detector's own products (use ``--perception oracle``). Session 25's four 200-run
+oracle evaluations reproduced the H100's closed-loop shift of session 24's inverse this way.
 
 Modes: ``fp32`` (the code as it is: every product at full float32), ``schur`` (the Schur complement
 in TF32: the GPU before session 25's fix), ``schur+potri`` (that and the inverse as ``L⁻ᵀ L⁻¹`` in
@@ -76,10 +82,18 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--mode", choices=MODES, required=True)
     ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--evaluate", nargs=argparse.REMAINDER, default=None, metavar="ARGS",
+                    help="run `croa-jax evaluate ARGS` (plus the GPU's --admm settings) instead of the timing")
     args = ap.parse_args(argv)
     if args.batch < 1:
         raise SystemExit("--batch must be >= 1")
     patch(args.mode)
+    if args.evaluate is not None:
+        if any(a == "--admm" or a.startswith("--admm=") for a in args.evaluate):
+            raise SystemExit("--evaluate: the GPU's --admm settings are set here; give no --admm")
+        from croa_jax import cli
+
+        raise SystemExit(cli.main(["evaluate", *args.evaluate, "--admm", GPU_ADMM + ",batching=vmap"]))
     sys.argv = ["bench_planner.py", "--batches", str(args.batch), "--methods=", "--throughput-methods", "croa",
                 "--warm-steps", "0", "--qp-batching", "vmap", "--admm", GPU_ADMM]
     out = io.StringIO()
