@@ -50,6 +50,24 @@ def x64():
         yield
 
 
+def _jaxpr_eqns(jaxpr):
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (tuple, list)) else (value,):
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    yield from _jaxpr_eqns(sub.jaxpr)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    yield from _jaxpr_eqns(sub)
+
+
+@pytest.fixture(scope="session")
+def jaxpr_eqns():
+    """A function of a jaxpr: every equation in it and in the jaxprs nested in its equations' parameters
+    (loop bodies, branches, inner jit calls), for tests that inspect what a transformation traced."""
+    return _jaxpr_eqns
+
+
 # The suite runs on two pytest-xdist workers, one test module per worker at a
 # time (``-n 2 --dist loadfile`` in pyproject.toml): every module-scoped
 # compiled fixture is built once. Workers take modules in collection order, so

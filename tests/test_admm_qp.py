@@ -775,20 +775,8 @@ def test_accelerator_overrides_apply_off_the_cpu_only(monkeypatch):
             ADMMSettings(accelerator_overrides=bad)
 
 
-def _jaxpr_eqns(jaxpr):
-    """Every equation of a jaxpr and of the jaxprs nested in its equations' parameters."""
-    for eqn in jaxpr.eqns:
-        yield eqn
-        for value in eqn.params.values():
-            for sub in value if isinstance(value, (tuple, list)) else (value,):
-                if isinstance(sub, jax.extend.core.ClosedJaxpr):
-                    yield from _jaxpr_eqns(sub.jaxpr)
-                elif isinstance(sub, jax.extend.core.Jaxpr):
-                    yield from _jaxpr_eqns(sub)
-
-
 @pytest.mark.parametrize("batching", ["vmap", "sequential"])
-def test_every_product_runs_at_full_precision_off_the_cpu(monkeypatch, batching):
+def test_every_product_runs_at_full_precision_off_the_cpu(monkeypatch, jaxpr_eqns, batching):
     """Traced as for a GPU (the default backend reported as "gpu"), every matrix product of a batched
     float32 solve is at ``Precision.HIGHEST`` (a GPU would otherwise run it in TF32, a 10-bit
     mantissa), also where ``jax.vmap`` reaches the solve through ``jax.jit`` and so batches it only
@@ -803,7 +791,7 @@ def test_every_product_runs_at_full_precision_off_the_cpu(monkeypatch, batching)
     solve = jax.jit(lambda *a: solve_qp(*a, settings=settings, num_tail=t))
     for f in (jax.vmap(solve), jax.vmap(lambda *a: solve(*a).x)):
         jaxpr = jax.make_jaxpr(f)(*batch).jaxpr
-        dots = [e for e in _jaxpr_eqns(jaxpr) if e.primitive.name == "dot_general"]
+        dots = [e for e in jaxpr_eqns(jaxpr) if e.primitive.name == "dot_general"]
         assert len(dots) >= 8  # the products of scaling, iteration, factorisation and residuals
         coarse = [(str(e.params["precision"]), [str(v.aval) for v in e.invars]) for e in dots
                   if e.params["precision"] != (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)]

@@ -526,3 +526,25 @@ def test_structural_pattern_covers_every_mpc_qp(mpc_qps):
         mpc.structural_pattern("croa", CFG.horizon, CFG.num_samples, K, (0,))
     with pytest.raises(ValueError, match="unknown MPC method"):
         mpc.structural_pattern("pf", CFG.horizon, CFG.num_samples, K)
+
+
+def test_batched_step_solves_at_full_precision_off_the_cpu(croa_after_steps, monkeypatch, jaxpr_eqns):
+    """The vmapped CROA step traced as for a GPU (default backend reported as "gpu", the accelerator
+    settings): every matrix product that the QP solver's code makes is at ``Precision.HIGHEST``, the
+    batched refactorisation's included (session 25: it ran in TF32 on an H100)."""
+    sc, state, obs, _ = croa_after_steps
+    croa = planner.get_planner("croa")
+    batch = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), (state, obs))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    jaxpr = jax.make_jaxpr(jax.vmap(croa.step))(*batch).jaxpr
+    solver = []
+    for e in jaxpr_eqns(jaxpr):
+        tb = e.source_info.traceback
+        if e.primitive.name == "dot_general" and tb is not None and any(
+                f.file_name.endswith("admm_qp.py") for f in tb.frames):
+            solver.append((e.params["precision"], [f.function_name for f in tb.frames
+                                                   if f.file_name.endswith("admm_qp.py")][:1]))
+    assert len(solver) >= 6, solver  # scaling, iteration, residuals, infeasibility, refactorisation, objective
+    assert any(where == ["_refactor_if"] for _, where in solver), solver
+    highest = (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)
+    assert all(p == highest for p, _ in solver), [s for s in solver if s[0] != highest]
