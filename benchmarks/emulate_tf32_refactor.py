@@ -43,11 +43,12 @@ sys.path.insert(0, _ROOT)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from croa_jax import admm_qp  # noqa: E402
+from croa_jax import admm_qp, planner  # noqa: E402
 
 MODES = ("fp32", "schur", "schur+potri", "potri")
-# the planners' accelerator settings, spelled out so that they apply on the CPU (as `--admm` of bench_planner.py)
-GPU_ADMM = "accelerator_overrides=(),max_iter=250,sparse_row_nnz=6,sparse_col_nnz=1,tail_elimination=True,tail_coupling_nnz=3"
+# the planners' accelerator settings, spelled out as `--admm` overrides so that they apply on the CPU
+GPU_ADMM = ",".join(["accelerator_overrides=()"] + [
+    f"{k}={v}" for k, v in planner.PlannerConfig().admm.accelerator_overrides])
 _SCHUR = "K[:h, :h] - K_th.T @ (K_th / d[:, None])"
 
 

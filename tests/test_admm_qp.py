@@ -789,13 +789,12 @@ def test_every_product_runs_at_full_precision_off_the_cpu(monkeypatch, jaxpr_eqn
     settings = ADMMSettings(batching=batching, max_iter=50, accelerator_overrides={
         "tail_elimination": True, "tail_coupling_nnz": k, "sparse_row_nnz": 4, "inverse_refinement": False})
     solve = jax.jit(lambda *a: solve_qp(*a, settings=settings, num_tail=t))
-    for f in (jax.vmap(solve), jax.vmap(lambda *a: solve(*a).x)):
-        jaxpr = jax.make_jaxpr(f)(*batch).jaxpr
-        dots = [e for e in jaxpr_eqns(jaxpr) if e.primitive.name == "dot_general"]
-        assert len(dots) >= 8  # the products of scaling, iteration, factorisation and residuals
-        coarse = [(str(e.params["precision"]), [str(v.aval) for v in e.invars]) for e in dots
-                  if e.params["precision"] != (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)]
-        assert not coarse, coarse
+    jaxpr = jax.make_jaxpr(jax.vmap(solve))(*batch).jaxpr
+    dots = [e for e in jaxpr_eqns(jaxpr) if e.primitive.name == "dot_general"]
+    assert len(dots) >= 8  # the products of scaling, iteration, factorisation and residuals
+    coarse = [(str(e.params["precision"]), [str(v.aval) for v in e.invars]) for e in dots
+              if e.params["precision"] != (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)]
+    assert not coarse, coarse
 
 
 def test_float32_follows_inputs_and_warm_start():
