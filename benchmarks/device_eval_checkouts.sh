@@ -6,7 +6,8 @@
 #   mkdir ctl && git archive COMMIT | tar -x -C ctl      (untracked, so it travels with the working tree)
 # Needs the wheels of benchmarks/fetch_device_wheels.sh (carry ".whl"). Run from the repository root:
 #   CHECKOUTS="ctl . ctl ." RUNS=1000 bash benchmarks/device_eval_checkouts.sh
-#   CHECKOUTS  space-separated folders (default "ctl .")
+#   CHECKOUTS  space-separated folders (default "ctl ."); a folder may carry environment variables for its
+#              runs and timing after "+", e.g. ".+JAX_DEFAULT_MATMUL_PRECISION=highest" (several: "+A=1+B=2")
 #   RUNS       runs per evaluation, all in one batch (default 1000); METHODS (default croa,rda); SEED (default 0)
 #   EXTRA      more `croa-jax evaluate` arguments for every run (e.g. "--qp-max-iter 1000")
 #   EVAL_T     seconds per evaluation before it is stopped (default 240)
@@ -20,13 +21,23 @@
 set -u
 source benchmarks/device_setup.sh
 i=0
-for dir in ${CHECKOUTS:-ctl .}; do
+# "dir+A=1+B=2" -> folder, the env(1) assignments and a name suffix ("_A=1_B=2" without the variable names'
+# JAX_ prefix, lower-cased: ".+JAX_DEFAULT_MATMUL_PRECISION=highest" is root_default_matmul_precision-highest)
+split_entry() {
+  dir=${1%%+*}
+  envs=$( [ "$dir" = "$1" ] || echo "${1#*+}" | tr '+' ' ' )
+  suffix=$(for a in $envs; do printf '_%s' "${a#JAX_}"; done | tr '[:upper:]=' '[:lower:]-')
+  base="$( [ "$dir" = "." ] && echo root || basename "$dir" )$suffix"
+}
+for entry in ${CHECKOUTS:-ctl .}; do
   i=$((i + 1))
+  split_entry "$entry"
   [ -d "$dir/croa_jax" ] || { echo "skip $dir: no croa_jax there" >> "$L"; continue; }
-  name="${i}_$( [ "$dir" = "." ] && echo root || basename "$dir" )"
-  ( cd "$dir" && PYTHONPATH=/tmp/site:$PWD python3 -c "import croa_jax; print('$name imports', croa_jax.__file__)" ) >> "$L" 2>&1
+  name="${i}_$base"
   # shellcheck disable=SC2086
-  ( cd "$dir" && PYTHONPATH=/tmp/site:$PWD timeout "${EVAL_T:-240}" python3 -m croa_jax.cli evaluate \
+  ( cd "$dir" && PYTHONPATH=/tmp/site:$PWD env $envs python3 -c "import croa_jax, jax; print('$name imports', croa_jax.__file__, 'matmul precision', jax.config.jax_default_matmul_precision)" ) >> "$L" 2>&1
+  # shellcheck disable=SC2086
+  ( cd "$dir" && PYTHONPATH=/tmp/site:$PWD env $envs timeout "${EVAL_T:-240}" python3 -m croa_jax.cli evaluate \
       --runs "${RUNS:-1000}" --max-batch "${RUNS:-1000}" --methods "${METHODS:-croa,rda}" --seed "${SEED:-0}" \
       --out "/tmp/ev_$name" --no-plots --no-progress ${EXTRA:-} > "$OUT/$name.stdout" 2>&1 )
   rc=$?
@@ -38,13 +49,15 @@ for dir in ${CHECKOUTS:-ctl .}; do
   rm -rf "/tmp/ev_$name"
 done
 if [ "${STEP_BATCH:-0}" -gt 0 ]; then
-  for dir in $(printf '%s\n' ${CHECKOUTS:-ctl .} | awk '!seen[$0]++'); do
-    name=$( [ "$dir" = "." ] && echo root || basename "$dir" )
+  for entry in $(printf '%s\n' ${CHECKOUTS:-ctl .} | awk '!seen[$0]++'); do
+    split_entry "$entry"
+    name=$base
     left=$(( ${TOTAL:-560} - ($(date +%s) - t0) ))
     [ "$left" -lt 60 ] && { echo "skip timing $name (time)" >> "$L"; continue; }
     [ -f "$dir/benchmarks/bench_planner.py" ] || { echo "skip timing $name: no benchmarks/bench_planner.py" >> "$L"; continue; }
     lim=$(( left < ${STEP_T:-120} ? left : ${STEP_T:-120} ))
-    ( cd "$dir" && PYTHONPATH=/tmp/site:$PWD timeout "$lim" python3 benchmarks/bench_planner.py --batches "$STEP_BATCH" \
+    # shellcheck disable=SC2086
+    ( cd "$dir" && PYTHONPATH=/tmp/site:$PWD env $envs timeout "$lim" python3 benchmarks/bench_planner.py --batches "$STEP_BATCH" \
         --methods= --throughput-methods croa --warm-steps 0 > "$OUT/step_$name.jsonl" 2> "$OUT/step_$name.err" )
     echo "timing $name rc=$? $(( $(date +%s) - t0 ))s" >> "$L"
     python3 -c "import json, sys
