@@ -20,6 +20,12 @@ same patch and the GPU's ADMM settings (``--admm``, vmapped batches): the closed
 run it, up to the detector's own products (use ``--perception oracle``). Session 25's four 200-run
 oracle evaluations reproduced the H100's closed-loop shift of session 24's inverse this way.
 
+With ``--tf32-default`` every other float32 product left at JAX's default precision is rounded too (its
+operands, through a CPU lowering of ``dot_general`` registered here; the solver's own products are at
+``HIGHEST`` and untouched): the planners' geometry, CCP, kinematics and QP assembly, as a GPU would run
+them if XLA gave all of them to TF32 tensor cores (an upper bound: whether it does for such small
+products is what ``JAX_DEFAULT_MATMUL_PRECISION=highest`` on the card measures).
+
 Modes: ``fp32`` (the code as it is: every product at full float32), ``schur`` (the Schur complement
 in TF32: the GPU before session 25's fix), ``schur+potri`` (that and the inverse as ``L⁻ᵀ L⁻¹`` in
 TF32: session 24's GPU), ``potri`` (the inverse as ``L⁻ᵀ L⁻¹`` at full float32). Prints
@@ -29,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import inspect
 import io
 import json
@@ -79,26 +86,56 @@ def patch(mode: str) -> None:
     ns["_spd_inverse"] = inverse
 
 
+@contextlib.contextmanager
+def tf32_default_products():
+    """Within it, every float32 ``dot_general`` at the default precision lowers on the CPU with its operands
+    rounded to TF32 (8 exponent, 10 mantissa bits), as an H100's tensor cores take them; products at
+    ``HIGH`` / ``HIGHEST`` or of other dtypes lower as before. Applies to what is compiled inside it (a
+    function compiled before keeps its executable); the CPU's own lowering is put back on exit."""
+    import numpy as np
+    from jax._src.interpreters import mlir
+    from jax._src.lax import lax as lax_internal
+    from jax._src.lib.mlir.dialects import hlo
+
+    default = (None, jax.lax.Precision.DEFAULT, (jax.lax.Precision.DEFAULT, jax.lax.Precision.DEFAULT))
+    lower = functools.partial(lax_internal._dot_general_lower, platform="cpu")
+
+    def rounded(ctx, lhs, rhs, *, precision, **params):
+        if precision in default and all(a.dtype == np.float32 for a in ctx.avals_in[:2]):
+            lhs, rhs = (hlo.reduce_precision(x, mlir.i32_attr(8), mlir.i32_attr(10)) for x in (lhs, rhs))
+        return lower(ctx, lhs, rhs, precision=precision, **params)
+
+    mlir.register_lowering(lax_internal.dot_general_p, rounded, platform="cpu")
+    try:
+        yield
+    finally:
+        mlir.register_lowering(lax_internal.dot_general_p, lower, platform="cpu")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--mode", choices=MODES, required=True)
     ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--tf32-default", action="store_true",
+                    help="also round the operands of every other float32 product at the default precision")
     ap.add_argument("--evaluate", nargs=argparse.REMAINDER, default=None, metavar="ARGS",
                     help="run `croa-jax evaluate ARGS` (plus the GPU's --admm settings) instead of the timing")
     args = ap.parse_args(argv)
     if args.batch < 1:
         raise SystemExit("--batch must be >= 1")
     patch(args.mode)
+    rounding = tf32_default_products() if args.tf32_default else contextlib.nullcontext()
     if args.evaluate is not None:
         if any(a == "--admm" or a.startswith("--admm=") for a in args.evaluate):
             raise SystemExit("--evaluate: the GPU's --admm settings are set here; give no --admm")
         from croa_jax import cli
 
-        raise SystemExit(cli.main(["evaluate", *args.evaluate, "--admm", GPU_ADMM + ",batching=vmap"]))
+        with rounding:
+            raise SystemExit(cli.main(["evaluate", *args.evaluate, "--admm", GPU_ADMM + ",batching=vmap"]))
     sys.argv = ["bench_planner.py", "--batches", str(args.batch), "--methods=", "--throughput-methods", "croa",
                 "--warm-steps", "0", "--qp-batching", "vmap", "--admm", GPU_ADMM]
     out = io.StringIO()
-    with contextlib.redirect_stdout(out):
+    with contextlib.redirect_stdout(out), rounding:
         runpy.run_path(os.path.join(_ROOT, "benchmarks", "bench_planner.py"), run_name="__main__")
     for line in out.getvalue().splitlines():
         try:
@@ -107,8 +144,10 @@ def main(argv=None) -> None:
             continue
         # a variant entry (not the CPU's default settings): left out of the latency-vs-batch curve
         entry["name"] = entry["name"].replace("planner_throughput/", "planner_throughput_variant/", 1) + \
-            f" [GPU settings on the CPU, refactorisation products: {args.mode}]"
+            f" [GPU settings on the CPU, refactorisation products: {args.mode}" + \
+            (", other default-precision products: tf32]" if args.tf32_default else "]")
         entry["tf32_emulation"] = args.mode
+        entry["tf32_default_products"] = args.tf32_default
         print(json.dumps(entry), flush=True)
 
 

@@ -501,3 +501,38 @@ def test_ell_builds_match_brute_force():
     assert short[1] == False and short.sum() >= 8  # noqa: E712
     assert peb.same_sets(tuple(a[short] for a in out["topk"]), (ref_vals[short], ref_cols[short]))
     assert not peb.same_sets(tuple(a[~short] for a in out["topk"]), (ref_vals[~short], ref_cols[~short]))
+
+
+def _tf32_by_hand(a):
+    """Round float32 values to TF32 (10 mantissa bits, to nearest even), by integer arithmetic on the bits."""
+    bits = np.asarray(a, np.float32).view(np.uint32).astype(np.uint64)
+    lsb = (bits >> 13) & 1
+    return (((bits + 0xFFF + lsb) >> 13) << 13).astype(np.uint32).view(np.float32)
+
+
+def test_tf32_emulation_rounds_only_default_precision_products():
+    """``emulate_tf32_refactor.tf32_default_products``: inside it, a jitted float32 product at the default
+    precision equals the float64 product of the operands rounded to TF32 by hand; one at HIGHEST, and
+    every product compiled after it, equals the unrounded one (float32 accumulation tolerance)."""
+    import chex
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks import emulate_tf32_refactor as emu
+
+    rng = np.random.default_rng(7)
+    a, b = (rng.normal(size=s).astype(np.float32) for s in ((5, 7), (7, 3)))
+    exact = a.astype(np.float64) @ b.astype(np.float64)
+    rounded = _tf32_by_hand(a).astype(np.float64) @ _tf32_by_hand(b).astype(np.float64)
+    assert np.abs(rounded - exact).max() > 1e-4  # TF32 is visibly coarser than float32 here
+
+    def products(x, y):
+        return x @ y, jnp.matmul(x, y, precision=jax.lax.Precision.HIGHEST)
+
+    with emu.tf32_default_products():
+        default, highest = jax.jit(products)(a, b)
+    chex.assert_shape((default, highest), (5, 3))
+    np.testing.assert_allclose(default, rounded, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(highest, exact, rtol=0, atol=1e-5)
+    after, _ = jax.jit(lambda x, y: products(x, y))(a, b)  # compiled after the context: the CPU's own lowering
+    np.testing.assert_allclose(after, exact, rtol=0, atol=1e-5)
