@@ -1026,8 +1026,9 @@ def _spd_inverse(K, backend=None):
     RDA +1.3 pp; session 25, ``docs/performance_history.md``). The cause, since fixed: in a batched
     refactorisation that product ran at the default precision (TF32 on that card), outside
     ``solve_qp``'s precision scope (``benchmarks/emulate_tf32_refactor.py`` reproduces the iteration
-    counts on the CPU). Whether ``L⁻ᵀ L⁻¹`` at full precision keeps the closed loop is not measured
-    on a GPU yet."""
+    counts on the CPU). At full precision it is 1.03× faster on an H200 (87.3k against 84.6k
+    scenario-steps/s, 211.9 against 210.8 mean iterations; session 26); whether it keeps the closed
+    loop is not measured on a GPU yet."""
     if (jax.default_backend() if backend is None else backend) == "cpu":
         return _sweep_inverse(K)
     return _cho_solve(jnp.linalg.cholesky(K), jnp.eye(K.shape[0], dtype=K.dtype))

@@ -288,7 +288,11 @@ class PlannerConfig:
             (``L⁻ᵀL⁻¹``, 82.6k) moved it (CROA −2.3 pp, RDA +1.3 pp) and was
             taken back (``docs/performance_history.md``, session 25). Those
             GPU figures predate session 25's fix of the batched
-            refactorisation's precision (TF32 before it; not measured since).
+            refactorisation's precision (TF32 before it). After it (session
+            26, H200): 84.6k, the cold step's QPs at 210.8 mean iterations
+            (219.6 before), the same closed loop over 1,000 detector runs
+            (paired against the pre-fix code on an H100: CROA −0.1 pp
+            [−1.0, +0.7], RDA +0.4 pp [−0.0, +0.8]).
             ``accelerator_overrides=()`` gives session 12's settings there.
             To solve a planner's QP outside a step (e.g. one from
             :func:`planning_problem`), pass ``qp_settings(...)``, not
