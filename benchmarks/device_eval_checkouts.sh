@@ -17,7 +17,8 @@
 #              call, after which no timing starts (default 560)
 # Output ($OUT): log.txt (with each run's Table 1 rows and each timing's rate and mean QP iterations) and
 # all.tar.gz holding, for run i of checkout NAME, <i>_<NAME>.results.json, .per_run.csv (for
-# benchmarks/paired_runs.py) and .stdout, and step_<NAME>.jsonl / .err for the timings.
+# benchmarks/paired_runs.py) and .stdout, and step_<NAME>.jsonl / .err for the timings (each run's files
+# go into all.tar as it ends: a call stopped at its time limit brings that back instead).
 set -u
 source benchmarks/device_setup.sh
 i=0
@@ -42,11 +43,12 @@ for entry in ${CHECKOUTS:-ctl .}; do
       --out "/tmp/ev_$name" --no-plots --no-progress ${EXTRA:-} > "$OUT/$name.stdout" 2>&1 )
   rc=$?
   echo "evaluate $name ($dir) rc=$rc $(( $(date +%s) - t0 ))s" >> "$L"
-  if [ "$rc" -ne 0 ]; then tail -n 5 "$OUT/$name.stdout" >> "$L"; continue; fi
+  if [ "$rc" -ne 0 ]; then tail -n 5 "$OUT/$name.stdout" >> "$L"; stash "$name.stdout"; continue; fi
   grep -E "^(CROA|RDA|PF|OMPC) " "$OUT/$name.stdout" >> "$L"
   cp "/tmp/ev_$name/results.json" "$OUT/$name.results.json"
   python3 benchmarks/per_run_summary.py "/tmp/ev_$name/frames.csv" "$OUT/$name.per_run.csv" >> "$L" 2>&1
   rm -rf "/tmp/ev_$name"
+  stash "$name.stdout" "$name.results.json" "$name.per_run.csv"
 done
 if [ "${STEP_BATCH:-0}" -gt 0 ]; then
   for entry in $(printf '%s\n' ${CHECKOUTS:-ctl .} | awk '!seen[$0]++'); do
@@ -65,6 +67,7 @@ for line in open(sys.argv[1]):
     e = json.loads(line)
     print(' ', sys.argv[2], e['name'], round(e['value']), e.get('unit'), 'qp_iterations_mean', e.get('qp_iterations_mean'))
 " "$OUT/step_$name.jsonl" "$name" >> "$L" 2>&1
+    stash "step_$name.jsonl" "step_$name.err"
   done
 fi
 bundle_out

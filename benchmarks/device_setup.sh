@@ -8,9 +8,14 @@ export PYTHONPATH=/tmp/site:$PWD
 L=$OUT/log.txt
 { date -u; nvidia-smi -L; python3 -c "import jax; print(jax.__version__, jax.devices())"; } >> "$L" 2>&1
 t0=$(date +%s)
-# A call brings back at most 8 files from $OUT: bundle_out packs all but log.txt into $OUT/all.tar.gz
-# (the scripts call it last; unpack with `tar xzf all.tar.gz` where the files came back).
+# A call brings back at most 8 files from $OUT: `stash FILE...` moves files of $OUT into $OUT/all.tar as
+# soon as they are written (so a call stopped at its time limit still brings them back, as all.tar), and
+# bundle_out, called last, adds all the others but log.txt and compresses it into $OUT/all.tar.gz
+# (unpack with `tar xzf all.tar.gz`, or `tar xf all.tar` where a call was stopped, where they came back).
+stash() {
+  ( cd "$OUT" && for f in "$@"; do [ -e "$f" ] && tar rf all.tar "$f" && rm -f "$f"; done; true )
+}
 bundle_out() {
-  ( cd "$OUT" && files=$(ls -A | grep -v -x -e log.txt -e all.tar.gz) && [ -n "$files" ] \
-    && tar czf all.tar.gz $files && rm -f $files )
+  ( cd "$OUT" && files=$(ls -A | grep -v -x -e log.txt -e all.tar.gz -e all.tar); [ -z "$files" ] || stash $files
+    [ ! -f all.tar ] || gzip -f all.tar )
 }
