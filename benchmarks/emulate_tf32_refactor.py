@@ -14,6 +14,7 @@ Usage::
 
     python benchmarks/emulate_tf32_refactor.py --mode schur [--batch 256]
     python benchmarks/emulate_tf32_refactor.py --mode schur --evaluate --perception oracle --runs 200 ...
+    python benchmarks/emulate_tf32_refactor.py --mode fp32 --tf32-default [--evaluate ...]
 
 With ``--evaluate`` the rest of the command line goes to ``croa-jax evaluate`` instead, run with the
 same patch and the GPU's ADMM settings (``--admm``, vmapped batches): the closed loop as a GPU would
