@@ -536,3 +536,48 @@ def test_tf32_emulation_rounds_only_default_precision_products():
     np.testing.assert_allclose(highest, exact, rtol=0, atol=1e-5)
     after, _ = jax.jit(lambda x, y: products(x, y))(a, b)  # compiled after the context: the CPU's own lowering
     np.testing.assert_allclose(after, exact, rtol=0, atol=1e-5)
+
+
+def _bash_functions(script: str, sed_range: str, body: str, env=None) -> str:
+    """Run ``body`` in bash after defining the functions of ``benchmarks/<script>`` in ``sed_range`` (a
+    ``sed -n`` address range); returns stdout."""
+    import os
+    import shutil
+    import subprocess
+
+    if shutil.which("bash") is None:
+        pytest.skip("no bash")
+    src = f"source <(sed -n '{sed_range}p' {ROOT / 'benchmarks' / script})\n"
+    out = subprocess.run(["bash", "-c", src + body], capture_output=True, text=True, check=True,
+                         env={**os.environ, **(env or {})})
+    return out.stdout
+
+
+def test_device_checkout_entries_split_into_folder_environment_and_name():
+    """``device_eval_checkouts.sh``: an entry ``dir[+VAR=value...]`` gives the folder, the env(1)
+    assignments and the run's name (root for ".", the variables' JAX_ prefix dropped, lower-cased)."""
+    body = ('for e in . ctl ".+JAX_DEFAULT_MATMUL_PRECISION=highest" "old/ctl+A=1+B=x"; do split_entry "$e"; '
+            'echo "$dir|$envs|$base"; done')
+    lines = _bash_functions("device_eval_checkouts.sh", "/^split_entry()/,/^}/", body).splitlines()
+    assert lines == [".||root", "ctl||ctl",
+                     ".|JAX_DEFAULT_MATMUL_PRECISION=highest|root_default_matmul_precision-highest",
+                     "old/ctl|A=1 B=x|ctl_a-1_b-x"]
+
+
+def test_device_stash_and_bundle_keep_every_file(tmp_path):
+    """``device_setup.sh``: ``stash`` moves files into ``all.tar`` at once (missing ones skipped),
+    ``bundle_out`` adds the rest but ``log.txt`` and compresses it; nothing is lost on the way."""
+    import tarfile
+
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("a.json", "b.csv", "log.txt"):
+        (out / name).write_text(name)
+    # c.err is only written if stash left exactly all.tar, b.csv and log.txt
+    body = ('stash a.json missing.txt && [ "$(ls "$OUT" | tr "\\n" " ")" = "all.tar b.csv log.txt " ] '
+            '&& echo c > "$OUT/c.err"; bundle_out')
+    _bash_functions("device_setup.sh", "/^stash()/,$", body, env={"OUT": str(out)})
+    assert sorted(p.name for p in out.iterdir()) == ["all.tar.gz", "log.txt"]
+    with tarfile.open(out / "all.tar.gz") as tar:
+        assert sorted(tar.getnames()) == ["a.json", "b.csv", "c.err"]
+        assert tar.extractfile("a.json").read() == b"a.json"
