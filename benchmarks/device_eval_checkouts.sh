@@ -22,8 +22,8 @@
 set -u
 source benchmarks/device_setup.sh
 i=0
-# "dir+A=1+B=2" -> folder, the env(1) assignments and a name suffix ("_A=1_B=2" without the variable names'
-# JAX_ prefix, lower-cased: ".+JAX_DEFAULT_MATMUL_PRECISION=highest" is root_default_matmul_precision-highest)
+# "dir+A=1+B=2" -> folder, the env(1) assignments and a name suffix ("_a-1_b-2": the variable names without
+# their JAX_ prefix, lower-cased, "=" as "-": ".+JAX_DEFAULT_MATMUL_PRECISION=highest" is root_default_matmul_precision-highest)
 split_entry() {
   dir=${1%%+*}
   envs=$( [ "$dir" = "$1" ] || echo "${1#*+}" | tr '+' ' ' )
