@@ -14,7 +14,7 @@ Usage::
 
     python benchmarks/emulate_tf32_refactor.py --mode schur [--batch 256]
     python benchmarks/emulate_tf32_refactor.py --mode schur --evaluate --perception oracle --runs 200 ...
-    python benchmarks/emulate_tf32_refactor.py --mode fp32 --tf32-default [--evaluate ...]
+    python benchmarks/emulate_tf32_refactor.py --mode potri --tf32-default [--evaluate ...]
 
 With ``--evaluate`` the rest of the command line goes to ``croa-jax evaluate`` instead, run with the
 same patch and the GPU's ADMM settings (``--admm``, vmapped batches): the closed loop as a GPU would
@@ -27,9 +27,10 @@ operands, through a CPU lowering of ``dot_general`` registered here; the solver'
 them if XLA gave all of them to TF32 tensor cores (an upper bound: whether it does for such small
 products is what ``JAX_DEFAULT_MATMUL_PRECISION=highest`` on the card measures).
 
-Modes: ``fp32`` (the code as it is: every product at full float32), ``schur`` (the Schur complement
-in TF32: the GPU before session 25's fix), ``schur+potri`` (that and the inverse as ``L⁻ᵀ L⁻¹`` in
-TF32: session 24's GPU), ``potri`` (the inverse as ``L⁻ᵀ L⁻¹`` at full float32). Prints
+Modes: ``potri`` (the code as it is since session 27: the inverse as ``L⁻ᵀ L⁻¹``, every product at
+full float32), ``fp32`` (the inverse by two triangular solves at full float32: sessions 25–26's code),
+``schur`` (that with the Schur complement in TF32: the GPU before session 25's fix), ``schur+potri``
+(the Schur complement and ``L⁻ᵀ L⁻¹`` in TF32: session 24's GPU). Prints
 ``bench_planner.py``'s JSON entry as a ``planner_throughput_variant/`` entry tagged with the mode.
 """
 from __future__ import annotations
@@ -82,7 +83,7 @@ def patch(mode: str) -> None:
                                                       lower=True)
             return rnd(L_inv.T) @ rnd(L_inv)
     else:
-        def inverse(K, backend=None):  # the accelerators' formula, here on the CPU too
+        def inverse(K, backend=None):  # two triangular solves (the accelerators' formula before session 27)
             return admm_qp._cho_solve(jnp.linalg.cholesky(K), jnp.eye(K.shape[0], dtype=K.dtype))
     ns["_spd_inverse"] = inverse
 

@@ -273,7 +273,7 @@ class ADMMSettings:
         polish_refine_iter: iterative-refinement steps of those solves.
         differentiation: ``"implicit"`` or ``"unroll"`` (see module doc).
         linear_solver: ``"inverse"``: form ``K⁻¹`` once per factorisation
-            (sweep operator on CPU, Cholesky + triangular solves on GPU) so an
+            (sweep operator on CPU, Cholesky, ``L⁻¹`` and ``L⁻ᵀL⁻¹`` on GPU) so an
             iteration is matrix-vector products plus one step of iterative
             refinement (which keeps the solve accurate in float32); measured
             faster than ``"cholesky"`` for one QP and under ``lax.map`` on
@@ -1015,23 +1015,21 @@ def _cholesky(K):
 
 
 def _spd_inverse(K, backend=None):
-    """K⁻¹ of an SPD (n, n) matrix: the sweep operator on XLA:CPU, elsewhere Cholesky ``K = L Lᵀ`` and
-    two triangular solves against the identity (batched cuSOLVER / cuBLAS kernels on a GPU, where n
-    sequential sweep kernels would be slower). ``backend``: ``None`` resolves ``jax.default_backend()``
-    at trace time.
+    """K⁻¹ of an SPD (n, n) matrix: the sweep operator on XLA:CPU, elsewhere Cholesky ``K = L Lᵀ``, one
+    triangular solve ``L⁻¹`` against the identity and the product ``L⁻ᵀ L⁻¹`` (LAPACK's ``potri`` order;
+    batched cuSOLVER / cuBLAS kernels on a GPU, where n sequential sweep kernels would be slower).
+    ``backend``: ``None`` resolves ``jax.default_backend()`` at trace time.
 
-    Not ``L⁻ᵀ L⁻¹`` (one solve and a product, LAPACK's ``potri`` order) for now, although it made a
-    CROA step on an H100 1.04× faster: there the cold CROA step's QPs ran 246.6 iterations on average
-    instead of 219.6 (the cap is 250), and the 1,000-run closed loop moved (CROA occlusion −2.3 pp,
-    RDA +1.3 pp; session 25, ``docs/performance_history.md``). The cause, since fixed: in a batched
-    refactorisation that product ran at the default precision (TF32 on that card), outside
-    ``solve_qp``'s precision scope (``benchmarks/emulate_tf32_refactor.py`` reproduces the iteration
-    counts on the CPU). At full precision it is 1.03× faster on an H200 (87.3k against 84.6k
-    scenario-steps/s, 211.9 against 210.8 mean iterations; session 26); whether it keeps the closed
-    loop is not measured on a GPU yet."""
+    The product must run at full float32 (the caller's ``default_matmul_precision("highest")`` scope): in
+    TF32 (session 24) the cold CROA step's QPs ran 246.6 iterations on average instead of 219.6 and the
+    closed loop moved (CROA occlusion −2.3 pp). At full precision, on an H200 (session 27, same call):
+    91.3k against 85.7k scenario-steps/s for two triangular solves (1.07×), 93.2k against 87.7k real CROA
+    QPs/s, 211.9 against 210.8 mean iterations, and the 1,000-run closed loop unchanged over two seeds
+    (CROA −0.0 pp [−0.6, +0.5], RDA −0.0 pp [−0.3, +0.2]; ``docs/performance_history.md``)."""
     if (jax.default_backend() if backend is None else backend) == "cpu":
         return _sweep_inverse(K)
-    return _cho_solve(jnp.linalg.cholesky(K), jnp.eye(K.shape[0], dtype=K.dtype))
+    L_inv = jax.scipy.linalg.solve_triangular(jnp.linalg.cholesky(K), jnp.eye(K.shape[0], dtype=K.dtype), lower=True)
+    return L_inv.T @ L_inv
 
 
 def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse", tail=0, tail_nnz=0, keep_K=True):

@@ -292,7 +292,11 @@ class PlannerConfig:
             26, H200): 84.6k, the cold step's QPs at 210.8 mean iterations
             (219.6 before), the same closed loop over 1,000 detector runs
             (paired against the pre-fix code on an H100: CROA −0.1 pp
-            [−1.0, +0.7], RDA +0.4 pp [−0.0, +0.8]).
+            [−1.0, +0.7], RDA +0.4 pp [−0.0, +0.8]). With the inverse as
+            ``L⁻ᵀL⁻¹`` at full precision (session 27, H200, same call):
+            91.3k against 85.7k, the same closed loop over 2 × 1,000
+            detector runs (CROA −0.0 pp [−0.6, +0.5], RDA −0.0 pp
+            [−0.3, +0.2]).
             ``accelerator_overrides=()`` gives session 12's settings there.
             To solve a planner's QP outside a step (e.g. one from
             :func:`planning_problem`), pass ``qp_settings(...)``, not

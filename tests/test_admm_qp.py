@@ -497,7 +497,7 @@ def test_sparse_columns_match_dense_and_reference(x64):
 
 def test_spd_inverse_both_backends_match_numpy(x64):
     """The explicit SPD inverse of both code paths (the sweep operator of XLA:CPU and the Cholesky path
-    of the accelerators, two triangular solves, run here on the CPU) against NumPy's inverse, batched under jit."""
+    of the accelerators, one triangular solve and ``L⁻ᵀL⁻¹``, run here on the CPU) against NumPy's inverse, batched under jit."""
     rng = np.random.default_rng(53)
     G = rng.normal(size=(4, 7, 7))
     K = G @ np.swapaxes(G, 1, 2) + 0.5 * np.eye(7)
