@@ -170,7 +170,10 @@ class Goal:
 
     ``pattern`` is a regular expression on entry names; the best value of the
     matching entries (max for ``>=``, min for ``<=``) is compared with
-    ``threshold`` (in ``unit``; time entries are converted).
+    ``threshold`` (in ``unit``; time entries are converted). ``card``: the GPU
+    model the goal names (e.g. ``"H100"``): only entries whose machine names it
+    count where there are any; otherwise the kind's other entries do, and the
+    result says which card gave the figure.
     """
 
     key: str
@@ -182,6 +185,7 @@ class Goal:
     unit: str
     note: str = ""
     field: str = "value"  # or "ratio" (times better than the entry's reference)
+    card: str = ""
 
 
 ISSUE9_GOALS: tuple[Goal, ...] = (
@@ -193,21 +197,23 @@ ISSUE9_GOALS: tuple[Goal, ...] = (
     Goal("qp_cpu_vs_cvxpy", "ADMM QP: ≥ 20× the cvxpy + OSQP path (CPU)",
          "cpu", r"^admm_qp/planner_[^/]*/vs_cvxpy", ">=", 20.0, "x", field="ratio"),
     Goal("qp_gpu_rate", "ADMM QP: ≥ 1e5 planner QPs/s (H100)",
-         "gpu", r"^admm_qp/planner_[^/]*/batched_(warm|cold)|^profile/qp_(?!inverse)", ">=", 1e5, "QPs/s"),
+         "gpu", r"^admm_qp/planner_[^/]*/batched_(warm|cold)|^profile/qp_(?!inverse)", ">=", 1e5, "QPs/s",
+         card="H100"),
     Goal("planner_cpu_latency", "CROA planner: ≤ 10 ms per step, single scenario (CPU)",
          "cpu", r"^planner_step_ms/croa$", "<=", 10.0, "ms"),
     Goal("planner_gpu_rate", "CROA planner: ≥ 1e5 scenario-steps/s batched (H100)",
-         "gpu", r"^planner_throughput/croa/B=|^profile/planner_(?!inverse)", ">=", 1e5, "scenario-steps/s"),
+         "gpu", r"^planner_throughput/croa/B=|^profile/planner_(?!inverse)", ">=", 1e5, "scenario-steps/s",
+         card="H100"),
     Goal("planner_cpu_vs_cvxpy", "CROA planner: ≥ 20× faster than the cvxpy formulation (CPU)",
          "cpu", r"^planner_step_ms/croa$", ">=", 20.0, "x", field="ratio"),
     Goal("lidar_cpu_rate", "Lidar: ≥ 25 M rays/s per scene (CPU, default multilane scan, boxes backend)",
          "cpu", r"^lidar_multilane_rays_per_s/boxes$", ">=", 2.5e7, "rays/s"),
     Goal("lidar_gpu_rate", "Lidar: ≥ 1e10 rays/s summed over a batch of scenes (H100)",
-         "gpu", r"^lidar_rays_per_s/boxes/", ">=", 1e10, "rays/s"),
+         "gpu", r"^lidar_rays_per_s/boxes/", ">=", 1e10, "rays/s", card="H100"),
     Goal("eval_cpu_wall", "Evaluation: default README run (4 methods × 20 runs, detector) ≤ 5 min (CPU)",
          "cpu", r"^evaluate_wall_s \(4 methods x 20 runs, detector", "<=", 300.0, "s"),
     Goal("eval_gpu_wall", "Evaluation: 1,000 runs × 4 methods ≤ 2 min (H100)",
-         "gpu", r"^evaluate_wall_s \(4 methods x 1000 runs, detector", "<=", 120.0, "s"),
+         "gpu", r"^evaluate_wall_s \(4 methods x 1000 runs, detector", "<=", 120.0, "s", card="H100"),
     Goal("multi_gpu_scaling", "Evaluation/tuning sharded: ≥ 1.8× on 2 GPUs",
          "multi-gpu", r"^evaluate_.*scaling_2gpu", ">=", 1.8, "x"),
 )
@@ -216,8 +222,9 @@ ISSUE9_GOALS: tuple[Goal, ...] = (
 def check_goal(goal: Goal, entries: list) -> dict:
     """Check one issue-9 goal against ``entries``.
 
-    Returns ``{key, text, kind, status, value, unit, entry, machine, shortfall}`` with
-    ``status`` one of ``"met"``, ``"missed"``, ``"not measured"``.
+    Returns ``{key, text, kind, status, value, unit, entry, machine, shortfall, other_card}`` with
+    ``status`` one of ``"met"``, ``"missed"``, ``"not measured"``; ``other_card`` True where the goal
+    names a card (``goal.card``) and no entry of that card matched, so another card's figure judged it.
     """
     cands = []
     for e in entries:
@@ -243,6 +250,10 @@ def check_goal(goal: Goal, entries: list) -> dict:
             cands.append((v, e))
     out = {"key": goal.key, "text": goal.text, "kind": goal.kind, "unit": goal.unit,
            "threshold": goal.threshold, "op": goal.op}
+    on_card = [c for c in cands if goal.card and goal.card in str(c[1].get("machine", ""))]
+    other_card = bool(goal.card) and bool(cands) and not on_card
+    cands = on_card or cands
+    out["other_card"] = other_card
     if not cands:
         return {**out, "status": "not measured", "value": None, "entry": None, "machine": None, "shortfall": None}
     best = max(cands, key=lambda c: c[0]) if goal.op == ">=" else min(cands, key=lambda c: c[0])
@@ -267,6 +278,8 @@ def goals_table(entries: list, note_unmeasured: dict | None = None) -> str:
             status = "not measured" + (f": {note_unmeasured[g.key]}" if g.key in note_unmeasured else "")
         else:
             status = r["status"]
+        if r["other_card"]:
+            status += f" (no {g.card} figure: judged on another card)"
         val = "" if r["value"] is None else f"{common.fmt_value(r['value'])} {g.unit}"
         lines.append(f"| {g.text} | {status} | {val} | {r['entry'] or ''} | {r['machine'] or ''} |")
     return "\n".join(lines) + "\n"

@@ -175,6 +175,24 @@ def test_check_goal_best_value_machine_kind_and_status():
     assert "not measured: withheld" in table and table.count("\n") == len(runner.ISSUE9_GOALS) + 2
 
 
+def test_check_goal_judges_on_the_card_it_names():
+    """A goal naming a card (the H100 rates) is judged on that card's entries where any exist, even when
+    another card's figure is better; with none, on the other card's, and the table says so."""
+    g = next(g for g in runner.ISSUE9_GOALS if g.key == "planner_gpu_rate")
+    assert g.card == "H100"
+    h200 = "GPU: 1x NVIDIA H200 (+16 CPU cores, jax 0)"
+    faster = _e("planner_throughput/croa/B=4096", 1.2e5, "scenario-steps/s", h200)
+    slower = _e("planner_throughput/croa/B=4096", 8e4, "scenario-steps/s", MACHINE_GPU)
+    r = runner.check_goal(g, [faster, slower])
+    assert (r["status"], r["value"], r["machine"], r["other_card"]) == ("missed", 8e4, MACHINE_GPU, False)
+    r = runner.check_goal(g, [faster])
+    assert (r["status"], r["machine"], r["other_card"]) == ("met", h200, True)
+    row = next(line for line in runner.goals_table([faster]).splitlines() if line.startswith(f"| {g.text} "))
+    assert "met (no H100 figure: judged on another card)" in row
+    cpu_goal = next(g for g in runner.ISSUE9_GOALS if g.key == "planner_cpu_latency")
+    assert runner.check_goal(cpu_goal, [_e("planner_step_ms/croa", 4.0, "ms")])["other_card"] is False
+
+
 # ------------------------------------------------------------------ the runner on fake modules
 @pytest.fixture()
 def fake_bench(tmp_path, monkeypatch):
