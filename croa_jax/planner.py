@@ -232,76 +232,43 @@ class PlannerConfig:
             terminal-only view cost, see module docstring).
         outer_iterations: penalty-alternating iterations per MPC step
             (default 1: a real-time iteration, see module docstring).
-        admm: settings of the QP solver. ``batching="auto"``: under ``jax.vmap``
-            of a step the QPs are solved one after the other on XLA:CPU (each
-            with its own early exit; 64 scenario-steps 1.70 s → 0.37 s on the
-            2-core CPU) and as one batched loop on accelerators
+        admm: settings of the QP solver (each choice's measurements and
+            closed-loop checks: ``docs/performance_history.md``).
+            ``batching="auto"``: under ``jax.vmap`` of a step the QPs are
+            solved one after the other on XLA:CPU (each with its own early
+            exit; 64 scenario-steps 1.70 s → 0.37 s on the 2-core CPU) and as
+            one batched loop on accelerators
             (:attr:`croa_jax.admm_qp.ADMMSettings.batching`); the result of
             each scenario is the same either way. ``inverse_refinement=False``
-            (on every backend since session 20; off the CPU since session 13):
-            the iteration's solve is one product with the explicit inverse,
-            without the refinement step. The planners' ``K`` is well
-            conditioned (cond 300–530 at the adaptive ρ reached, 0.001–0.1),
-            so the float32 inverse leaves ‖I − K K⁻¹‖ ≈ 2e-5, ten times below
-            ``eps_rel``. On the 2-core CPU it made batched CROA steps at
-            B = 1,024 on two devices 755–812 → 819–1,047 scenario-steps/s
-            (four interleaved pairs; three more on a slower host, saved in
-            benchmarks/results_cpu_session20.json: 522–705 → 669–761), and
-            800 paired oracle runs (seeds 0–3,
-            CROA and RDA) gave occlusion differences of CROA +0.35 pp [−0.28,
-            +1.06] and RDA +0.07 pp [−0.24, +0.38], 0 collisions (sessions 13
-            and 16 had seen +0.8 and +2.1 pp on 100 runs each, together with
-            row-compressed products). ``accelerator_overrides``:
-            off the CPU, row-compressed products of A (``sparse_row_nnz =
-            mpc.MAX_ROW_NNZ``), with the unrefined solve
-            1.9× the batched steps on an H100 (12.7k → 24.3k
-            scenario-steps/s at B = 4,096), the same closed loop over 1,000
-            detector runs (occlusion 64.8 % vs 64.7 %, 121 stuck runs each);
-            and the iteration cap 250 instead of 400: 1.56× again (H200,
-            27.8k → 43.3k scenario-steps/s at B = 4,096), the same closed loop
-            over 1,000 detector runs (paired occlusion difference CROA −0.2 pp
-            [−1.1, +0.6], RDA −0.3 pp [−0.7, +0.05]; session 15); and the
-            elimination of the QP's diagonal tail (the slacks,
-            ``mpc.num_tail_variables``) from the iteration's solve
-            (``tail_elimination=True, tail_coupling_nnz=mpc.MAX_TAIL_COUPLING``):
-            1.22× again (H200, 42.8k → 52.3k scenario-steps/s at B = 4,096),
-            the same closed loop over 1,000 detector runs (paired occlusion
-            difference CROA +0.2 pp [−0.6, +1.1], RDA +0.3 pp [−0.05, +0.6];
-            session 17). On the 2-core CPU the elimination is slower (277 →
-            215 scenario-steps/s at B = 64), so the CPU keeps the full inverse.
-            And ``sparse_col_nnz=1``: ``Âᵀ y`` from column-compressed entries
-            (a gather, no scatter) with the fullest columns dense, both raised
-            to the QP's exact bound (:func:`qp_settings`): 1.35× again (H200,
-            42.6k → 57.5k scenario-steps/s at B = 4,096, same call), the same
-            closed loop over 1,000 detector runs (paired occlusion difference
-            CROA −0.1 pp [−0.8, +0.7], RDA +0.0 pp [−0.4, +0.4]; session 18;
-            no change on the CPU, so the CPU leaves it off). Every compressed
-            form then takes its indices from the QP's structural pattern
-            (:attr:`structural_pattern`): 1.50× again (H100, 49.4k → 74.1k
-            scenario-steps/s at B = 4,096, same call), the same closed loop
-            over 1,000 detector runs (paired occlusion difference CROA
-            +0.2 pp [−0.6, +0.9], RDA +0.2 pp [−0.2, +0.6]; session 23).
-            With the forms in runs of rows (session 24): 79.6k (H100,
-            session 25), the same closed loop for CROA over 1,000 detector
-            runs (paired against session 23's code: −0.3 pp [−1.1, +0.5];
-            RDA −0.5 pp [−0.9, −0.2]). Session 24's cheaper inverse
-            (``L⁻ᵀL⁻¹``, 82.6k) moved it (CROA −2.3 pp, RDA +1.3 pp) and was
-            taken back (``docs/performance_history.md``, session 25). Those
-            GPU figures predate session 25's fix of the batched
-            refactorisation's precision (TF32 before it). After it (session
-            26, H200): 84.6k, the cold step's QPs at 210.8 mean iterations
-            (219.6 before), the same closed loop over 1,000 detector runs
-            (paired against the pre-fix code on an H100: CROA −0.1 pp
-            [−1.0, +0.7], RDA +0.4 pp [−0.0, +0.8]). With the inverse as
-            ``L⁻ᵀL⁻¹`` at full precision (session 27, H200, same call):
-            91.3k against 85.7k, the same closed loop over 2 × 1,000
-            detector runs (CROA −0.0 pp [−0.6, +0.5], RDA −0.0 pp
-            [−0.3, +0.2]).
-            ``accelerator_overrides=()`` gives session 12's settings there.
-            To solve a planner's QP outside a step (e.g. one from
-            :func:`planning_problem`), pass ``qp_settings(...)``, not
-            ``config.admm``: off the CPU only the former holds the QP's
-            column bound (``sparse_col_nnz=1`` alone truncates a traced A).
+            (session 20): the iteration's solve is one product with the
+            explicit inverse; the planners' ``K`` is well conditioned (cond
+            300–530 at the adaptive ρ reached), so the float32 inverse leaves
+            ‖I − K K⁻¹‖ ≈ 2e-5, ten times below ``eps_rel``. The compressed
+            forms, exact for the MPC QP's structure and indexed by its
+            structural pattern (:attr:`structural_pattern`): row-compressed
+            products of A (``sparse_row_nnz = mpc.MAX_ROW_NNZ``), ``Âᵀ y``
+            from column-compressed entries with the fullest columns dense
+            (``sparse_col_nnz=1``, raised to the QP's exact bound by
+            :func:`qp_settings`) and the QP's diagonal tail (the slacks,
+            ``mpc.num_tail_variables``) eliminated from the iteration's solve
+            (``tail_elimination=True,
+            tail_coupling_nnz=mpc.MAX_TAIL_COUPLING``). Off the CPU since
+            sessions 13–23, each step checked over 1,000 detector runs on the
+            card (with the cap below and the GPU inverse ``L⁻ᵀL⁻¹``: batched
+            CROA steps at B = 4,096 on an H100 12.7k scenario-steps/s in
+            session 13, 84.0k in session 27; 91.3k on an H200); on the CPU
+            since session 27: B = 1,024 on two XLA:CPU devices 467–698 →
+            709–801 (cold) and 625–712 → 813–886 (warm) scenario-steps/s,
+            three interleaved pairs, and the closed loop over 1,600 paired
+            oracle runs (seeds 0–7, sessions 24 and 27) CROA −0.1 pp
+            [−0.6, +0.4], RDA +0.0 pp [−0.2, +0.3].
+            ``accelerator_overrides``: off the CPU, the iteration cap 250
+            instead of 400 (1.56× on an H200, the same closed loop over 1,000
+            detector runs; session 15); ``accelerator_overrides=()`` gives the
+            CPU's settings there. To solve a planner's QP outside a step
+            (e.g. one from :func:`planning_problem`), pass ``qp_settings(...)``,
+            not ``config.admm``: only the former holds the QP's column bound
+            and pattern (``sparse_col_nnz=1`` alone truncates a traced A).
         ref_speed: reference speed of the straight-line waypoints (m/s).
         initial_speed: speed of the ego at t = 0 (the first u_{-1}).
         standoff: the waypoints stop this far (m) from the target mean.
@@ -337,7 +304,7 @@ class PlannerConfig:
             the distance QPs with ``admm_qp``).
         vehicle: ego vehicle parameters.
         structural_pattern: where the resolved ADMM settings compress ``Â``,
-            ``Âᵀ`` or the tail coupling (off the CPU), give the solver the QP's
+            ``Âᵀ`` or the tail coupling (the default), give the solver the QP's
             structural pattern (:func:`croa_jax.mpc.structural_pattern`,
             ``ADMMSettings.sparsity_pattern``): the compressed forms at static
             indices shared by the batch, no build per solve (default). The
@@ -354,9 +321,9 @@ class PlannerConfig:
     outer_iterations: int = 1
     admm: admm_qp.ADMMSettings = admm_qp.ADMMSettings(
         eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5, batching="auto",
-        inverse_refinement=False,
-        accelerator_overrides=(("max_iter", 250), ("sparse_col_nnz", 1), ("sparse_row_nnz", mpc.MAX_ROW_NNZ),
-                               ("tail_coupling_nnz", mpc.MAX_TAIL_COUPLING), ("tail_elimination", True)),
+        inverse_refinement=False, sparse_row_nnz=mpc.MAX_ROW_NNZ, sparse_col_nnz=1,
+        tail_elimination=True, tail_coupling_nnz=mpc.MAX_TAIL_COUPLING,
+        accelerator_overrides=(("max_iter", 250),),
     )
     ref_speed: float = 4.5
     initial_speed: float = 4.5
@@ -907,8 +874,11 @@ def planning_problem(state: PlannerState, obs: Observation) -> tuple[mpc.QPData,
 
     Same samples, same expansion point (:func:`select_nominal` when
     ``config.candidates``), same :class:`~croa_jax.admm_qp.QPInit` as the
-    step; the step solves it with ``settings=qp_settings(...)`` and
-    ``rho_row_scale=qp_row_scale(...)``.
+    step; the step solves it with ``settings=qp_settings(...)``,
+    ``rho_row_scale=qp_row_scale(...)`` and
+    ``num_tail=mpc.num_tail_variables(...)`` (the slacks the default settings
+    eliminate from the iteration's solve; without it the same QP is solved
+    with the full inverse, rounded differently).
     """
     if state.method not in mpc.METHODS_MPC:
         raise ValueError(f"planner {state.method!r} does not solve a QP")

@@ -248,8 +248,7 @@ def test_cli_planner_levers_reach_the_config():
     cfg = evaluation.config_from_args(parser.parse_args(["--qp-max-iter", "100", "--dead-end-penalty", "0"]))
     assert cfg.planner.admm.max_iter == 100 and cfg.planner.dead_end_penalty == 0.0
     # (a cap given on the command line holds on every backend: the accelerator cap 250 is dropped)
-    assert cfg.planner.admm == dataclasses.replace(PlannerConfig().admm, max_iter=100, accelerator_overrides=(
-        ("sparse_col_nnz", 1), ("sparse_row_nnz", 6), ("tail_coupling_nnz", 3), ("tail_elimination", True)))
+    assert cfg.planner.admm == dataclasses.replace(PlannerConfig().admm, max_iter=100, accelerator_overrides=())
     assert not cfg.planner.admm.inverse_refinement  # the planners' solve, on every backend
     assert cfg.to_dict()["planner"]["dead_end_penalty"] == 0.0  # recorded in results.json's config
     cfg = evaluation.config_from_args(parser.parse_args(["--planner-config", "heading_max=0.3, occlusion_steps=(4, 10)"]))
@@ -263,17 +262,15 @@ def test_cli_planner_levers_reach_the_config():
         with pytest.raises(ValueError, match=msg):
             evaluation.config_from_args(parser.parse_args(["--planner-config", bad]))
     # --admm: ADMMSettings overrides of the planners' QPs, recorded in results.json's config
-    cfg = evaluation.config_from_args(parser.parse_args(["--admm", "sparse_row_nnz=6,inverse_refinement=False"]))
-    # (set on every backend, so the planners' accelerator override of sparse_row_nnz is dropped)
-    want = dataclasses.replace(PlannerConfig().admm, sparse_row_nnz=6, inverse_refinement=False,
-                               accelerator_overrides=(("max_iter", 250), ("sparse_col_nnz", 1), ("tail_coupling_nnz", 3),
-                                                      ("tail_elimination", True)))
+    cfg = evaluation.config_from_args(parser.parse_args(["--admm", "sparse_row_nnz=0,tail_elimination=False"]))
+    # (dense products of A and the full inverse on every backend; the accelerator cap stays)
+    want = dataclasses.replace(PlannerConfig().admm, sparse_row_nnz=0, tail_elimination=False)
+    assert want.accelerator_overrides == (("max_iter", 250),)
     assert cfg.planner == dataclasses.replace(PlannerConfig(), admm=want)
-    assert cfg.to_dict()["planner"]["admm"]["sparse_row_nnz"] == 6
+    assert cfg.to_dict()["planner"]["admm"]["sparse_row_nnz"] == 0
     cfg = evaluation.config_from_args(parser.parse_args(["--admm", "inverse_refinement=True"]))
     assert cfg.planner.admm.inverse_refinement  # the refined solve back, on every backend
-    assert cfg.planner.admm.accelerator_overrides == (("max_iter", 250), ("sparse_col_nnz", 1), ("sparse_row_nnz", 6),
-                                                      ("tail_coupling_nnz", 3), ("tail_elimination", True))
+    assert cfg.planner.admm.accelerator_overrides == (("max_iter", 250),)
     cfg = evaluation.config_from_args(parser.parse_args(["--qp-max-iter", "300"]))  # every backend: replaces the 250
     assert cfg.planner.admm.max_iter == 300 and "max_iter" not in dict(cfg.planner.admm.accelerator_overrides)
     cfg = evaluation.config_from_args(parser.parse_args(["--admm", "accelerator_overrides=()"]))

@@ -15,6 +15,8 @@ from croa_jax.planner import PlannerConfig
 from croa_jax.types import Box
 
 CFG = PlannerConfig()
+# the planners' solve with dense products and the full inverse: the reference of the compressed forms
+DENSE = dataclasses.replace(CFG.admm, sparse_row_nnz=0, sparse_col_nnz=0, tail_elimination=False, tail_coupling_nnz=0)
 
 
 def test_registry_and_config_validation():
@@ -203,7 +205,9 @@ def test_occlusion_rho_scale_fewer_iterations_same_solution(croa_after_steps, cr
     chex.assert_shape((init.x, init.z, init.y), ((qp.q.shape[0],), qp.l.shape, qp.l.shape))
     np.testing.assert_array_equal(np.asarray(qp2.A), np.asarray(qp.A))
     info = jax.jit(planner.get_planner("croa").step)(state, obs)[2]
-    sol_step = jax.jit(lambda *a: admm_qp.solve_qp(*a[:5], settings=settings, init=a[5], rho_row_scale=scale))(*qp2, init)
+    tail = mpc.num_tail_variables("croa", CFG.horizon, CFG.num_samples, sc.num_obstacles, len(CFG.occlusion_steps))
+    sol_step = jax.jit(lambda *a: admm_qp.solve_qp(*a[:5], settings=settings, init=a[5], rho_row_scale=scale,
+                                                   num_tail=tail))(*qp2, init)
     assert int(sol_step.iterations) == int(info.qp_iterations)
     # ... and the same solution: the step's planned states are the rollout of this solve's controls
     U_step = kinematics.clip_controls(mpc.split_solution(sol_step.x, CFG.horizon)[1], CFG.vehicle)
@@ -271,14 +275,15 @@ def test_column_nnz_bound_every_mpc_qp(mpc_qps):
         settings = planner.qp_settings(name, CFG.horizon, CFG.num_samples, K,
                                        dataclasses.replace(CFG, admm=dataclasses.replace(CFG.admm, sparse_col_nnz=1)))
         assert (settings.dense_columns, settings.sparse_col_nnz) == (d, k)
-        assert planner.qp_settings(name, CFG.horizon, CFG.num_samples, K, CFG).sparse_col_nnz == 0  # (CPU)
-        with mock.patch.object(jax, "default_backend", return_value="gpu"):  # the shipped accelerator default
+        cpu = planner.qp_settings(name, CFG.horizon, CFG.num_samples, K, CFG)  # the shipped default, on this CPU
+        with mock.patch.object(jax, "default_backend", return_value="gpu"):  # and on an accelerator
             acc = planner.qp_settings(name, CFG.horizon, CFG.num_samples, K, CFG)
-        assert (acc.dense_columns, acc.sparse_col_nnz, acc.accelerator_overrides) == (d, k, ()), name
+        assert (cpu.dense_columns, cpu.sparse_col_nnz, cpu.max_iter) == (d, k, 400), name
+        assert (acc.dense_columns, acc.sparse_col_nnz, acc.max_iter, acc.accelerator_overrides) == (d, k, 250, ()), name
         if d:  # (the solves: the methods with dense columns; RDA's bound is the counts above)
             with jax.enable_x64(True):
                 qp64 = [np.asarray(a, np.float64) for a in qp]
-                full = admm_qp.solve_qp(*qp64, settings=CFG.admm)  # (compiled once with the tail test's)
+                full = admm_qp.solve_qp(*qp64, settings=DENSE)  # (compiled once with the tail test's)
                 sol = admm_qp.solve_qp(*qp64, settings=settings)  # the concrete check accepts the bound
             assert int(sol.status) == int(full.status), name
             np.testing.assert_allclose(np.asarray(sol.x), np.asarray(full.x), rtol=1e-7, atol=1e-7, err_msg=name)
@@ -301,7 +306,9 @@ def test_step_with_column_compression_uses_the_bound(croa_after_steps):
     qp, init = jax.jit(planner.planning_problem)(state, obs)
     scale = planner.qp_row_scale("croa", CFG.horizon, CFG.num_samples, sc.num_obstacles, cfg)
     # (jitted as in the step: an eager float32 solve rounds differently and can take other iterations)
-    sol = jax.jit(lambda *a: admm_qp.solve_qp(*a[:5], settings=settings, init=a[5], rho_row_scale=scale))(*qp, init)
+    tail = mpc.num_tail_variables("croa", CFG.horizon, CFG.num_samples, sc.num_obstacles, len(CFG.occlusion_steps))
+    sol = jax.jit(lambda *a: admm_qp.solve_qp(*a[:5], settings=settings, init=a[5], rho_row_scale=scale,
+                                              num_tail=tail))(*qp, init)
     chex.assert_shape(sol.x, qp.q.shape)
     assert int(sol.iterations) == int(info.qp_iterations)
     U = kinematics.clip_controls(mpc.split_solution(sol.x, CFG.horizon)[1], CFG.vehicle)
@@ -317,14 +324,14 @@ def test_max_tail_coupling_bounds_every_mpc_qp(mpc_qps):
     differ by ~0.3 % in objective with any rounding change, e.g. sparse_row_nnz)."""
     num_obstacles = scenarios.multilane_nominal().num_obstacles
     k = mpc.MAX_TAIL_COUPLING
-    on = dataclasses.replace(CFG.admm, tail_elimination=True, tail_coupling_nnz=k)
+    on = dataclasses.replace(DENSE, tail_elimination=True, tail_coupling_nnz=k)
     for name, qp in mpc_qps.items():
         t = mpc.num_tail_variables(name, CFG.horizon, CFG.num_samples, num_obstacles, len(CFG.occlusion_steps))
         assert t == qp.q.shape[0] - 5 * CFG.horizon
         if name != "rda":  # (RDA's tail, the collision slacks, is the first part of CROA's)
             with jax.enable_x64(True):
                 qp64 = [np.asarray(a, np.float64) for a in qp]
-                full = admm_qp.solve_qp(*qp64, settings=CFG.admm)
+                full = admm_qp.solve_qp(*qp64, settings=DENSE)
                 sol = admm_qp.solve_qp(*qp64, settings=on, num_tail=t)
             assert int(sol.status) == int(full.status), name
             assert int(sol.iterations) == int(full.iterations), name
@@ -508,7 +515,7 @@ def test_structural_pattern_covers_every_mpc_qp(mpc_qps):
         h = mask.shape[1] - t
         coupling = (mask[:, h:].T.astype(int) @ mask[:, :h]) > 0  # (t, h): the tail-head pattern of K
         assert coupling.sum(axis=1).max() <= mpc.MAX_TAIL_COUPLING, name
-        assert planner.qp_settings(name, CFG.horizon, CFG.num_samples, K, CFG).sparsity_pattern is None  # (CPU)
+        assert planner.qp_settings(name, CFG.horizon, CFG.num_samples, K, CFG).sparsity_pattern == pattern  # (CPU)
         with mock.patch.object(jax, "default_backend", return_value="gpu"):
             acc = planner.qp_settings(name, CFG.horizon, CFG.num_samples, K, CFG)
             off = planner.qp_settings(name, CFG.horizon, CFG.num_samples, K,
@@ -517,7 +524,7 @@ def test_structural_pattern_covers_every_mpc_qp(mpc_qps):
         if name == "croa":  # every form at the pattern's indices (rows, columns, tail coupling)
             with jax.enable_x64(True):
                 qp64 = [np.asarray(a, np.float64) for a in qp]
-                full = admm_qp.solve_qp(*qp64, settings=CFG.admm)  # (compiled once with the column test's)
+                full = admm_qp.solve_qp(*qp64, settings=DENSE)  # (compiled once with the column test's)
                 sol = admm_qp.solve_qp(*qp64, settings=dataclasses.replace(acc, max_iter=CFG.admm.max_iter),
                                        num_tail=t)  # the concrete checks accept the pattern
             assert int(sol.status) == int(full.status) and int(sol.iterations) == int(full.iterations)
