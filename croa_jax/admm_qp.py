@@ -389,7 +389,7 @@ class ADMMSettings:
             the slot counts (a row with more than ``sparse_row_nnz`` entries
             raises ``ValueError`` when the solve is traced); a concrete ``A``
             outside it raises ``ValueError``. No effect on dense products. The
-            planners set it off the CPU (``croa_jax.planner.qp_settings``).
+            planners set it on every backend (``croa_jax.planner.qp_settings``).
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the

@@ -1786,15 +1786,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "batched on a GPU and less accurate, figures in benchmarks/REPORT.md)")
     parser.add_argument("--admm", default=None, metavar="K=V[,K=V]",
                         help="ADMMSettings overrides of the planners' QPs on every backend, e.g. 'eps_rel=1e-4'. "
-                             "The planners solve without the refinement step (inverse_refinement=False) on every "
-                             "backend, and off the CPU default to sparse_row_nnz=6,max_iter=250,"
-                             "tail_elimination=True,tail_coupling_nnz=3,sparse_col_nnz=1 (the sparse rows and the "
-                             "unrefined solve 1.9x faster batched on an H100, the cap 1.56x more, the tail "
-                             "elimination 1.22x more and the column-compressed transpose 1.35x more on an H200), "
-                             "every compressed form at the QP's structural pattern (1.50x more on an H100; "
-                             "--planner-config structural_pattern=False builds them per solve); "
-                             "'accelerator_overrides=()' turns that off. See "
-                             "croa_jax.admm_qp.ADMMSettings")
+                             "The planners solve on every backend without the refinement step "
+                             "(inverse_refinement=False) and with the compressed forms sparse_row_nnz=6,"
+                             "sparse_col_nnz=1,tail_elimination=True,tail_coupling_nnz=3, each at the QP's "
+                             "structural pattern (--planner-config structural_pattern=False builds them per solve; "
+                             "'sparse_row_nnz=0,sparse_col_nnz=0,tail_elimination=False' gives the dense products); "
+                             "off the CPU the iteration cap is 250 (accelerator_overrides; "
+                             "'accelerator_overrides=()' keeps 400 there too). Figures: "
+                             "docs/performance_history.md. See croa_jax.admm_qp.ADMMSettings")
     parser.add_argument("--dead-end-penalty", type=float, default=None,
                         help="cost of a dead-end expansion point (default: the planner's, 10; 0 turns the "
                              "look-ahead off, as in the paper)")

@@ -771,8 +771,8 @@ def qp_settings(method: str, horizon: int, num_samples: int, num_obstacles: int,
                 config: PlannerConfig) -> admm_qp.ADMMSettings:
     """The ADMM settings the method's QPs are solved with, for the default backend.
 
-    ``config.admm`` with its ``accelerator_overrides`` resolved; where those ask
-    for column-compressed ``Âᵀ`` (``sparse_col_nnz > 0``), ``sparse_col_nnz``
+    ``config.admm`` with its ``accelerator_overrides`` resolved; where it asks
+    for column-compressed ``Âᵀ`` (``sparse_col_nnz > 0``, the default), ``sparse_col_nnz``
     and ``dense_columns`` are raised to the QP's structural bound
     (:func:`croa_jax.mpc.column_nnz_bound`, which depends on the obstacle count),
     so any ``sparse_col_nnz > 0`` is exact for every scene.
