@@ -220,6 +220,98 @@ def _pattern_column_runs(pattern: SparsityPattern, k: int, d: int):
     return heavy, hr, hv, _runs_of(light, k, "column (outside the dense_columns)")
 
 
+_MAX_HEAVY_COLUMNS = 16  # most columns the Ruiz passes read apart from the others (the fullest ones)
+
+
+@functools.lru_cache(maxsize=64)
+def _pattern_equilibration_forms(pattern: SparsityPattern):
+    """The forms of ``|A|`` the Ruiz passes of :func:`_scale` read for A's ``pattern``: ``(rows, cols,
+    heavy)``, each an ``(idx, valid)`` pair of :func:`_ell_of`: every row's entries (m, k_r); every
+    column's entries (n, k_c) but for the ``heavy`` columns (d,), whose rows there are empty and which get
+    their own (d, k_h) form. d (at most ``_MAX_HEAVY_COLUMNS``) is the count of the fullest columns that
+    minimises the padded slots ``n k_c + d k_h``. Maxima over these forms equal those over the dense
+    ``|A|`` exactly (its other entries are zeros, and scaled entries are non-negative), so the scalings
+    do not change."""
+    mask = pattern.mask()
+    n = mask.shape[1]
+    counts = mask.sum(axis=0)
+    order = np.argsort(-counts, kind="stable")
+    desc = np.append(counts[order], 0)
+    d = min(range(min(n, _MAX_HEAVY_COLUMNS) + 1), key=lambda j: n * max(int(desc[j]), 1) + j * max(int(desc[0]), 1))
+    heavy = order[:d].astype(np.int32)
+    light = mask.T.copy()
+    light[heavy] = False
+    rows = _ell_of(mask, max(1, int(mask.sum(axis=1).max(initial=0))), "row")
+    cols = _ell_of(light, max(1, int(light.sum(axis=1).max(initial=0))), "column")
+    heavy_form = _ell_of(mask[:, heavy].T, max(1, int(counts[heavy].max(initial=0))), "column")
+    return rows, cols, (heavy, heavy_form)
+
+
+_MAX_GRAM_GROUPS = 6  # most groups (by term count) the static gathers of M = ÂᵀWÂ are split into
+
+
+@functools.lru_cache(maxsize=64)
+def _pattern_gram(pattern: SparsityPattern):
+    """Static gather form of ``M = ÂᵀWÂ`` for A's ``pattern``: ``(groups, where)``. Entry (a, b) of M is
+    ``Σ_i w_i Â_ia Â_ib`` over the rows i whose pattern holds both a and b. ``groups``: a tuple of
+    ``(rows, a, b, valid)`` int32/bool arrays (g, c), one row per upper-triangle position of M's pattern
+    (its rows i in order, padded, ``valid`` False), the positions sorted by their row count and split into
+    at most ``_MAX_GRAM_GROUPS`` groups (first merging the pair that adds the fewest padded slots);
+    ``where`` (n, n): each entry's index in the groups' concatenated sums, (a, b) and (b, a) the same,
+    the pattern's structural zeros one past the last (a zero appended). ``None`` where the pattern is
+    too full for it to pay: more than ``m n² / 8`` row terms (the dense product then)."""
+    mask = pattern.mask()
+    m, n = mask.shape
+    counts = mask.sum(axis=1).astype(np.int64)
+    if int(np.sum(counts * (counts + 1) // 2)) > m * n * n // 8:
+        return None
+    rows_of = {}
+    for i, row in enumerate(mask):
+        cols = np.flatnonzero(row)
+        for j, a in enumerate(cols):
+            for b in cols[j:]:
+                rows_of.setdefault((int(a), int(b)), []).append(i)
+    pos = sorted(rows_of, key=lambda ab: (len(rows_of[ab]), ab))
+    runs = []  # [start, stop, count], positions pos[start:stop] of at most `count` rows
+    for j, ab in enumerate(pos):
+        c = len(rows_of[ab])
+        if runs and runs[-1][2] == c:
+            runs[-1][1] = j + 1
+        else:
+            runs.append([j, j + 1, c])
+    while len(runs) > _MAX_GRAM_GROUPS:
+        cost = [((b[2] - a[2]) * (a[1] - a[0]), j) for j, (a, b) in enumerate(zip(runs, runs[1:]))]
+        j = min(cost)[1]
+        runs[j:j + 2] = [[runs[j][0], runs[j + 1][1], runs[j + 1][2]]]
+    groups = []
+    for start, stop, c in runs:
+        rows = np.zeros((stop - start, c), np.int32)
+        valid = np.zeros((stop - start, c), bool)
+        for r, ab in enumerate(pos[start:stop]):
+            rows[r, : len(rows_of[ab])] = rows_of[ab]
+            valid[r, : len(rows_of[ab])] = True
+        ab = np.asarray(pos[start:stop], np.int32).reshape(-1, 2)
+        groups.append((rows, np.broadcast_to(ab[:, :1], rows.shape), np.broadcast_to(ab[:, 1:], rows.shape), valid))
+    where = np.full((n, n), len(pos), np.int32)
+    for j, (a, b) in enumerate(pos):
+        where[a, b] = where[b, a] = j
+    return tuple(groups), where
+
+
+def _gram(A, rho_w, pattern: SparsityPattern):
+    """``M = AᵀWA`` (n, n) for A (m, n) with its non-zeros in ``pattern`` and ρ weights ``rho_w`` (m,): the
+    sums over each entry's shared rows alone, by the static gathers of :func:`_pattern_gram` (on XLA:CPU
+    about a quarter of the dense product's time for the CROA QP, whose rows hold at most 6 entries; the
+    dense product where :func:`_pattern_gram` finds the pattern too full)."""
+    form = _pattern_gram(pattern)
+    if form is None:
+        return A.T @ (rho_w[:, None] * A)
+    groups, where = form
+    sums = [jnp.sum(jnp.where(valid, rho_w[rows] * (A[rows, a] * A[rows, b]), jnp.zeros((), A.dtype)), axis=1)
+            for rows, a, b, valid in groups]
+    return jnp.concatenate(sums + [jnp.zeros((1,), A.dtype)])[jnp.asarray(where)]
+
+
 @functools.lru_cache(maxsize=64)
 def _pattern_tail(pattern: SparsityPattern, tail: int, k: int):
     """Tail coupling form: ``(cols (t, k), valid (t, k))``, per tail variable the head variables it shares
@@ -388,18 +480,22 @@ class ADMMSettings:
             every non-zero of ``A`` lies in the pattern and the pattern fits
             the slot counts (a row with more than ``sparse_row_nnz`` entries
             raises ``ValueError`` when the solve is traced); a concrete ``A``
-            outside it raises ``ValueError``. No effect on dense products. The
-            planners set it on every backend (``croa_jax.planner.qp_settings``).
+            outside it raises ``ValueError``. It also sets up the scaling,
+            whatever the slot counts: the Ruiz passes read ``|A|`` at the
+            pattern's entries by row and by column (the same scalings, bit
+            for bit, on XLA:CPU) and ``M = ÂᵀWÂ`` of ``K = P̂ + σI + ρM`` is
+            summed over each entry's shared rows alone (other rounding than
+            the dense product). The planners set it on every backend
+            (``croa_jax.planner.qp_settings``).
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the
             solve is traced (:meth:`for_backend`, as ``batching="auto"``).
             ``()`` (default): the same settings everywhere. The planners'
-            pairs (row- and column-compressed ``Â``, the tail elimination,
-            the cap 250) and what each gained on a GPU at
-            the same closed-loop outcome are in
-            ``croa_jax.planner.PlannerConfig.admm`` and benchmarks/REPORT.md;
-            on the CPU none of them helps.
+            only pair is the iteration cap 250 (instead of 400), which gained
+            1.56× on a GPU at the same closed-loop outcome
+            (``croa_jax.planner.PlannerConfig.admm``, benchmarks/REPORT.md);
+            their compressed forms are used on every backend since session 27.
     """
 
     eps_abs: float = 1e-5
@@ -798,14 +894,31 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None, tail=0) ->
     # scalings as rescaling the matrices in every pass, with a third of the
     # operations per pass (XLA:CPU time here is dominated by per-op overhead).
     absP, absA = jnp.abs(P), jnp.abs(A)
+    pat = settings.sparsity_pattern
+    if pat is not None and m > 0 and n > 0:  # |A|'s pattern entries by row and by column (static gathers)
+        (r_idx, r_ok), (c_idx, c_ok), (heavy, (h_idx, h_ok)) = _pattern_equilibration_forms(pat)
+        zero = jnp.zeros((), dtype)
+        A_rows = jnp.where(r_ok, jnp.take_along_axis(absA, jnp.asarray(r_idx), axis=1), zero)
+        A_cols = jnp.where(c_ok, jnp.take_along_axis(absA.T, jnp.asarray(c_idx), axis=1), zero)
+        A_heavy = jnp.where(h_ok, jnp.take_along_axis(absA.T[heavy], jnp.asarray(h_idx), axis=1), zero)
+
+    def abs_A_norms(D, E):
+        """Column and row max-norms of ``|E A D|``: (n,), (m,) (each entry as ``(E_i |A_ij|) D_j``)."""
+        if pat is None or m == 0 or n == 0:
+            SA = E[:, None] * absA * D[None, :]
+            return jnp.max(SA, axis=0, initial=0.0), jnp.max(SA, axis=1, initial=0.0)
+        col_z = jnp.max((E[:, None] * A_rows) * D[jnp.asarray(r_idx)], axis=1, initial=0.0)
+        col_a = jnp.max((E[jnp.asarray(c_idx)] * A_cols) * D[:, None], axis=1, initial=0.0)
+        if heavy.size:
+            col_a = col_a.at[heavy].set(jnp.max((E[jnp.asarray(h_idx)] * A_heavy) * D[heavy][:, None], axis=1))
+        return col_a, col_z
 
     def ruiz_pass(_, carry):
         D, E, c = carry
         # column norms of the scaled KKT matrix [[c D P D, D Aᵀ E], [E A D, 0]]
-        SA = E[:, None] * absA * D[None, :]
+        col_a, col_z = abs_A_norms(D, E)
         col_p = c * D * jnp.max(absP * D[:, None], axis=0, initial=0.0)
-        col_x = jnp.maximum(col_p, jnp.max(SA, axis=0, initial=0.0))
-        col_z = jnp.max(SA, axis=1, initial=0.0)
+        col_x = jnp.maximum(col_p, col_a)
         D = D * safe_inv_sqrt(col_x)
         E = E * safe_inv_sqrt(col_z)
         # cost scaling
@@ -837,10 +950,9 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None, tail=0) ->
     rho_w = jnp.where(free, settings.rho_min / settings.rho, jnp.where(eq, eq_scale, 1.0)).astype(dtype)
     if rho_row_scale is not None:
         rho_w = rho_w * jnp.where(free, 1.0, rho_row_scale).astype(dtype)
-    M = As.T @ (rho_w[:, None] * As)
+    M = As.T @ (rho_w[:, None] * As) if pat is None or m == 0 or n == 0 else _gram(As, rho_w, pat)
     AT = lax.optimization_barrier(As.T)
     ell_vals = ell_cols = None
-    pat = settings.sparsity_pattern
     k = int(settings.sparse_row_nnz)
     if k > 0 and m > 0 and n > 0:
         k = min(k, n)

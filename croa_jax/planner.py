@@ -261,7 +261,11 @@ class PlannerConfig:
             709–801 (cold) and 625–712 → 813–886 (warm) scenario-steps/s,
             three interleaved pairs, and the closed loop over 1,600 paired
             oracle runs (seeds 0–7, sessions 24 and 27) CROA −0.1 pp
-            [−0.6, +0.4], RDA +0.0 pp [−0.2, +0.3].
+            [−0.6, +0.4], RDA +0.0 pp [−0.2, +0.3]. The pattern also sets up
+            the scaling (session 28: the Ruiz passes and ``ÂᵀWÂ`` at its
+            entries; an H100 83.7k → 90.4k scenario-steps/s, a CPU QP
+            2.42 → 2.25 ms; closed loop unchanged over 2,000 detector runs on
+            an H200 and 800 oracle runs on the CPU).
             ``accelerator_overrides``: off the CPU, the iteration cap 250
             instead of 400 (1.56× on an H200, the same closed loop over 1,000
             detector runs; session 15); ``accelerator_overrides=()`` gives the

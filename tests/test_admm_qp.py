@@ -604,6 +604,69 @@ def test_pattern_runs_cover_every_row_and_multiply_exactly():
     np.testing.assert_allclose(np.asarray(ATy), A.T @ y, rtol=1e-5, atol=1e-5)
 
 
+def test_pattern_scaling_equals_dense_and_gram_matches_brute_force(x64):
+    """With a sparsity pattern the Ruiz passes read |A| by row and by column (the fullest columns apart)
+    and ``M = ÂᵀWÂ`` is summed over each entry's shared rows alone: the static forms hold exactly the
+    pattern's entries (against NumPy loops); the scalings D, E, c equal the dense passes' bit for bit
+    (float32 and float64, under jit); M matches the dense product (float32) and NumPy's (float64), and is
+    exactly symmetric."""
+    rng = np.random.default_rng(61)
+    m, n = 40, 11
+    mask = rng.random((m, n)) < 0.2
+    mask[:, [3, 7]] = rng.random((m, 2)) < 0.9  # two full columns (the heavy ones)
+    mask[5] = False  # an empty row
+    mask[:, 9] = False  # an empty column
+    pat = admm_qp.SparsityPattern.from_mask(mask)
+    (r_idx, r_ok), (c_idx, c_ok), (heavy, (h_idx, h_ok)) = admm_qp._pattern_equilibration_forms(pat)
+    chex.assert_shape((r_idx, r_ok), (m, int(mask.sum(axis=1).max())))
+    chex.assert_equal_shape((c_idx, c_ok))
+    assert sorted(heavy.tolist()) == [3, 7]
+    for i in range(m):
+        assert list(r_idx[i][r_ok[i]]) == list(np.flatnonzero(mask[i])), i
+    for j in range(n):
+        assert list(c_idx[j][c_ok[j]]) == ([] if j in heavy else list(np.flatnonzero(mask[:, j]))), j
+    for s, j in enumerate(heavy):
+        assert list(h_idx[s][h_ok[s]]) == list(np.flatnonzero(mask[:, j]))
+    groups, where = admm_qp._pattern_gram(pat)
+    chex.assert_shape(where, (n, n))
+    assert len(groups) <= admm_qp._MAX_GRAM_GROUPS
+    sums = {}
+    for rows, a, b, valid in groups:
+        for r in range(rows.shape[0]):
+            sums[(int(a[r, 0]), int(b[r, 0]))] = list(rows[r][valid[r]])
+    assert sums == {(a, b): list(np.flatnonzero(mask[:, a] & mask[:, b])) for a in range(n) for b in range(a, n)
+                    if (mask[:, a] & mask[:, b]).any()}
+    A = np.where(mask, rng.normal(size=(m, n)) * 10.0 ** rng.uniform(-2, 2, (m, n)), 0.0)
+    x0 = rng.normal(size=n)
+    P, q, l, u = np.diag(rng.uniform(0.1, 2.0, n)), rng.normal(size=n), A @ x0 - 1.0, A @ x0 + 1.0
+    l[:4] = u[:4] = A[:4] @ x0  # equality rows: other ρ weights
+    u[6] = np.inf
+    row_scale = rng.uniform(0.5, 2.0, m)
+    dense, patterned = ADMMSettings(), ADMMSettings(sparsity_pattern=pat)
+    for dtype in (np.float32, np.float64):
+        data = [jnp.asarray(a, dtype) for a in (P, q, A, l, u)]
+        out = [jax.jit(lambda *a, s=s: admm_qp._scale(*a, s, jnp.asarray(row_scale, dtype)))(*data)
+               for s in (dense, patterned)]
+        chex.assert_shape((out[1].D, out[1].E, out[1].M), [(n,), (m,), (n, n)])
+        for name in ("D", "E", "c"):
+            np.testing.assert_array_equal(np.asarray(getattr(out[1], name)), np.asarray(getattr(out[0], name)),
+                                          err_msg=f"{name} {dtype.__name__}")
+        M = np.asarray(out[1].M)
+        np.testing.assert_array_equal(M, M.T)
+        As, w = (np.asarray(out[1].A, np.float64), np.asarray(out[1].rho_w, np.float64))
+        rtol = 1e-5 if dtype == np.float32 else 1e-13
+        np.testing.assert_allclose(M, As.T @ (w[:, None] * As), rtol=rtol, atol=rtol * np.abs(M).max())
+        np.testing.assert_allclose(M, np.asarray(out[0].M), rtol=rtol, atol=rtol * np.abs(M).max())
+        assert np.all(M[~((mask.T.astype(int) @ mask) > 0)] == 0)
+    # a full pattern keeps the dense product (the gathers would not pay)
+    full = admm_qp.SparsityPattern.from_mask(np.ones((m, n), bool))
+    assert admm_qp._pattern_gram(full) is None
+    data = [jnp.asarray(a) for a in (P, q, A, l, u)]
+    out = [jax.jit(lambda *a, s=s: admm_qp._scale(*a, s))(*data) for s in (dense, ADMMSettings(sparsity_pattern=full))]
+    for name in ("D", "E", "c", "M"):
+        np.testing.assert_array_equal(np.asarray(getattr(out[1], name)), np.asarray(getattr(out[0], name)), err_msg=name)
+
+
 def tail_qp(rng, h, t, m, k):
     """A random feasible QP whose last t variables form a diagonal tail (P's tail block diagonal and
     PSD, one tail variable per row at most) and couple to at most k head variables each."""
