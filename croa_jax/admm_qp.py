@@ -186,19 +186,26 @@ def _runs_of(mask: np.ndarray, k: int, what: str):
     counts = mask.sum(axis=1)
     if counts.size and counts.max() > k:
         raise ValueError(f"sparsity_pattern has a {what} with {int(counts.max())} entries, more than {k}")
-    runs = []  # [start, stop, slots]
+    runs = _merge_runs([max(int(c), 1) for c in counts], _MAX_RUNS)
+    return tuple((a, b, *_ell_of(mask[a:b], kr, what)) for a, b, kr in runs)
+
+
+def _merge_runs(counts, max_runs: int):
+    """``[[start, stop, slots], ...]``: consecutive items of one count as a run, adjacent runs merged
+    (to the larger count) while there are more than ``max_runs``, first the pair whose merge adds the
+    fewest padded slots."""
+    runs = []
     for i, c in enumerate(counts):
-        c = max(int(c), 1)
         if runs and runs[-1][2] == c:
             runs[-1][1] = i + 1
         else:
             runs.append([i, i + 1, c])
-    while len(runs) > _MAX_RUNS:
+    while len(runs) > max_runs:
         cost = [(max(a[2], b[2]) * (b[1] - a[0]) - a[2] * (a[1] - a[0]) - b[2] * (b[1] - b[0]), j)
                 for j, (a, b) in enumerate(zip(runs, runs[1:]))]
         j = min(cost)[1]
         runs[j:j + 2] = [[runs[j][0], runs[j + 1][1], max(runs[j][2], runs[j + 1][2])]]
-    return tuple((a, b, *_ell_of(mask[a:b], kr, what)) for a, b, kr in runs)
+    return runs
 
 
 @functools.lru_cache(maxsize=64)
@@ -272,19 +279,8 @@ def _pattern_gram(pattern: SparsityPattern):
             for b in cols[j:]:
                 rows_of.setdefault((int(a), int(b)), []).append(i)
     pos = sorted(rows_of, key=lambda ab: (len(rows_of[ab]), ab))
-    runs = []  # [start, stop, count], positions pos[start:stop] of at most `count` rows
-    for j, ab in enumerate(pos):
-        c = len(rows_of[ab])
-        if runs and runs[-1][2] == c:
-            runs[-1][1] = j + 1
-        else:
-            runs.append([j, j + 1, c])
-    while len(runs) > _MAX_GRAM_GROUPS:
-        cost = [((b[2] - a[2]) * (a[1] - a[0]), j) for j, (a, b) in enumerate(zip(runs, runs[1:]))]
-        j = min(cost)[1]
-        runs[j:j + 2] = [[runs[j][0], runs[j + 1][1], runs[j + 1][2]]]
-    groups = []
-    for start, stop, c in runs:
+    groups = []  # positions pos[start:stop] of at most c rows each
+    for start, stop, c in _merge_runs([len(rows_of[ab]) for ab in pos], _MAX_GRAM_GROUPS):
         rows = np.zeros((stop - start, c), np.int32)
         valid = np.zeros((stop - start, c), bool)
         for r, ab in enumerate(pos[start:stop]):
@@ -298,12 +294,12 @@ def _pattern_gram(pattern: SparsityPattern):
     return tuple(groups), where
 
 
-def _gram(A, rho_w, pattern: SparsityPattern):
-    """``M = AᵀWA`` (n, n) for A (m, n) with its non-zeros in ``pattern`` and ρ weights ``rho_w`` (m,): the
-    sums over each entry's shared rows alone, by the static gathers of :func:`_pattern_gram` (on XLA:CPU
-    about a quarter of the dense product's time for the CROA QP, whose rows hold at most 6 entries; the
-    dense product where :func:`_pattern_gram` finds the pattern too full)."""
-    form = _pattern_gram(pattern)
+def _gram(A, rho_w, pattern: Optional[SparsityPattern]):
+    """``M = AᵀWA`` (n, n) for A (m, n) and ρ weights ``rho_w`` (m,). With a ``pattern`` holding A's
+    non-zeros: the sums over each entry's shared rows alone, by the static gathers of :func:`_pattern_gram`
+    (on XLA:CPU about a quarter of the dense product's time for the CROA QP, whose rows hold at most 6
+    entries); the dense product without one, or where :func:`_pattern_gram` finds it too full."""
+    form = None if pattern is None else _pattern_gram(pattern)
     if form is None:
         return A.T @ (rho_w[:, None] * A)
     groups, where = form
@@ -895,8 +891,9 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None, tail=0) ->
     # operations per pass (XLA:CPU time here is dominated by per-op overhead).
     absP, absA = jnp.abs(P), jnp.abs(A)
     pat = settings.sparsity_pattern
-    if pat is not None and m > 0 and n > 0:  # |A|'s pattern entries by row and by column (static gathers)
-        (r_idx, r_ok), (c_idx, c_ok), (heavy, (h_idx, h_ok)) = _pattern_equilibration_forms(pat)
+    scale_pat = pat if m > 0 and n > 0 else None  # the pattern the Ruiz passes and M read
+    if scale_pat is not None:  # |A|'s pattern entries by row and by column (static gathers)
+        (r_idx, r_ok), (c_idx, c_ok), (heavy, (h_idx, h_ok)) = _pattern_equilibration_forms(scale_pat)
         zero = jnp.zeros((), dtype)
         A_rows = jnp.where(r_ok, jnp.take_along_axis(absA, jnp.asarray(r_idx), axis=1), zero)
         A_cols = jnp.where(c_ok, jnp.take_along_axis(absA.T, jnp.asarray(c_idx), axis=1), zero)
@@ -904,7 +901,7 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None, tail=0) ->
 
     def abs_A_norms(D, E):
         """Column and row max-norms of ``|E A D|``: (n,), (m,) (each entry as ``(E_i |A_ij|) D_j``)."""
-        if pat is None or m == 0 or n == 0:
+        if scale_pat is None:
             SA = E[:, None] * absA * D[None, :]
             return jnp.max(SA, axis=0, initial=0.0), jnp.max(SA, axis=1, initial=0.0)
         col_z = jnp.max((E[:, None] * A_rows) * D[jnp.asarray(r_idx)], axis=1, initial=0.0)
@@ -950,7 +947,7 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None, tail=0) ->
     rho_w = jnp.where(free, settings.rho_min / settings.rho, jnp.where(eq, eq_scale, 1.0)).astype(dtype)
     if rho_row_scale is not None:
         rho_w = rho_w * jnp.where(free, 1.0, rho_row_scale).astype(dtype)
-    M = As.T @ (rho_w[:, None] * As) if pat is None or m == 0 or n == 0 else _gram(As, rho_w, pat)
+    M = _gram(As, rho_w, scale_pat)
     AT = lax.optimization_barrier(As.T)
     ell_vals = ell_cols = None
     k = int(settings.sparse_row_nnz)
