@@ -346,6 +346,7 @@ def bench_croa_rate(B, variants, n_ref=64):
         u_ref = np.stack([clarabel_x(*p)[3 * H : 5 * H] for p in qps])
     except ImportError:
         u_ref = None
+    x_first = None  # the first variant's solutions: each later one reports its largest difference to them
     for v in (x.strip() for x in variants.split(";") if x.strip()):
         st = croa_settings(cfg, K, None if v == "planner" else override_admm_settings(cfg.admm, v))
         f = jax.jit(lambda ini, *a, st=st: solve_qp_batch(*a, settings=st, init=ini, rho_row_scale=ws, num_tail=tail))
@@ -359,6 +360,9 @@ def bench_croa_rate(B, variants, n_ref=64):
             err = (float(np.median(e)), float(np.percentile(e, 90)))
         # the goal is for QPs solved as the planner solves them: a variant with a lower iteration cap
         # stops most QPs early (solved_fraction), so its rate does not count towards it
+        x_b = np.asarray(sol.x, np.float64)
+        x_diff = None if x_first is None else float(np.abs(x_b - x_first).max())
+        x_first = x_b if x_first is None else x_first
         capped = st.for_backend().max_iter < cfg.admm.for_backend().max_iter
         emit(f"admm_qp/planner_croa/batched_warm_rate/B={B} [{v}]", B / t, "QPs/s", None, None,
              goal=None if capped else ">= 1e5 (H100)", met=None if capped else bool(B / t >= 1e5),
@@ -368,7 +372,7 @@ def bench_croa_rate(B, variants, n_ref=64):
              iterations_mean=float(np.mean(np.asarray(sol.iterations))),
              iterations_max=int(np.max(np.asarray(sol.iterations))),
              solved_fraction=float(np.mean(np.asarray(sol.status) == SOLVED)),
-             u_err_median=err and err[0], u_err_p90=err and err[1])
+             u_err_median=err and err[0], u_err_p90=err and err[1], x_max_diff_to_first_variant=x_diff)
 
 
 def bench_croa_qps(B, steps=6):

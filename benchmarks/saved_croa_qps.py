@@ -10,7 +10,7 @@ Usage::
 
     python benchmarks/saved_croa_qps.py make OUT.npz [--batch 512] [--steps 6]
     python benchmarks/saved_croa_qps.py solve QPS.npz [--checkout DIR] [--tag NAME] [--accelerator-settings]
-        [--save SOL.npz]
+        [--save SOL.npz] [--admm 'k=v,...']
 
 ``make`` runs ``--steps`` closed-loop CROA steps on ``--batch`` jittered multilane scenarios (as
 :func:`benchmarks.bench_admm_qp.croa_qps`), saves each step's QP (P, q, A, l, u), the warm start the
@@ -48,7 +48,7 @@ def make(path: str, batch: int, steps: int) -> None:
     print(json.dumps({"wrote": path, "batch": batch, "steps": steps, "n": int(qp.q.shape[-1]), "m": int(qp.l.shape[-1])}))
 
 
-def solve(path: str, checkout: str, tag: str, accelerator_settings: bool, save: str | None) -> None:
+def solve(path: str, checkout: str, tag: str, accelerator_settings: bool, save: str | None, admm: str = "") -> None:
     checkout = os.path.abspath(checkout)
     sys.path.insert(0, checkout)
     import jax
@@ -68,6 +68,10 @@ def solve(path: str, checkout: str, tag: str, accelerator_settings: bool, save: 
         a = cfg.admm
         cfg = dataclasses.replace(cfg, admm=dataclasses.replace(a, accelerator_overrides=(), batching="vmap",
                                                                  **dict(a.accelerator_overrides)))
+    if admm:
+        from croa_jax.evaluation import override_admm_settings
+
+        cfg = dataclasses.replace(cfg, admm=override_admm_settings(cfg.admm, admm))
     settings = planner.qp_settings("croa", cfg.horizon, cfg.num_samples, int(d["num_obstacles"]), cfg)
     H = cfg.horizon
     tail = mpc.num_tail_variables("croa", H, cfg.num_samples, 0, len(cfg.occlusion_steps))
@@ -102,13 +106,15 @@ def main(argv=None) -> None:
     sv.add_argument("--accelerator-settings", action="store_true",
                     help="the planner's GPU settings (accelerator_overrides applied) on any backend")
     sv.add_argument("--save", default=None, help="write x, iterations, status and |U − U*| per QP (.npz)")
+    sv.add_argument("--admm", default="", help="ADMMSettings overrides of the planner's, 'k=v,k2=v2' (as --admm of "
+                    "croa-jax evaluate)")
     args = ap.parse_args(argv)
     if args.cmd == "make":
         if args.batch < 1 or args.steps < 0:
             raise SystemExit("--batch must be >= 1 and --steps >= 0")
         make(args.out, args.batch, args.steps)
     else:
-        solve(args.qps, args.checkout, args.tag, args.accelerator_settings, args.save)
+        solve(args.qps, args.checkout, args.tag, args.accelerator_settings, args.save, args.admm)
 
 
 if __name__ == "__main__":

@@ -319,16 +319,22 @@ def _pattern_tail(pattern: SparsityPattern, tail: int, k: int):
 
 @functools.lru_cache(maxsize=64)
 def _pattern_fanin(pattern: SparsityPattern, tail: int, k: int):
-    """The tail form of :func:`_pattern_tail` transposed: ``(pos (h, f), valid (h, f))``, per head variable
-    the flat positions (i·k + s) of the slots that couple it to a tail variable, f the largest fan-in."""
+    """The tail form of :func:`_pattern_tail` transposed, as runs of consecutive head variables (each run
+    with its own slot count, :func:`_merge_runs`): ``((tails (r, f), pos (r, f), valid (r, f)), ...)``,
+    per head variable the tail variables it couples to and the flat positions (i·k + s) of those couplings
+    in the tail form, padded with 0 (``valid`` False)."""
     cols, valid = _pattern_tail(pattern, tail, k)
     h = pattern.shape[1] - tail
     owners = [np.flatnonzero((cols == j) & valid) for j in range(h)]  # flat slot positions of head j
-    f = max((len(o) for o in owners), default=0)
-    pos = np.zeros((h, max(f, 1)), np.int32)
-    for j, o in enumerate(owners):
-        pos[j, : len(o)] = o
-    return pos, np.arange(max(f, 1))[None, :] < np.array([len(o) for o in owners])[:, None]
+    runs = []
+    for a, b, f in _merge_runs([max(len(o), 1) for o in owners], _MAX_RUNS):
+        pos = np.zeros((b - a, f), np.int32)
+        ok = np.zeros((b - a, f), bool)
+        for r, o in enumerate(owners[a:b]):
+            pos[r, : len(o)] = o
+            ok[r, : len(o)] = True
+        runs.append((pos // max(k, 1), pos, ok))
+    return tuple(runs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -701,8 +707,7 @@ class _Scaled(NamedTuple):
     # with a sparsity_pattern and a compressed tail coupling: its static indices (constants shared by a batch)
     tail_cols: Optional[np.ndarray] = None  # (t, k) int32 head indices of each tail variable's couplings
     tail_valid: Optional[np.ndarray] = None  # (t, k) bool
-    tail_fanin: Optional[np.ndarray] = None  # (h, f) int32 flat (t·k) positions of the couplings of head j
-    tail_fanin_valid: Optional[np.ndarray] = None  # (h, f) bool
+    tail_fanin: Optional[tuple] = None  # runs over the head variables of their couplings (_pattern_fanin)
 
 
 class _TailFactor(NamedTuple):
@@ -713,6 +718,9 @@ class _TailFactor(NamedTuple):
     cols: Optional[jax.Array]  # None (dense coupling), or (t, k) int32 head indices of those entries
     d: jax.Array  # (t,) diagonal of K_tt
     K: Optional[jax.Array]  # (n, n), or None where no refinement step reads it
+    # with a sparsity pattern's static indices: the couplings again by head variable, one (r, f) array per
+    # run of sc.tail_fanin (K_htᵀ t is then a gather of t, as Âᵀ y is of y)
+    fanin: Optional[tuple] = None
 
 
 class _State(NamedTuple):
@@ -976,8 +984,7 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None, tail=0) ->
     tail_forms = {}
     if pat is not None and tail > 0 and int(settings.tail_coupling_nnz) > 0:
         tc, tv = _pattern_tail(pat, tail, min(int(settings.tail_coupling_nnz), n - tail))
-        fi, fv = _pattern_fanin(pat, tail, tc.shape[1])
-        tail_forms = dict(tail_cols=tc, tail_valid=tv, tail_fanin=fi, tail_fanin_valid=fv)
+        tail_forms = dict(tail_cols=tc, tail_valid=tv, tail_fanin=_pattern_fanin(pat, tail, tc.shape[1]))
     return _Scaled(P=Ps, q=qs, A=As, l=ls, u=us, D=D, E=E, c=c, rho_w=rho_w, M=M, AT=AT, ell_vals=ell_vals,
                    ell_cols=ell_cols, col_vals=col_vals, col_rows=col_rows, heavy_cols=heavy_cols,
                    heavy_block=heavy_block, heavy_rows=heavy_rows, **tail_forms)
@@ -1157,7 +1164,9 @@ def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse", tail=0, tail_nnz=0
             k = min(int(tail_nnz), h)
             if sc.tail_cols is not None:  # the sparsity pattern's static indices
                 coupling, cols = _gather_pattern(K_th, sc.tail_cols, sc.tail_valid)
-                return _TailFactor(S_inv, coupling, cols, d, K if keep_K else None)
+                flat = coupling.reshape(-1)
+                fanin = tuple(jnp.where(ok, flat[pos], jnp.zeros((), flat.dtype)) for _, pos, ok in sc.tail_fanin)
+                return _TailFactor(S_inv, coupling, cols, d, K if keep_K else None, fanin)
             _, cols = lax.top_k(jnp.abs(K_th), k)
             return _TailFactor(S_inv, jnp.take_along_axis(K_th, cols, axis=1), cols.astype(jnp.int32), d,
                                K if keep_K else None)
@@ -1172,14 +1181,16 @@ def _keeps_K(settings: ADMMSettings) -> bool:
     return bool(settings.inverse_refinement) and settings.linear_solver in ("inverse", "auto")
 
 
-def _zero_factor(n, dtype, tail=0, tail_nnz=0, keep_K=True):
-    """A factor of the shapes :func:`_factor` returns, filled with zeros (the state before the first one)."""
+def _zero_factor(n, dtype, tail=0, tail_nnz=0, keep_K=True, fanin=None):
+    """A factor of the shapes :func:`_factor` returns, filled with zeros (the state before the first one;
+    ``fanin``: ``sc.tail_fanin``)."""
     if tail > 0:
         h = n - tail
         k = min(int(tail_nnz), h) if tail_nnz > 0 else h
         cols = jnp.zeros((tail, k), jnp.int32) if tail_nnz > 0 else None
         return _TailFactor(jnp.zeros((h, h), dtype), jnp.zeros((tail, k), dtype), cols, jnp.ones((tail,), dtype),
-                           jnp.zeros((n, n), dtype) if keep_K else None)
+                           jnp.zeros((n, n), dtype) if keep_K else None,
+                           None if fanin is None else tuple(jnp.zeros(pos.shape, dtype) for _, pos, _ in fanin))
     return jnp.zeros((2, n, n), dtype)
 
 
@@ -1195,9 +1206,8 @@ def _factor_solve(F, b, linear_solver, sc: Optional[_Scaled] = None):
     static = sc is not None and sc.tail_cols is not None
     if F.cols is None:
         r = b_h - F.coupling.T @ t
-    elif static:  # K_htᵀ t by head variable: a gather of the (t·k) products at the fan-in positions
-        prod = (F.coupling * t[:, None]).reshape(-1)
-        r = b_h - jnp.sum(jnp.where(sc.tail_fanin_valid, prod[jnp.asarray(sc.tail_fanin)], 0.0), axis=1)
+    elif static:  # K_htᵀ t by head variable: a gather of t beside the couplings held by head variable
+        r = b_h - _ell_mul(F.fanin, tuple(tails for tails, _, _ in sc.tail_fanin), t)
     else:
         r = b_h - jax.ops.segment_sum((F.coupling * t[:, None]).reshape(-1), F.cols.reshape(-1), num_segments=h)
     x_h = F.S_inv @ r
@@ -1387,14 +1397,14 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
     rho_vec = state.rho * sc.rho_w
     FK = L if isinstance(L, _TailFactor) else (L[0], L[1])  # (factor, K), split outside the iteration loop
 
-    def body(_, c):
-        x, z, y, _, _ = c
-        x1, z1, y1 = _admm_step(sc, FK, rho_vec, sigma, alpha, x, z, y, linear_solver=ls, refine=settings.inverse_refinement)
-        return x1, z1, y1, x, y
+    def step(x, z, y):
+        return _admm_step(sc, FK, rho_vec, sigma, alpha, x, z, y, linear_solver=ls, refine=settings.inverse_refinement)
 
-    x1, z1, y1, x, y = lax.fori_loop(
-        0, int(settings.check_every), body, (state.x, state.z, state.y, state.x, state.y)
-    )
+    # the loop carries the iterates alone and the segment's last iteration runs after it: carrying the
+    # previous iterate too (for the infeasibility test's differences) copied x and y in every iteration
+    # on a GPU (an H100 at B = 4,096 CROA steps: 90.5k -> 96.0k scenario-steps/s)
+    x, z, y = lax.fori_loop(0, int(settings.check_every) - 1, lambda _, c: step(*c), (state.x, state.z, state.y))
+    x1, z1, y1 = step(x, z, y)
     prim, dual, converged, ratio = _residuals(sc, settings, x1, z1, y1)
     prim_inf, dual_inf, dy = _infeasibility(sc, settings, l, u, x1 - x, y1 - y)
     it = state.it + int(settings.check_every)
@@ -1520,7 +1530,7 @@ def _init_state(sc: _Scaled, settings: ADMMSettings, init: Optional[QPInit], dty
     return _State(
         x=x0, z=z0, y=y0, rho=rho, it=jnp.zeros((), jnp.int32), status=jnp.asarray(RUNNING, jnp.int32),
         dy=jnp.zeros((m,), dtype), prim_res=jnp.asarray(jnp.inf, dtype), dual_res=jnp.asarray(jnp.inf, dtype),
-        F=_zero_factor(n, dtype, tail, int(settings.tail_coupling_nnz), _keeps_K(settings)),
+        F=_zero_factor(n, dtype, tail, int(settings.tail_coupling_nnz), _keeps_K(settings), sc.tail_fanin),
         F_rho=jnp.asarray(-1.0, dtype),
     )
 

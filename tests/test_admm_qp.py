@@ -313,6 +313,23 @@ def test_infeasibility_detection(dtype, x64):
     assert np.all(np.abs(Atdy).max(axis=1) <= 1e-3 * ndy)
 
 
+def test_segment_length_does_not_change_the_iterates(x64):
+    """A segment runs ``check_every`` ADMM iterations (all but its last in a loop, the last one after it,
+    beside the checks): with ρ fixed and no termination, 60 iterations as 60 segments of one, 4 of 15 or
+    one of 60 give the same iterate."""
+    rng = np.random.default_rng(17)
+    P, q, A, l, u = (jnp.asarray(a) for a in random_qp(rng, 6, 9))
+    out = {}
+    for c in (1, 15, 60):
+        st = ADMMSettings(eps_abs=1e-300, eps_rel=0.0, max_iter=60, check_every=c, adaptive_rho=False, polish=False)
+        sol = jax.jit(lambda *a, st=st: solve_qp(*a, settings=st))(P, q, A, l, u)
+        chex.assert_shape(sol.x, (6,))
+        assert int(sol.iterations) == 60 and int(sol.status) == admm_qp.MAX_ITER, c
+        out[c] = np.asarray(sol.x)
+    np.testing.assert_allclose(out[1], out[60], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(out[15], out[60], rtol=1e-12, atol=1e-12)
+
+
 # ----------------------------------------------------------------------------
 # vmap, jit, dtype, warm start
 # ----------------------------------------------------------------------------
@@ -556,10 +573,15 @@ def test_sparsity_pattern_forms_match_brute_force():
     cols, valid = admm_qp._pattern_tail(tp, t, kt)
     chex.assert_shape((cols, valid), (t, kt))
     check(cols, valid, want)
-    pos, fvalid = admm_qp._pattern_fanin(tp, t, kt)
+    fanin = admm_qp._pattern_fanin(tp, t, kt)
+    assert 1 <= len(fanin) <= admm_qp._MAX_RUNS
+    tails, pos, fvalid = (np.concatenate([np.pad(r[i], ((0, 0), (0, max(q[1].shape[1] for q in fanin) - r[i].shape[1])))
+                                          for r in fanin]) for i in range(3))
+    chex.assert_shape((tails, pos, fvalid), (h, pos.shape[1]))
     for j in range(h):
         got = sorted(int(p) for p in pos[j][fvalid[j]])
         assert got == sorted(v * kt + s for v in range(t) for s in range(kt) if valid[v, s] and cols[v, s] == j), j
+        assert list(tails[j][fvalid[j]]) == [p // kt for p in pos[j][fvalid[j]]], j
     with pytest.raises(ValueError, match="more than"):
         admm_qp._pattern_row_runs(pat, k - 1)
 
