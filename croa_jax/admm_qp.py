@@ -174,19 +174,19 @@ def _ell_of(mask: np.ndarray, k: int, what: str):
     return idx, np.arange(k)[None, :] < counts[:, None]
 
 
-_MAX_RUNS = 16  # most runs of rows a pattern's compressed form is split into
+_MAX_RUNS = 16  # most runs a pattern's column form (and by default its row form, ADMMSettings.pattern_row_runs) is split into
 
 
-def _runs_of(mask: np.ndarray, k: int, what: str):
+def _runs_of(mask: np.ndarray, k: int, what: str, max_runs: int = _MAX_RUNS):
     """The rows of a (r, c) mask as runs of consecutive rows, each with its own slot count:
     ``((start, stop, idx (stop − start, k_run), valid), ...)`` (see :func:`_ell_of`): consecutive rows of
-    one count form a run, and adjacent runs are merged while there are more than ``_MAX_RUNS`` (first
+    one count form a run, and adjacent runs are merged while there are more than ``max_runs`` (first
     the pair whose merge adds the fewest padded slots). A structured QP's blocks hold rows of one count each, so this drops most of a single
     k-slot form's padding. ``ValueError`` if a row holds more than k."""
     counts = mask.sum(axis=1)
     if counts.size and counts.max() > k:
         raise ValueError(f"sparsity_pattern has a {what} with {int(counts.max())} entries, more than {k}")
-    runs = _merge_runs([max(int(c), 1) for c in counts], _MAX_RUNS)
+    runs = _merge_runs([max(int(c), 1) for c in counts], max_runs)
     return tuple((a, b, *_ell_of(mask[a:b], kr, what)) for a, b, kr in runs)
 
 
@@ -209,9 +209,10 @@ def _merge_runs(counts, max_runs: int):
 
 
 @functools.lru_cache(maxsize=64)
-def _pattern_row_runs(pattern: SparsityPattern, k: int):
-    """The row form of ``pattern`` as runs of rows (:func:`_runs_of`), at most k slots a row."""
-    return _runs_of(pattern.mask(), k, "row")
+def _pattern_row_runs(pattern: SparsityPattern, k: int, max_runs: int = _MAX_RUNS):
+    """The row form of ``pattern`` as at most ``max_runs`` runs of rows (:func:`_runs_of`), at most k slots
+    a row."""
+    return _runs_of(pattern.mask(), k, "row", max_runs)
 
 
 @functools.lru_cache(maxsize=64)
@@ -489,14 +490,23 @@ class ADMMSettings:
             summed over each entry's shared rows alone (other rounding than
             the dense product). The planners set it on every backend
             (``croa_jax.planner.qp_settings``).
+        pattern_row_runs: with a ``sparsity_pattern``, the most runs of rows
+            its row form (``sparse_row_nnz``) is split into (default 16). ``1``:
+            one (m, ``sparse_row_nnz``) form, the padding in it: more products,
+            but one kernel for ``Â x`` instead of one per run, which pays on
+            XLA:CPU, where an iteration is bound by per-kernel overhead (the
+            planners' CPU setting: a real CROA QP 1.71 against 1.85 ms,
+            benchmarks/REPORT.md); on a GPU the runs are fused into one kernel
+            anyway.
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the
             solve is traced (:meth:`for_backend`, as ``batching="auto"``).
             ``()`` (default): the same settings everywhere. The planners'
-            only pair is the iteration cap 250 (instead of 400), which gained
+            pairs are the iteration cap 250 (instead of 400), which gained
             1.56× on a GPU at the same closed-loop outcome
-            (``croa_jax.planner.PlannerConfig.admm``, benchmarks/REPORT.md);
+            (``croa_jax.planner.PlannerConfig.admm``, benchmarks/REPORT.md),
+            and the row form's 16 runs (``pattern_row_runs``; one on the CPU);
             their compressed forms are used on every backend since session 27.
     """
 
@@ -529,6 +539,7 @@ class ADMMSettings:
     tail_elimination: bool = False
     tail_coupling_nnz: int = 0
     sparsity_pattern: Optional[SparsityPattern] = None
+    pattern_row_runs: int = _MAX_RUNS
     accelerator_overrides: tuple = ()
 
     def __post_init__(self):
@@ -596,6 +607,9 @@ class ADMMSettings:
             raise ValueError("tail_elimination needs linear_solver 'inverse' or 'auto' (it inverts the Schur complement)")
         if int(self.tail_coupling_nnz) != self.tail_coupling_nnz or self.tail_coupling_nnz < 0:
             raise ValueError(f"tail_coupling_nnz must be an integer ≥ 0, got {self.tail_coupling_nnz}")
+        v = self.pattern_row_runs
+        if isinstance(v, bool) or int(v) != v or v < 1:
+            raise ValueError(f"pattern_row_runs must be an integer ≥ 1, got {v!r}")
         if self.sparsity_pattern is not None and not isinstance(self.sparsity_pattern, SparsityPattern):
             raise ValueError(f"sparsity_pattern must be None or a SparsityPattern, got "
                              f"{type(self.sparsity_pattern).__name__}")
@@ -962,7 +976,7 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None, tail=0) ->
     if k > 0 and m > 0 and n > 0:
         k = min(k, n)
         if pat is not None:  # the pattern's entries at static indices, in runs of rows
-            ell_vals, ell_cols = _gather_runs(As, _pattern_row_runs(pat, k))
+            ell_vals, ell_cols = _gather_runs(As, _pattern_row_runs(pat, k, int(settings.pattern_row_runs)))
         else:  # each row's non-zeros (settings.sparse_build: by rank in column order, or by lax.top_k)
             ell_vals, ell_cols = _compress_rows(As, k, settings.sparse_build)
     col_vals = col_rows = heavy_cols = heavy_block = heavy_rows = None

@@ -265,10 +265,14 @@ class PlannerConfig:
             the scaling (session 28: the Ruiz passes and ``ÂᵀWÂ`` at its
             entries; an H100 83.7k → 90.4k scenario-steps/s, a CPU QP
             2.42 → 2.25 ms; closed loop unchanged over 2,000 detector runs on
-            an H200 and 800 oracle runs on the CPU).
+            an H200 and 800 oracle runs on the CPU). ``pattern_row_runs=1``
+            (session 29): on the CPU the row form is one padded (m, 6)
+            form instead of runs of rows (one kernel for ``Â x``: a CROA
+            QP 1.85 → 1.71 ms).
             ``accelerator_overrides``: off the CPU, the iteration cap 250
             instead of 400 (1.56× on an H200, the same closed loop over 1,000
-            detector runs; session 15); ``accelerator_overrides=()`` gives the
+            detector runs; session 15) and the row form's runs (16, where
+            XLA fuses them into one kernel); ``accelerator_overrides=()`` gives the
             CPU's settings there. To solve a planner's QP outside a step
             (e.g. one from :func:`planning_problem`), pass ``qp_settings(...)``,
             not ``config.admm``: only the former holds the QP's column bound
@@ -326,8 +330,8 @@ class PlannerConfig:
     admm: admm_qp.ADMMSettings = admm_qp.ADMMSettings(
         eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5, batching="auto",
         inverse_refinement=False, sparse_row_nnz=mpc.MAX_ROW_NNZ, sparse_col_nnz=1,
-        tail_elimination=True, tail_coupling_nnz=mpc.MAX_TAIL_COUPLING,
-        accelerator_overrides=(("max_iter", 250),),
+        tail_elimination=True, tail_coupling_nnz=mpc.MAX_TAIL_COUPLING, pattern_row_runs=1,
+        accelerator_overrides=(("max_iter", 250), ("pattern_row_runs", 16)),
     )
     ref_speed: float = 4.5
     initial_speed: float = 4.5

@@ -607,6 +607,9 @@ def test_pattern_runs_cover_every_row_and_multiply_exactly():
         for i in range(a, b):
             assert list(idx[i - a][valid[i - a]]) == list(np.flatnonzero(mask[i])), i
     assert sum((b - a) * idx.shape[1] for a, b, idx, _ in runs) < m * k  # less padding than one k-slot form
+    (one,) = admm_qp._pattern_row_runs(pat, k, 1)  # pattern_row_runs=1: one k-slot form over every row
+    chex.assert_shape((one[2], one[3]), (m, k))
+    assert one[:2] == (0, m) and all(list(one[2][i][one[3][i]]) == list(np.flatnonzero(mask[i])) for i in range(m))
     heavy, hrows, hvalid, cruns = admm_qp._pattern_column_runs(pat, m, 1)
     assert list(heavy) == [4] and list(hrows[0][hvalid[0]]) == list(range(m))
     A = np.where(mask, rng.normal(size=(m, n)), 0.0)
@@ -745,8 +748,9 @@ def test_tail_factor_solves_the_linear_system(x64):
 
 @pytest.mark.timeout(300)
 def test_tail_elimination_matches_full_inverse_and_reference(x64):
-    """tail_elimination with num_tail = t solves the same QPs as the full K⁻¹ (iterate for iterate)
-    and as Clarabel, batched under jit + vmap with traced data; a concrete QP that contradicts the
+    """tail_elimination with num_tail = t solves the same QPs as the full K⁻¹ (iterate for iterate; with a
+    pattern, its row form in runs or in one) and as Clarabel, batched under jit + vmap with traced data;
+    a concrete QP that contradicts the
     tail structure is refused."""
     rng = np.random.default_rng(43)
     h, t, m, k = 10, 5, 24, 3
@@ -768,12 +772,13 @@ def test_tail_elimination_matches_full_inverse_and_reference(x64):
         ("dense", dataclasses.replace(tight, tail_elimination=True), t),
         ("k", dataclasses.replace(tight, tail_elimination=True, tail_coupling_nnz=k, sparse_row_nnz=4), t),
         ("pattern", pattern_settings, t),
+        ("pattern, one row run", dataclasses.replace(pattern_settings, pattern_row_runs=1), t),
     ):
         out[name] = jax.jit(jax.vmap(lambda *a, s=s, nt=nt: solve_qp(*a, settings=s, num_tail=nt)))(*batch)
         chex.assert_shape(out[name].x, (6, h + t))
         chex.assert_shape(out[name].y, (6, m))
         assert np.all(np.asarray(out[name].status) == admm_qp.SOLVED), name
-    for name in ("dense", "k", "pattern"):
+    for name in ("dense", "k", "pattern", "pattern, one row run"):
         np.testing.assert_array_equal(np.asarray(out[name].iterations), np.asarray(out["full"].iterations))
         np.testing.assert_allclose(np.asarray(out[name].x), np.asarray(out["full"].x), rtol=1e-7, atol=1e-7)
     for i, p in enumerate(probs):
@@ -931,7 +936,8 @@ def test_bad_inputs_raise():
         with pytest.raises(ValueError, match="finite and positive"):
             solve_qp(P, q, A, l, u, rho_row_scale=bad)
     for bad in (dict(alpha=2.0), dict(eps_abs=-1.0), dict(max_iter=0), dict(rho=0.0),
-                dict(check_every=0), dict(differentiation="magic"), dict(eps_abs=0.0, eps_rel=0.0)):
+                dict(check_every=0), dict(differentiation="magic"), dict(eps_abs=0.0, eps_rel=0.0),
+                dict(pattern_row_runs=0), dict(pattern_row_runs=True)):
         with pytest.raises(ValueError):
             ADMMSettings(**bad)
 
