@@ -495,9 +495,10 @@ class ADMMSettings:
             one (m, ``sparse_row_nnz``) form, the padding in it: more products,
             but one kernel for ``Â x`` instead of one per run, which pays on
             XLA:CPU, where an iteration is bound by per-kernel overhead (the
-            planners' CPU setting: a real CROA QP 1.71 against 1.85 ms,
-            benchmarks/REPORT.md); on a GPU the runs are fused into one kernel
-            anyway.
+            planners' CPU setting: a real CROA QP 1.84 against 2.01 ms,
+            the same solutions bit for bit, benchmarks/REPORT.md); on a GPU
+            XLA fuses most runs into the kernel that writes ``z`` and ``y``
+            (the H100 HLO of a CROA step: three kernels for 11 runs).
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the

@@ -268,11 +268,11 @@ class PlannerConfig:
             an H200 and 800 oracle runs on the CPU). ``pattern_row_runs=1``
             (session 29): on the CPU the row form is one padded (m, 6)
             form instead of runs of rows (one kernel for ``Â x``: a CROA
-            QP 1.85 → 1.71 ms).
+            QP 2.01 → 1.84 ms, bit-identical).
             ``accelerator_overrides``: off the CPU, the iteration cap 250
             instead of 400 (1.56× on an H200, the same closed loop over 1,000
-            detector runs; session 15) and the row form's runs (16, where
-            XLA fuses them into one kernel); ``accelerator_overrides=()`` gives the
+            detector runs; session 15) and the row form's 16 runs (there XLA
+            fuses most of them into one kernel); ``accelerator_overrides=()`` gives the
             CPU's settings there. To solve a planner's QP outside a step
             (e.g. one from :func:`planning_problem`), pass ``qp_settings(...)``,
             not ``config.admm``: only the former holds the QP's column bound
