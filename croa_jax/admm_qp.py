@@ -321,21 +321,18 @@ def _pattern_tail(pattern: SparsityPattern, tail: int, k: int):
 @functools.lru_cache(maxsize=64)
 def _pattern_fanin(pattern: SparsityPattern, tail: int, k: int):
     """The tail form of :func:`_pattern_tail` transposed, as runs of consecutive head variables (each run
-    with its own slot count, :func:`_merge_runs`): ``((tails (r, f), pos (r, f), valid (r, f)), ...)``,
+    with its own slot count, :func:`_runs_of` of the pattern of ``K_htᵀ``): ``((tails (r, f), pos (r, f), valid (r, f)), ...)``,
     per head variable the tail variables it couples to and the flat positions (i·k + s) of those couplings
     in the tail form, padded with 0 (``valid`` False)."""
     cols, valid = _pattern_tail(pattern, tail, k)
     h = pattern.shape[1] - tail
-    owners = [np.flatnonzero((cols == j) & valid) for j in range(h)]  # flat slot positions of head j
-    runs = []
-    for a, b, f in _merge_runs([max(len(o), 1) for o in owners], _MAX_RUNS):
-        pos = np.zeros((b - a, f), np.int32)
-        ok = np.zeros((b - a, f), bool)
-        for r, o in enumerate(owners[a:b]):
-            pos[r, : len(o)] = o
-            ok[r, : len(o)] = True
-        runs.append((pos // max(k, 1), pos, ok))
-    return tuple(runs)
+    tails, slots = np.nonzero(valid)
+    mask = np.zeros((h, tail), bool)  # the pattern of K_htᵀ
+    mask[cols[tails, slots], tails] = True
+    slot_of = np.zeros((tail, h), np.int32)  # slot of head j in tail variable i's coupling form
+    slot_of[tails, cols[tails, slots]] = slots
+    return tuple((t_idx, np.where(ok, t_idx * k + slot_of[t_idx, np.arange(a, b)[:, None]], 0).astype(np.int32), ok)
+                 for a, b, t_idx, ok in _runs_of(mask, max(tail, 1), "head variable's fan-in"))
 
 
 @dataclasses.dataclass(frozen=True)
