@@ -253,16 +253,30 @@ def occlusion_row_mask(method: str, horizon: int, num_samples: int, num_obstacle
 # ----------------------------------------------------------------------------- geometry helpers
 
 
+_VERTEX_SIGNS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))  # box-frame corners (±l, ±w), counter-clockwise
+
+
 def box_clearance(box_a: Box, box_b: Box) -> jax.Array:
     """Exact planar distance between two box footprints (0 if they overlap or touch).
 
     Two disjoint convex polygons are closest at a vertex of one of them, so
     the distance is the least of the 8 distances from one box's vertices to
-    the other box as a solid rectangle (:func:`croa_jax.geometry.point_box_distance`);
-    :func:`croa_jax.geometry.boxes_overlap` decides overlap. Used for the
-    planner's safety check, its candidate scoring and dead-end test, and the
-    rollout's clearance record (independent of the ADMM-based
-    ``collision.box_distance``).
+    the other box as a solid rectangle; they overlap (touching included)
+    unless one of the 4 face normals separates them (the separating-axis
+    test). Both are read from the same 8 vertices, each taken in the other
+    box's frame (centre offset rotated by the one box's angle, half extents
+    by the relative angle ``θ_b − θ_a``), the same quantities as
+    :func:`croa_jax.geometry.point_box_distance` of
+    :func:`croa_jax.geometry.box_vertices` and
+    :func:`croa_jax.geometry.boxes_overlap`, rounded differently. Written as
+    scalar arithmetic over the 4 vertex signs (no (4, 2) arrays, small dots
+    or reductions), so a vmapped batch fuses into one loop: on the 2-core
+    CPU 7 ns a pair against 210–250 ns for the array form (vmapped over 6
+    obstacles × 81,920 poses; the planner scores ≈ 960 pairs a step in
+    :func:`croa_jax.planner.select_nominal`). A double ``where`` keeps the
+    gradient finite where the distance is 0. Used for the planner's safety
+    check, its candidate scoring and dead-end test, and the rollout's
+    clearance record (independent of the ADMM-based ``collision.box_distance``).
 
     Args:
         box_a, box_b: one box each.
@@ -270,10 +284,37 @@ def box_clearance(box_a: Box, box_b: Box) -> jax.Array:
     Returns:
         () distance in metres (≥ 0).
     """
-    d_ab = jax.vmap(lambda v: geometry.point_box_distance(v, box_b))(geometry.box_vertices(box_a))
-    d_ba = jax.vmap(lambda v: geometry.point_box_distance(v, box_a))(geometry.box_vertices(box_b))
-    dist = jnp.minimum(jnp.min(d_ab), jnp.min(d_ba))
-    return jnp.where(geometry.boxes_overlap(box_a, box_b), 0.0, dist)
+    ca, sa = jnp.cos(box_a.yaw), jnp.sin(box_a.yaw)
+    cb, sb = jnp.cos(box_b.yaw), jnp.sin(box_b.yaw)
+    ha0, ha1 = 0.5 * box_a.size[0], 0.5 * box_a.size[1]
+    hb0, hb1 = 0.5 * box_b.size[0], 0.5 * box_b.size[1]
+    dx, dy = box_b.center[0] - box_a.center[0], box_b.center[1] - box_a.center[1]
+    c = ca * cb + sa * sb  # cos(θ_b − θ_a)
+    s = ca * sb - sa * cb  # sin(θ_b − θ_a)
+    # b's centre in a's frame, a's centre in b's frame
+    bx0, by0 = ca * dx + sa * dy, ca * dy - sa * dx
+    ax0, ay0 = -(cb * dx + sb * dy), -(cb * dy - sb * dx)
+    # b's half-extent vectors (length, width) in a's frame, a's in b's frame
+    bxl, byl, bxw, byw = c * hb0, s * hb0, -s * hb1, c * hb1
+    axl, ayl, axw, ayw = c * ha0, -s * ha0, s * ha1, c * ha1
+    mn, mx = jnp.minimum, jnp.maximum
+    for i, (gl, gw) in enumerate(_VERTEX_SIGNS):
+        bx, by = bx0 + gl * bxl + gw * bxw, by0 + gl * byl + gw * byw  # vertex i of b, in a's frame
+        ax, ay = ax0 + gl * axl + gw * axw, ay0 + gl * ayl + gw * ayw  # vertex i of a, in b's frame
+        ebx, eby = mx(jnp.abs(bx) - ha0, 0.0), mx(jnp.abs(by) - ha1, 0.0)
+        eax, eay = mx(jnp.abs(ax) - hb0, 0.0), mx(jnp.abs(ay) - hb1, 0.0)
+        v = mn(ebx * ebx + eby * eby, eax * eax + eay * eay)  # squared vertex-to-box distances
+        if i == 0:
+            sq, bx_lo, bx_hi, by_lo, by_hi, ax_lo, ax_hi, ay_lo, ay_hi = v, bx, bx, by, by, ax, ax, ay, ay
+        else:
+            sq = mn(sq, v)
+            bx_lo, bx_hi, by_lo, by_hi = mn(bx_lo, bx), mx(bx_hi, bx), mn(by_lo, by), mx(by_hi, by)
+            ax_lo, ax_hi, ay_lo, ay_hi = mn(ax_lo, ax), mx(ax_hi, ax), mn(ay_lo, ay), mx(ay_hi, ay)
+    # separated iff all of one box's vertices lie beyond a face of the other (strictly: touching overlaps)
+    apart = ((bx_lo > ha0) | (bx_hi < -ha0) | (by_lo > ha1) | (by_hi < -ha1)
+             | (ax_lo > hb0) | (ax_hi < -hb0) | (ay_lo > hb1) | (ay_hi < -hb1))
+    dist = jnp.where(sq > 0.0, jnp.sqrt(jnp.where(sq > 0.0, sq, 1.0)), 0.0)
+    return jnp.where(apart, dist, 0.0)
 
 
 def ego_clearances(pose: jax.Array, obstacles: Box, vehicle: VehicleParams) -> jax.Array:
@@ -310,23 +351,6 @@ def reference_waypoints(pose0: jax.Array, target_mean: jax.Array, horizon: int, 
 
 
 # ----------------------------------------------------------------------------- QP assembly
-
-
-def _block(rows_S=None, rows_U=None, rows_E=None, H=0, ne=0, r=0, dtype=jnp.float32):
-    """Assemble rows (r, n) from optional (r, 3H), (r, 2H), (r, ne) blocks."""
-    parts = [
-        jnp.zeros((r, 3 * H), dtype) if rows_S is None else rows_S,
-        jnp.zeros((r, 2 * H), dtype) if rows_U is None else rows_U,
-        jnp.zeros((r, ne), dtype) if rows_E is None else rows_E,
-    ]
-    return jnp.concatenate(parts, axis=1)
-
-
-def _per_step_rows(coef: jax.Array, width: int) -> jax.Array:
-    """(H·R, H·width) rows: coef (H, R, width) placed on step h's column block."""
-    H, R, _ = coef.shape
-    eye = jnp.eye(H, dtype=coef.dtype)
-    return jnp.einsum("hrd,hj->hrjd", coef, eye).reshape(H * R, H * width)
 
 
 def dual_halfspaces(nominal_states: jax.Array, obstacles: Box, d0: jax.Array, vehicle: VehicleParams, settings=None):
@@ -416,6 +440,73 @@ class StepData(NamedTuple):
     d0: jax.Array  # ()
 
 
+@functools.lru_cache(maxsize=None)
+def _a_layout(method: str, H: int, M: int, K: int, steps: tuple):
+    """Static layout of :func:`build_qp`'s ``A`` (m, n): the constant entries and where the others go.
+
+    Returns ``(A0, rows, cols)``: ``A0`` (m, n) float64 numpy array holding the constant ±1 entries
+    (the identity parts, the rate limits' differences, the slacks' coefficients) and zeros elsewhere;
+    ``rows``, ``cols`` (nv,) int32 the positions of the scene-dependent entries, in the order of
+    :func:`build_qp`'s value vector: ``−A_h`` (h ≥ 1) and ``−B_h`` of the dynamics rows, the collision rows'
+    ``a_hk``, then CROA's CCP rows' ``G`` per occlusion step (OMPC: its line-of-sight rows' ``G``). Every
+    entry here is one of :func:`structural_pattern`'s (``test_planner`` checks the two against each
+    other); ``A`` is ``A0`` with those values scattered in, one scatter at static indices instead of a
+    concatenation of dense blocks (the dense assembly cost ≈ 0.2 ms a CROA step on the 2-core CPU).
+    """
+    T = len(steps)
+    n, m = qp_sizes(method, H, M, K, T)
+    ne = n - 5 * H
+    A0 = np.zeros((m, n))
+    rows, cols = [], []
+
+    def var(r, c):
+        rows.append(np.asarray(r).reshape(-1))
+        cols.append(np.asarray(c).reshape(-1))
+
+    h, i, c = np.meshgrid(np.arange(H), np.arange(3), np.arange(3), indexing="ij")  # (H, 3, 3)
+    # 1. dynamics s_{h+1} − A_h s_h − B_h u_h (rows 3h + i): the identity, −A_h (h ≥ 1), −B_h
+    A0[np.arange(3 * H), np.arange(3 * H)] = 1.0
+    var(3 * h[1:] + i[1:], 3 * (h[1:] - 1) + c[1:])
+    hu, iu, cu = np.meshgrid(np.arange(H), np.arange(3), np.arange(2), indexing="ij")  # (H, 3, 2)
+    var(3 * hu + iu, 3 * H + 2 * hu + cu)
+    r = 3 * H
+    # 2. control bounds, 3. rate limits u_h − u_{h−1}, 4. state box
+    A0[r + np.arange(2 * H), 3 * H + np.arange(2 * H)] = 1.0
+    r += 2 * H
+    A0[r + np.arange(2 * H), 3 * H + np.arange(2 * H)] = 1.0
+    A0[r + np.arange(2, 2 * H), 3 * H + np.arange(2 * H - 2)] = -1.0
+    r += 2 * H
+    A0[r + np.arange(3 * H), np.arange(3 * H)] = 1.0
+    r += 3 * H
+    # 5. collision rows a_hk · s_h − σ_h (rows h K + k), then σ_h ≥ 0
+    hc, kc, dc = np.meshgrid(np.arange(H), np.arange(K), np.arange(3), indexing="ij")  # (H, K, 3)
+    var(r + hc * K + kc, 3 * hc + dc)
+    A0[r + np.arange(H * K), 5 * H + np.repeat(np.arange(H), K)] = -1.0
+    r += H * K
+    A0[r + np.arange(H), 5 * H + np.arange(H)] = 1.0
+    r += H
+    # 6. occlusion rows
+    if method == "croa":  # per step: CCP rows G_ik · p_hh − ω_i (rows i K + k), then 0 ≤ ω_i ≤ 1
+        ig, kg, dg = np.meshgrid(np.arange(M), np.arange(K), np.arange(2), indexing="ij")  # (M, K, 2)
+        for j, hh in enumerate(steps):
+            var(r + ig * K + kg, 3 * (hh - 1) + dg)
+            A0[r + np.arange(M * K), 6 * H + j * M + np.repeat(np.arange(M), K)] = -1.0
+            r += M * K
+            A0[r + np.arange(M), 6 * H + j * M + np.arange(M)] = 1.0
+            r += M
+    elif method == "ompc":  # line of sight G_k · p_H + e_k (rows k), then e_k ≥ 0
+        kl, dl = np.meshgrid(np.arange(K), np.arange(2), indexing="ij")
+        var(r + kl, 3 * (H - 1) + dl)
+        A0[r + np.arange(K), 6 * H + np.arange(K)] = 1.0
+        r += K
+        A0[r + np.arange(K), 6 * H + np.arange(K)] = 1.0
+        r += K
+    if r != m or 6 * H + num_slacks(method, M, K, T) != n or ne != H + num_slacks(method, M, K, T):
+        raise AssertionError(f"_a_layout built {r} rows, qp_sizes says {m}")  # a bug here
+    A0.setflags(write=False)
+    return A0, np.concatenate(rows).astype(np.int32), np.concatenate(cols).astype(np.int32)
+
+
 def build_qp(method: str, data: StepData, config) -> QPData:
     """Assemble the MPC QP of ``method`` (module docstring) around the nominal trajectory.
 
@@ -463,32 +554,25 @@ def build_qp(method: str, data: StepData, config) -> QPData:
     q_sig = jnp.full((H,), config.collision_penalty, dtype)
     q = jnp.concatenate([q_S, q_U, q_sig, q_E.astype(dtype)])
 
-    rows, lows, ups = [], [], []
+    # A: the constant entries of _a_layout with the scene's values scattered in (static indices)
+    A0, a_rows, a_cols = _a_layout(method, H, M, K, steps)
+    vals, lows, ups = [], [], []
 
-    def add(Ab, lo, up):
-        rows.append(Ab)
+    def bounds(lo, up):
         lows.append(lo)
         ups.append(up)
 
     # 1. dynamics
     A_d, B_d, c_d = kinematics.linearize(S_nom[:-1], U_nom, dt, veh)
-    idx = jnp.arange(H)
-    E_S = jnp.zeros((H, H, 3, 3), dtype).at[idx, idx].set(jnp.eye(3, dtype=dtype))
-    E_S = E_S.at[idx[1:], idx[:-1]].set(-A_d[1:])
-    E_U = jnp.zeros((H, H, 3, 2), dtype).at[idx, idx].set(-B_d)
+    vals += [-A_d[1:], -B_d]
     rhs = c_d.at[0].add(A_d[0] @ data.pose0)
-    add(
-        _block(E_S.transpose(0, 2, 1, 3).reshape(3 * H, 3 * H), E_U.transpose(0, 2, 1, 3).reshape(3 * H, 2 * H), None, H, ne, 3 * H, dtype),
-        rhs.reshape(-1),
-        rhs.reshape(-1),
-    )
+    bounds(rhs.reshape(-1), rhs.reshape(-1))
     # 2. control bounds
-    add(_block(None, jnp.eye(2 * H, dtype=dtype), None, H, ne, 2 * H, dtype), jnp.tile(jnp.asarray(veh.u_min, dtype), H), jnp.tile(jnp.asarray(veh.u_max, dtype), H))
+    bounds(jnp.tile(jnp.asarray(veh.u_min, dtype), H), jnp.tile(jnp.asarray(veh.u_max, dtype), H))
     # 3. rate limits
     rate = jnp.asarray([veh.accel_max, veh.steer_rate_max], dtype) * dt
-    D2 = jnp.kron(Dm, jnp.eye(2, dtype=dtype))
     prev = jnp.zeros((2 * H,), dtype).at[:2].set(data.u_prev)
-    add(_block(None, D2, None, H, ne, 2 * H, dtype), prev - jnp.tile(rate, H), prev + jnp.tile(rate, H))
+    bounds(prev - jnp.tile(rate, H), prev + jnp.tile(rate, H))
     # 4. state box: trust region ∩ road
     tr = jnp.asarray([config.trust_pos, config.trust_pos, config.trust_heading], dtype)
     lo_s = S_nom[1:] - tr[None, :]
@@ -502,40 +586,31 @@ def build_qp(method: str, data: StepData, config) -> QPData:
     th_lo = jnp.minimum(th_lo, th_up)
     lo_s = lo_s.at[:, 1].set(y_lo).at[:, 2].set(th_lo)
     up_s = up_s.at[:, 1].set(y_up).at[:, 2].set(th_up)
-    add(_block(jnp.eye(3 * H, dtype=dtype), None, None, H, ne, 3 * H, dtype), lo_s.reshape(-1), up_s.reshape(-1))
+    bounds(lo_s.reshape(-1), up_s.reshape(-1))
     # 5. collision rows
     if method == "ompc":
         a_c, c_c = disc_halfspaces(S_nom, data.obstacles, data.d0, veh)
     else:
         a_c, c_c = dual_halfspaces(S_nom, data.obstacles, data.d0, veh, config.collision)
-    sig_cols = jnp.concatenate([jnp.eye(H, dtype=dtype), jnp.zeros((H, ne - H), dtype)], axis=1)  # (H, ne)
-    add(
-        _block(_per_step_rows(a_c, 3), None, -jnp.repeat(sig_cols, K, axis=0), H, ne, H * K, dtype),
-        jnp.full((H * K,), -_BIG, dtype),
-        c_c.reshape(-1),
-    )
-    add(_block(None, None, sig_cols, H, ne, H, dtype), jnp.zeros((H,), dtype), jnp.full((H,), _BIG, dtype))
+    vals.append(a_c)
+    bounds(jnp.full((H * K,), -_BIG, dtype), c_c.reshape(-1))
+    bounds(jnp.zeros((H,), dtype), jnp.full((H,), _BIG, dtype))
     # 6. occlusion rows
-    def sel(hh):  # (2, 3H) picks p_hh (hh = 1..H)
-        return jnp.zeros((2, 3 * H), dtype).at[0, 3 * (hh - 1)].set(1.0).at[1, 3 * (hh - 1) + 1].set(1.0)
-
-    sel_H = sel(H)
     if method == "croa":
         centers, radii = ccp.shadow_discs(data.samples, data.obstacles)
-        for j, hh in enumerate(steps):
+        for hh in steps:
             G, h, active = ccp.ccp_rows(S_nom[hh, :2], data.samples, centers, radii)
-            rows_S = G.reshape(M * K, 2) @ sel(hh)
-            own = jnp.zeros((M, ne), dtype).at[:, H + j * M : H + (j + 1) * M].set(jnp.eye(M, dtype=dtype))  # (M, ne)
-            rows_E = -jnp.repeat(own, K, axis=0)
-            add(_block(rows_S, None, rows_E, H, ne, M * K, dtype), jnp.full((M * K,), -_BIG, dtype), jnp.where(active, h, _BIG).reshape(-1))
-            add(_block(None, None, own, H, ne, M, dtype), jnp.zeros((M,), dtype), jnp.ones((M,), dtype))
+            vals.append(G)
+            bounds(jnp.full((M * K,), -_BIG, dtype), jnp.where(active, h, _BIG).reshape(-1))
+            bounds(jnp.zeros((M,), dtype), jnp.ones((M,), dtype))
     elif method == "ompc":
         G, h, active = los_rows(S_nom[H, :2], data.target_mean, data.obstacles)
-        own = jnp.concatenate([jnp.zeros((K, H), dtype), jnp.eye(K, dtype=dtype)], axis=1)  # (K, ne)
-        add(_block(G @ sel_H, None, own, H, ne, K, dtype), jnp.where(active, h, -_BIG), jnp.full((K,), _BIG, dtype))
-        add(_block(None, None, own, H, ne, K, dtype), jnp.zeros((K,), dtype), jnp.full((K,), _BIG, dtype))
+        vals.append(G)
+        bounds(jnp.where(active, h, -_BIG), jnp.full((K,), _BIG, dtype))
+        bounds(jnp.zeros((K,), dtype), jnp.full((K,), _BIG, dtype))
 
-    A = jnp.concatenate(rows, axis=0)
+    A = jnp.asarray(A0, dtype).at[a_rows, a_cols].set(
+        jnp.concatenate([v.reshape(-1).astype(dtype) for v in vals]), indices_are_sorted=False, unique_indices=True)
     lo = jnp.concatenate(lows).astype(dtype)
     up = jnp.concatenate(ups).astype(dtype)
     return QPData(P=P, q=q, A=A, l=lo, u=up)

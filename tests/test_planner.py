@@ -428,6 +428,15 @@ def test_box_clearance_matches_shapely():
     want = np.array([shapely.Polygon(a).distance(shapely.Polygon(b)) for a, b in zip(va, vb)])
     np.testing.assert_allclose(got, want, atol=2e-4)
     assert (want == 0).any() and (want > 0).any()
+    # 0 exactly where the separating-axis test of geometry.boxes_overlap finds an overlap, and for touching
+    # boxes (an edge shared, a corner on an edge): touching counts as overlap in both
+    hit = np.asarray(jax.jit(jax.vmap(lambda c1, s1, y1, c2, s2, y2: geometry.boxes_overlap(box(c1, s1, y1), box(c2, s2, y2))))(
+        *(jnp.asarray(a, jnp.float32) for a in (ca, sa, ya, cb, sb, yb))))
+    np.testing.assert_array_equal(got == 0, hit)
+    touch = [((0.0, 0.0), (4.0, 2.0), 0.0, (4.0, 0.5), (4.0, 2.0), 0.0),  # edge against edge
+             ((0.0, 0.0), (2.0, 2.0), 0.0, (1.0 + np.sqrt(0.5), 0.0), (1.0, 1.0), 0.25 * np.pi)]  # corner on an edge
+    t = np.asarray(f(*(jnp.asarray(np.array([p[i] for p in touch]), jnp.float32) for i in range(6))))
+    np.testing.assert_allclose(t, 0.0, atol=1e-6)
     # the gradient in the first box's centre: finite everywhere (overlap included), central differences
     # where the boxes are apart
     g = jax.jit(jax.vmap(jax.grad(lambda c1, s1, y1, c2, s2, y2: mpc.box_clearance(box(c1, s1, y1), box(c2, s2, y2)))))
@@ -488,6 +497,69 @@ def test_dead_end_pocket_open_road_and_near_target():
     batched = np.asarray(jax.vmap(lambda p: f(p, stopped, car, far_target))(poses))
     np.testing.assert_array_equal(batched, [bool(f(p, stopped, car, far_target)) for p in poses])
     np.testing.assert_array_equal(batched, [True, False])  # 20 m further back the ego can still steer out
+
+
+def test_build_qp_rows_are_the_documented_rows(croa_after_steps):
+    """Every row block of mpc.build_qp's A (a scatter into _a_layout's constants) against the module
+    docstring's definition, evaluated in numpy at a random x from the pieces it is built from (the
+    linearised dynamics, the collision half-spaces, the CCP / line-of-sight rows); and _a_layout's
+    entries are exactly structural_pattern's (the two statements of A's pattern agree)."""
+    from croa_jax import ccp
+
+    _, state_croa, obs_croa, _ = croa_after_steps
+    sc = scenarios.multilane_nominal()
+    H, M, dt, veh = CFG.horizon, CFG.num_samples, CFG.dt, CFG.vehicle
+    steps = tuple(CFG.occlusion_steps)
+    rng = np.random.default_rng(0)
+    for method in mpc.METHODS_MPC:
+        if method == "croa":
+            state, obs = state_croa, obs_croa
+        else:
+            obs = planner.oracle_observation(sc, sc.ego)
+            state = planner.get_planner(method).init(sc, CFG, key=jax.random.PRNGKey(2))
+        _, samples, weights = planner._draw(state, obs)
+        data = planner.mpc_step_data(state, obs, samples, weights)
+        qp = jax.jit(lambda d, method=method: mpc.build_qp(method, d, CFG))(data)
+        K = data.obstacles.yaw.shape[0]
+        n, m = mpc.qp_sizes(method, H, M, K, len(steps))
+        chex.assert_shape(qp.A, (m, n))
+        A = np.asarray(qp.A, np.float64)
+        x = rng.normal(size=n)
+        got = A @ x
+        S, U, sig, e = (np.asarray(a) for a in mpc.split_solution(x, H))
+        A_d, B_d, _ = (np.asarray(a, np.float64) for a in kinematics.linearize(data.nominal_states[:-1], data.nominal_controls, dt, veh))
+        prev_s = np.concatenate([np.zeros((1, 3)), S[:-1]])
+        prev_u = np.concatenate([np.zeros((1, 2)), U[:-1]])
+        want = [
+            (S - np.einsum("hij,hj->hi", np.concatenate([np.zeros((1, 3, 3)), A_d[1:]]), prev_s)
+             - np.einsum("hij,hj->hi", B_d, U)).reshape(-1),  # 1. s_h − A s_{h−1} − B u_{h−1} (s_0 is data)
+            U.reshape(-1),  # 2. control bounds
+            (U - prev_u).reshape(-1),  # 3. rate limits (u_{−1} is data)
+            S.reshape(-1),  # 4. state box
+        ]
+        if method == "ompc":
+            a_c, _ = mpc.disc_halfspaces(data.nominal_states, data.obstacles, data.d0, veh)
+        else:
+            a_c, _ = mpc.dual_halfspaces(data.nominal_states, data.obstacles, data.d0, veh, CFG.collision)
+        want.append((np.einsum("hkd,hd->hk", np.asarray(a_c, np.float64), S) - sig[:, None]).reshape(-1))  # 5.
+        want.append(sig)
+        if method == "croa":
+            centers, radii = ccp.shadow_discs(data.samples, data.obstacles)
+            for j, hh in enumerate(steps):
+                G, _, _ = ccp.ccp_rows(data.nominal_states[hh, :2], data.samples, centers, radii)
+                om = e[j * M:(j + 1) * M]
+                want.append((np.asarray(G, np.float64) @ S[hh - 1, :2] - om[:, None]).reshape(-1))  # 6. CCP rows
+                want.append(om)
+        elif method == "ompc":
+            G, _, _ = mpc.los_rows(data.nominal_states[H, :2], data.target_mean, data.obstacles)
+            want.append(np.asarray(G, np.float64) @ S[H - 1, :2] + e)
+            want.append(e)
+        np.testing.assert_allclose(got, np.concatenate(want), rtol=1e-6, atol=1e-6, err_msg=method)
+        A0, rows, cols = mpc._a_layout(method, H, M, K, steps)
+        layout = A0 != 0
+        layout[rows, cols] = True
+        assert len(set(zip(rows.tolist(), cols.tolist()))) == rows.size, method  # each entry written once
+        np.testing.assert_array_equal(layout, mpc.structural_pattern(method, H, M, K, steps).mask(), err_msg=method)
 
 
 def test_dead_end_penalty_validation():
