@@ -496,6 +496,15 @@ class ADMMSettings:
             the same solutions bit for bit, benchmarks/REPORT.md); on a GPU
             XLA fuses most runs into the kernel that writes ``z`` and ``y``
             (the H100 HLO of a CROA step: three kernels for 11 runs).
+        pattern_dense_block: with a ``sparsity_pattern`` and ``dense_columns``,
+            hold those columns as the (m, d) block of ``Â`` and take their part
+            of ``Âᵀ y`` as one product (``True``), instead of their pattern
+            entries (d, kh) gathered against ``y`` and summed (``False``,
+            default). On XLA:CPU the product is one kernel where the gathered
+            sum is three (a product, a two-stage reduction; a CROA iteration
+            13 kernels instead of 14): the planners' CPU setting (a real CROA
+            QP 4–6 % faster in one process; other rounding); a GPU keeps the
+            gathered entries (fewer bytes to stream; the block is not timed there).
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the
@@ -538,6 +547,7 @@ class ADMMSettings:
     tail_coupling_nnz: int = 0
     sparsity_pattern: Optional[SparsityPattern] = None
     pattern_row_runs: int = _MAX_RUNS
+    pattern_dense_block: bool = False
     accelerator_overrides: tuple = ()
 
     def __post_init__(self):
@@ -608,6 +618,8 @@ class ADMMSettings:
         v = self.pattern_row_runs
         if isinstance(v, bool) or int(v) != v or v < 1:
             raise ValueError(f"pattern_row_runs must be an integer ≥ 1, got {v!r}")
+        if not isinstance(self.pattern_dense_block, (bool, np.bool_)):
+            raise ValueError(f"pattern_dense_block must be a bool, got {self.pattern_dense_block!r}")
         if self.sparsity_pattern is not None and not isinstance(self.sparsity_pattern, SparsityPattern):
             raise ValueError(f"sparsity_pattern must be None or a SparsityPattern, got "
                              f"{type(self.sparsity_pattern).__name__}")
@@ -715,6 +727,7 @@ class _Scaled(NamedTuple):
     col_rows: Optional[jax.Array] = None  # (n, kc) int32 their row indices
     heavy_cols: Optional[jax.Array] = None  # (d,) int32 the dense columns (settings.dense_columns = d > 0)
     heavy_block: Optional[jax.Array] = None  # (m, d) Â[:, heavy_cols], or with heavy_rows (d, kh) their entries
+    #   (a pattern's entries unless settings.pattern_dense_block)
     heavy_rows: Optional[np.ndarray] = None  # (d, kh) int32 static rows of the dense columns' entries (a pattern)
     # with a sparsity_pattern and a compressed tail coupling: its static indices (constants shared by a batch)
     tail_cols: Optional[np.ndarray] = None  # (t, k) int32 head indices of each tail variable's couplings
@@ -986,7 +999,10 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None, tail=0) ->
             col_vals, col_rows = _gather_runs(As.T, runs)
             if d > 0:
                 heavy_cols = heavy
-                heavy_block, heavy_rows = _gather_pattern(As.T[heavy], hrows, hvalid)[0], hrows
+                if settings.pattern_dense_block:  # one (m, d) block: Âᵀ y's dense part is one product
+                    heavy_block = As[:, heavy]
+                else:  # their pattern entries (d, kh)
+                    heavy_block, heavy_rows = _gather_pattern(As.T[heavy], hrows, hvalid)[0], hrows
         else:
             AT_light = As.T
             if d > 0:

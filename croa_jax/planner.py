@@ -268,10 +268,14 @@ class PlannerConfig:
             an H200 and 800 oracle runs on the CPU). ``pattern_row_runs=1``
             (session 29): on the CPU the row form is one padded (m, 6)
             form instead of runs of rows (one kernel for ``Â x``: a CROA
-            QP 2.01 → 1.84 ms, bit-identical).
+            QP 2.01 → 1.84 ms, bit-identical). ``pattern_dense_block=True``
+            (session 30): on the CPU the 4 dense columns' part of ``Âᵀ y``
+            is one product with their (m, 4) block instead of a gathered sum
+            over their pattern entries (4–6 % a QP in one process).
             ``accelerator_overrides``: off the CPU, the iteration cap 250
             instead of 400 (1.56× on an H200, the same closed loop over 1,000
-            detector runs; session 15) and the row form's 16 runs (there XLA
+            detector runs; session 15), the dense columns' pattern entries
+            and the row form's 16 runs (there XLA
             fuses most of them into one kernel); ``accelerator_overrides=()`` gives the
             CPU's settings there. To solve a planner's QP outside a step
             (e.g. one from :func:`planning_problem`), pass ``qp_settings(...)``,
@@ -330,8 +334,8 @@ class PlannerConfig:
     admm: admm_qp.ADMMSettings = admm_qp.ADMMSettings(
         eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5, batching="auto",
         inverse_refinement=False, sparse_row_nnz=mpc.MAX_ROW_NNZ, sparse_col_nnz=1,
-        tail_elimination=True, tail_coupling_nnz=mpc.MAX_TAIL_COUPLING, pattern_row_runs=1,
-        accelerator_overrides=(("max_iter", 250), ("pattern_row_runs", 16)),
+        tail_elimination=True, tail_coupling_nnz=mpc.MAX_TAIL_COUPLING, pattern_row_runs=1, pattern_dense_block=True,
+        accelerator_overrides=(("max_iter", 250), ("pattern_dense_block", False), ("pattern_row_runs", 16)),
     )
     ref_speed: float = 4.5
     initial_speed: float = 4.5

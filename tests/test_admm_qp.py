@@ -773,12 +773,13 @@ def test_tail_elimination_matches_full_inverse_and_reference(x64):
         ("k", dataclasses.replace(tight, tail_elimination=True, tail_coupling_nnz=k, sparse_row_nnz=4), t),
         ("pattern", pattern_settings, t),
         ("pattern, one row run", dataclasses.replace(pattern_settings, pattern_row_runs=1), t),
+        ("pattern, dense block", dataclasses.replace(pattern_settings, pattern_dense_block=True), t),
     ):
         out[name] = jax.jit(jax.vmap(lambda *a, s=s, nt=nt: solve_qp(*a, settings=s, num_tail=nt)))(*batch)
         chex.assert_shape(out[name].x, (6, h + t))
         chex.assert_shape(out[name].y, (6, m))
         assert np.all(np.asarray(out[name].status) == admm_qp.SOLVED), name
-    for name in ("dense", "k", "pattern", "pattern, one row run"):
+    for name in ("dense", "k", "pattern", "pattern, one row run", "pattern, dense block"):
         np.testing.assert_array_equal(np.asarray(out[name].iterations), np.asarray(out["full"].iterations))
         np.testing.assert_allclose(np.asarray(out[name].x), np.asarray(out["full"].x), rtol=1e-7, atol=1e-7)
     for i, p in enumerate(probs):
@@ -937,7 +938,7 @@ def test_bad_inputs_raise():
             solve_qp(P, q, A, l, u, rho_row_scale=bad)
     for bad in (dict(alpha=2.0), dict(eps_abs=-1.0), dict(max_iter=0), dict(rho=0.0),
                 dict(check_every=0), dict(differentiation="magic"), dict(eps_abs=0.0, eps_rel=0.0),
-                dict(pattern_row_runs=0), dict(pattern_row_runs=True)):
+                dict(pattern_row_runs=0), dict(pattern_row_runs=True), dict(pattern_dense_block=1)):
         with pytest.raises(ValueError):
             ADMMSettings(**bad)
 
