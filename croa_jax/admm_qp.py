@@ -513,7 +513,9 @@ class ADMMSettings:
             pairs are the iteration cap 250 (instead of 400), which gained
             1.56× on a GPU at the same closed-loop outcome
             (``croa_jax.planner.PlannerConfig.admm``, benchmarks/REPORT.md),
-            and the row form's 16 runs (``pattern_row_runs``; one on the CPU);
+            the dense columns' pattern entries (``pattern_dense_block=False``;
+            the block on the CPU) and the row form's 16 runs
+            (``pattern_row_runs``; one on the CPU);
             their compressed forms are used on every backend since session 27.
     """
 

@@ -453,9 +453,7 @@ def _a_layout(method: str, H: int, M: int, K: int, steps: tuple):
     other); ``A`` is ``A0`` with those values scattered in, one scatter at static indices instead of a
     concatenation of dense blocks (the dense assembly cost ≈ 0.2 ms a CROA step on the 2-core CPU).
     """
-    T = len(steps)
-    n, m = qp_sizes(method, H, M, K, T)
-    ne = n - 5 * H
+    n, m = qp_sizes(method, H, M, K, len(steps))
     A0 = np.zeros((m, n))
     rows, cols = [], []
 
@@ -501,8 +499,8 @@ def _a_layout(method: str, H: int, M: int, K: int, steps: tuple):
         r += K
         A0[r + np.arange(K), 6 * H + np.arange(K)] = 1.0
         r += K
-    if r != m or 6 * H + num_slacks(method, M, K, T) != n or ne != H + num_slacks(method, M, K, T):
-        raise AssertionError(f"_a_layout built {r} rows, qp_sizes says {m}")  # a bug here
+    if r != m:  # the blocks above and qp_sizes disagree: a bug here
+        raise AssertionError(f"_a_layout built {r} rows, qp_sizes says {m}")
     A0.setflags(write=False)
     return A0, np.concatenate(rows).astype(np.int32), np.concatenate(cols).astype(np.int32)
 
