@@ -328,10 +328,12 @@ def croa_settings(cfg, K, settings=None):
     return planner.qp_settings("croa", cfg.horizon, cfg.num_samples, K, cfg)
 
 
-def bench_croa_rate(B, variants, n_ref=64):
+def bench_croa_rate(B, variants, n_ref=64, save_x=None):
     """QPs/s of ``solve_qp_batch`` on B real CROA QPs (strategy "auto": one vmapped loop on a GPU) for each
     variant (``;``-separated ``k=v,...`` overrides of the planner's ADMMSettings; ``planner`` = none), with
-    the accuracy (max |U − U*| against Clarabel) on the first ``n_ref`` QPs. The issue-9 GPU goal entry."""
+    the accuracy (max |U − U*| against Clarabel) on the first ``n_ref`` QPs. The issue-9 GPU goal entry.
+    ``save_x``: an .npz path for each variant's solutions and iteration counts (arrays ``x_<i>``,
+    ``iterations_<i>`` for the i-th variant, and ``variants``), to compare two checkouts bit for bit."""
     from croa_jax import mpc
     from croa_jax.evaluation import override_admm_settings
 
@@ -347,7 +349,9 @@ def bench_croa_rate(B, variants, n_ref=64):
     except ImportError:
         u_ref = None
     x_first = None  # the first variant's solutions: each later one reports its largest difference to them
-    for v in (x.strip() for x in variants.split(";") if x.strip()):
+    saved = {}
+    names = [x.strip() for x in variants.split(";") if x.strip()]
+    for i, v in enumerate(names):
         st = croa_settings(cfg, K, None if v == "planner" else override_admm_settings(cfg.admm, v))
         f = jax.jit(lambda ini, *a, st=st: solve_qp_batch(*a, settings=st, init=ini, rho_row_scale=ws, num_tail=tail))
         t0 = time.perf_counter()
@@ -361,6 +365,7 @@ def bench_croa_rate(B, variants, n_ref=64):
         # the goal is for QPs solved as the planner solves them: a variant with a lower iteration cap
         # stops most QPs early (solved_fraction), so its rate does not count towards it
         x_b = np.asarray(sol.x, np.float64)
+        saved[f"x_{i}"], saved[f"iterations_{i}"] = np.asarray(sol.x), np.asarray(sol.iterations)
         x_diff = None if x_first is None else float(np.abs(x_b - x_first).max())
         x_first = x_b if x_first is None else x_first
         capped = st.for_backend().max_iter < cfg.admm.for_backend().max_iter
@@ -373,6 +378,8 @@ def bench_croa_rate(B, variants, n_ref=64):
              iterations_max=int(np.max(np.asarray(sol.iterations))),
              solved_fraction=float(np.mean(np.asarray(sol.status) == SOLVED)),
              u_err_median=err and err[0], u_err_p90=err and err[1], x_max_diff_to_first_variant=x_diff)
+    if save_x:
+        np.savez_compressed(save_x, variants=np.array(names), **saved)
 
 
 def bench_croa_qps(B, steps=6):
@@ -540,6 +547,7 @@ def main(argv=None):
     ap.add_argument("--only-croa", action="store_true", help="skip the random / planner-shaped families")
     ap.add_argument("--croa-rate", type=int, default=0,
                     help="only: QPs/s of B real CROA QPs batched (the GPU goal), per --croa-variants")
+    ap.add_argument("--save-x", default="", help="--croa-rate: save each variant's solutions to this .npz")
     ap.add_argument("--qp-cost", action="store_true",
                     help="only: fixed part and per-iteration cost of one real CROA QP solve, and its set-up pieces")
     ap.add_argument("--croa-variants", default="planner;inverse_refinement=True;sparse_build=top_k",
@@ -560,7 +568,7 @@ def main(argv=None):
         bench_qp_cost()
         return
     if args.croa_rate > 0:
-        bench_croa_rate(args.croa_rate, args.croa_variants)
+        bench_croa_rate(args.croa_rate, args.croa_variants, save_x=args.save_x or None)
         return
     if args.only_croa:
         bench_croa_qps(args.croa_qps or B)

@@ -1,6 +1,6 @@
 """Profile one hot stage with ``jax.profiler`` and summarise it (issue 9: "profile the slowest stage").
 
-Run: ``python -m benchmarks.profile_stage --stage planner|evaluation [--batch B] [--out DIR]``.
+Run: ``python -m benchmarks.profile_stage --stage planner|qp|croa_rate|evaluation [--batch B] [--out DIR]``.
 
 For the chosen stage it (1) compiles outside the trace and records the
 compile time, the executable's XLA cost analysis and its optimised HLO (the
@@ -21,6 +21,10 @@ Stages:
   inside every closed loop.
 * ``qp``: the first CROA QP of B jittered multilane scenarios, solved cold by
   :func:`croa_jax.admm_qp.solve_qp` (planner settings), ``jit(vmap)``.
+* ``croa_rate``: B real CROA QPs (jittered multilane scenarios after six closed-loop
+  steps, each with the planner's warm start), solved by
+  :func:`croa_jax.admm_qp.solve_qp_batch` with the planner's settings — the QPs of
+  ``bench_admm_qp.py --croa-rate``, the H100 goal's figure.
 * ``evaluation``: the closed loop of one method (lidar + detector + tracker +
   planner) for B runs and a short time limit, through
   :func:`croa_jax.evaluation.evaluate` (compiled by a warm-up call first).
@@ -160,6 +164,23 @@ def _qp_stage(batch: int, linear_solver: str | None = None, sparse_rows: int = 0
     return fn, tuple(qp), batch, "QPs/s"
 
 
+def _croa_rate_stage(batch: int, linear_solver: str | None = None, sparse_rows: int = 0, admm: str = ""):
+    """The real, warm-started CROA QPs of ``bench_admm_qp.py --croa-rate``, batched as the planner batches them."""
+    from benchmarks import bench_admm_qp as bq
+    from croa_jax import mpc
+
+    qp, init, ws, cfg, K = bq.croa_qps(batch)
+    tail = mpc.num_tail_variables("croa", cfg.horizon, cfg.num_samples, 0, len(cfg.occlusion_steps))
+    over = _stage_admm(cfg.admm, linear_solver, sparse_rows, admm)
+    st = bq.croa_settings(cfg, K, over if over != cfg.admm else None)
+
+    def one_batch(ini, *a):
+        sol = bq.solve_qp_batch(*a, settings=st, init=ini, rho_row_scale=ws, num_tail=tail)
+        return sol.x, sol.iterations, sol.status
+
+    return jax.jit(one_batch), (init, *qp), batch, "QPs/s"
+
+
 def _evaluation_stage(batch: int, time_limit: float):
     from croa_jax import evaluation as E
 
@@ -173,7 +194,7 @@ def _evaluation_stage(batch: int, time_limit: float):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--stage", choices=["planner", "qp", "evaluation"], default="planner")
+    p.add_argument("--stage", choices=["planner", "qp", "croa_rate", "evaluation"], default="planner")
     p.add_argument("--batch", type=int, default=1024)
     p.add_argument("--steps", type=int, default=3, help="traced calls")
     p.add_argument("--repeats", type=int, default=5, help="timed calls (median)")
@@ -183,8 +204,9 @@ def main(argv=None) -> int:
                    help="planner stage: override the ADMM linear solver (default: the planner's)")
     p.add_argument("--no-trace", action="store_true", help="time only (compile, cost analysis, median)")
     p.add_argument("--sparse-rows", type=int, default=0,
-                   help="planner/qp stages: ADMMSettings.sparse_row_nnz (0: the planner's dense A products)")
-    p.add_argument("--admm", default="", help="planner/qp stages: more ADMMSettings overrides, 'k=v,k2=v2'")
+                   help="planner/qp/croa_rate stages: ADMMSettings.sparse_row_nnz (0: the planner's dense A products)")
+    p.add_argument("--admm", default="", help="planner/qp/croa_rate stages: more ADMMSettings overrides, 'k=v,k2=v2'")
+    p.add_argument("--top", type=int, default=25, help="kernels / ops listed per timeline")
     p.add_argument("--tag", default="", help="suffix of the output names / entry (default: none)")
     args = p.parse_args(argv)
     out = Path(args.out)
@@ -195,11 +217,12 @@ def main(argv=None) -> int:
     machine = common.machine_label()
     summary = {"stage": args.stage, "batch": args.batch, "machine": machine, "tag": tag}
     hlo_path = out / f"{tag}.hlo.txt"
-    if args.stage in ("planner", "qp"):
-        stage_fn = _planner_stage if args.stage == "planner" else _qp_stage
+    if args.stage in ("planner", "qp", "croa_rate"):
+        stage_fn = {"planner": _planner_stage, "qp": _qp_stage, "croa_rate": _croa_rate_stage}[args.stage]
         fn, fargs, units, unit = stage_fn(args.batch, args.linear_solver or None, args.sparse_rows, args.admm)
-        summary["qp_shape"] = None if args.stage == "planner" else {"n": int(fargs[1].shape[-1]),
-                                                                     "m": int(fargs[3].shape[-1])}
+        qp_args = fargs[1:] if args.stage == "croa_rate" else fargs
+        summary["qp_shape"] = None if args.stage == "planner" else {"n": int(qp_args[1].shape[-1]),
+                                                                     "m": int(qp_args[3].shape[-1])}
         summary["linear_solver"] = args.linear_solver or "planner default"
         summary["sparse_row_nnz"] = args.sparse_rows
         summary["admm_overrides"] = args.admm
@@ -239,7 +262,7 @@ def main(argv=None) -> int:
         with jax.profiler.trace(str(tdir), create_perfetto_trace=True):
             for _ in range(args.steps):
                 common.block(call())
-        summary["trace"] = summarize_trace(str(tdir))
+        summary["trace"] = summarize_trace(str(tdir), top=args.top)
         tpath = out / f"profile_{tag}.tar.gz"
         with tarfile.open(tpath, "w:gz") as tar:
             tar.add(tdir, arcname=f"trace_{tag}")
