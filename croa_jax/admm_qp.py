@@ -42,8 +42,10 @@ for quadratic programs", Math. Prog. Comp. 2020, Algorithm 1, with
 
 Under ``vmap`` (``settings.batching="vmap"``) the ``while_loop`` runs until
 the slowest problem of the batch has finished (finished problems are frozen)
-and a segment refactorises the batch only if some problem changed ρ;
-``batching="sequential"`` (or ``"auto"`` on XLA:CPU) makes ``vmap`` solve the
+and a segment refactorises only if some running problem changed ρ (with
+``refactor_fraction`` < 1 only those problems, gathered, when they are few);
+with ``compaction`` the problems still running are gathered into smaller
+batches as the others finish. ``batching="sequential"`` (or ``"auto"`` on XLA:CPU) makes ``vmap`` solve the
 problems one after the other instead, each with its own early exit.
 ``iterations`` reports each problem's own count (a multiple of
 ``check_every``). Warm starts (the MPC's normal case) are where iterations
@@ -505,6 +507,23 @@ class ADMMSettings:
             13 kernels instead of 14): the planners' CPU setting (a real CROA
             QP 4–6 % faster in one process; other rounding); a GPU keeps the
             gathered entries (fewer bytes to stream; the block is not timed there).
+        refactor_fraction: under ``vmap`` (``batching="vmap"``), the share of
+            the batch a segment's refactorisation handles on its own: when at
+            most ``ceil(refactor_fraction · B)`` of the B problems changed ρ,
+            those are gathered, factorised and scattered back; when more did,
+            the whole batch is factorised (the only way with ``1.0``, the
+            default). The same factors either way. A batch's problems rarely
+            change ρ together (2–6 % of the running CROA QPs in a segment), so
+            on a GPU the factorisations of a batch cost that share. Without
+            ``vmap`` (one problem, ``batching="sequential"``) nothing changes.
+        compaction: under ``vmap`` (``batching="vmap"``), fractions
+            f₁ > f₂ > … of the batch (default ``()``: none): once at most
+            ``ceil(f₁ · B)`` of the B problems still iterate, they are gathered
+            into a batch of that size and go on there (then at most
+            ``ceil(f₂ · B)``, and so on), their final states scattered back. A
+            batched loop otherwise runs every problem until its slowest one has
+            finished. The same iterates either way; each level is one more
+            compiled loop. Without ``vmap`` nothing changes.
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the
@@ -550,6 +569,8 @@ class ADMMSettings:
     sparsity_pattern: Optional[SparsityPattern] = None
     pattern_row_runs: int = _MAX_RUNS
     pattern_dense_block: bool = False
+    refactor_fraction: float = 1.0
+    compaction: tuple = ()
     accelerator_overrides: tuple = ()
 
     def __post_init__(self):
@@ -622,6 +643,16 @@ class ADMMSettings:
             raise ValueError(f"pattern_row_runs must be an integer ≥ 1, got {v!r}")
         if not isinstance(self.pattern_dense_block, (bool, np.bool_)):
             raise ValueError(f"pattern_dense_block must be a bool, got {self.pattern_dense_block!r}")
+        v = self.refactor_fraction
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 < v <= 1):
+            raise ValueError(f"refactor_fraction must be a number in (0, 1], got {v!r}")
+        try:
+            comp = tuple(float(f) for f in self.compaction)
+        except (TypeError, ValueError):
+            raise ValueError(f"compaction must be a tuple of fractions in (0, 1), got {self.compaction!r}") from None
+        if any(isinstance(f, bool) for f in self.compaction) or not all(0 < f < 1 for f in comp):
+            raise ValueError(f"compaction must be a tuple of fractions in (0, 1), got {self.compaction!r}")
+        object.__setattr__(self, "compaction", tuple(sorted(comp, reverse=True)))
         if self.sparsity_pattern is not None and not isinstance(self.sparsity_pattern, SparsityPattern):
             raise ValueError(f"sparsity_pattern must be None or a SparsityPattern, got "
                              f"{type(self.sparsity_pattern).__name__}")
@@ -1248,45 +1279,69 @@ def _factor_solve(F, b, linear_solver, sc: Optional[_Scaled] = None):
     return jnp.concatenate([x_h, (b_t - K_th_x) / F.d])
 
 
-def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_nnz=0, keep_K=True):
+def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_nnz=0, keep_K=True, fraction=1.0):
     """``F`` refactorised with ``rho`` if ``pred`` (one problem: a ``lax.cond``).
 
     Under ``jax.vmap`` a ``lax.cond`` with a batched predicate becomes a
     select that runs the factorisation of every problem in every segment
     (measured: half the time of 64 vmapped planner QPs on the 2-core CPU).
-    The ``custom_vmap`` rule below instead factorises the batch only when
-    *some* problem needs it (``lax.cond`` on ``any(pred)``) and keeps the old
+    The ``custom_vmap`` rule below instead factorises only when *some*
+    problem needs it (``lax.cond`` on ``any(pred)``) and keeps the old
     factor of the others, so each problem gets exactly what the unbatched
-    ``lax.cond`` gives it.
+    ``lax.cond`` gives it. With ``fraction`` < 1 (``ADMMSettings.refactor_fraction``)
+    a segment in which at most ``ceil(fraction · B)`` of the B problems need
+    a factor gathers those, factorises them alone and scatters their factors
+    back (padding slots dropped); more than that, the whole batch as before.
 
     Args:
         pred: () bool. sc: scaled problem. rho: () step. F: the current
-        factor (:func:`_factor`). sigma, linear_solver, tail, tail_nnz, keep_K: static.
+        factor (:func:`_factor`). sigma, linear_solver, tail, tail_nnz, keep_K, fraction: static.
 
     Returns:
         the factor, with F's structure.
     """
+
+    def factor(s, r):
+        return _factor(s, r, sigma, linear_solver, tail, tail_nnz, keep_K)
 
     # both functions set the products' precision themselves: the rule is traced when an outer vmap
     # batches the solve, which can be after solve_qp (and its precision scope) has returned
     @jax.custom_batching.custom_vmap
     def refactor(pred, sc, rho, F):
         with jax.default_matmul_precision("highest"):
-            return lax.cond(pred, lambda: _factor(sc, rho, sigma, linear_solver, tail, tail_nnz, keep_K), lambda: F)
+            return lax.cond(pred, lambda: factor(sc, rho), lambda: F)
 
     @refactor.def_vmap
     def _rule(axis_size, in_batched, pred, sc, rho, F):
-        def bcast(a, b):
-            return a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+        pred_b, sc_b, rho_b, F_b = in_batched
+        pred = pred if pred_b else jnp.broadcast_to(pred, (axis_size,))
+        F = jax.tree_util.tree_map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)), F, F_b)
+        # the problems' unbatched data (shared by the batch) stays unbatched: in_axes None, not a broadcast
+        axes = (jax.tree_util.tree_map(lambda b: 0 if b else None, sc_b), 0 if rho_b else None)
+        batched_factor = jax.vmap(factor, in_axes=axes)
 
-        pred, sc, rho, F = jax.tree_util.tree_map(bcast, (pred, sc, rho, F), tuple(in_batched))
-
-        def refactor_batch():
-            new = jax.vmap(lambda s, r: _factor(s, r, sigma, linear_solver, tail, tail_nnz, keep_K))(sc, rho)
+        def whole_batch():
+            new = batched_factor(sc, rho)
             return jax.tree_util.tree_map(lambda a, b: jnp.where(pred.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, F)
 
+        cap = int(np.ceil(float(fraction) * axis_size))
         with jax.default_matmul_precision("highest"):
-            out = lax.cond(jnp.any(pred), refactor_batch, lambda: F)
+            if cap >= axis_size:
+                out = lax.cond(jnp.any(pred), whole_batch, lambda: F)
+            else:
+                def compacted():
+                    # the (at most cap) problems that need a factor; padding slots point past the batch
+                    idx = jnp.nonzero(pred, size=cap, fill_value=axis_size)[0]
+
+                    def take(a, b):
+                        return jnp.take(a, idx, axis=0, mode="clip") if b else a
+
+                    new = batched_factor(jax.tree_util.tree_map(take, sc, sc_b), take(rho, rho_b))
+                    return jax.tree_util.tree_map(lambda a, n: a.at[idx].set(n, mode="drop"), F, new)
+
+                count = jnp.sum(pred.astype(jnp.int32))
+                branch = jnp.where(count == 0, 0, jnp.where(count <= cap, 1, 2))
+                out = lax.switch(branch, (lambda: F, compacted, whole_batch))
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     return refactor(pred, sc, rho, F)
@@ -1419,7 +1474,12 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
     # lax.map: a lax.cond; under vmap: only in segments where some problem of
     # the batch changed ρ, see _refactor_if)
     if early_exit:
-        L = _refactor_if(state.rho != state.F_rho, sc, state.rho, state.F, sigma, ls, tail, tnnz, keep_K)
+        # only a running problem needs its factor: under vmap the batched while_loop runs the segment for
+        # the finished ones too and drops their results (a finished problem whose last segment changed ρ
+        # made every later segment refactorise the whole batch); alone, a running problem is the only one
+        running = (state.status == RUNNING) & (state.it < int(settings.num_segments) * int(settings.check_every))
+        L = _refactor_if((state.rho != state.F_rho) & running, sc, state.rho, state.F, sigma, ls, tail, tnnz, keep_K,
+                         settings.refactor_fraction)
     else:  # unrolled (differentiated) solves keep the plain lax.cond
         L = lax.cond(
             state.rho != state.F_rho, lambda: _factor(sc, state.rho, sigma, ls, tail, tnnz, keep_K), lambda: state.F
@@ -1591,6 +1651,87 @@ def _convexity_ok(P, dtype):
     return lax.cond(gershgorin, lambda: jnp.asarray(True), factorise)
 
 
+def _iterate(sc: _Scaled, l, u, state: _State, settings: ADMMSettings, sigma, tail=0) -> _State:
+    """The ADMM segments until the problem is solved, certified or at ``max_iter`` (a ``while_loop``).
+
+    Under ``jax.vmap`` a batched ``while_loop`` runs the segment for the whole
+    batch until its slowest problem stops, and drops the finished problems'
+    results. With ``settings.compaction`` (fractions f₁ > f₂ > …) the
+    ``custom_vmap`` rule below runs the whole batch only while more than
+    ``ceil(f₁ · B)`` of its B problems are running, then gathers the running
+    ones into a batch of that size and goes on there (until at most
+    ``ceil(f₂ · B)`` run, and so on), and scatters each problem's final state
+    back. Each problem runs the same segments on the same data either way.
+
+    Args:
+        sc: the scaled problem. l, u: (m,) unscaled bounds. state: the start.
+        settings, sigma, tail: static.
+
+    Returns:
+        The final :class:`_State`.
+    """
+    max_it = int(settings.num_segments) * int(settings.check_every)
+
+    def running(s):
+        return (s.status == RUNNING) & (s.it < max_it)
+
+    def body(sc, l, u, s):
+        return _segment(sc, settings, sigma, l, u, s, early_exit=True, tail=tail)
+
+    def loop(sc, l, u, s):
+        return lax.while_loop(running, functools.partial(body, sc, l, u), s)
+
+    if not settings.compaction:
+        return loop(sc, l, u, state)
+
+    @jax.custom_batching.custom_vmap
+    def iterate(sc, l, u, s):
+        return loop(sc, l, u, s)
+
+    @iterate.def_vmap
+    def _rule(axis_size, in_batched, sc, l, u, s):
+        data_b, s_b = tuple(in_batched[:3]), in_batched[3]
+        s = jax.tree_util.tree_map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)), s, s_b)
+        data = (sc, l, u)
+        # the problems' unbatched data (shared by the batch) stays unbatched
+        axes = jax.tree_util.tree_map(lambda b: 0 if b else None, data_b) + (0,)
+
+        def select(keep, new, old):
+            return jax.tree_util.tree_map(lambda a, b: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, old)
+
+        def run_until(data, s, cap):
+            """The batched loop (the batching of ``lax.while_loop``) until at most ``cap`` problems run."""
+            def go(s):
+                r = jax.vmap(running)(s)
+                return jnp.any(r) & (jnp.sum(r.astype(jnp.int32)) > cap)
+
+            return lax.while_loop(go, lambda s: select(jax.vmap(running)(s), jax.vmap(body, in_axes=axes)(*data, s), s), s)
+
+        def take(idx):
+            return lambda a, b: jnp.take(a, idx, axis=0, mode="clip") if b else a
+
+        caps = sorted({min(axis_size, int(np.ceil(float(f) * axis_size))) for f in settings.compaction}, reverse=True)
+        size, level_data, level_s, idx_stack = axis_size, data, s, []
+        for cap in caps:
+            if cap >= size:
+                continue
+            level_s = run_until(level_data, level_s, cap)
+            # the (at most cap) running problems; the padding slots point past the batch, are not running
+            # (their status set to MAX_ITER, so they run no segment) and are dropped by the scatter back
+            idx = jnp.nonzero(jax.vmap(running)(level_s), size=cap, fill_value=size)[0]
+            sub_s = jax.tree_util.tree_map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), level_s)
+            sub_s = sub_s._replace(status=jnp.where(idx < size, sub_s.status, MAX_ITER).astype(jnp.int32))
+            sub_data = jax.tree_util.tree_map(take(idx), level_data, data_b)
+            idx_stack.append((idx, level_s))
+            size, level_data, level_s = cap, sub_data, sub_s
+        level_s = run_until(level_data, level_s, 0)
+        for idx, outer in reversed(idx_stack):
+            level_s = jax.tree_util.tree_map(lambda a, n: a.at[idx].set(n, mode="drop"), outer, level_s)
+        return level_s, jax.tree_util.tree_map(lambda _: True, level_s)
+
+    return iterate(sc, l, u, state)
+
+
 def _run(P, q, A, l, u, init, settings: ADMMSettings, unroll: bool, rho_row_scale=None, tail=0):
     """Scale, iterate, polish; returns unscaled (x, z, y), the state and masks (``tail``: static, the
     number of tail variables to eliminate, already resolved against the settings)."""
@@ -1610,15 +1751,7 @@ def _run(P, q, A, l, u, init, settings: ADMMSettings, unroll: bool, rho_row_scal
         status = jnp.where(state.status == NON_CONVEX, NON_CONVEX, jnp.where(converged, SOLVED, MAX_ITER))
         state = state._replace(status=status.astype(jnp.int32))
     else:
-        max_it = int(settings.num_segments) * int(settings.check_every)
-
-        def cond(s):
-            return (s.status == RUNNING) & (s.it < max_it)
-
-        def body(s):
-            return _segment(sc, settings, sigma, l, u, s, early_exit=True, tail=tail)
-
-        state = lax.while_loop(cond, body, state)
+        state = _iterate(sc, l, u, state, settings, sigma, tail)
         state = state._replace(status=jnp.where(state.status == RUNNING, MAX_ITER, state.status).astype(jnp.int32))
 
     status = jnp.where(convex, state.status, NON_CONVEX).astype(jnp.int32)

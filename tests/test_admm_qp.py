@@ -371,9 +371,11 @@ def test_vmap_equals_loop_and_compiles_once(x64):
 
 @pytest.mark.timeout(300)
 def test_batching_rules_match_loop(x64):
-    """vmap with batching="vmap" (refactorisation only when some ρ changed) and
-    batching="sequential" (lax.map rule) give each problem exactly its unbatched
-    solve, on a batch whose problems change the adaptive ρ in different segments."""
+    """vmap with batching="vmap" (refactorisation only when some ρ changed; with
+    refactor_fraction < 1 only the problems that changed it, gathered and scattered
+    back) and batching="sequential" (lax.map rule) give each problem exactly its
+    unbatched solve, on a batch whose problems change the adaptive ρ in different
+    segments."""
     rng = np.random.default_rng(21)
     probs = [pad_qp(*random_qp(rng, int(rng.integers(4, 10)), int(rng.integers(4, 14))), 10, 20) for _ in range(6)]
     batch = [np.stack(a) for a in zip(*probs)]
@@ -383,8 +385,12 @@ def test_batching_rules_match_loop(x64):
     rho_final = np.array([float(s.rho) for s in singles])
     # the batch mixes problems that changed ρ and problems that did not
     assert np.any(rho_final != base.rho) and len(np.unique(rho_final)) > 2
-    for batching in ("vmap", "sequential"):
-        settings = dataclasses.replace(base, batching=batching)
+    # refactor_fraction 1/6 and 1/2: at most 1 and 3 of the 6 problems refactorised on their own
+    # compaction: the running problems gathered into batches of 4, then 2, then 1 (the last level needs a
+    # padding slot whenever fewer run)
+    for batching, fraction, compaction in (("vmap", 1.0, ()), ("vmap", 1 / 6, ()), ("vmap", 0.5, ()),
+                                           ("vmap", 1.0, (0.6, 0.3, 0.1)), ("vmap", 0.5, (0.5,)), ("sequential", 1.0, ())):
+        settings = dataclasses.replace(base, batching=batching, refactor_fraction=fraction, compaction=compaction)
         lowered = jax.jit(jax.vmap(lambda *a, s=settings: solve_qp(*a, settings=s))).lower(*batch)
         if batching == "vmap":
             # the refactorisation stays a real conditional (not a select that runs every segment)
@@ -396,8 +402,8 @@ def test_batching_rules_match_loop(x64):
         for i, s in enumerate(singles):
             np.testing.assert_allclose(np.asarray(sol.x[i]), np.asarray(s.x), rtol=1e-9, atol=1e-9)
             np.testing.assert_allclose(np.asarray(sol.y[i]), np.asarray(s.y), rtol=1e-9, atol=1e-9)
-            assert int(sol.iterations[i]) == int(s.iterations), batching
-            assert float(sol.rho[i]) == float(s.rho), batching
+            assert int(sol.iterations[i]) == int(s.iterations), (batching, fraction, compaction)
+            assert float(sol.rho[i]) == float(s.rho), (batching, fraction, compaction)
     # sequential rule: one problem at a time inside the jit (a scan), and the implicit gradient still vmaps
     sq = dataclasses.replace(base, batching="sequential")
     jaxpr = str(jax.make_jaxpr(jax.vmap(lambda *a: solve_qp(*a, settings=sq).x))(*batch))
@@ -510,6 +516,7 @@ def test_sparse_columns_match_dense_and_reference(x64):
     for bad in (dict(dense_columns=2), dict(sparse_col_nnz=-1), dict(sparse_col_nnz=True), dict(sparse_build="sort")):
         with pytest.raises(ValueError):
             ADMMSettings(**bad)
+    assert ADMMSettings(compaction=[0.25, 0.5]).compaction == (0.5, 0.25)  # stored largest first, hashable
 
 
 def test_spd_inverse_both_backends_match_numpy(x64):
@@ -938,7 +945,10 @@ def test_bad_inputs_raise():
             solve_qp(P, q, A, l, u, rho_row_scale=bad)
     for bad in (dict(alpha=2.0), dict(eps_abs=-1.0), dict(max_iter=0), dict(rho=0.0),
                 dict(check_every=0), dict(differentiation="magic"), dict(eps_abs=0.0, eps_rel=0.0),
-                dict(pattern_row_runs=0), dict(pattern_row_runs=True), dict(pattern_dense_block=1)):
+                dict(pattern_row_runs=0), dict(pattern_row_runs=True), dict(pattern_dense_block=1),
+                dict(refactor_fraction=0.0), dict(refactor_fraction=1.5), dict(refactor_fraction=True),
+                dict(compaction=(1.0,)), dict(compaction=(0.0,)), dict(compaction=0.5), dict(compaction=(True,)),
+                dict(compaction=("half",))):
         with pytest.raises(ValueError):
             ADMMSettings(**bad)
 
@@ -1118,6 +1128,13 @@ def test_gradient_under_vmap_float32():
     with jax.enable_x64(True):
         g64 = jax.jit(jax.vmap(jax.grad(f, argnums=(0, 1))))(*(jnp.asarray(np.asarray(a), jnp.float64) for a in (q, u, P, A, l)))
     np.testing.assert_allclose(np.asarray(gq), np.asarray(g64[0]), rtol=2e-2, atol=2e-2)
+    # the accelerator path: one batched loop, the running problems compacted, few refactorised alone
+    acc = ADMMSettings(batching="vmap", compaction=(0.5, 0.25), refactor_fraction=0.25)
+    fa = lambda q, u, P, A, l: jnp.sum(solve_qp(P, q, A, l, u, settings=acc).x ** 2)
+    ga = jax.jit(jax.vmap(jax.grad(fa, argnums=(0, 1))))(q, u, P, A, l)
+    chex.assert_shape(ga[0], (8, 5))
+    np.testing.assert_allclose(np.asarray(ga[0]), np.asarray(g64[0]), rtol=2e-2, atol=2e-2)
+    np.testing.assert_allclose(np.asarray(ga[1]), np.asarray(g64[1]), rtol=2e-2, atol=2e-2)
 
 
 def test_loop_cholesky_matches_lapack_and_flags_indefinite(x64):
