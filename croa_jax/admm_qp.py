@@ -514,7 +514,8 @@ class ADMMSettings:
             the whole batch is factorised (the only way with ``1.0``, the
             default). The same factors either way. A batch's problems rarely
             change ρ together (2–6 % of the running CROA QPs in a segment), so
-            on a GPU the factorisations of a batch cost that share. Without
+            a batch's refactorisations would cost about that share (not yet
+            timed on a GPU; the planners leave it at 1.0). Without
             ``vmap`` (one problem, ``batching="sequential"``) nothing changes.
         compaction: under ``vmap`` (``batching="vmap"``), fractions
             f₁ > f₂ > … of the batch (default ``()``: none): once at most
@@ -522,8 +523,10 @@ class ADMMSettings:
             into a batch of that size and go on there (then at most
             ``ceil(f₂ · B)``, and so on), their final states scattered back. A
             batched loop otherwise runs every problem until its slowest one has
-            finished. The same iterates either way; each level is one more
-            compiled loop. Without ``vmap`` nothing changes.
+            finished. Each problem's iterates are those of its own solve,
+            to the rounding of the smaller batch's compiled products; each
+            level is one more compiled loop. Not yet timed on a GPU (the
+            planners leave it off). Without ``vmap`` nothing changes.
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the
@@ -1661,7 +1664,8 @@ def _iterate(sc: _Scaled, l, u, state: _State, settings: ADMMSettings, sigma, ta
     ``ceil(f₁ · B)`` of its B problems are running, then gathers the running
     ones into a batch of that size and goes on there (until at most
     ``ceil(f₂ · B)`` run, and so on), and scatters each problem's final state
-    back. Each problem runs the same segments on the same data either way.
+    back. Each problem runs the same segments on the same data either way (the batched products may
+    round differently at another batch size).
 
     Args:
         sc: the scaled problem. l, u: (m,) unscaled bounds. state: the start.
