@@ -45,8 +45,9 @@ the slowest problem of the batch has finished (finished problems are frozen)
 and a segment refactorises only if some running problem changed ρ (with
 ``refactor_fraction`` < 1 only those problems, gathered, when they are few);
 with ``compaction`` the problems still running are gathered into smaller
-batches as the others finish. ``batching="sequential"`` (or ``"auto"`` on XLA:CPU) makes ``vmap`` solve the
-problems one after the other instead, each with its own early exit.
+batches as the others finish. ``batching="sequential"`` (or ``"auto"`` on
+XLA:CPU) makes ``vmap`` solve the problems one after the other instead, each
+with its own early exit.
 ``iterations`` reports each problem's own count (a multiple of
 ``check_every``). Warm starts (the MPC's normal case) are where iterations
 are saved.
@@ -384,7 +385,8 @@ class ADMMSettings:
             (``_loop_cholesky``). ``"auto"`` (default) = ``"inverse"``. The
             factor is recomputed only when the adaptive ρ changes (under
             ``vmap`` the factorisation runs for the whole batch, but only in
-            segments where some problem of the batch changed ρ).
+            segments where some running problem of the batch changed ρ; see
+            ``refactor_fraction``).
         batching: what ``jax.vmap`` of :func:`solve_qp` does (non-unrolled
             solves only). ``"vmap"`` (default): one batched ``while_loop``
             (every problem runs until the slowest one has finished; right on
@@ -1282,6 +1284,11 @@ def _factor_solve(F, b, linear_solver, sc: Optional[_Scaled] = None):
     return jnp.concatenate([x_h, (b_t - K_th_x) / F.d])
 
 
+def _select_rows(keep, new, old):
+    """Pytrees of batched arrays: ``new``'s row where ``keep`` (B,) is True, else ``old``'s."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
 def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_nnz=0, keep_K=True, fraction=1.0):
     """``F`` refactorised with ``rho`` if ``pred`` (one problem: a ``lax.cond``).
 
@@ -1325,7 +1332,7 @@ def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_n
 
         def whole_batch():
             new = batched_factor(sc, rho)
-            return jax.tree_util.tree_map(lambda a, b: jnp.where(pred.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, F)
+            return _select_rows(pred, new, F)
 
         cap = int(np.ceil(float(fraction) * axis_size))
         with jax.default_matmul_precision("highest"):
@@ -1474,8 +1481,8 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
     tnnz = int(settings.tail_coupling_nnz)
     keep_K = _keeps_K(settings)
     # refactorise only when ρ changed since the last factorisation (one QP /
-    # lax.map: a lax.cond; under vmap: only in segments where some problem of
-    # the batch changed ρ, see _refactor_if)
+    # lax.map: a lax.cond; under vmap: only in segments where some running
+    # problem of the batch changed ρ, see _refactor_if)
     if early_exit:
         # only a running problem needs its factor: under vmap the batched while_loop runs the segment for
         # the finished ones too and drops their results (a finished problem whose last segment changed ρ
@@ -1664,8 +1671,8 @@ def _iterate(sc: _Scaled, l, u, state: _State, settings: ADMMSettings, sigma, ta
     ``ceil(f₁ · B)`` of its B problems are running, then gathers the running
     ones into a batch of that size and goes on there (until at most
     ``ceil(f₂ · B)`` run, and so on), and scatters each problem's final state
-    back. Each problem runs the same segments on the same data either way (the batched products may
-    round differently at another batch size).
+    back. Each problem runs the same segments on the same data either way (the
+    batched products may round differently at another batch size).
 
     Args:
         sc: the scaled problem. l, u: (m,) unscaled bounds. state: the start.
@@ -1700,16 +1707,16 @@ def _iterate(sc: _Scaled, l, u, state: _State, settings: ADMMSettings, sigma, ta
         # the problems' unbatched data (shared by the batch) stays unbatched
         axes = jax.tree_util.tree_map(lambda b: 0 if b else None, data_b) + (0,)
 
-        def select(keep, new, old):
-            return jax.tree_util.tree_map(lambda a, b: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, old)
-
         def run_until(data, s, cap):
             """The batched loop (the batching of ``lax.while_loop``) until at most ``cap`` problems run."""
             def go(s):
                 r = jax.vmap(running)(s)
                 return jnp.any(r) & (jnp.sum(r.astype(jnp.int32)) > cap)
 
-            return lax.while_loop(go, lambda s: select(jax.vmap(running)(s), jax.vmap(body, in_axes=axes)(*data, s), s), s)
+            def step(s):
+                return _select_rows(jax.vmap(running)(s), jax.vmap(body, in_axes=axes)(*data, s), s)
+
+            return lax.while_loop(go, step, s)
 
         def take(idx):
             return lambda a, b: jnp.take(a, idx, axis=0, mode="clip") if b else a
