@@ -1289,6 +1289,23 @@ def _select_rows(keep, new, old):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
+def _broadcast_unbatched(tree, batched, size):
+    """``tree`` with each leaf whose ``batched`` flag (a custom_vmap rule's ``in_batched``) is False repeated
+    to a leading axis of ``size``."""
+    return jax.tree_util.tree_map(lambda a, b: a if b else jnp.broadcast_to(a, (size,) + jnp.shape(a)), tree, batched)
+
+
+def _take_rows(tree, batched, idx):
+    """Rows ``idx`` (k,) of ``tree``'s batched leaves (indices past the end clipped to the last row); the
+    unbatched leaves as they are."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.take(a, idx, axis=0, mode="clip") if b else a, tree, batched)
+
+
+def _is_running(state: "_State", settings: ADMMSettings):
+    """() bool: the problem of ``state`` still iterates (no status yet, below the iteration cap)."""
+    return (state.status == RUNNING) & (state.it < int(settings.num_segments) * int(settings.check_every))
+
+
 def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_nnz=0, keep_K=True, fraction=1.0):
     """``F`` refactorised with ``rho`` if ``pred`` (one problem: a ``lax.cond``).
 
@@ -1325,7 +1342,7 @@ def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_n
     def _rule(axis_size, in_batched, pred, sc, rho, F):
         pred_b, sc_b, rho_b, F_b = in_batched
         pred = pred if pred_b else jnp.broadcast_to(pred, (axis_size,))
-        F = jax.tree_util.tree_map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)), F, F_b)
+        F = _broadcast_unbatched(F, F_b, axis_size)
         # the problems' unbatched data (shared by the batch) stays unbatched: in_axes None, not a broadcast
         axes = (jax.tree_util.tree_map(lambda b: 0 if b else None, sc_b), 0 if rho_b else None)
         batched_factor = jax.vmap(factor, in_axes=axes)
@@ -1342,11 +1359,7 @@ def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_n
                 def compacted():
                     # the (at most cap) problems that need a factor; padding slots point past the batch
                     idx = jnp.nonzero(pred, size=cap, fill_value=axis_size)[0]
-
-                    def take(a, b):
-                        return jnp.take(a, idx, axis=0, mode="clip") if b else a
-
-                    new = batched_factor(jax.tree_util.tree_map(take, sc, sc_b), take(rho, rho_b))
+                    new = batched_factor(_take_rows(sc, sc_b, idx), _take_rows(rho, rho_b, idx))
                     return jax.tree_util.tree_map(lambda a, n: a.at[idx].set(n, mode="drop"), F, new)
 
                 count = jnp.sum(pred.astype(jnp.int32))
@@ -1487,9 +1500,8 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
         # only a running problem needs its factor: under vmap the batched while_loop runs the segment for
         # the finished ones too and drops their results (a finished problem whose last segment changed ρ
         # made every later segment refactorise the whole batch); alone, a running problem is the only one
-        running = (state.status == RUNNING) & (state.it < int(settings.num_segments) * int(settings.check_every))
-        L = _refactor_if((state.rho != state.F_rho) & running, sc, state.rho, state.F, sigma, ls, tail, tnnz, keep_K,
-                         settings.refactor_fraction)
+        stale = (state.rho != state.F_rho) & _is_running(state, settings)
+        L = _refactor_if(stale, sc, state.rho, state.F, sigma, ls, tail, tnnz, keep_K, settings.refactor_fraction)
     else:  # unrolled (differentiated) solves keep the plain lax.cond
         L = lax.cond(
             state.rho != state.F_rho, lambda: _factor(sc, state.rho, sigma, ls, tail, tnnz, keep_K), lambda: state.F
@@ -1681,10 +1693,8 @@ def _iterate(sc: _Scaled, l, u, state: _State, settings: ADMMSettings, sigma, ta
     Returns:
         The final :class:`_State`.
     """
-    max_it = int(settings.num_segments) * int(settings.check_every)
-
     def running(s):
-        return (s.status == RUNNING) & (s.it < max_it)
+        return _is_running(s, settings)
 
     def body(sc, l, u, s):
         return _segment(sc, settings, sigma, l, u, s, early_exit=True, tail=tail)
@@ -1702,7 +1712,7 @@ def _iterate(sc: _Scaled, l, u, state: _State, settings: ADMMSettings, sigma, ta
     @iterate.def_vmap
     def _rule(axis_size, in_batched, sc, l, u, s):
         data_b, s_b = tuple(in_batched[:3]), in_batched[3]
-        s = jax.tree_util.tree_map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)), s, s_b)
+        s = _broadcast_unbatched(s, s_b, axis_size)
         data = (sc, l, u)
         # the problems' unbatched data (shared by the batch) stays unbatched
         axes = jax.tree_util.tree_map(lambda b: 0 if b else None, data_b) + (0,)
@@ -1718,9 +1728,6 @@ def _iterate(sc: _Scaled, l, u, state: _State, settings: ADMMSettings, sigma, ta
 
             return lax.while_loop(go, step, s)
 
-        def take(idx):
-            return lambda a, b: jnp.take(a, idx, axis=0, mode="clip") if b else a
-
         caps = sorted({min(axis_size, int(np.ceil(float(f) * axis_size))) for f in settings.compaction}, reverse=True)
         size, level_data, level_s, idx_stack = axis_size, data, s, []
         for cap in caps:
@@ -1730,9 +1737,9 @@ def _iterate(sc: _Scaled, l, u, state: _State, settings: ADMMSettings, sigma, ta
             # the (at most cap) running problems; the padding slots point past the batch, are not running
             # (their status set to MAX_ITER, so they run no segment) and are dropped by the scatter back
             idx = jnp.nonzero(jax.vmap(running)(level_s), size=cap, fill_value=size)[0]
-            sub_s = jax.tree_util.tree_map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), level_s)
+            sub_s = _take_rows(level_s, jax.tree_util.tree_map(lambda _: True, level_s), idx)
             sub_s = sub_s._replace(status=jnp.where(idx < size, sub_s.status, MAX_ITER).astype(jnp.int32))
-            sub_data = jax.tree_util.tree_map(take(idx), level_data, data_b)
+            sub_data = _take_rows(level_data, data_b, idx)
             idx_stack.append((idx, level_s))
             size, level_data, level_s = cap, sub_data, sub_s
         level_s = run_until(level_data, level_s, 0)
