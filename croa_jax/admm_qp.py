@@ -516,9 +516,11 @@ class ADMMSettings:
             the whole batch is factorised (the only way with ``1.0``, the
             default). The same factors either way. A batch's problems rarely
             change ρ together (2–6 % of the running CROA QPs in a segment), so
-            a batch's refactorisations would cost about that share (not yet
-            timed on a GPU; the planners leave it at 1.0). Without
-            ``vmap`` (one problem, ``batching="sequential"``) nothing changes.
+            a batch's refactorisations cost about that share: the planners'
+            accelerator setting is 0.125 (4,096 real CROA QPs on an H200,
+            106,262 → 125,167 QPs/s, the same solutions bit for bit; session
+            32). Without ``vmap`` (one problem, ``batching="sequential"``)
+            nothing changes.
         compaction: under ``vmap`` (``batching="vmap"``), fractions
             f₁ > f₂ > … of the batch (default ``()``: none): once at most
             ``ceil(f₁ · B)`` of the B problems still iterate, they are gathered
@@ -526,9 +528,14 @@ class ADMMSettings:
             ``ceil(f₂ · B)``, and so on), their final states scattered back. A
             batched loop otherwise runs every problem until its slowest one has
             finished. Each problem's iterates are those of its own solve,
-            to the rounding of the smaller batch's compiled products; each
-            level is one more compiled loop. Not yet timed on a GPU (the
-            planners leave it off). Without ``vmap`` nothing changes.
+            to the rounding of the smaller batch's compiled products (on an
+            H200 the same bits); each level is one more compiled loop. On
+            4,096 real CROA QPs on an H200, ``(0.5, 0.25)`` with
+            ``refactor_fraction=0.125`` gave 130,930 QPs/s against 125,167
+            without, but a 1,000-run evaluation's compile grew (112.9 → 145.5 s
+            for CROA and RDA; session 32), so the planners leave it off: it
+            pays for long batched runs, not for one evaluation. Without
+            ``vmap`` nothing changes.
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the
@@ -538,8 +545,9 @@ class ADMMSettings:
             1.56× on a GPU at the same closed-loop outcome
             (``croa_jax.planner.PlannerConfig.admm``, benchmarks/REPORT.md),
             the dense columns' pattern entries (``pattern_dense_block=False``;
-            the block on the CPU) and the row form's 16 runs
-            (``pattern_row_runs``; one on the CPU);
+            the block on the CPU), the row form's 16 runs
+            (``pattern_row_runs``; one on the CPU) and
+            ``refactor_fraction=0.125``;
             their compressed forms are used on every backend since session 27.
     """
 

@@ -276,7 +276,11 @@ class PlannerConfig:
             instead of 400 (1.56× on an H200, the same closed loop over 1,000
             detector runs; session 15), the dense columns' pattern entries
             and the row form's 16 runs (there XLA
-            fuses most of them into one kernel); ``accelerator_overrides=()`` gives the
+            fuses most of them into one kernel), and a vmapped segment's
+            refactorisation for the problems that changed ρ alone when they
+            are at most 1/8 of the batch (``refactor_fraction``; 1.18× on
+            4,096 real CROA QPs on an H200, the same solutions bit for bit;
+            session 32); ``accelerator_overrides=()`` gives the
             CPU's settings there. To solve a planner's QP outside a step
             (e.g. one from :func:`planning_problem`), pass ``qp_settings(...)``,
             not ``config.admm``: only the former holds the QP's column bound
@@ -335,7 +339,8 @@ class PlannerConfig:
         eps_abs=1e-3, eps_rel=2e-4, max_iter=400, check_every=25, polish=False, scaling=5, batching="auto",
         inverse_refinement=False, sparse_row_nnz=mpc.MAX_ROW_NNZ, sparse_col_nnz=1,
         tail_elimination=True, tail_coupling_nnz=mpc.MAX_TAIL_COUPLING, pattern_row_runs=1, pattern_dense_block=True,
-        accelerator_overrides=(("max_iter", 250), ("pattern_dense_block", False), ("pattern_row_runs", 16)),
+        accelerator_overrides=(("max_iter", 250), ("pattern_dense_block", False), ("pattern_row_runs", 16),
+                               ("refactor_fraction", 0.125)),
     )
     ref_speed: float = 4.5
     initial_speed: float = 4.5

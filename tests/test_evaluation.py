@@ -240,6 +240,10 @@ def test_cli_bad_input_exit_code_2_nothing_written(extra, message, tmp_path, mon
     assert blocker.read_text() == "a file, not a folder"
 
 
+# the planners' accelerator settings (PlannerConfig.admm.accelerator_overrides, sorted by field)
+GPU_OVERRIDES = (("max_iter", 250), ("pattern_dense_block", False), ("pattern_row_runs", 16), ("refactor_fraction", 0.125))
+
+
 def test_cli_planner_levers_reach_the_config():
     parser = argparse.ArgumentParser()
     evaluation.add_arguments(parser)
@@ -249,7 +253,7 @@ def test_cli_planner_levers_reach_the_config():
     assert cfg.planner.admm.max_iter == 100 and cfg.planner.dead_end_penalty == 0.0
     # (a cap given on the command line holds on every backend: the accelerator cap 250 is dropped)
     assert cfg.planner.admm == dataclasses.replace(PlannerConfig().admm, max_iter=100,
-                                                   accelerator_overrides=(("pattern_dense_block", False), ("pattern_row_runs", 16)))
+                                                   accelerator_overrides=GPU_OVERRIDES[1:])
     assert not cfg.planner.admm.inverse_refinement  # the planners' solve, on every backend
     assert cfg.to_dict()["planner"]["dead_end_penalty"] == 0.0  # recorded in results.json's config
     cfg = evaluation.config_from_args(parser.parse_args(["--planner-config", "heading_max=0.3, occlusion_steps=(4, 10)"]))
@@ -266,12 +270,12 @@ def test_cli_planner_levers_reach_the_config():
     cfg = evaluation.config_from_args(parser.parse_args(["--admm", "sparse_row_nnz=0,tail_elimination=False"]))
     # (dense products of A and the full inverse on every backend; the accelerator cap stays)
     want = dataclasses.replace(PlannerConfig().admm, sparse_row_nnz=0, tail_elimination=False)
-    assert want.accelerator_overrides == (("max_iter", 250), ("pattern_dense_block", False), ("pattern_row_runs", 16))
+    assert want.accelerator_overrides == GPU_OVERRIDES
     assert cfg.planner == dataclasses.replace(PlannerConfig(), admm=want)
     assert cfg.to_dict()["planner"]["admm"]["sparse_row_nnz"] == 0
     cfg = evaluation.config_from_args(parser.parse_args(["--admm", "inverse_refinement=True"]))
     assert cfg.planner.admm.inverse_refinement  # the refined solve back, on every backend
-    assert cfg.planner.admm.accelerator_overrides == (("max_iter", 250), ("pattern_dense_block", False), ("pattern_row_runs", 16))
+    assert cfg.planner.admm.accelerator_overrides == GPU_OVERRIDES
     cfg = evaluation.config_from_args(parser.parse_args(["--qp-max-iter", "300"]))  # every backend: replaces the 250
     assert cfg.planner.admm.max_iter == 300 and "max_iter" not in dict(cfg.planner.admm.accelerator_overrides)
     cfg = evaluation.config_from_args(parser.parse_args(["--admm", "accelerator_overrides=()"]))
