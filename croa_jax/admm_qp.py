@@ -1713,12 +1713,19 @@ def _iterate(sc: _Scaled, l, u, state: _State, settings: ADMMSettings, sigma, ta
     if not settings.compaction:
         return loop(sc, l, u, state)
 
+    # both functions set the products' precision themselves, as _refactor_if's do: the rule is traced when
+    # an outer vmap batches the solve, which can be after solve_qp (and its precision scope) has returned
     @jax.custom_batching.custom_vmap
     def iterate(sc, l, u, s):
-        return loop(sc, l, u, s)
+        with jax.default_matmul_precision("highest"):
+            return loop(sc, l, u, s)
 
     @iterate.def_vmap
     def _rule(axis_size, in_batched, sc, l, u, s):
+        with jax.default_matmul_precision("highest"):
+            return _compacted(axis_size, in_batched, sc, l, u, s)
+
+    def _compacted(axis_size, in_batched, sc, l, u, s):
         data_b, s_b = tuple(in_batched[:3]), in_batched[3]
         s = _broadcast_unbatched(s, s_b, axis_size)
         data = (sc, l, u)

@@ -873,19 +873,21 @@ def test_accelerator_overrides_apply_off_the_cpu_only(monkeypatch):
             ADMMSettings(accelerator_overrides=bad)
 
 
-@pytest.mark.parametrize("batching", ["vmap", "sequential"])
-def test_every_product_runs_at_full_precision_off_the_cpu(monkeypatch, jaxpr_eqns, batching):
+@pytest.mark.parametrize("batching, rules", [("vmap", {}), ("sequential", {}),
+                                             ("vmap", {"refactor_fraction": 0.5, "compaction": (0.5,)})])
+def test_every_product_runs_at_full_precision_off_the_cpu(monkeypatch, jaxpr_eqns, batching, rules):
     """Traced as for a GPU (the default backend reported as "gpu"), every matrix product of a batched
     float32 solve is at ``Precision.HIGHEST`` (a GPU would otherwise run it in TF32, a 10-bit
     mantissa), also where ``jax.vmap`` reaches the solve through ``jax.jit`` and so batches it only
-    after ``solve_qp`` has returned: the custom batching rules (the refactorisation of ``vmap``, the
-    sequential loop) are traced then, outside ``solve_qp``'s precision scope."""
+    after ``solve_qp`` has returned: the custom batching rules (the refactorisation of ``vmap`` with
+    its gathered form, the compacted loops, the sequential loop) are traced then, outside
+    ``solve_qp``'s precision scope."""
     rng = np.random.default_rng(61)
     h, t, m, k = 8, 4, 18, 3
     batch = [np.stack(a).astype(np.float32) for a in zip(*[tail_qp(rng, h, t, m, k) for _ in range(3)])]
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     settings = ADMMSettings(batching=batching, max_iter=50, accelerator_overrides={
-        "tail_elimination": True, "tail_coupling_nnz": k, "sparse_row_nnz": 4, "inverse_refinement": False})
+        "tail_elimination": True, "tail_coupling_nnz": k, "sparse_row_nnz": 4, "inverse_refinement": False, **rules})
     solve = jax.jit(lambda *a: solve_qp(*a, settings=settings, num_tail=t))
     jaxpr = jax.make_jaxpr(jax.vmap(solve))(*batch).jaxpr
     dots = [e for e in jaxpr_eqns(jaxpr) if e.primitive.name == "dot_general"]
