@@ -532,9 +532,10 @@ class ADMMSettings:
             H200 the same bits); each level is one more compiled loop. On
             4,096 real CROA QPs on an H200, ``(0.5, 0.25)`` with
             ``refactor_fraction=0.125`` gave 130,930 QPs/s against 125,167
-            without, but a 1,000-run evaluation's compile grew (112.9 → 145.5 s
-            for CROA and RDA; session 32), so the planners leave it off: it
-            pays for long batched runs, not for one evaluation. Without
+            without, but a 1,000-run evaluation of CROA and RDA took 145.5 s
+            against 112.9 s, most of it the extra compilation (session 32), so
+            the planners leave it off: it pays in long batched runs, not in one
+            evaluation. Without
             ``vmap`` nothing changes.
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
