@@ -535,8 +535,7 @@ class ADMMSettings:
             without, but a 1,000-run evaluation of CROA and RDA took 145.5 s
             against 112.9 s, most of it the extra compilation (session 32), so
             the planners leave it off: it pays in long batched runs, not in one
-            evaluation. Without
-            ``vmap`` nothing changes.
+            evaluation. Without ``vmap`` nothing changes.
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the
@@ -1310,6 +1309,12 @@ def _take_rows(tree, batched, idx):
     return jax.tree_util.tree_map(lambda a, b: jnp.take(a, idx, axis=0, mode="clip") if b else a, tree, batched)
 
 
+def _put_rows(tree, idx, new):
+    """``tree``'s batched leaves with rows ``idx`` (k,) replaced by ``new``'s k rows (indices past the end
+    dropped: the padding slots of :func:`_take_rows`)."""
+    return jax.tree_util.tree_map(lambda a, n: a.at[idx].set(n, mode="drop"), tree, new)
+
+
 def _is_running(state: "_State", settings: ADMMSettings):
     """() bool: the problem of ``state`` still iterates (no status yet, below the iteration cap)."""
     return (state.status == RUNNING) & (state.it < int(settings.num_segments) * int(settings.check_every))
@@ -1369,7 +1374,7 @@ def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_n
                     # the (at most cap) problems that need a factor; padding slots point past the batch
                     idx = jnp.nonzero(pred, size=cap, fill_value=axis_size)[0]
                     new = batched_factor(_take_rows(sc, sc_b, idx), _take_rows(rho, rho_b, idx))
-                    return jax.tree_util.tree_map(lambda a, n: a.at[idx].set(n, mode="drop"), F, new)
+                    return _put_rows(F, idx, new)
 
                 count = jnp.sum(pred.astype(jnp.int32))
                 branch = jnp.where(count == 0, 0, jnp.where(count <= cap, 1, 2))
@@ -1760,7 +1765,7 @@ def _iterate(sc: _Scaled, l, u, state: _State, settings: ADMMSettings, sigma, ta
             size, level_data, level_s = cap, sub_data, sub_s
         level_s = run_until(level_data, level_s, 0)
         for idx, outer in reversed(idx_stack):
-            level_s = jax.tree_util.tree_map(lambda a, n: a.at[idx].set(n, mode="drop"), outer, level_s)
+            level_s = _put_rows(outer, idx, level_s)
         return level_s, jax.tree_util.tree_map(lambda _: True, level_s)
 
     return iterate(sc, l, u, state)
