@@ -46,12 +46,20 @@ def write_report(files, out_md, notes=None, plots_dir=None) -> Path:
         meta = _meta_of(f)
         data = [e for e in load_entries([f])]
         mods = meta.get("modules", [])
-        modline = ", ".join(f"{m.get('module')}: {m.get('status')} {m.get('wall_s', 0):.0f} s" for m in mods)
+        # a manual record may lack the runner's timings and load averages: say nothing rather than "0 s"
+        modline = ", ".join(f"{m.get('module')}: {m.get('status')}"
+                            + (f" {m['wall_s']:.0f} s" if isinstance(m.get("wall_s"), (int, float)) else "")
+                            for m in mods)
+        wall = meta.get("wall_s")
+        started = f"- started: {meta.get('started_utc', '?')}"
+        if isinstance(wall, (int, float)):
+            started += f", total wall time {wall:.0f} s"
+        load = (f"- load average (1/5/15 min) at start: {meta.get('load_start')}, at end: {meta.get('load_end')}\n"
+                if meta.get("load_start") is not None or meta.get("load_end") is not None else "")
         parts.append(
             f"## Results: `{f.name}` ({meta.get('mode', '?')} mode)\n\n"
             f"- machine: {meta.get('machine', data[0]['machine'] if data else '?')}\n"
-            f"- started: {meta.get('started_utc', '?')}, total wall time {meta.get('wall_s', 0):.0f} s\n"
-            f"- load average (1/5/15 min) at start: {meta.get('load_start')}, at end: {meta.get('load_end')}\n"
+            f"{started}\n{load}"
             f"- modules: {modline}\n\n" + common.markdown_table(data)
         )
     if plots_dir is not None:

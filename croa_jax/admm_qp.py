@@ -518,9 +518,9 @@ class ADMMSettings:
             change ρ together (2–6 % of the running CROA QPs in a segment), so
             a batch's refactorisations cost about that share: the planners'
             accelerator setting is 0.125 (4,096 real CROA QPs on an H200,
-            106,262 → 125,167 QPs/s, the same solutions bit for bit; session
-            32). Without ``vmap`` (one problem, ``batching="sequential"``)
-            nothing changes.
+            106,262 → 125,167 QPs/s, session 32; on an H100 100,692 →
+            119,952, session 33; the same solutions bit for bit). Without
+            ``vmap`` (one problem, ``batching="sequential"``) nothing changes.
         compaction: under ``vmap`` (``batching="vmap"``), fractions
             f₁ > f₂ > … of the batch (default ``()``: none): once at most
             ``ceil(f₁ · B)`` of the B problems still iterate, they are gathered

@@ -312,6 +312,8 @@ def test_plots_and_report(tmp_path):
     md = report.write_report([res, tmp_path / "absent.json"], tmp_path / "REPORT.md", notes, tmp_path / "plots")
     text = md.read_text()
     assert "planted note" in text and "## Issue 9 goals" in text and "lidar_rays_vs_scenes.png" in text
+    # a record without the runner's meta (wall time, load averages) gets no invented "0 s" / "None"
+    assert "total wall time" not in text and "load average" not in text
     assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
         "evaluation_runs_vs_devices.png", "lidar_rays_vs_scenes.png", "planner_latency_vs_batch.png",
         "qp_accuracy_vs_rate.png", "qp_solves_vs_batch.png"]  # no labelled planner run: no planner_variants.png
