@@ -279,8 +279,9 @@ class PlannerConfig:
             fuses most of them into one kernel), and a vmapped segment's
             refactorisation for the problems that changed ρ alone when they
             are at most 1/8 of the batch (``refactor_fraction``; 1.18× on
-            4,096 real CROA QPs on an H200, the same solutions bit for bit;
-            session 32); ``accelerator_overrides=()`` gives the
+            4,096 real CROA QPs on an H200, session 32, and 1.19× on an
+            H100, session 33, the same solutions bit for bit);
+            ``accelerator_overrides=()`` gives the
             CPU's settings there. To solve a planner's QP outside a step
             (e.g. one from :func:`planning_problem`), pass ``qp_settings(...)``,
             not ``config.admm``: only the former holds the QP's column bound
