@@ -331,26 +331,37 @@ def run_metrics(records: Records) -> dict[str, np.ndarray]:
     }
 
 
-def bootstrap_ci(key: jax.Array, values, num: int = 2000, level: float = 0.95, paired_with=None) -> tuple[float, float]:
-    """Percentile bootstrap CI of the mean of ``values`` (B,) (or of ``values − paired_with``).
+def bootstrap_ci(key: jax.Array, values, num: int = 2000, level: float = 0.95, paired_with=None,
+                 denominators=None) -> tuple[float, float]:
+    """Percentile bootstrap CI over runs of the mean of ``values`` (B,), of ``values − paired_with``, or
+    of the pooled ratio ``Σ values / Σ denominators``.
 
     Args:
         key: PRNG key for the resampling (explicit).
-        values: (B,) per-run values.
+        values: (B,) per-run values (the numerators of a pooled ratio).
         num: bootstrap resamples.
         level: confidence level.
         paired_with: optional (B,) values of the same runs for a paired difference.
+        denominators: optional (B,) per-run denominators: the statistic is then the pooled ratio of
+            each resample (a run's numerator and denominator drawn together; a cluster bootstrap).
 
     Returns:
         (low, high).
     """
     v = np.asarray(values, dtype=float)
     if paired_with is not None:
+        if denominators is not None:
+            raise ValueError("bootstrap_ci: give paired_with or denominators, not both")
         v = v - np.asarray(paired_with, dtype=float)
+    if denominators is not None and np.shape(denominators) != v.shape:
+        raise ValueError(f"bootstrap_ci: denominators {np.shape(denominators)} do not match values {v.shape}")
     if v.size == 0:
         return (float("nan"), float("nan"))
     idx = np.asarray(jax.random.randint(key, (num, v.size), 0, v.size))
-    means = v[idx].mean(axis=1)
+    if denominators is None:
+        means = v[idx].mean(axis=1)
+    else:
+        means = v[idx].sum(axis=1) / np.maximum(np.asarray(denominators, dtype=float)[idx].sum(axis=1), 1e-300)
     a = (1 - level) / 2
     return float(np.quantile(means, a)), float(np.quantile(means, 1 - a))
 
@@ -363,8 +374,8 @@ def summarize(records: Records, key: jax.Array) -> dict:
         key: PRNG key of the bootstrap.
 
     Returns:
-        dict with runs, occlusion_ratio (pooled: occluded ticks / ticks),
-        occlusion_ratio_mean and its _ci (per-run mean), collisions (runs),
+        dict with runs, occlusion_ratio (pooled: occluded ticks / ticks) and its _ci (the pooled
+        ratio's, runs resampled), occlusion_ratio_mean (per-run mean) and its _mean_ci, collisions (runs),
         stuck_runs, time_to_target (mean over reached runs) and its _ci,
         collision_risk_steps.
     """
@@ -375,8 +386,10 @@ def summarize(records: Records, key: jax.Array) -> dict:
     return {
         "runs": int(m["stuck"].size),
         "occlusion_ratio": float(m["occluded_ticks"].sum() / max(m["active_ticks"].sum(), 1)),
+        "occlusion_ratio_ci": bootstrap_ci(jax.random.fold_in(key, 2), m["occluded_ticks"],
+                                           denominators=m["active_ticks"]),
         "occlusion_ratio_mean": float(m["occlusion_ratio"].mean()),
-        "occlusion_ratio_ci": bootstrap_ci(k1, m["occlusion_ratio"]),
+        "occlusion_ratio_mean_ci": bootstrap_ci(k1, m["occlusion_ratio"]),
         "collisions": int(m["collision"].sum()),
         "stuck_runs": int(m["stuck"].sum()),
         "time_to_target": float(ttt.mean()) if ttt.size else None,

@@ -7,9 +7,10 @@ Usage::
 Writes ``DIR/trajectories.png`` (top-down view of the nominal scene: obstacles,
 target, the four trajectories), ``DIR/visibility.png`` (target visible
 fraction over time), and, with ``--runs N > 0``, ``DIR/results.json`` with the
-per-method summary over N jittered scenarios (occlusion ratio with a 95 %
-bootstrap CI, collisions, stuck runs, time to target) and the paired
-CROA − baseline occlusion gaps with CIs. Oracle perception (ground truth).
+per-method summary over N jittered scenarios (the pooled occlusion ratio, occluded ticks over
+ticks, with its 95 % bootstrap CI over runs, beside the per-run mean and its CI; collisions, stuck
+runs, time to target) and the paired baseline − CROA gaps of the per-run means with CIs; it prints
+them as a Markdown table. Oracle perception (ground truth).
 """
 
 from __future__ import annotations
@@ -130,7 +131,24 @@ def main(argv=None):
     out = {"runs": args.runs, "seed": args.seed, "perception": "oracle", "methods": results, "occlusion_gap": gaps}
     with open(os.path.join(args.out, "results.json"), "w") as f:
         json.dump(out, f, indent=2)
-    print(json.dumps(gaps, indent=2))
+    print(format_table(results, gaps))
+
+
+def format_table(results: dict, gaps: dict) -> str:
+    """The per-method summary as a Markdown table (README "Results"), then the paired gaps."""
+    rows = ["| method | occlusion ratio, pooled [95 % CI] | per-run mean [95 % CI] | collisions | stuck runs "
+            "| time to target | min. clearance |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, r in results.items():
+        lo, hi = r["occlusion_ratio_ci"]
+        mlo, mhi = r["occlusion_ratio_mean_ci"]
+        ttt = "never reached" if r["time_to_target"] is None else f"{r['time_to_target']:.1f} s"
+        rows.append(f"| {name.upper()} | {r['occlusion_ratio']:.3f} [{lo:.3f}, {hi:.3f}] "
+                    f"| {r['occlusion_ratio_mean']:.3f} [{mlo:.3f}, {mhi:.3f}] | {r['collisions']} "
+                    f"| {r['stuck_runs']} | {ttt} | {r['min_clearance']:.2f} m |")
+    for k, g in gaps.items():
+        rows.append(f"{k.replace('_minus_', ' − ').upper()} (per-run means, paired): {g['mean']:+.3f} "
+                    f"[{g['ci95'][0]:+.3f}, {g['ci95'][1]:+.3f}]")
+    return "\n".join(rows)
 
 
 if __name__ == "__main__":

@@ -63,3 +63,22 @@ def test_lidar_scan(tmp_path):
     returns = _number(r"returns: (\d+)", out)
     assert 0 < returns <= _number(r"rays: (\d+)", out)
     assert _number(r"obstacle points: (\d+)", out) > 0
+
+
+def test_compare_planners_table_pairs_each_estimate_with_its_ci():
+    """``compare_planners.format_table`` (no closed loop: a summary of rollout.summarize's keys)."""
+    sys.path.insert(0, str(EXAMPLES))
+    try:
+        import compare_planners
+    finally:
+        sys.path.remove(str(EXAMPLES))
+    row = {"runs": 3, "occlusion_ratio": 0.61, "occlusion_ratio_ci": (0.58, 0.65), "occlusion_ratio_mean": 0.63,
+           "occlusion_ratio_mean_ci": (0.59, 0.67), "collisions": 0, "stuck_runs": 1, "time_to_target": 9.48,
+           "min_clearance": 0.754}
+    table = compare_planners.format_table(
+        {"croa": row, "pf": {**row, "time_to_target": None}},
+        {"pf_minus_croa": {"mean": 0.355, "ci95": (0.315, 0.4)}})
+    lines = table.splitlines()
+    assert lines[2] == "| CROA | 0.610 [0.580, 0.650] | 0.630 [0.590, 0.670] | 0 | 1 | 9.5 s | 0.75 m |", table
+    assert "| never reached |" in lines[3]
+    assert lines[4] == "PF − CROA (per-run means, paired): +0.355 [+0.315, +0.400]", table

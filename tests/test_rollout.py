@@ -73,6 +73,14 @@ def test_croa_less_occluded_than_rda_and_pf(runs):
     assert means["croa"] < means["rda"] < means["pf"], means
     lo, hi = rollout.bootstrap_ci(jax.random.PRNGKey(2), occ["rda"], paired_with=occ["croa"])
     assert lo <= means["rda"] - means["croa"] <= hi
+    # the summary's pooled ratio and per-run mean, each with its own CI
+    rec, _, m = runs["croa"]
+    s = rollout.summarize(rec, jax.random.PRNGKey(3))
+    assert s["runs"] == B and s["collisions"] == 0 and s["stuck_runs"] == int(m["stuck"].sum())
+    assert s["occlusion_ratio"] == pytest.approx(m["occluded_ticks"].sum() / m["active_ticks"].sum())
+    assert s["occlusion_ratio_mean"] == pytest.approx(means["croa"])
+    assert s["occlusion_ratio_ci"][0] <= s["occlusion_ratio"] <= s["occlusion_ratio_ci"][1]
+    assert s["occlusion_ratio_mean_ci"][0] <= s["occlusion_ratio_mean"] <= s["occlusion_ratio_mean_ci"][1]
 
 
 def test_croa_rho_to_infinity_is_rda(runs, batch):
@@ -138,6 +146,29 @@ def test_bootstrap_ci_matches_scipy():
     ref = stats.bootstrap((v,), np.mean, n_resamples=4000, method="percentile", random_state=1).confidence_interval
     assert lo == pytest.approx(ref.low, abs=0.01) and hi == pytest.approx(ref.high, abs=0.01)
     assert lo < v.mean() < hi
+
+
+def test_bootstrap_ci_of_a_pooled_ratio_matches_scipy():
+    """The pooled ratio's CI resamples each run's numerator and denominator together (scipy's paired
+    bootstrap of Σ a / Σ b is the reference); with equal denominators it is the mean's CI."""
+    stats = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(3)
+    den = rng.integers(5, 60, 150).astype(float)
+    num = np.floor(den * rng.uniform(0.2, 0.9, 150))
+    lo, hi = rollout.bootstrap_ci(jax.random.PRNGKey(0), num, num=4000, denominators=den)
+    ref = stats.bootstrap((num, den), lambda a, b: a.sum() / b.sum(), paired=True, vectorized=False,
+                          n_resamples=4000, method="percentile", random_state=1).confidence_interval
+    assert lo == pytest.approx(ref.low, abs=0.01) and hi == pytest.approx(ref.high, abs=0.01)
+    assert lo < num.sum() / den.sum() < hi
+    # not the per-run mean's CI when long runs have other ratios than short ones
+    mean_lo, mean_hi = rollout.bootstrap_ci(jax.random.PRNGKey(0), num / den, num=4000)
+    assert (lo, hi) != pytest.approx((mean_lo, mean_hi), abs=1e-3)
+    same = rollout.bootstrap_ci(jax.random.PRNGKey(0), num, num=500, denominators=np.full(150, 40.0))
+    np.testing.assert_allclose(same, rollout.bootstrap_ci(jax.random.PRNGKey(0), num / 40.0, num=500), rtol=1e-12)
+    with pytest.raises(ValueError, match="match"):
+        rollout.bootstrap_ci(jax.random.PRNGKey(0), num, denominators=den[:-1])
+    with pytest.raises(ValueError, match="not both"):
+        rollout.bootstrap_ci(jax.random.PRNGKey(0), num, paired_with=num, denominators=den)
 
 
 def test_visibility_geometry():
