@@ -150,6 +150,7 @@ def plot_points_cdf(path, records: dict, threshold: int = 10) -> None:
         ax.step(pts, cdf, where="post", color=_color(m), label=_label(m))
     ax.axvline(threshold, color="k", ls=":", lw=1, label=f"{threshold} points")
     ax.set_xscale("symlog", linthresh=10)
+    ax.set_xlim(left=0)  # counts are never negative: no empty negative decade
     ax.set_xlabel("target points per frame")
     ax.set_ylabel("CDF")
     ax.legend(fontsize=8)
