@@ -1,0 +1,61 @@
+"""The README's API tour runs as written and computes what its comments say.
+
+The block under "## API tour" is executed verbatim (one closed loop of 8 CROA runs, one lidar scan
+and one detector pass compile here); the checks compare its results with independent references:
+the QP's analytic optimum, the boxes' distance from their vertices, the simulate records' shapes.
+"""
+
+import pathlib
+import re
+
+import chex
+import jax
+import numpy as np
+import pytest
+
+README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _tour_code() -> str:
+    text = README.read_text()
+    section = text[text.index("## API tour"):text.index("\n## ", text.index("## API tour") + 1)]
+    blocks = re.findall(r"```python\n(.*?)\n```", section, flags=re.S)
+    assert len(blocks) == 1, "the API tour should hold exactly one python block"
+    return blocks[0]
+
+
+@pytest.fixture(scope="module")
+def tour():
+    ns: dict = {}
+    exec(compile(_tour_code(), str(README) + ":API tour", "exec"), ns)  # noqa: S102 - our own README
+    return ns
+
+
+@pytest.mark.timeout(600)
+def test_api_tour_runs_and_its_results_hold(tour):
+    cj = tour["cj"]
+    # the QP: min ½|x|² + x0 − x1 on the box [0, 1]²  →  x = (0, 1), analytically
+    sol = tour["sol"]
+    assert int(sol.status) == cj.admm_qp.SOLVED
+    np.testing.assert_allclose(np.asarray(sol.x), [0.0, 1.0], atol=1e-3)
+    # the occlusion probability is a probability
+    assert 0.0 <= float(tour["p_occ"]) <= 1.0
+    # the box distance: separated boxes, distance no more than the closest vertex pair's
+    d, scene = tour["d"], tour["scene"]
+    va = np.asarray(cj.geometry.box_vertices(scene.obstacles[0]))
+    vb = np.asarray(cj.geometry.box_vertices(scene.obstacles[1]))
+    vertex_gap = np.min(np.linalg.norm(va[:, None] - vb[None], axis=-1))
+    assert not bool(d.penetrating) and 0.0 < float(d.distance) <= vertex_gap + 1e-4
+    # the closed loop over the 8 scenes
+    records = tour["records"]
+    chex.assert_shape(records.pose, (8, records.pose.shape[1], 3))
+    chex.assert_shape(records.reached, (8,))
+    m = cj.rollout.run_metrics(records)
+    assert not m["collision"].any()
+    # the scan and the detector's fixed-size output
+    dets, config = tour["dets"], tour["model_config"]
+    chex.assert_shape((dets.scores, dets.valid), (config.max_detections,))
+    assert int(tour["cj"].target_point_count(tour["mj_scene"], tour["scan"])) == 0  # hidden, as the comment says
+    assert int(dets.valid.sum()) >= 1  # the cars ahead of the ego are in view
+    assert np.all(np.diff(np.asarray(dets.scores)[np.asarray(dets.valid)]) <= 1e-6)
+    assert jax.tree_util.tree_leaves(tour["params"])
