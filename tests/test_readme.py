@@ -5,6 +5,7 @@ and one detector pass compile here); the checks compare its results with indepen
 the QP's analytic optimum, the boxes' distance from their vertices, the simulate records' shapes.
 """
 
+import argparse
 import pathlib
 import re
 
@@ -59,3 +60,49 @@ def test_api_tour_runs_and_its_results_hold(tour):
     assert int(dets.valid.sum()) >= 1  # the cars ahead of the ego are in view
     assert np.all(np.diff(np.asarray(dets.scores)[np.asarray(dets.valid)]) <= 1e-6)
     assert jax.tree_util.tree_leaves(tour["params"])
+
+
+def _readme_commands():
+    """Every ``croa-jax SUBCOMMAND ...`` the README shows (inline code and bash blocks, continuations joined)."""
+    text = README.read_text().replace("\\\n", " ")
+    blocks = re.findall(r"```[a-z]*\n(.*?)\n```", text, flags=re.S)
+    prose = re.sub(r"```[a-z]*\n.*?\n```", "", text, flags=re.S)
+    spans = [line for b in blocks for line in b.splitlines()]
+    spans += [s.replace("\n", " ") for s in re.findall(r"`([^`]+)`", prose)]  # inline code may wrap
+    cmds = []
+    for span in spans:
+        cmds += [m.group(1).strip() for m in re.finditer(r"croa-jax ([a-z][a-z-]*(?: [^|;&]*)?)", span)]
+    return cmds
+
+
+def _passthrough_flags(name, capsys):
+    """The flags of a subcommand that parses its own arguments, read from its ``--help``."""
+    import importlib
+
+    from croa_jax import cli
+
+    with pytest.raises(SystemExit):
+        importlib.import_module(cli.PASSTHROUGH[name][0]).main(["--help"])
+    return set(re.findall(r"(--[a-z][a-z0-9-]*)", capsys.readouterr().out))
+
+
+def test_every_flag_the_readme_shows_exists(capsys):
+    """A flag renamed or dropped in the CLI must not live on in the README."""
+    from croa_jax import cli
+
+    parser = cli.build_parser()
+    subparsers = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+    cmds = _readme_commands()
+    assert len(cmds) >= 10, cmds
+    checked = 0
+    for cmd in cmds:
+        name, *rest = cmd.split()
+        assert name in subparsers, f"README shows an unknown subcommand: croa-jax {cmd}"
+        if name in cli.PASSTHROUGH:
+            known = _passthrough_flags(name, capsys)
+        else:
+            known = subparsers[name]._option_string_actions
+        for flag in re.findall(r"(?<![\w-])(--[a-z][a-z0-9-]*)", " ".join(rest)):
+            assert flag in known, f"README: croa-jax {name} has no {flag} (in `croa-jax {cmd}`)"
+            checked += 1
+    assert checked >= 20
