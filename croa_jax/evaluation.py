@@ -1553,13 +1553,9 @@ def _fmt_ci(ci, scale=1.0, digits=1, pct=False):
     return f"[{scale * ci[0]:.{digits}f}, {scale * ci[1]:.{digits}f}]{suffix}"
 
 
-def format_table(summary: dict, num_runs: int, perception_mode: str, ap_mode: str = "bev") -> str:
-    """Table 1 in the paper's format, ours (with 95 % CIs) beside the paper's numbers."""
+def _table1_rows(summary: dict) -> list[list[str]]:
+    """The cells of Table 1, one row a method: ours (with 95 % CIs) beside the paper's numbers."""
     rows = []
-    head = (f"Table 1 — ours: {num_runs} runs, {perception_mode} perception, AP_R40 @ IoU 0.7 ({ap_mode.upper()}) "
-            f"on detectable frames; paper: CARLA, 20 runs. 95 % CIs over runs in brackets.")
-    cols = ["method", "detectable frames", "(paper)", "occlusion ratio", "(paper)", "AP_R40 mod.", "(paper)",
-            "AP_R40 hard", "(paper)", "collisions", "stuck", "time to target [s]"]
     for m, s in summary["methods"].items():
         p = PAPER_TABLE1.get(m, {})
         ci = s["ci95"]
@@ -1579,10 +1575,21 @@ def format_table(summary: dict, num_runs: int, perception_mode: str, ap_mode: st
             f"{s['stuck_runs']}",
             "—" if ttt is None else f"{ttt:.1f} {_fmt_ci(ci.get('time_to_target_mean'))}",
         ])
-    widths = [max(len(c), *(len(r[i]) for r in rows)) if rows else len(c) for i, c in enumerate(cols)]
-    line = lambda r: " | ".join(x.ljust(w) for x, w in zip(r, widths))  # noqa: E731
-    out = [head, line(cols), "-+-".join("-" * w for w in widths)]
-    out += [line(r) for r in rows]
+    return [[c.strip() for c in r] for r in rows]
+
+
+_TABLE1_COLUMNS = ["method", "detectable frames", "(paper)", "occlusion ratio", "(paper)", "AP_R40 mod.", "(paper)",
+                   "AP_R40 hard", "(paper)", "collisions", "stuck", "time to target [s]"]
+
+
+def _table1_title(num_runs: int, perception_mode: str, ap_mode: str) -> str:
+    return (f"Table 1 — ours: {num_runs} runs, {perception_mode} perception, AP_R40 @ IoU 0.7 ({ap_mode.upper()}) "
+            f"on detectable frames; paper: CARLA, 20 runs. 95 % CIs over runs in brackets.")
+
+
+def _table1_footer(summary: dict) -> list[str]:
+    """The lines under Table 1: paired differences, safety-layer counts, unreached runs by cause."""
+    out = []
     comps = summary.get("comparisons", {})
     if comps:
         out.append("Paired differences vs CROA (same scenarios), 95 % CI:")
@@ -1603,7 +1610,31 @@ def format_table(summary: dict, num_runs: int, perception_mode: str, ap_mode: st
             return f"{sum(c.values())}" + (f" ({', '.join(parts)})" if parts else "")
 
         out.append("Runs that did not reach the target, by cause: " + ", ".join(f"{m} {_one(c)}" for m, c in causes))
-    return "\n".join(out)
+    return out
+
+
+def format_table(summary: dict, num_runs: int, perception_mode: str, ap_mode: str = "bev") -> str:
+    """Table 1 in the paper's format as aligned text (what ``croa-jax evaluate`` prints)."""
+    rows = _table1_rows(summary)
+    cols = _TABLE1_COLUMNS
+    widths = [max(len(c), *(len(r[i]) for r in rows)) if rows else len(c) for i, c in enumerate(cols)]
+    line = lambda r: " | ".join(x.ljust(w) for x, w in zip(r, widths))  # noqa: E731
+    out = [_table1_title(num_runs, perception_mode, ap_mode), line(cols), "-+-".join("-" * w for w in widths)]
+    out += [line(r) for r in rows]
+    return "\n".join(out + _table1_footer(summary))
+
+
+def format_table_markdown(summary: dict, num_runs: int, perception_mode: str, ap_mode: str = "bev") -> str:
+    """The same Table 1 as Markdown (``table1.md`` of ``croa-jax evaluate``), ready to paste."""
+    cells = lambda r: "| " + " | ".join(c.replace("|", "\\|") for c in r) + " |"  # noqa: E731
+    out = [f"**{_table1_title(num_runs, perception_mode, ap_mode)}**", "", cells(_TABLE1_COLUMNS),
+           cells(["---"] * len(_TABLE1_COLUMNS))]
+    out += [cells(r) for r in _table1_rows(summary)]
+    foot = _table1_footer(summary)
+    if foot:
+        out.append("")
+        out += [f"- {ln.strip()}" if ln.startswith("  ") else ln for ln in foot]
+    return "\n".join(out) + "\n"
 
 
 def machine_info() -> dict:
@@ -1718,8 +1749,10 @@ def _staging_parent(out: Path) -> Path:
     return p
 
 
-def write_outputs(out, payload: dict, result: dict, summary: dict, plots: bool = True) -> list[str]:
-    """Write results.json, frames.csv and the PNGs atomically into ``out``.
+def write_outputs(out, payload: dict, result: dict, summary: dict, plots: bool = True,
+                  table_md: str | None = None) -> list[str]:
+    """Write results.json, frames.csv, ``table1.md`` (when ``table_md`` is given) and the PNGs
+    atomically into ``out``.
 
     Everything is written into a temporary folder beside ``out`` first; only
     when every file is complete are they moved into ``out`` (``os.replace``
@@ -1734,6 +1767,8 @@ def write_outputs(out, payload: dict, result: dict, summary: dict, plots: bool =
         with open(stage / "results.json", "w") as fh:
             json.dump(payload, fh, indent=2, allow_nan=False)
         write_frames_csv(stage / "frames.csv", result)
+        if table_md is not None:
+            (stage / "table1.md").write_text(table_md)
         if plots:
             from croa_jax import plots as plotlib
 
@@ -2049,7 +2084,8 @@ def run(args) -> int:
         "wall_time_s": wall,
     }
     print(format_table(summary, int(args.runs), cfg.perception, cfg.ap_mode))
-    names = write_outputs(out, payload, result, summary, plots=not args.no_plots)
+    names = write_outputs(out, payload, result, summary, plots=not args.no_plots,
+                          table_md=format_table_markdown(summary, int(args.runs), cfg.perception, cfg.ap_mode))
     devs = result["devices"]
     print(f"wrote {', '.join(names)} to {out} in {wall:.1f} s (batch sharded over {len(devs)} device(s): {devs[0]}"
           f"{' ...' if len(devs) > 1 else ''})")

@@ -79,6 +79,35 @@ def test_identical_runs_give_degenerate_ci_and_paired_difference():
     assert d["time_to_target_mean"]["difference"] == pytest.approx(1.0)
 
 
+def test_markdown_table1_holds_the_printed_table_cells():
+    """``table1.md``: the text table's cells (ours with CIs, the paper's beside) as Markdown rows, then
+    the paired differences, safety counts and unreached causes as a list."""
+    def method(frames, occ, ap, stuck):
+        return {"detectable_frames": frames, "occlusion_ratio": occ, "ap_r40_moderate": ap, "ap_r40_hard": None,
+                "collisions": 0, "stuck_runs": stuck, "time_to_target": {"mean": 9.66},
+                "ci95": {"detectable_frames": [462, 732], "occlusion_ratio": [0.64, 0.773],
+                         "ap_r40_moderate": [50.9, 74.4], "time_to_target_mean": [9.3, 10.0]},
+                "safety_stops": 3, "guard_stops": 0,
+                "unreached_causes": {c: (1 if c == "planner_stop" else 0) for c in evaluation.UNREACHED_CAUSES}}
+    summary = {"methods": {"croa": method(599, 0.706, 63.8, 1), "pf": method(0, 1.0, None, 20)},
+               "comparisons": {"pf_minus_croa": {"occlusion_ratio": {"difference": 0.294, "ci95": [0.227, 0.36]},
+                                                 "detectable_frames": {"difference": -599.0, "ci95": [-732, -462]}}}}
+    md = evaluation.format_table_markdown(summary, 20, "detector")
+    text = evaluation.format_table(summary, 20, "detector")
+    lines = md.splitlines()
+    assert lines[0].startswith("**Table 1 — ours: 20 runs, detector perception") and lines[1] == ""
+    assert lines[2].startswith("| method | detectable frames | (paper) |") and set(lines[3]) <= set("|- ")
+    croa = [c.strip() for c in lines[4].strip("|").split("|")]
+    assert croa == ["CROA", "599 [462, 732]", "764", "70.6% [64.0, 77.3]%", "46.7%", "63.8% [50.9, 74.4]%", "82.5%",
+                    "—", "75.0%", "0", "1", "9.7 [9.3, 10.0]"]
+    text_croa = [c.strip() for c in text.splitlines()[3].split(" | ")]
+    assert croa == text_croa  # the same cells as the printed table
+    assert lines[5].startswith("| PF | 0 [462, 732] | 45 |")
+    assert "- pf_minus_croa: occlusion ratio +29.4 pp [22.7, 36.0]; detectable frames -599 [-732, -462]" in lines
+    assert lines[-1].startswith("Runs that did not reach the target, by cause: CROA 1 (planner stop 1)")
+    assert md.endswith("\n") and md.count("\n|") == 4
+
+
 # ----------------------------------------------------------------------------- AP on detectable frames
 
 
@@ -394,8 +423,9 @@ def test_cli_writes_results_schema(tiny, tmp_path, monkeypatch, capsys):
     assert "Table 1" in printed and "PF" in printed and "97.1%" in printed  # paper's numbers beside ours
     assert "lidar-guard stops" in printed
     names = sorted(p.name for p in out.iterdir())
-    assert names == sorted(["results.json", "frames.csv", "trajectories.png", "occlusion_states.png",
+    assert names == sorted(["results.json", "frames.csv", "table1.md", "trajectories.png", "occlusion_states.png",
                             "target_points_cdf.png", "target_points_bars.png", "unreached_runs.png"])
+    assert "| PF |" in (out / "table1.md").read_text()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".croa")]
     res = json.loads((out / "results.json").read_text())
     for key in ("methods", "comparisons", "paper_table1", "config", "machine", "runs", "seed", "perception"):
