@@ -58,7 +58,7 @@ def plot_trajectories(path, records: dict, scene: dict, run: int = 0, road=None)
 
     Obstacles are blue boxes, the target green, the ego trajectory a red line
     with heading arrows every second; frames where the target is detectable
-    are marked with dots.
+    are marked with gold dots, and each panel's title counts them.
 
     Args:
         path: output PNG path.
@@ -85,14 +85,18 @@ def plot_trajectories(path, records: dict, scene: dict, run: int = 0, road=None)
         det = np.asarray(rec["detectable"][run], bool)[act]
         if pose.shape[0]:
             ax.plot(pose[:, 0], pose[:, 1], color="tab:red", lw=1.5)
-            ax.plot(pose[det, 0], pose[det, 1], ".", color="tab:red", ms=3)
             step = 10  # ticks of 0.1 s: an arrow a second
             p = pose[::step]
             ax.quiver(p[:, 0], p[:, 1], np.cos(p[:, 2]), np.sin(p[:, 2]), color="tab:red",
                       angles="xy", scale_units="xy", scale=0.4, width=0.004)
+            if det.any():
+                ax.scatter(pose[det, 0], pose[det, 1], s=12, color="gold", edgecolors="k", linewidths=0.3,
+                           zorder=3, label="target detectable")
+                ax.legend(loc="upper left", fontsize=7)
         ax.set_aspect("equal")
         ax.set_ylabel("y [m]")
-        ax.set_title(f"{_label(m)} (run {run}; dots: target detectable)", fontsize=9)
+        ax.set_title(f"{_label(m)} (run {run}: target detectable in {int(det.sum())} of {int(act.sum())} frames)",
+                     fontsize=9)
     axes[-1, 0].set_xlabel("x [m]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
