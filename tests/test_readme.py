@@ -106,3 +106,18 @@ def test_every_flag_the_readme_shows_exists(capsys):
             assert flag in known, f"README: croa-jax {name} has no {flag} (in `croa-jax {cmd}`)"
             checked += 1
     assert checked >= 20
+
+
+def test_every_file_the_readme_names_exists():
+    """Paths into the repository (code spans, image links) and ``tests/X.py::test_y`` names in the README
+    must exist: a moved record or a renamed test must take its README reference along."""
+    root = README.parent
+    text = README.read_text()
+    paths = set(re.findall(r"(?<![\w/.~-])((?:croa_jax|docs|benchmarks|examples|tests|\.ci)/[\w./-]*\w)", text))
+    images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
+    assert len(images) >= 5 and len(paths) >= 30, (images, len(paths))
+    # a weights prefix (``--detector-weights croa_jax/weights/second_small_cpu``) names PREFIX.json / .msgpack
+    missing = [p for p in sorted(paths | set(images)) if not (root / p).exists() and not (root / f"{p}.json").exists()]
+    assert not missing, f"the README names files that do not exist: {missing}"
+    for module, name in re.findall(r"(tests/\w+\.py)::(\w+)", text):
+        assert re.search(rf"^def {name}\(", (root / module).read_text(), flags=re.M), f"{module}::{name}"
