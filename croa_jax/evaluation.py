@@ -1630,10 +1630,8 @@ def format_table_markdown(summary: dict, num_runs: int, perception_mode: str, ap
     out = [f"**{_table1_title(num_runs, perception_mode, ap_mode)}**", "", cells(_TABLE1_COLUMNS),
            cells(["---"] * len(_TABLE1_COLUMNS))]
     out += [cells(r) for r in _table1_rows(summary)]
-    foot = _table1_footer(summary)
-    if foot:
-        out.append("")
-        out += [f"- {ln.strip()}" if ln.startswith("  ") else ln for ln in foot]
+    for ln in _table1_footer(summary):  # a paragraph per line, the paired differences as a list
+        out += [f"- {ln.strip()}"] if ln.startswith("  ") else ["", ln]
     return "\n".join(out) + "\n"
 
 

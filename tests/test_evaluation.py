@@ -105,6 +105,7 @@ def test_markdown_table1_holds_the_printed_table_cells():
     assert lines[5].startswith("| PF | 0 [462, 732] | 45 |")
     assert "- pf_minus_croa: occlusion ratio +29.4 pp [22.7, 36.0]; detectable frames -599 [-732, -462]" in lines
     assert lines[-1].startswith("Runs that did not reach the target, by cause: CROA 1 (planner stop 1)")
+    assert lines[-2] == "" and lines[-4] == ""  # separate paragraphs, not lazy continuations of the list
     assert md.endswith("\n") and md.count("\n|") == 4
 
 
