@@ -92,7 +92,7 @@ def plot_trajectories(path, records: dict, scene: dict, run: int = 0, road=None)
             if det.any():
                 ax.scatter(pose[det, 0], pose[det, 1], s=12, color="gold", edgecolors="k", linewidths=0.3,
                            zorder=3, label="target detectable")
-                ax.legend(loc="upper left", fontsize=7)
+                ax.legend(loc="lower left", fontsize=7)
         ax.set_aspect("equal")
         ax.set_ylabel("y [m]")
         ax.set_title(f"{_label(m)} (run {run}: target detectable in {int(det.sum())} of {int(act.sum())} frames)",
