@@ -121,3 +121,23 @@ def test_every_file_the_readme_names_exists():
     assert not missing, f"the README names files that do not exist: {missing}"
     for module, name in re.findall(r"(tests/\w+\.py)::(\w+)", text):
         assert re.search(rf"^def {name}\(", (root / module).read_text(), flags=re.M), f"{module}::{name}"
+
+
+def test_every_script_flag_the_readme_shows_exists():
+    """``examples/X.py --flag`` and ``benchmarks/X.py --flag`` in the README: the script must define the flag
+    (read from its ``add_argument`` calls, so no script is run)."""
+    root = README.parent
+    text = README.read_text().replace("\\\n", " ")
+    spans = re.findall(r"`([^`]+)`", re.sub(r"```[a-z]*\n(.*?)\n```", lambda m: f"`{m.group(1)}`", text, flags=re.S))
+    checked = 0
+    for span in spans:
+        for script, args in re.findall(r"((?:examples|benchmarks)/\w+\.py)((?: +[^ `]+)*)", span.replace("\n", " ")):
+            flags = re.findall(r"(?<![\w-])(--[a-z][a-z0-9-]*)", args)
+            if not flags:
+                continue
+            source = (root / script).read_text()
+            defined = set(re.findall(r"add_argument\(\s*\"(--[a-z][a-z0-9-]*)\"", source))
+            for flag in flags:
+                assert flag in defined, f"README: {script} has no {flag}"
+                checked += 1
+    assert checked >= 4, checked
