@@ -28,19 +28,50 @@ no faster with these settings.
 
 The suite runs on two pytest-xdist workers (``addopts`` in pyproject.toml);
 ``pytest_collection_modifyitems`` below puts the longest modules first.
+
+The run's processes (the xdist workers and the CLI / example subprocesses some
+tests start) share one persistent compilation cache: a programme that another
+module, or a new ``jax.jit`` wrapper of the same function, compiled before is
+read back instead of compiled again (the suite took 8 min 14 s against 8 min
+55 s without it, and about 75 s less CPU time, on a 2-core Zen 3 host in
+session 35). The controlling process creates the directory before the workers
+start (they inherit its environment) and removes it at the end; a cache
+directory the caller set in ``JAX_COMPILATION_CACHE_DIR`` is used as it is and
+kept. A failed cache read only warns, and JAX compiles instead.
 """
 
 import os
+import shutil
+import tempfile
 
 for _flag in ("--xla_cpu_multi_thread_eigen=false", "--xla_cpu_use_fusion_emitters=false",
               "--xla_backend_optimization_level=1", "--xla_llvm_disable_expensive_passes=true"):
     if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
 
+_OWN_CACHE = None
+if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    _OWN_CACHE = tempfile.mkdtemp(prefix="croa_jax_tests_xla_cache_")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
+# every programme is cached, however small or quick to compile (JAX's defaults skip those under 1 s)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
 import jax  # noqa: E402
-import pytest
+import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+jax.config.update("jax_persistent_cache_min_entry_size_bytes",
+                  int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
+
+
+def pytest_unconfigure(config):
+    """The controlling process removes the compilation cache it created (workers inherited it, not own it)."""
+    if _OWN_CACHE is not None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 @pytest.fixture
