@@ -71,15 +71,21 @@ class Plan:
 # the CPU cores this process may use: the full CPU plans also measure the batch split over that many
 # XLA:CPU devices (as croa-jax evaluate / tune do)
 HOST_CORES = str(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+# the QP-heavy full plans (admm_qp, planner) also split the batch over 4 XLA:CPU devices per core: a
+# batch of planner QPs or steps ran 1.3-1.5x faster so than over one device per core on the 2-core host
+# (session 35, benchmarks/report_notes.md); both splits are timed in the same interleaved rounds
+HOST_DEVICES_OVERSUBSCRIBED = str(4 * int(HOST_CORES))
+SPLITS = ",".join(str(k) for k in sorted({int(HOST_CORES), int(HOST_DEVICES_OVERSUBSCRIBED)}) if k >= 2)
 
 # Order: short ones first, the evaluation (longest) last.
 PLANS: dict[str, Plan] = {
-    "admm_qp": Plan("bench_admm_qp", ["--quick"], ["--croa-qps", "128", "--host-devices", HOST_CORES],
+    "admm_qp": Plan("bench_admm_qp", ["--quick"], ["--croa-qps", "128", "--host-devices", HOST_DEVICES_OVERSUBSCRIBED,
+                                                   "--split-devices", SPLITS],
                     [["--batch", "256"], ["--batch", "4096"], ["--croa-rate", "4096"]],
                     timeout_quick=150, timeout_device=300,
                     doc="ADMM QP vs OSQP / Clarabel / cvxpy+OSQP (issue 3); full: the accuracy-matched sweep on real "
-                        "CROA QPs on one device and split over one XLA:CPU device per core; device: also the "
-                        "real-QP rate at B = 4,096"),
+                        "CROA QPs on one device and split over one and four XLA:CPU devices per core; device: also "
+                        "the real-QP rate at B = 4,096"),
     "collision": Plan("bench_collision", ["--pairs", "2000"], [], None,
                       timeout_quick=90, timeout_device=45,
                       doc="box-distance duals vs shapely (issue 3/4); not on the GPU machine (no shapely there)"),
@@ -93,7 +99,7 @@ PLANS: dict[str, Plan] = {
                      doc="SECOND detector inference / training (issue 6)"),
     "planner": Plan("bench_planner",
                     ["--methods", "croa", "--throughput-methods", "croa", "--batches", "1,64", "--repeats", "3"],
-                    ["--host-devices", HOST_CORES],
+                    ["--host-devices", HOST_DEVICES_OVERSUBSCRIBED, "--split-devices", SPLITS],
                     ["--methods", "croa", "--throughput-methods", "croa", "--batches", "1,256,4096",
                      "--repeats", "5", "--warm-steps", "0"],
                     timeout_quick=240, timeout_full=1800, timeout_device=130,

@@ -191,19 +191,30 @@ def osqp_solve_all(qps, eps, warm_from=None, eps_rel=None, polishing=True):
     return t_solve, t_total, xs
 
 
-def cvxpy_time(qps, eps, eps_rel=None):
-    """Seconds per QP of the cvxpy + OSQP path (problem built and solved for every QP; bounds with
-    |value| ≥ 1e19 are treated as absent)."""
+def cvxpy_solve(qps, eps, eps_rel=None, passes=1):
+    """The cvxpy + OSQP path (a problem built and solved for every QP, cvxpy's OSQP defaults otherwise,
+    polishing included; bounds with |value| ≥ 1e19 are treated as absent): ``(seconds per QP, the fastest
+    of ``passes`` passes; the solutions x of the last pass)``."""
     import cvxpy as cp
 
-    t0 = time.perf_counter()
-    for P, q, A, l, u in qps:
-        x = cp.Variable(len(q))
-        fin_u, fin_l = np.isfinite(u) & (u < 1e19), np.isfinite(l) & (l > -1e19)
-        cons = [A[fin_u] @ x <= u[fin_u], A[fin_l] @ x >= l[fin_l]]
-        cp.Problem(cp.Minimize(0.5 * cp.quad_form(x, cp.psd_wrap(0.5 * (P + P.T))) + q @ x), cons).solve(
-            solver=cp.OSQP, eps_abs=eps, eps_rel=eps if eps_rel is None else eps_rel)
-    return (time.perf_counter() - t0) / len(qps)
+    best, xs = np.inf, []
+    for _ in range(passes):
+        xs = []
+        t0 = time.perf_counter()
+        for P, q, A, l, u in qps:
+            x = cp.Variable(len(q))
+            fin_u, fin_l = np.isfinite(u) & (u < 1e19), np.isfinite(l) & (l > -1e19)
+            cons = [A[fin_u] @ x <= u[fin_u], A[fin_l] @ x >= l[fin_l]]
+            cp.Problem(cp.Minimize(0.5 * cp.quad_form(x, cp.psd_wrap(0.5 * (P + P.T))) + q @ x), cons).solve(
+                solver=cp.OSQP, eps_abs=eps, eps_rel=eps if eps_rel is None else eps_rel)
+            xs.append(np.full(len(q), np.nan) if x.value is None else np.asarray(x.value))
+        best = min(best, (time.perf_counter() - t0) / len(qps))
+    return best, xs
+
+
+def cvxpy_time(qps, eps, eps_rel=None):
+    """Seconds per QP of the cvxpy + OSQP path (:func:`cvxpy_solve`, one pass)."""
+    return cvxpy_solve(qps, eps, eps_rel)[0]
 
 
 def timeit(f, *args, reps=3):
@@ -382,7 +393,7 @@ def bench_croa_rate(B, variants, n_ref=64, save_x=None):
         np.savez_compressed(save_x, variants=np.array(names), **saved)
 
 
-def bench_croa_qps(B, steps=6):
+def bench_croa_qps(B, steps=6, split_counts=None):
     """Real CROA planner QPs: B jittered multilane scenarios after ``steps`` closed-loop planner steps,
     each QP with the warm start the planner gives it (:func:`croa_jax.planner.planning_problem`).
     ``admm_qp`` with the planner's settings and occlusion-row steps (``lax.map``, the CPU strategy; and
@@ -415,62 +426,107 @@ def bench_croa_qps(B, steps=6):
              iterations_mean=float(np.mean(np.asarray(sol.iterations))), osqp_iterations_mean=os_its,
              u_err_median=err[0], u_err_p90=err[1], osqp_u_err_median=os_err[0], osqp_u_err_p90=os_err[1])
     accuracy_matched(qp, init, jnp.asarray(np.broadcast_to(scale, (B, scale.shape[0])), qp.q.dtype), qps, settings,
-                     u_err)
+                     u_err, split_counts)
 
 
 # our settings swept for the accuracy-matched comparison (overrides of the planner's ADMMSettings)
 OUR_SWEEP = (
     ("planner", {}),
     ("max_iter=800", {"max_iter": 800}),
+    ("max_iter=1600,eps/1.5", {"max_iter": 1600, "eps_scale": 2 / 3}),
     ("max_iter=1600,eps/2", {"max_iter": 1600, "eps_scale": 0.5}),
     ("max_iter=1600,eps/2,refined", {"max_iter": 1600, "eps_scale": 0.5, "inverse_refinement": True}),
+    ("max_iter=1600,eps/2.5", {"max_iter": 1600, "eps_scale": 0.4}),
     ("max_iter=1600,eps/3", {"max_iter": 1600, "eps_scale": 1 / 3}),
     ("max_iter=1600,eps/3,refined", {"max_iter": 1600, "eps_scale": 1 / 3, "inverse_refinement": True}),
     ("max_iter=1600,eps/4", {"max_iter": 1600, "eps_scale": 0.25}),
 )
 OSQP_EPS_SCALES = (8.0, 4.0, 2.0, 1.0, 0.5, 0.25)  # × the planner's (eps_abs, eps_rel)
+TIMING_ROUNDS = 5  # every setting timed once a round, the settings interleaved; the fastest round counts
 
 
-def accuracy_matched(qp, init, ws, qps, admm, u_err):
+def _cheapest_at_least_as_accurate(points, u_err_median):
+    good = [p for p in points if p["u_err_median"] <= u_err_median]
+    return max(good, key=lambda p: p["qps_per_s"]) if good else None
+
+
+def accuracy_matched(qp, init, ws, qps, admm, u_err, split_counts=None):
     """Throughput at matching accuracy on the real CROA QPs: both solvers swept, the accuracy of each
     setting measured the same way (median over the QPs of max |U − U*| against Clarabel).
 
-    Emits ``.../batched_warm_matched_to_osqp`` (our cheapest setting at least as accurate as OSQP at the
-    planner's eps, against that OSQP) and ``.../batched_warm_osqp_matched_to_ours`` (the planner's own setting
-    against OSQP's cheapest eps at least as accurate), each for one device and, when this process has more
-    than one CPU device (``--host-devices``), for the batch split over all of them.
+    Our settings, on every device split, are timed in interleaved rounds (each once a round, the fastest
+    round counts), and so are OSQP's, so that a drift of this shared host's speed moves them alike. Emits
+    ``.../batched_warm_matched_to_osqp`` (our cheapest setting at least as accurate as OSQP at the
+    planner's eps, against that OSQP), ``.../batched_warm_osqp_matched_to_ours`` (the planner's own setting
+    against OSQP's cheapest eps at least as accurate), ``.../cvxpy_path`` (the cvxpy + OSQP path the paper
+    used, cold, setup included, at the planner's eps: its rate and its own accuracy), ``.../vs_cvxpy_osqp``
+    (the OSQP-matched setting against that path) and ``.../vs_cvxpy_osqp_matched_to_cvxpy`` (our cheapest
+    setting at least as accurate as the cvxpy path's own solutions, against it); each for one device and,
+    when this process has more than one CPU device (``--host-devices``), for the batch split over the first
+    k of them for each k in ``split_counts`` (default: all of them).
     """
     B = len(qps)
+    warm = (np.asarray(init.x), np.asarray(init.y))
+    best_t = {k: np.inf for k in OSQP_EPS_SCALES}
+    sols = {}
+    for _ in range(TIMING_ROUNDS):
+        for k in OSQP_EPS_SCALES:
+            t, _, sol = osqp_solve_all(qps, admm.eps_abs * k, warm_from=warm, eps_rel=admm.eps_rel * k,
+                                       polishing=False)
+            best_t[k] = min(best_t[k], t)
+            sols.setdefault(k, sol)
     osqp_pts = []
-    for k in OSQP_EPS_SCALES:  # best of 5 passes, as for ours
-        runs = [osqp_solve_all(qps, admm.eps_abs * k, warm_from=(np.asarray(init.x), np.asarray(init.y)),
-                               eps_rel=admm.eps_rel * k, polishing=False) for _ in range(5)]
-        t, sol = min(r[0] for r in runs), runs[0][2]
-        e = u_err([x for x, _, _ in sol])
-        osqp_pts.append({"eps_scale": k, "qps_per_s": B / t, "u_err_median": e[0], "u_err_p90": e[1],
-                         "iterations_mean": float(np.mean([it for _, _, it in sol]))})
-        emit(f"admm_qp/planner_croa/osqp_sweep/eps_x{k:g}", B / t, "QP/s", None, None, batch=B, **osqp_pts[-1])
+    for k in OSQP_EPS_SCALES:
+        e = u_err([x for x, _, _ in sols[k]])
+        osqp_pts.append({"eps_scale": k, "qps_per_s": B / best_t[k], "u_err_median": e[0], "u_err_p90": e[1],
+                         "iterations_mean": float(np.mean([it for _, _, it in sols[k]]))})
+        emit(f"admm_qp/planner_croa/osqp_sweep/eps_x{k:g}", B / best_t[k], "QP/s", None, None, batch=B,
+             **osqp_pts[-1])
+    try:
+        t_cv, x_cv = cvxpy_solve(qps, admm.eps_abs, eps_rel=admm.eps_rel, passes=3)
+        e = u_err(x_cv)
+        cvx = {"qps_per_s": 1.0 / t_cv, "u_err_median": e[0], "u_err_p90": e[1]}
+        emit("admm_qp/planner_croa/cvxpy_path", cvx["qps_per_s"], "QP/s", None, None, batch=B,
+             eps_abs=admm.eps_abs, eps_rel=admm.eps_rel, **cvx)
+    except ImportError as e:  # cvxpy is a test extra
+        cvx = None
+        emit("admm_qp/planner_croa/cvxpy_path", None, "QP/s", f"cvxpy unavailable: {e}", None)
+    cvx_ref = None if cvx is None else (
+        f"cvxpy+osqp per QP (setup included, eps_abs {admm.eps_abs}, eps_rel {admm.eps_rel}; "
+        f"its u error median {cvx['u_err_median']:.3g})")
+    o_ref = next(p for p in osqp_pts if p["eps_scale"] == 1.0)
     devs = jax.devices("cpu") if jax.default_backend() == "cpu" else []
-    splits = [("1 device", None)] + ([(f"{len(devs)} CPU devices", devs)] if len(devs) > 1 else [])
+    counts = [len(devs)] if split_counts is None else [k for k in split_counts if k <= len(devs)]
+    splits = [("1 device", None)] + [(f"{k} CPU devices", devs[:k]) for k in counts if k > 1]
+    fns, points = {}, {}  # every (split, setting) compiled first, then all timed in the same rounds
     for split_name, devices in splits:
-        ours = []
+        points[split_name] = []
         for label, over in OUR_SWEEP:
             over = dict(over)
             k = over.pop("eps_scale", 1.0)
             st = dataclasses.replace(admm, eps_abs=admm.eps_abs * k, eps_rel=admm.eps_rel * k, **over)
-            f = jax.jit(lambda ini, *a, st=st: solve_qp_batch(*a, settings=st, init=ini, strategy="map",
-                                                             rho_row_scale=ws, devices=devices))
-            t, sol = timeit(f, init, *qp, reps=5)
+            f = jax.jit(lambda ini, *a, st=st, devices=devices: solve_qp_batch(
+                *a, settings=st, init=ini, strategy="map", rho_row_scale=ws, devices=devices))
+            sol = jax.block_until_ready(f(init, *qp))  # compiled before any timing
+            fns[split_name, label] = f
             e = u_err(sol.x)
-            ours.append({"setting": label, "qps_per_s": B / t, "u_err_median": e[0], "u_err_p90": e[1],
-                         "iterations_mean": float(np.mean(np.asarray(sol.iterations))),
-                         "solved_fraction": float(np.mean(np.asarray(sol.status) == SOLVED))})
-            emit(f"admm_qp/planner_croa/ours_sweep/{label} [{split_name}]", B / t, "QP/s", None, None, batch=B,
-                 **ours[-1])
+            points[split_name].append({"setting": label, "u_err_median": e[0], "u_err_p90": e[1],
+                                       "iterations_mean": float(np.mean(np.asarray(sol.iterations))),
+                                       "solved_fraction": float(np.mean(np.asarray(sol.status) == SOLVED))})
+    best_t = {key: np.inf for key in fns}
+    for _ in range(TIMING_ROUNDS):
+        for key, f in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(init, *qp))
+            best_t[key] = min(best_t[key], time.perf_counter() - t0)
+    for split_name, devices in splits:
+        ours = points[split_name]
+        for p in ours:
+            p["qps_per_s"] = B / best_t[split_name, p["setting"]]
+            emit(f"admm_qp/planner_croa/ours_sweep/{p['setting']} [{split_name}]", p["qps_per_s"], "QP/s", None,
+                 None, batch=B, **{k: v for k, v in p.items() if k != "setting"})
         tag = "" if devices is None else f" [{split_name}]"
-        o_ref = next(p for p in osqp_pts if p["eps_scale"] == 1.0)
-        good = [p for p in ours if p["u_err_median"] <= o_ref["u_err_median"]]
-        best = max(good, key=lambda p: p["qps_per_s"]) if good else None
+        best = _cheapest_at_least_as_accurate(ours, o_ref["u_err_median"])
         emit(f"admm_qp/planner_croa/batched_warm_matched_to_osqp{tag}", best and best["qps_per_s"], "QP/s",
              f"osqp sequential warm solve-only at the planner's eps (u error median {o_ref['u_err_median']:.3g})",
              o_ref["qps_per_s"], goal=">= osqp at matching accuracy",
@@ -478,18 +534,18 @@ def accuracy_matched(qp, init, ws, qps, admm, u_err):
              **({"error": "no swept setting of ours reached OSQP's accuracy"} if best is None else
                 {"setting": best["setting"], "u_err_median": best["u_err_median"],
                  "osqp_u_err_median": o_ref["u_err_median"]}))
-        if best is not None:  # the same setting against the cvxpy + OSQP path the paper used (setup included)
-            try:
-                t_cv = cvxpy_time(qps[:20], admm.eps_abs, eps_rel=admm.eps_rel)
-                emit(f"admm_qp/planner_croa/vs_cvxpy_osqp{tag}", best["qps_per_s"], "QP/s",
-                     f"cvxpy+osqp per QP (setup included, eps_abs {admm.eps_abs}, eps_rel {admm.eps_rel})", 1.0 / t_cv,
-                     goal=">= 20x", met=bool(best["qps_per_s"] * t_cv >= 20), batch=B, setting=best["setting"],
-                     u_err_median=best["u_err_median"])
-            except ImportError as e:  # cvxpy is a test extra
-                emit(f"admm_qp/planner_croa/vs_cvxpy_osqp{tag}", None, "QP/s", f"cvxpy unavailable: {e}", None)
+        if cvx is not None:  # against the cvxpy + OSQP path the paper used (setup included)
+            for name, pick in (("vs_cvxpy_osqp", best),
+                               ("vs_cvxpy_osqp_matched_to_cvxpy",
+                                _cheapest_at_least_as_accurate(ours, cvx["u_err_median"]))):
+                emit(f"admm_qp/planner_croa/{name}{tag}", pick and pick["qps_per_s"], "QP/s", cvx_ref,
+                     cvx["qps_per_s"], goal=">= 20x", met=bool(pick is not None and
+                                                               pick["qps_per_s"] >= 20 * cvx["qps_per_s"]),
+                     batch=B, **({"error": "no swept setting of ours reached the accuracy"} if pick is None else
+                                 {"setting": pick["setting"], "u_err_median": pick["u_err_median"],
+                                  "cvxpy_u_err_median": cvx["u_err_median"]}))
         mine = ours[0]
-        good_o = [p for p in osqp_pts if p["u_err_median"] <= mine["u_err_median"]]
-        o_best = max(good_o, key=lambda p: p["qps_per_s"]) if good_o else None
+        o_best = _cheapest_at_least_as_accurate(osqp_pts, mine["u_err_median"])
         emit(f"admm_qp/planner_croa/batched_warm_osqp_matched_to_ours{tag}", mine["qps_per_s"], "QP/s",
              "osqp sequential warm solve-only, its fastest eps at least as accurate as ours"
              + ("" if o_best is None else f" (eps × {o_best['eps_scale']:g})"),
@@ -544,6 +600,10 @@ def main(argv=None):
     ap.add_argument("--host-devices", type=int, default=1,
                     help="XLA:CPU devices (set before JAX starts; the real-QP comparison then also splits the batch "
                          "over all of them with solve_qp_batch(devices=...))")
+    ap.add_argument("--split-devices", default="",
+                    help="comma-separated device counts k (2 ≤ k ≤ --host-devices): the real-QP comparison splits the "
+                         "batch over the first k devices for each (default: all --host-devices); more devices than "
+                         "cores can pay on a CPU, see benchmarks/report_notes.md")
     ap.add_argument("--only-croa", action="store_true", help="skip the random / planner-shaped families")
     ap.add_argument("--croa-rate", type=int, default=0,
                     help="only: QPs/s of B real CROA QPs batched (the GPU goal), per --croa-variants")
@@ -555,6 +615,12 @@ def main(argv=None):
                          "default: it, the refined solve it dropped in session 20, and the compressed forms built "
                          "by lax.top_k, session 18's open GPU question)")
     args = ap.parse_args(argv)
+    try:
+        split_counts = sorted({int(k) for k in args.split_devices.split(",") if k.strip()}) or None
+    except ValueError:
+        ap.error(f"--split-devices must be comma-separated integers, got {args.split_devices!r}")
+    if split_counts and any(k < 2 or k > args.host_devices for k in split_counts):
+        ap.error(f"--split-devices counts must lie in [2, --host-devices = {args.host_devices}], got {split_counts}")
     if args.host_devices > 1:  # before JAX starts its CPU backend, as the console script does
         from croa_jax import cli
 
@@ -571,7 +637,7 @@ def main(argv=None):
         bench_croa_rate(args.croa_rate, args.croa_variants, save_x=args.save_x or None)
         return
     if args.only_croa:
-        bench_croa_qps(args.croa_qps or B)
+        bench_croa_qps(args.croa_qps or B, split_counts=split_counts)
         return
     bench_family("random_n40_m60", random_qp, rng, B, args.eps, dtype)
     qps, t_w = bench_family("planner_n50_m150", planner_qp, rng, B, args.eps, dtype)
@@ -583,7 +649,7 @@ def main(argv=None):
     except Exception as e:  # cvxpy optional
         emit("admm_qp/planner_n50_m150/vs_cvxpy_osqp", None, "QP/s", f"cvxpy unavailable: {e}", None)
     if args.croa_qps > 0:
-        bench_croa_qps(args.croa_qps)
+        bench_croa_qps(args.croa_qps, split_counts=split_counts)
 
 
 if __name__ == "__main__":

@@ -123,9 +123,20 @@ def main(argv=None):
     ap.add_argument("--host-devices", type=int, default=1,
                     help="XLA:CPU devices (set before JAX starts); with N > 1 the throughput is also measured with the "
                          "batch split over the N devices (shard_map, as croa-jax evaluate does)")
+    ap.add_argument("--split-devices", default="",
+                    help="comma-separated device counts k (2 ≤ k ≤ --host-devices) to split the batch over, each timed "
+                         "in the same interleaved rounds as the unsplit batch (default: all --host-devices); more "
+                         "devices than cores can pay on a CPU, see benchmarks/report_notes.md")
     args = ap.parse_args(argv)
     if args.warm_steps < 0:
         ap.error(f"--warm-steps must be >= 0, got {args.warm_steps}")
+    try:
+        splits = sorted({int(k) for k in args.split_devices.split(",") if k.strip()}) or (
+            [args.host_devices] if args.host_devices > 1 else [])
+    except ValueError:
+        ap.error(f"--split-devices must be comma-separated integers, got {args.split_devices!r}")
+    if any(k < 2 or k > args.host_devices for k in splits):
+        ap.error(f"--split-devices counts must lie in [2, --host-devices = {args.host_devices}], got {splits}")
     if args.host_devices > 1:  # before JAX starts its CPU backend, as the console script does
         from croa_jax import cli
 
@@ -167,7 +178,8 @@ def main(argv=None):
             obs = jax.vmap(lambda s: planner.oracle_observation(s, s.ego))(batch)
             fn = jax.jit(jax.vmap(pl.step))
             devs = jax.devices("cpu") if jax.default_backend() == "cpu" else []
-            sharded = jax.jit(sharding.split_batch(jax.vmap(pl.step), devs)) if len(devs) > 1 and B % len(devs) == 0 else None
+            sharded = {k: jax.jit(sharding.split_batch(jax.vmap(pl.step), devs[:k]))
+                       for k in splits if k <= len(devs) and B % k == 0}
             goal = ">= 1024 scenario-steps/s" if (name == "croa" and B == 1024) else None
             _emit_throughput(f"planner_throughput/{name}/B={B}", fn, sharded, states, obs, args.repeats, goal,
                              machine, variant)
@@ -178,22 +190,20 @@ def main(argv=None):
 
 
 def _emit_throughput(name, fn, sharded, states, obs, repeats, goal, machine, variant):
-    """Time ``fn`` (jit(vmap(step))) on one batch and emit its scenario-steps/s entry, and, with
-    ``sharded`` (the same split over the XLA:CPU devices), the sharded entry."""
+    """Time ``fn`` (jit(vmap(step))) on one batch and emit its scenario-steps/s entry, and for each
+    ``sharded[k]`` (the same batch split over the first k XLA:CPU devices) an entry ``... [k CPU devices]``;
+    all of them timed in the same interleaved rounds (:func:`common.time_calls_interleaved`)."""
     B = int(np.shape(obs.target_mean)[0])
-    timing = common.time_call(fn, states, obs, repeats=max(2, repeats // 2))
+    timings = common.time_calls_interleaved({None: fn, **sharded}, states, obs, repeats=max(2, repeats // 2))
     info = fn(states, obs)[2]
-    common.emit(common.make_entry(name, B / timing.median_s, "scenario-steps/s",
-                                  goal=goal, met="auto" if goal else None, machine=machine,
-                                  batch_time_s=timing.median_s, compile_s=timing.compile_s,
-                                  qp_iterations_mean=float(np.mean(np.asarray(info.qp_iterations))),
-                                  qp_iterations_max=int(np.max(np.asarray(info.qp_iterations))), **variant))
-    if sharded is not None:
-        t_sh = common.time_call(sharded, states, obs, repeats=max(2, repeats // 2))
-        common.emit(common.make_entry(f"{name} [{len(jax.devices('cpu'))} CPU devices]",
-                                      B / t_sh.median_s, "scenario-steps/s", goal=goal,
-                                      met="auto" if goal else None, machine=machine,
-                                      batch_time_s=t_sh.median_s, compile_s=t_sh.compile_s, **variant))
+    for k, timing in timings.items():
+        entry = dict(batch_time_s=timing.median_s, compile_s=timing.compile_s, **variant)
+        if k is None:
+            entry.update(qp_iterations_mean=float(np.mean(np.asarray(info.qp_iterations))),
+                         qp_iterations_max=int(np.max(np.asarray(info.qp_iterations))))
+        common.emit(common.make_entry(name if k is None else f"{name} [{k} CPU devices]", B / timing.median_s,
+                                      "scenario-steps/s", goal=goal, met="auto" if goal else None, machine=machine,
+                                      **entry))
 
 
 if __name__ == "__main__":

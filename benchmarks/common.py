@@ -187,6 +187,47 @@ def time_call(fn, *args, repeats: int = 5, min_time_s: float = 0.0, max_repeats:
     return Timing(compile_s=compile_s, median_s=med, min_s=min(times), times_s=times)
 
 
+def time_calls_interleaved(fns: dict, *args, repeats: int = 5) -> dict:
+    """Time several functions on the same arguments in interleaved rounds: ``{key: Timing}``.
+
+    Each function is compiled (as in :func:`time_call`, JAX's in-memory caches cleared once first) and run
+    once before any timing; then every round calls each function once, in turn. A drift of a shared host's
+    speed then moves them alike, which back-to-back :func:`time_call` runs do not ensure.
+
+    Args:
+        fns: ``{key: callable}``; a ``jax.jit``-wrapped callable gets the explicit compile.
+        *args: their common arguments.
+        repeats: rounds (≥ 1).
+
+    Returns:
+        ``{key: Timing}`` in the order of ``fns``.
+    """
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    import jax
+
+    jax.clear_caches()
+    targets, compile_s = {}, {}
+    for key, fn in fns.items():
+        t0 = time.perf_counter()
+        target = fn
+        if hasattr(fn, "lower"):
+            try:
+                target = fn.lower(*args).compile()
+            except Exception:  # noqa: BLE001 - static args etc.: the first call compiles
+                target = fn
+        block(target(*args))
+        targets[key], compile_s[key] = target, time.perf_counter() - t0
+    times = {key: [] for key in fns}
+    for _ in range(repeats):
+        for key, target in targets.items():
+            t = time.perf_counter()
+            block(target(*args))
+            times[key].append(time.perf_counter() - t)
+    return {key: Timing(compile_s=compile_s[key], median_s=statistics.median(ts), min_s=min(ts), times_s=ts)
+            for key, ts in times.items()}
+
+
 # --------------------------------------------------------------------------- goals
 _GOAL_RE = re.compile(r"^\s*(<=|>=|≤|≥|<|>|=<|=>)\s*([-+]?[0-9][0-9,_]*\.?[0-9]*(?:[eE][-+]?[0-9]+)?)\s*(.*)$")
 _OPS = {"<=": "<=", "=<": "<=", "≤": "<=", "<": "<", ">=": ">=", "=>": ">=", "≥": ">=", ">": ">"}

@@ -134,6 +134,35 @@ def test_time_call_separates_compile_and_reports_median():
         common.time_call(fn, jnp.ones(8), repeats=0)
 
 
+def test_time_calls_interleaved_alternates_the_calls_and_times_each():
+    import jax
+    import jax.numpy as jnp
+
+    calls = []
+    fns = {"a": lambda x: calls.append("a"), "b": lambda x: calls.append("b"),
+           "jit": jax.jit(lambda x: jnp.cos(x) + 1.0)}
+    out = common.time_calls_interleaved(fns, jnp.ones(4), repeats=3)
+    assert list(out) == ["a", "b", "jit"]
+    assert calls == ["a", "b"] + ["a", "b"] * 3  # the warm-up call of each, then one call a round, in turn
+    for t in out.values():
+        assert t.repeats == 3 and 0 < t.min_s <= t.median_s and t.compile_s > 0
+    with pytest.raises(ValueError):
+        common.time_calls_interleaved(fns, jnp.ones(4), repeats=0)
+
+
+@pytest.mark.parametrize("module", ["bench_planner", "bench_admm_qp"])
+@pytest.mark.parametrize("argv", [["--host-devices", "2", "--split-devices", "1"],
+                                  ["--host-devices", "2", "--split-devices", "4"],
+                                  ["--host-devices", "4", "--split-devices", "2,x"]])
+def test_split_devices_is_checked_before_any_work(module, argv, capsys):
+    import importlib
+
+    bench = importlib.import_module(f"benchmarks.{module}")
+    with pytest.raises(SystemExit) as err:
+        bench.main(argv)
+    assert err.value.code == 2 and "--split-devices" in capsys.readouterr().err
+
+
 def test_machine_label_names_cpu_model_and_cores():
     label = common.machine_label()
     assert label.startswith("CPU: ") and f"{common.cpu_cores()} cores" in label
