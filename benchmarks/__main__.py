@@ -72,7 +72,7 @@ class Plan:
 # XLA:CPU devices (as croa-jax evaluate / tune do)
 HOST_CORES = str(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 # the QP-heavy full plans (admm_qp, planner) also split the batch over 4 XLA:CPU devices per core: a
-# batch of planner QPs or steps ran 1.3-1.5x faster so than over one device per core on the 2-core host
+# batch of planner QPs or steps ran 1.4-1.7x faster so than over one device per core on the 2-core host
 # (session 35, benchmarks/report_notes.md); both splits are timed in the same interleaved rounds
 HOST_DEVICES_OVERSUBSCRIBED = str(4 * int(HOST_CORES))
 SPLITS = ",".join(str(k) for k in sorted({int(HOST_CORES), int(HOST_DEVICES_OVERSUBSCRIBED)}) if k >= 2)
