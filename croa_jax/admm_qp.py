@@ -2003,8 +2003,10 @@ def solve_qp_batch(
             ``strategy``. On a CPU started with
             ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` this runs
             the shares on N threads (the 2-core CPU: 1.9–2.2× the QPs/s of
-            one device on real CROA QPs); with several GPUs, one share per GPU. ``None`` or one
-            device: no sharding.
+            one device on real CROA QPs; N above the core count pays too, as one
+            device leaves the cores partly idle: 4 per core gave 1.4× the QPs/s of
+            one per core, benchmarks/report_notes.md, session 35); with several GPUs,
+            one share per GPU. ``None`` or one device: no sharding.
 
     Returns:
         :class:`QPSolution` with leading B. Differentiable like
