@@ -190,9 +190,11 @@ def time_call(fn, *args, repeats: int = 5, min_time_s: float = 0.0, max_repeats:
 def time_calls_interleaved(fns: dict, *args, repeats: int = 5) -> dict:
     """Time several functions on the same arguments in interleaved rounds: ``{key: Timing}``.
 
-    Each function is compiled (as in :func:`time_call`, JAX's in-memory caches cleared once first) and run
-    once before any timing; then every round calls each function once, in turn. A drift of a shared host's
-    speed then moves them alike, which back-to-back :func:`time_call` runs do not ensure.
+    Each function is compiled (as in :func:`time_call`, JAX's in-memory caches cleared once first, and
+    ``compile_s`` as there: trace + lower + compile, or the first call minus the median for a plain
+    callable) and run once before any timing; then every round calls each function once, in turn. A
+    drift of a shared host's speed then moves them alike, which back-to-back :func:`time_call` runs do
+    not ensure.
 
     Args:
         fns: ``{key: callable}``; a ``jax.jit``-wrapped callable gets the explicit compile.
@@ -207,25 +209,32 @@ def time_calls_interleaved(fns: dict, *args, repeats: int = 5) -> dict:
     import jax
 
     jax.clear_caches()
-    targets, compile_s = {}, {}
+    targets, compile_s, first_call = {}, {}, {}
     for key, fn in fns.items():
         t0 = time.perf_counter()
-        target = fn
+        target, first_call[key] = fn, True
         if hasattr(fn, "lower"):
             try:
-                target = fn.lower(*args).compile()
+                target, first_call[key] = fn.lower(*args).compile(), False
             except Exception:  # noqa: BLE001 - static args etc.: the first call compiles
-                target = fn
-        block(target(*args))
-        targets[key], compile_s[key] = target, time.perf_counter() - t0
+                pass
+        compile_s[key] = time.perf_counter() - t0
+        block(target(*args))  # first run (allocations) stays out of the numbers
+        if first_call[key]:
+            compile_s[key] = time.perf_counter() - t0
+        targets[key] = target
     times = {key: [] for key in fns}
     for _ in range(repeats):
         for key, target in targets.items():
             t = time.perf_counter()
             block(target(*args))
             times[key].append(time.perf_counter() - t)
-    return {key: Timing(compile_s=compile_s[key], median_s=statistics.median(ts), min_s=min(ts), times_s=ts)
-            for key, ts in times.items()}
+    out = {}
+    for key, ts in times.items():
+        med = statistics.median(ts)
+        c = max(compile_s[key] - med, 0.0) if first_call[key] else compile_s[key]
+        out[key] = Timing(compile_s=c, median_s=med, min_s=min(ts), times_s=ts)
+    return out
 
 
 # --------------------------------------------------------------------------- goals

@@ -26,7 +26,7 @@ Curves (one line per machine and series, log-log axes):
 * ``qp_accuracy_vs_rate.png``: QP solves/s vs accuracy (median max |U − U*|
   against Clarabel) of the swept settings of ``bench_admm_qp --only-croa``
   (``admm_qp/planner_croa/osqp_sweep/...`` and ``.../ours_sweep/... [devices]``
-  entries), one curve per solver and device split.
+  entries), one curve per solver and device split, the fastest run of each setting.
 
 matplotlib is imported lazily (Agg backend).
 """
@@ -97,7 +97,7 @@ def curves(entries: list) -> dict:
     """
     out = {"planner": {}, "lidar": {}, "qp": {}, "evaluation": {}, "qp_accuracy": {}, "planner_variants": {},
            "qp_variants": {}}
-    best = {}
+    best, best_sweep = {}, {}
     for e in entries:
         name, v, unit = str(e.get("name", "")), e.get("value"), e.get("unit") or ""
         if e.get("error") or e.get("lower_bound") or not isinstance(v, (int, float)) or v <= 0:
@@ -108,7 +108,9 @@ def curves(entries: list) -> dict:
             err = e.get("u_err_median")
             if isinstance(err, (int, float)) and err > 0:
                 series = "OSQP, sequential" if sweep.group(1) == "osqp" else f"ADMM [{sweep.group(2) or '1 device'}]"
-                out["qp_accuracy"].setdefault((mach, series), []).append((float(err), v))
+                key = (mach, series, name)  # several runs of one setting: its fastest
+                if key not in best_sweep or v > best_sweep[key][1]:
+                    best_sweep[key] = (float(err), v)
             continue
         b = _batch_of(name)
         if b is None and isinstance(e.get("batch"), int):
@@ -144,6 +146,8 @@ def curves(entries: list) -> dict:
                                                                            runs / v))
     for (mach, series, b), y in best.items():
         out["planner"].setdefault((mach, series), []).append((b, y))
+    for (mach, series, _), point in best_sweep.items():
+        out["qp_accuracy"].setdefault((mach, series), []).append(point)
     for key, plot in out.items():
         for k in plot:
             if key.endswith("_variants"):  # bars: fastest first

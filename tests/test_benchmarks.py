@@ -145,7 +145,8 @@ def test_time_calls_interleaved_alternates_the_calls_and_times_each():
     assert list(out) == ["a", "b", "jit"]
     assert calls == ["a", "b"] + ["a", "b"] * 3  # the warm-up call of each, then one call a round, in turn
     for t in out.values():
-        assert t.repeats == 3 and 0 < t.min_s <= t.median_s and t.compile_s > 0
+        assert t.repeats == 3 and 0 < t.min_s <= t.median_s and t.compile_s >= 0
+    assert out["jit"].compile_s > 10 * out["jit"].median_s  # a real compilation, kept out of the rounds
     with pytest.raises(ValueError):
         common.time_calls_interleaved(fns, jnp.ones(4), repeats=0)
 
@@ -324,6 +325,9 @@ def test_plots_and_report(tmp_path):
         dict(_e("admm_qp/planner_croa/ours_sweep/planner [2 CPU devices]", 820.0, "QP/s"), u_err_median=0.056,
              batch=128),
         dict(_e("admm_qp/planner_croa/batched_warm_matched_to_osqp", 250.0, "QP/s"), batch=128),
+        # a second, slower run of the same setting: the plot keeps the fastest
+        dict(_e("admm_qp/planner_croa/ours_sweep/planner [2 CPU devices]", 610.0, "QP/s"), u_err_median=0.056,
+             batch=128),
     ]
     c = plotting.curves(entries)
     mc = plotting._short_machine(MACHINE_CPU)
