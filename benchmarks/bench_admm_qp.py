@@ -19,18 +19,22 @@ Problems:
   max_iter / refinement), accuracy = median over the QPs of max |U − U*|
   against Clarabel; ``batched_warm_matched_to_osqp`` is our cheapest setting
   at least as accurate as OSQP at the planner's eps (the issue-9 goal entry),
-  ``batched_warm_osqp_matched_to_ours`` the other way round, and
-  ``vs_cvxpy_osqp`` the matched setting against cvxpy + OSQP; each on one
-  device and, with ``--host-devices N``, with the batch split over N XLA:CPU
-  devices (``solve_qp_batch(devices=...)``; OSQP stays sequential on one core).
+  ``batched_warm_osqp_matched_to_ours`` the other way round,
+  ``cvxpy_path`` the cvxpy + OSQP path the paper used (setup included) with
+  its own accuracy, ``vs_cvxpy_osqp`` the OSQP-matched setting against it and
+  ``vs_cvxpy_osqp_matched_to_cvxpy`` our cheapest setting at least as accurate
+  as that path; each on one device and, with ``--host-devices N``, with the
+  batch split over N XLA:CPU devices, or over each k of ``--split-devices``
+  (``solve_qp_batch(devices=...)``; OSQP stays sequential on one core). All
+  settings and splits are timed in the same interleaved rounds.
 
 * ``--qp-cost``: where one real CROA QP's solve time goes: the time at
   fixed iteration counts (tolerance 1e-12, so every count runs in full), the
   least-squares fixed part and per-iteration slope, and the set-up pieces
   (Ruiz scaling, convexity check, first factorisation) jitted alone.
 
-Usage: python benchmarks/bench_admm_qp.py [--batch 256] [--quick] [--croa-qps 64] [--host-devices 2]
-[--only-croa] [--qp-cost]
+Usage: python benchmarks/bench_admm_qp.py [--batch 256] [--quick] [--croa-qps 64] [--host-devices 8]
+[--split-devices 2,8] [--only-croa] [--qp-cost]
 """
 
 from __future__ import annotations
@@ -193,8 +197,10 @@ def osqp_solve_all(qps, eps, warm_from=None, eps_rel=None, polishing=True):
 
 def cvxpy_solve(qps, eps, eps_rel=None, passes=1):
     """The cvxpy + OSQP path (a problem built and solved for every QP, cvxpy's OSQP defaults otherwise,
-    polishing included; bounds with |value| ≥ 1e19 are treated as absent): ``(seconds per QP, the fastest
-    of ``passes`` passes; the solutions x of the last pass)``."""
+    polishing included; bounds with |value| ≥ 1e19 are treated as absent).
+
+    Returns ``(seconds, xs)``: seconds per QP, the fastest of ``passes`` passes, and the solutions x of the
+    last pass (NaN where cvxpy returned none)."""
     import cvxpy as cp
 
     best, xs = np.inf, []

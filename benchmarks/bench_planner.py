@@ -2,7 +2,7 @@
 
 Run: ``python benchmarks/bench_planner.py [--batches 1,64,1024] [--methods croa,rda,ompc,pf] [--repeats 5]
 [--qp-batching auto|vmap|sequential] [--sparse-rows K] [--admm 'adaptive_rho=False,...']
-[--config 'occlusion_rho_scale=1.0,...']``
+[--config 'occlusion_rho_scale=1.0,...'] [--host-devices 8] [--split-devices 2,8]``
 (``--methods ""`` skips the single-step part).
 
 Prints one JSON line per measurement ``{name, machine, value, unit, reference,
@@ -22,6 +22,9 @@ reference_value, ratio, goal, met}``:
 * ``planner_throughput/<method>/B=<B>``: scenario-steps per second of
   ``jit(vmap(step))`` over B scenarios (jittered multilane); goal for CROA at
   B = 1024: a batch in well under a second, i.e. ≥ 1024 scenario-steps/s.
+  With ``--host-devices N`` also ``... [k CPU devices]``: the batch split over
+  the first k XLA:CPU devices, for k = N or each k of ``--split-devices``, all
+  timed in the same interleaved rounds as the unsplit batch.
   The entry also records the mean / max ADMM iterations per scenario-step and
   the ADMM batching and sparsity used (``--qp-batching``, ``--sparse-rows``).
   These scenario-steps are the first of each closed loop (the planner's cold
