@@ -54,6 +54,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from benchmarks import common  # noqa: E402
 from croa_jax.admm_qp import ADMMSettings, QPInit, SOLVED, solve_qp, solve_qp_batch  # noqa: E402
 
 
@@ -319,7 +320,6 @@ def croa_qps(B, steps=6):
     """B real CROA planner QPs after ``steps`` closed-loop steps on jittered multilane scenarios:
     ``(qp, init, rho_row_scale (B, m), config, K)``, each QP with the warm start the planner gives it (K: the
     scenes' obstacle count, for :func:`croa_settings`)."""
-    from benchmarks import common
     from croa_jax import planner, scenarios
 
     cfg = planner.PlannerConfig()
@@ -519,12 +519,8 @@ def accuracy_matched(qp, init, ws, qps, admm, u_err, split_counts=None):
             points[split_name].append({"setting": label, "u_err_median": e[0], "u_err_p90": e[1],
                                        "iterations_mean": float(np.mean(np.asarray(sol.iterations))),
                                        "solved_fraction": float(np.mean(np.asarray(sol.status) == SOLVED))})
-    best_t = {key: np.inf for key in fns}
-    for _ in range(TIMING_ROUNDS):
-        for key, f in fns.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(f(init, *qp))
-            best_t[key] = min(best_t[key], time.perf_counter() - t0)
+    best_t = {key: t.min_s for key, t in common.time_calls_interleaved(
+        fns, init, *qp, repeats=TIMING_ROUNDS, fresh_compile=False).items()}
     for split_name, devices in splits:
         ours = points[split_name]
         for p in ours:
@@ -564,7 +560,6 @@ def accuracy_matched(qp, init, ws, qps, admm, u_err, split_counts=None):
 def bench_qp_cost(iterations=(25, 50, 100, 200, 400)):
     """One real CROA QP (the first of :func:`croa_qps`): solve time at fixed iteration counts, the fixed part
     and per-iteration cost of a least-squares line through them, and the set-up pieces jitted alone."""
-    from benchmarks import common
     from croa_jax import admm_qp
 
     qp, init, ws, cfg, K = croa_qps(2)
@@ -621,12 +616,7 @@ def main(argv=None):
                          "default: it, the refined solve it dropped in session 20, and the compressed forms built "
                          "by lax.top_k, session 18's open GPU question)")
     args = ap.parse_args(argv)
-    try:
-        split_counts = sorted({int(k) for k in args.split_devices.split(",") if k.strip()}) or None
-    except ValueError:
-        ap.error(f"--split-devices must be comma-separated integers, got {args.split_devices!r}")
-    if split_counts and any(k < 2 or k > args.host_devices for k in split_counts):
-        ap.error(f"--split-devices counts must lie in [2, --host-devices = {args.host_devices}], got {split_counts}")
+    split_counts = common.parse_split_devices(ap, args.split_devices, args.host_devices) or None
     if args.host_devices > 1:  # before JAX starts its CPU backend, as the console script does
         from croa_jax import cli
 

@@ -133,13 +133,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.warm_steps < 0:
         ap.error(f"--warm-steps must be >= 0, got {args.warm_steps}")
-    try:
-        splits = sorted({int(k) for k in args.split_devices.split(",") if k.strip()}) or (
-            [args.host_devices] if args.host_devices > 1 else [])
-    except ValueError:
-        ap.error(f"--split-devices must be comma-separated integers, got {args.split_devices!r}")
-    if any(k < 2 or k > args.host_devices for k in splits):
-        ap.error(f"--split-devices counts must lie in [2, --host-devices = {args.host_devices}], got {splits}")
+    splits = common.parse_split_devices(ap, args.split_devices, args.host_devices) or (
+        [args.host_devices] if args.host_devices > 1 else [])
     if args.host_devices > 1:  # before JAX starts its CPU backend, as the console script does
         from croa_jax import cli
 

@@ -187,7 +187,19 @@ def time_call(fn, *args, repeats: int = 5, min_time_s: float = 0.0, max_repeats:
     return Timing(compile_s=compile_s, median_s=med, min_s=min(times), times_s=times)
 
 
-def time_calls_interleaved(fns: dict, *args, repeats: int = 5) -> dict:
+def parse_split_devices(ap, text: str, host_devices: int) -> list:
+    """The sorted device counts of a ``--split-devices`` value (``"2,8"``; ``""`` → ``[]``), each checked to lie in
+    [2, ``host_devices``]; a bad value ends the script through ``ap.error`` before any work."""
+    try:
+        counts = sorted({int(k) for k in text.split(",") if k.strip()})
+    except ValueError:
+        ap.error(f"--split-devices must be comma-separated integers, got {text!r}")
+    if any(k < 2 or k > host_devices for k in counts):
+        ap.error(f"--split-devices counts must lie in [2, --host-devices = {host_devices}], got {counts}")
+    return counts
+
+
+def time_calls_interleaved(fns: dict, *args, repeats: int = 5, fresh_compile: bool = True) -> dict:
     """Time several functions on the same arguments in interleaved rounds: ``{key: Timing}``.
 
     Each function is compiled (as in :func:`time_call`, JAX's in-memory caches cleared once first, and
@@ -200,6 +212,8 @@ def time_calls_interleaved(fns: dict, *args, repeats: int = 5) -> dict:
         fns: ``{key: callable}``; a ``jax.jit``-wrapped callable gets the explicit compile.
         *args: their common arguments.
         repeats: rounds (≥ 1).
+        fresh_compile: clear JAX's in-memory caches first (as :func:`time_call`); False keeps the
+            compilations of earlier calls (``compile_s`` is then a cache hit).
 
     Returns:
         ``{key: Timing}`` in the order of ``fns``.
@@ -208,7 +222,8 @@ def time_calls_interleaved(fns: dict, *args, repeats: int = 5) -> dict:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     import jax
 
-    jax.clear_caches()
+    if fresh_compile:
+        jax.clear_caches()
     targets, compile_s, first_call = {}, {}, {}
     for key, fn in fns.items():
         t0 = time.perf_counter()
