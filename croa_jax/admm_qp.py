@@ -45,7 +45,10 @@ the slowest problem of the batch has finished (finished problems are frozen)
 and a segment refactorises only if some running problem changed ρ (with
 ``refactor_fraction`` < 1 only those problems, gathered, when they are few);
 with ``compaction`` the problems still running are gathered into smaller
-batches as the others finish. ``batching="sequential"`` (or ``"auto"`` on
+batches as the others finish; with ``vmap_layout="batch_minor"`` a segment's
+iterations (and its residual products) run with the batch as the last axis of
+the iterates and of the compressed forms of ``Â`` (``custom_vmap`` rules), which
+XLA:CPU vectorises. ``batching="sequential"`` (or ``"auto"`` on
 XLA:CPU) makes ``vmap`` solve the problems one after the other instead, each
 with its own early exit.
 ``iterations`` reports each problem's own count (a multiple of
@@ -536,6 +539,30 @@ class ADMMSettings:
             against 112.9 s, most of it the extra compilation (session 32), so
             the planners leave it off: it pays in long batched runs, not in one
             evaluation. Without ``vmap`` nothing changes.
+        vmap_layout: under ``vmap`` (``batching="vmap"``), how a segment's
+            ADMM iterations lay out the batch. ``"batch_major"`` (default):
+            the batching of the one-problem iteration, every array with the
+            batch as its leading axis. ``"batch_minor"``: inside the
+            iterations the iterates and the compressed forms of ``Â``,
+            ``Âᵀ`` and the tail coupling hold the batch as their last axis,
+            so each gather at the pattern's static indices reads a whole
+            contiguous row of the batch (a vectorised copy, where the
+            batch-major gather picks single numbers), and ``K⁻¹`` (or
+            ``S⁻¹``) stays batch-major for its batched product; the forms are
+            transposed once a segment. A solve needs a ``sparsity_pattern``
+            with ``sparse_row_nnz`` and ``sparse_col_nnz`` > 0 (static indices
+            shared by the batch; ``ValueError`` otherwise, so the planners'
+            settings, which get their pattern per method, may set it). Each problem's iterates are those of the
+            batch-major loop to float rounding (the sums run in another
+            order). On the 2-core CPU (Zen 5), 128 real CROA QPs with
+            ``compaction=(0.5, 0.25)``, ``refactor_fraction=0.125``, the row
+            form in runs and the dense columns as pattern entries: 94 against
+            233 ms on one XLA:CPU device (2.5×), 2,467 against ``lax.map``'s
+            2,159 QPs/s over 8 devices at the planners' tolerance, but no gain
+            at tolerances whose slowest QPs run far longer than the rest
+            (``benchmarks/REPORT.md``, session 36). The planners keep
+            ``batching="auto"`` (``lax.map`` on the CPU). Without ``vmap``
+            nothing changes.
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the
@@ -584,6 +611,7 @@ class ADMMSettings:
     pattern_dense_block: bool = False
     refactor_fraction: float = 1.0
     compaction: tuple = ()
+    vmap_layout: str = "batch_major"
     accelerator_overrides: tuple = ()
 
     def __post_init__(self):
@@ -669,6 +697,8 @@ class ADMMSettings:
         if self.sparsity_pattern is not None and not isinstance(self.sparsity_pattern, SparsityPattern):
             raise ValueError(f"sparsity_pattern must be None or a SparsityPattern, got "
                              f"{type(self.sparsity_pattern).__name__}")
+        if self.vmap_layout not in ("batch_major", "batch_minor"):
+            raise ValueError(f"vmap_layout must be 'batch_major' or 'batch_minor', got {self.vmap_layout!r}")
 
     @property
     def num_segments(self) -> int:
@@ -864,7 +894,12 @@ def validate_qp(P, q, A, l, u, *, psd_tol: float = 1e-9) -> None:
 
 def _validate_sparsity(A, settings: ADMMSettings) -> None:
     """``ValueError`` if a concrete ``A`` has a row with more than ``settings.sparse_row_nnz`` non-zeros,
-    or (``sparse_col_nnz`` = k > 0) a column outside its ``dense_columns`` fullest ones with more than k."""
+    or (``sparse_col_nnz`` = k > 0) a column outside its ``dense_columns`` fullest ones with more than k;
+    or (traced or not) if ``vmap_layout="batch_minor"`` lacks the static indices it needs."""
+    if settings.vmap_layout == "batch_minor" and (
+            settings.sparsity_pattern is None or not settings.sparse_row_nnz or not settings.sparse_col_nnz):
+        raise ValueError("vmap_layout='batch_minor' needs a sparsity_pattern, sparse_row_nnz > 0 and "
+                         "sparse_col_nnz > 0 (the static indices its gathers share)")
     if _is_traced(A):
         return
     pat = settings.sparsity_pattern
@@ -1395,39 +1430,250 @@ def _cho_solve(L, b):
     return jax.scipy.linalg.solve_triangular(L, w, lower=True, trans=1)
 
 
-def _admm_step(sc: _Scaled, F, rho_vec, sigma, alpha, x, z, y, linear_solver="cholesky", refine=True):
-    """One iteration of OSQP Algorithm 1 (lines numbered as in the paper); ``F``: the (factor, K) pair
-    or the :class:`_TailFactor` of :func:`_factor`."""
+def _admm_update(q, l, u, rho_vec, sigma, alpha, x, z, y, AT_mul, solve, A_mul, K_mul=None):
+    """One iteration of OSQP Algorithm 1 (lines numbered as in the paper), with the products given:
+    ``AT_mul(w) = Âᵀ w``, ``solve(b) = K⁻¹ b`` (the factor's solve), ``A_mul(v) = Â v`` and, for one step
+    of iterative refinement of the solve, ``K_mul(v) = K v`` (``None``: no refinement)."""
     # line 3: (x̃, ν) from the KKT system, here in its reduced (quasi-definite
     #         eliminated) form  (P + σI + Aᵀ diag(ρ) A) x̃ = σx − q + Aᵀ(ρz − y)
-    rhs = sigma * x - sc.q + _AT_mul(sc, rho_vec * z - y)
-    x_t = _factor_solve(F, rhs, linear_solver, sc)
-    if linear_solver == "inverse" and refine:
+    rhs = sigma * x - q + AT_mul(rho_vec * z - y)
+    x_t = solve(rhs)
+    if K_mul is not None:
         # one step of iterative refinement: an explicit float32 inverse of a
         # badly conditioned K is not backward stable, the refined solve is
-        K = F.K if isinstance(F, _TailFactor) else F[1]
-        x_t = x_t + _factor_solve(F, rhs - K @ x_t, linear_solver, sc)
+        x_t = x_t + solve(rhs - K_mul(x_t))
     # line 4: z̃ = z + ρ⁻¹(ν − y)  ==  A x̃ in the reduced form
-    z_t = _A_mul(sc, x_t)
+    z_t = A_mul(x_t)
     # line 5: x ← α x̃ + (1 − α) x
     x_new = alpha * x_t + (1.0 - alpha) * x
     # line 6: z ← Π(α z̃ + (1 − α) z + ρ⁻¹ y)
     z_relax = alpha * z_t + (1.0 - alpha) * z
-    z_new = jnp.clip(z_relax + y / rho_vec, sc.l, sc.u)
+    z_new = jnp.clip(z_relax + y / rho_vec, l, u)
     # line 7: y ← y + ρ(α z̃ + (1 − α) z − z)
     y_new = y + rho_vec * (z_relax - z_new)
     return x_new, z_new, y_new
+
+
+def _admm_step(sc: _Scaled, F, rho_vec, sigma, alpha, x, z, y, linear_solver="cholesky", refine=True):
+    """One ADMM iteration of one problem (:func:`_admm_update`); ``F``: the (factor, K) pair or the
+    :class:`_TailFactor` of :func:`_factor`."""
+    K_mul = None
+    if linear_solver == "inverse" and refine:
+        K = F.K if isinstance(F, _TailFactor) else F[1]
+        K_mul = functools.partial(jnp.matmul, K)
+    return _admm_update(sc.q, sc.l, sc.u, rho_vec, sigma, alpha, x, z, y, functools.partial(_AT_mul, sc),
+                        lambda b: _factor_solve(F, b, linear_solver, sc), functools.partial(_A_mul, sc), K_mul)
+
+
+# batch-minor forms (ADMMSettings.vmap_layout="batch_minor"): arrays (…, B), the batch last, a compressed
+# form's values slot-major, (k, r, B); the static indices of a sparsity pattern are shared by the batch, so
+# that a gather reads whole rows of B numbers
+_BM_UNROLL = 16  # compressed forms with at most this many slots are summed slot by slot (elementwise adds)
+
+
+class _BMIndices(NamedTuple):
+    """The static (numpy) indices of a pattern's compressed forms, as :func:`_scale` builds them, taken from
+    the settings: a ``custom_vmap`` rule may receive ``_Scaled``'s own copies as traced values."""
+
+    ell_cols: tuple  # per run of rows: (r, k) column indices of the row form
+    col_rows: tuple  # per run of columns: (c, kc) row indices of the column form
+    heavy_cols: Optional[np.ndarray]  # (d,) the dense columns, or None
+    heavy_rows: Optional[np.ndarray]  # (d, kh) their pattern rows, or None (the dense (m, d) block)
+    tail_cols: Optional[np.ndarray]  # (t, k) head indices of the tail couplings, or None (dense coupling)
+    tail_fanin: Optional[tuple]  # per run of head variables: (r, f) the tail variables each couples to
+
+
+def _bm_indices(settings: ADMMSettings, n: int, m: int, tail: int) -> _BMIndices:
+    """:class:`_BMIndices` of ``settings.sparsity_pattern`` for a QP with n variables, m rows and ``tail``
+    eliminated tail variables (the same calls, so the same indices, as :func:`_scale`)."""
+    pat = settings.sparsity_pattern
+    k = min(int(settings.sparse_row_nnz), n)
+    ell_cols = tuple(idx for _, _, idx, _ in _pattern_row_runs(pat, k, int(settings.pattern_row_runs)))
+    kc, d = min(int(settings.sparse_col_nnz), m), min(int(settings.dense_columns), n)
+    heavy, hrows, _, runs = _pattern_column_runs(pat, kc, d)
+    tail_cols = fanin = None
+    if tail > 0 and int(settings.tail_coupling_nnz) > 0:
+        tail_cols, _ = _pattern_tail(pat, tail, min(int(settings.tail_coupling_nnz), n - tail))
+        fanin = tuple(tails for tails, _, _ in _pattern_fanin(pat, tail, tail_cols.shape[1]))
+    return _BMIndices(ell_cols, tuple(idx for _, _, idx, _ in runs), heavy if d > 0 else None,
+                      None if d == 0 or settings.pattern_dense_block else hrows, tail_cols, fanin)
+
+
+def _bm_ell_mul(vals, idx, v):
+    """:func:`_ell_mul` batch-minor: vals (k, r, B) (or runs of them), static idx (r, k), v (c, B) → (r, B).
+
+    Up to ``_BM_UNROLL`` slots the sum runs slot by slot (one elementwise fusion on XLA:CPU, where a
+    reduction over the small slot axis was measured at a tenth of the speed), beyond as a reduction over
+    the leading slot axis."""
+    if isinstance(vals, tuple):
+        return jnp.concatenate([_bm_ell_mul(a, c, v) for a, c in zip(vals, idx)])
+    idx = np.asarray(idx)
+    if idx.shape[1] > _BM_UNROLL:
+        return jnp.sum(vals * v[idx.T], axis=0)
+    acc = vals[0] * v[idx[:, 0]]
+    for s in range(1, idx.shape[1]):
+        acc = acc + vals[s] * v[idx[:, s]]
+    return acc
+
+
+def _bm_matvec(K, v):
+    """K (B, r, c) batch-major times v (c, B) batch-minor → (r, B): one batched product."""
+    return jnp.einsum("bij,bj->bi", K, v.T).T
+
+
+def _bm_AT_mul(ix: _BMIndices, col_vals, heavy_block, y):
+    """:func:`_AT_mul` batch-minor (the column-compressed form): y (m, B) → Âᵀ y (n, B)."""
+    out = _bm_ell_mul(col_vals, ix.col_rows, y)
+    if ix.heavy_cols is not None:
+        if ix.heavy_rows is None:  # the dense (m, d, B) block
+            heavy = jnp.sum(heavy_block * y[:, None, :], axis=0)
+        else:
+            heavy = _bm_ell_mul(heavy_block, ix.heavy_rows, y)
+        out = out.at[ix.heavy_cols].add(heavy)
+    return out
+
+
+def _bm_factor_solve(ix: _BMIndices, F, b):
+    """:func:`_factor_solve` batch-minor: b (n, B); ``F`` with its matrices (K⁻¹ or S⁻¹, K) batch-major and a
+    :class:`_TailFactor`'s diagonal, couplings and fan-in batch-minor (:func:`_bm_factor`)."""
+    if not isinstance(F, _TailFactor):
+        return _bm_matvec(F[0], b)
+    h = F.S_inv.shape[-1]
+    b_h, b_t = b[:h], b[h:]
+    t = b_t / F.d
+    if ix.tail_cols is None:  # dense coupling (t, h, B)
+        r = b_h - jnp.sum(F.coupling * t[:, None, :], axis=0)
+    else:
+        r = b_h - _bm_ell_mul(F.fanin, ix.tail_fanin, t)
+    x_h = _bm_matvec(F.S_inv, r)
+    if ix.tail_cols is None:
+        K_th_x = jnp.sum(F.coupling * x_h[None], axis=1)
+    else:
+        K_th_x = _bm_ell_mul(F.coupling, ix.tail_cols, x_h)
+    return jnp.concatenate([x_h, (b_t - K_th_x) / F.d])
+
+
+_BM_NAMES = ("q", "l", "u", "ell_vals", "col_vals", "heavy_block")  # the arrays of _Scaled an iteration reads
+
+
+def _bm_with(sc: _Scaled, arrays) -> _Scaled:
+    """``sc`` with its :data:`_BM_NAMES` arrays replaced by ``arrays`` and the arrays no product reads
+    dropped, so that a ``custom_vmap`` function closed over ``sc`` sees no traced value but its arguments."""
+    return sc._replace(P=None, A=None, D=None, E=None, c=None, M=None, AT=None, rho_w=None,
+                       **dict(zip(_BM_NAMES, arrays)))
+
+
+def _last(tree):
+    """Batched leaves (B, …) → (…, B)."""
+    return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1), tree)
+
+
+def _slot_major(tree):
+    """Batched compressed forms (B, r, k) → (k, r, B)."""
+    return jax.tree_util.tree_map(lambda a: jnp.transpose(a, (2, 1, 0)), tree)
+
+
+def _bm_arrays(ix: _BMIndices, arrays):
+    """The batched :data:`_BM_NAMES` ``arrays`` (leading B) in batch-minor form."""
+    q, l, u, ell_vals, col_vals, heavy_block = arrays
+    dense_heavy = ix.heavy_cols is not None and ix.heavy_rows is None  # the (B, m, d) block → (m, d, B)
+    return (*_last((q, l, u)), _slot_major(ell_vals), _slot_major(col_vals),
+            _last(heavy_block) if dense_heavy else _slot_major(heavy_block))
+
+
+def _bm_product(sc: _Scaled, ix: _BMIndices, transpose: bool, v):
+    """``Â v`` (``transpose`` False) or ``Âᵀ v`` of one problem, whose ``vmap`` runs the batch-minor product
+    (``ADMMSettings.vmap_layout="batch_minor"``: the batch transposed in and out, the forms as in
+    :func:`_iterations`)."""
+    plain = _AT_mul if transpose else _A_mul
+
+    @jax.custom_batching.custom_vmap
+    def product(arrays, v):
+        return plain(_bm_with(sc, arrays), v)
+
+    @product.def_vmap
+    def _rule(axis_size, in_batched, arrays, v):
+        arrays, v = _broadcast_unbatched((arrays, v), tuple(in_batched), axis_size)
+        _, _, _, ell_vals, col_vals, heavy_block = _bm_arrays(ix, arrays)
+        if transpose:
+            out = _bm_AT_mul(ix, col_vals, heavy_block, v.T)
+        else:
+            out = _bm_ell_mul(ell_vals, ix.ell_cols, v.T)
+        return out.T, True
+
+    return product(tuple(getattr(sc, k) for k in _BM_NAMES), v)
+
+
+def _iterations(sc: _Scaled, F, rho_vec, sigma, alpha, x, z, y, count, linear_solver, refine, ix=None):
+    """``count`` ≥ 1 ADMM iterations from ``(x, z, y)``: ``(x, y)`` after ``count − 1`` of them and
+    ``(x1, z1, y1)`` after all (the infeasibility test reads the last differences).
+
+    One problem: a ``fori_loop`` of :func:`_admm_step`. With the static indices ``ix`` of a pattern
+    (``ADMMSettings.vmap_layout="batch_minor"``) a ``custom_vmap`` rule runs a batch of them with the
+    batch as the last axis of the iterates and of the compressed forms (transposed here, once a call;
+    ``K⁻¹`` / ``S⁻¹`` and ``K`` stay batch-major) and returns the batch-major results.
+    """
+    def plain(sc, F, rho_vec, x, z, y):
+        def step(x, z, y):
+            return _admm_step(sc, F, rho_vec, sigma, alpha, x, z, y, linear_solver=linear_solver, refine=refine)
+
+        x, z, y = lax.fori_loop(0, int(count) - 1, lambda _, c: step(*c), (x, z, y))
+        x1, z1, y1 = step(x, z, y)
+        return x, y, x1, z1, y1
+
+    if ix is None:
+        return plain(sc, F, rho_vec, x, z, y)
+
+    keep_K = linear_solver == "inverse" and refine
+
+    @jax.custom_batching.custom_vmap
+    def run(arrays, F, rho_vec, x, z, y):
+        with jax.default_matmul_precision("highest"):
+            return plain(_bm_with(sc, arrays), F, rho_vec, x, z, y)
+
+    @run.def_vmap
+    def _rule(axis_size, in_batched, arrays, F, rho_vec, x, z, y):
+        arrays, F, rho_vec, x, z, y = _broadcast_unbatched((arrays, F, rho_vec, x, z, y), tuple(in_batched), axis_size)
+        q, l, u, ell_vals, col_vals, heavy_block = _bm_arrays(ix, arrays)
+        rho_vec, x, z, y = _last((rho_vec, x, z, y))
+        if isinstance(F, _TailFactor):  # S⁻¹ and K batch-major, the rest batch-minor
+            coupling = _last(F.coupling) if ix.tail_cols is None else _slot_major(F.coupling)
+            F = F._replace(coupling=coupling, d=_last(F.d), fanin=_slot_major(F.fanin))
+        K = F.K if isinstance(F, _TailFactor) else F[1]
+        K_mul = functools.partial(_bm_matvec, K) if keep_K else None
+
+        def step(x, z, y):
+            return _admm_update(q, l, u, rho_vec, sigma, alpha, x, z, y,
+                                functools.partial(_bm_AT_mul, ix, col_vals, heavy_block),
+                                functools.partial(_bm_factor_solve, ix, F),
+                                functools.partial(_bm_ell_mul, ell_vals, ix.ell_cols), K_mul)
+
+        with jax.default_matmul_precision("highest"):
+            x, z, y = lax.fori_loop(0, int(count) - 1, lambda _, c: step(*c), (x, z, y))
+            x1, z1, y1 = step(x, z, y)
+        out = tuple(jnp.moveaxis(a, -1, 0) for a in (x, y, x1, z1, y1))
+        return out, (True,) * 5
+
+    return run(tuple(getattr(sc, k) for k in _BM_NAMES), F, rho_vec, x, z, y)
 
 
 def _unscale(sc: _Scaled, x, z, y):
     return sc.D * x, z / sc.E, sc.E * y / sc.c
 
 
-def _residuals(sc: _Scaled, settings: ADMMSettings, x, z, y):
-    """Unscaled residuals and the termination test (OSQP eq. 24)."""
-    Ax = _A_mul(sc, x)
+def _products(sc: _Scaled, ix: Optional[_BMIndices]):
+    """``(Â·, Âᵀ·)`` of one problem; with a pattern's static indices ``ix`` their ``vmap`` runs batch-minor."""
+    if ix is not None:
+        return functools.partial(_bm_product, sc, ix, False), functools.partial(_bm_product, sc, ix, True)
+    return functools.partial(_A_mul, sc), functools.partial(_AT_mul, sc)
+
+
+def _residuals(sc: _Scaled, settings: ADMMSettings, x, z, y, ix=None):
+    """Unscaled residuals and the termination test (OSQP eq. 24); ``ix``: see :func:`_products`."""
+    A_mul, AT_mul = _products(sc, ix)
+    Ax = A_mul(x)
     Px = sc.P @ x
-    Aty = _AT_mul(sc, y)
+    Aty = AT_mul(y)
     inv_E = 1.0 / sc.E
     inv_cD = 1.0 / (sc.c * sc.D)
     r_prim_vec = inv_E * (Ax - z)
@@ -1458,12 +1704,14 @@ def _residuals(sc: _Scaled, settings: ADMMSettings, x, z, y):
     return prim, dual, converged, ratio
 
 
-def _infeasibility(sc: _Scaled, settings: ADMMSettings, l, u, dx_s, dy_s):
+def _infeasibility(sc: _Scaled, settings: ADMMSettings, l, u, dx_s, dy_s, ix=None):
     """Primal / dual infeasibility certificates (OSQP eqs. 25–26), unscaled.
 
     Args:
         l, u: (m,) unscaled bounds; dx_s (n,), dy_s (m,) scaled last steps.
+        ix: see :func:`_products`.
     """
+    A_mul, AT_mul = _products(sc, ix)
     eps_p = settings.eps_prim_inf
     eps_d = settings.eps_dual_inf
     u_inf = u >= _INF_BOUND
@@ -1472,7 +1720,7 @@ def _infeasibility(sc: _Scaled, settings: ADMMSettings, l, u, dx_s, dy_s):
     dy = sc.E * dy_s / sc.c
     dy = jnp.where(u_inf & l_inf, 0.0, jnp.where(u_inf, jnp.minimum(dy, 0.0), jnp.where(l_inf, jnp.maximum(dy, 0.0), dy)))
     ndy = jnp.max(jnp.abs(dy), initial=0.0)
-    Atdy = _AT_mul(sc, dy / sc.E) / sc.D  # = Aᵀ δy unscaled
+    Atdy = AT_mul(dy / sc.E) / sc.D  # = Aᵀ δy unscaled
     u_fin = jnp.where(u_inf, 0.0, u)
     l_fin = jnp.where(l_inf, 0.0, l)
     support = jnp.sum(u_fin * jnp.maximum(dy, 0.0)) + jnp.sum(l_fin * jnp.minimum(dy, 0.0))
@@ -1486,7 +1734,7 @@ def _infeasibility(sc: _Scaled, settings: ADMMSettings, l, u, dx_s, dy_s):
     dx = sc.D * dx_s
     ndx = jnp.max(jnp.abs(dx), initial=0.0)
     Pdx = (sc.P @ dx_s) / (sc.c * sc.D)
-    Adx = _A_mul(sc, dx_s) / sc.E
+    Adx = A_mul(dx_s) / sc.E
     qdx = jnp.sum(sc.q * dx_s) / sc.c
     ok_u = jnp.where(u_inf, True, Adx <= eps_d * ndx)
     ok_l = jnp.where(l_inf, True, Adx >= -eps_d * ndx)
@@ -1523,16 +1771,16 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
     rho_vec = state.rho * sc.rho_w
     FK = L if isinstance(L, _TailFactor) else (L[0], L[1])  # (factor, K), split outside the iteration loop
 
-    def step(x, z, y):
-        return _admm_step(sc, FK, rho_vec, sigma, alpha, x, z, y, linear_solver=ls, refine=settings.inverse_refinement)
-
     # the loop carries the iterates alone and the segment's last iteration runs after it: carrying the
     # previous iterate too (for the infeasibility test's differences) copied x and y in every iteration
     # on a GPU (an H100 at B = 4,096 CROA steps: 90.5k -> 96.0k scenario-steps/s)
-    x, z, y = lax.fori_loop(0, int(settings.check_every) - 1, lambda _, c: step(*c), (state.x, state.z, state.y))
-    x1, z1, y1 = step(x, z, y)
-    prim, dual, converged, ratio = _residuals(sc, settings, x1, z1, y1)
-    prim_inf, dual_inf, dy = _infeasibility(sc, settings, l, u, x1 - x, y1 - y)
+    n, m = sc.q.shape[0], sc.l.shape[0]
+    # the batch-minor layout (vmap_layout) for the solve's iterations, with the pattern's static indices
+    ix = _bm_indices(settings, n, m, tail) if early_exit and settings.vmap_layout == "batch_minor" and n and m else None
+    x, y, x1, z1, y1 = _iterations(sc, FK, rho_vec, sigma, alpha, state.x, state.z, state.y, int(settings.check_every),
+                                   ls, settings.inverse_refinement, ix)
+    prim, dual, converged, ratio = _residuals(sc, settings, x1, z1, y1, ix)
+    prim_inf, dual_inf, dy = _infeasibility(sc, settings, l, u, x1 - x, y1 - y, ix)
     it = state.it + int(settings.check_every)
     finite = jnp.all(jnp.isfinite(x1)) & jnp.all(jnp.isfinite(y1))
     status = jnp.where(
@@ -1669,7 +1917,8 @@ def _convexity_ok(P, dtype):
     with a non-negative diagonal (the planner's QPs: diagonal weights plus
     rate penalties) is convex without a factorisation. Only otherwise is
     ``P + εI`` factorised (a ``lax.cond``; under ``vmap`` with
-    ``batching="vmap"`` both branches run, as before). For a planner QP
+    ``batching="vmap"`` a ``custom_vmap`` rule factorises the batch only
+    when some problem of it fails the test). For a planner QP
     (n = 92) on the 2-core CPU the check alone went from 0.35 to 0.05 ms, a
     whole solve on one pinned core 0.1–0.17 ms faster (benchmarks/REPORT.md).
     """
@@ -1681,10 +1930,27 @@ def _convexity_ok(P, dtype):
     diag = jnp.diagonal(P)
     gershgorin = jnp.min(diag - (jnp.sum(jnp.abs(P), axis=1) - jnp.abs(diag))) >= -eps  # False on NaN
 
-    def factorise():
+    def factorise(P, eps):
         return jnp.all(jnp.isfinite(_cholesky(P + eps * jnp.eye(n, dtype=dtype))))
 
-    return lax.cond(gershgorin, lambda: jnp.asarray(True), factorise)
+    # under vmap a batched lax.cond runs both branches for the whole batch (a select): the rule below
+    # factorises the batch only when some problem of it fails the Gershgorin test, so a batch of planner
+    # QPs skips the n-step factorisation (the same flags either way)
+    @jax.custom_batching.custom_vmap
+    def check(gershgorin, P, eps):
+        return lax.cond(gershgorin, lambda: jnp.asarray(True), lambda: factorise(P, eps))
+
+    @check.def_vmap
+    def _rule(axis_size, in_batched, gershgorin, P, eps):
+        g_b, P_b, eps_b = in_batched
+        gershgorin = gershgorin if g_b else jnp.broadcast_to(gershgorin, (axis_size,))
+        batched = jax.vmap(factorise, in_axes=(0 if P_b else None, 0 if eps_b else None))
+        out = lax.cond(jnp.all(gershgorin), lambda: jnp.ones((axis_size,), bool),
+                       lambda: gershgorin | jnp.broadcast_to(batched(P, eps), (axis_size,)))
+        return out, True
+
+    # a flag, no gradient: custom_vmap functions are not differentiable, and an unrolled solve differentiates P
+    return check(gershgorin, lax.stop_gradient(P), lax.stop_gradient(eps))
 
 
 def _iterate(sc: _Scaled, l, u, state: _State, settings: ADMMSettings, sigma, tail=0) -> _State:

@@ -845,6 +845,80 @@ def test_tail_elimination_matches_full_inverse_and_reference(x64):
         admm_qp.SparsityPattern((2, 3), ((0,),))
 
 
+@pytest.mark.timeout(400)
+def test_batch_minor_layout_matches_batch_major_and_reference(x64, monkeypatch):
+    """vmap_layout="batch_minor" (the batch last inside the iterations and the segment's products, at a
+    pattern's static indices) solves a batch as the batch-major loop does: the same iterations and, to
+    rounding, the same iterates, for the full inverse (refined), the tail factor with dense coupling
+    (unrefined) and with compressed coupling, the dense columns as a block or as pattern entries (one with
+    more slots than are summed one by one), the row form in runs or in one, compaction and
+    refactor_fraction; against Clarabel; its implicit gradient under vmap as the batch-major one; bad
+    settings refused."""
+    rng = np.random.default_rng(47)
+    h, t, m, k = 10, 5, 24, 3
+    probs = []
+    for _ in range(6):
+        P, q, A, l, u = tail_qp(rng, h, t, m, k)
+        A[:, 0] = np.where(A[:, 0] == 0, rng.normal(size=m), A[:, 0])  # a full column: 24 > _BM_UNROLL slots
+        z0 = A @ rng.normal(size=h + t)
+        probs.append((P, q, A, np.minimum(l, z0), np.maximum(u, z0)))
+    batch = [np.stack(a) for a in zip(*probs)]
+    union = np.any(batch[2] != 0, axis=0)
+    assert union[:, 0].sum() > admm_qp._BM_UNROLL
+    col_counts = np.sort(union.sum(axis=0))[::-1]
+    base = ADMMSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=20000, polish=False, batching="vmap",
+                        sparsity_pattern=admm_qp.SparsityPattern.from_mask(union),
+                        sparse_row_nnz=int(union.sum(axis=1).max()), sparse_col_nnz=int(col_counts[2]),
+                        dense_columns=2)
+    coupling = int(((union[:, h:].T.astype(int) @ union[:, :h]) > 0).sum(axis=1).max())
+    calls = []
+    real = admm_qp._bm_ell_mul
+    monkeypatch.setattr(admm_qp, "_bm_ell_mul", lambda *a: calls.append(1) or real(*a))
+    cases = (
+        ("full inverse, refined, dense block", dict(pattern_dense_block=True), 0),
+        ("tail, dense coupling, one row run, unrefined",
+         dict(tail_elimination=True, pattern_row_runs=1, inverse_refinement=False), t),
+        ("tail, compressed coupling, compaction, refactor_fraction",
+         dict(tail_elimination=True, tail_coupling_nnz=coupling, compaction=(0.5, 0.25), refactor_fraction=0.34), t),
+    )
+    for name, over, nt in cases:
+        major = dataclasses.replace(base, **over)
+        minor = dataclasses.replace(major, vmap_layout="batch_minor")
+        out = {}
+        for layout, s in (("major", major), ("minor", minor)):
+            calls.clear()
+            out[layout] = jax.jit(jax.vmap(lambda *a, s=s, nt=nt: solve_qp(*a, settings=s, num_tail=nt)))(*batch)
+            assert bool(calls) == (layout == "minor"), name  # the batch-minor rules ran, and only there
+        sol = out["minor"]
+        chex.assert_shape(sol.x, (6, h + t))
+        chex.assert_shape(sol.y, (6, m))
+        assert np.all(np.asarray(sol.status) == admm_qp.SOLVED), name
+        np.testing.assert_array_equal(np.asarray(sol.iterations), np.asarray(out["major"].iterations), err_msg=name)
+        np.testing.assert_allclose(np.asarray(sol.x), np.asarray(out["major"].x), rtol=1e-8, atol=1e-8, err_msg=name)
+        np.testing.assert_allclose(np.asarray(sol.y), np.asarray(out["major"].y), rtol=1e-8, atol=1e-8, err_msg=name)
+    for i, p in enumerate(probs):
+        xr, _, st = clarabel_solve(*p)
+        assert st == "Solved"
+        assert np.abs(np.asarray(sol.x[i]) - xr).max() <= 1e-6 * max(1.0, np.abs(xr).max())
+    # one problem (no vmap): the plain iteration, the same solve
+    one = jax.jit(lambda *a: solve_qp(*a, settings=minor, num_tail=t))(*probs[0])
+    np.testing.assert_allclose(np.asarray(one.x), np.asarray(sol.x[0]), rtol=1e-8, atol=1e-8)
+    # the implicit gradient under vmap
+    loose = dict(eps_abs=1e-7, eps_rel=1e-7)
+    f = lambda s, q, P, A, l, u: jnp.sum(solve_qp(P, q, A, l, u, settings=s, num_tail=t).x ** 2)  # noqa: E731
+    grads = [jax.jit(jax.vmap(jax.grad(functools.partial(f, dataclasses.replace(s, **loose)))))(
+        batch[1], batch[0], *batch[2:]) for s in (major, minor)]
+    chex.assert_shape(grads[1], (6, h + t))
+    np.testing.assert_allclose(np.asarray(grads[1]), np.asarray(grads[0]), rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="vmap_layout"):
+        ADMMSettings(vmap_layout="minor")
+    P, q, A, l, u = probs[0]
+    for bad in (dict(), dict(sparsity_pattern=base.sparsity_pattern), dict(sparsity_pattern=base.sparsity_pattern,
+                                                                          sparse_row_nnz=8)):
+        with pytest.raises(ValueError, match="batch_minor"):
+            solve_qp(P, q, A, l, u, settings=ADMMSettings(vmap_layout="batch_minor", **bad))
+
+
 def test_accelerator_overrides_apply_off_the_cpu_only(monkeypatch):
     """ADMMSettings.accelerator_overrides replace fields when the default backend is not the CPU
     (resolved at trace time): on the CPU a solve is unchanged; with the backend reported as "gpu" the
@@ -1176,3 +1250,5 @@ def test_convexity_check_gershgorin_shortcut_agrees_with_eigenvalues(x64):
     assert got[:10].all() and not got[10:].any()  # the cases really are of both kinds
     nan = np.eye(n); nan[0, 1] = nan[1, 0] = np.nan
     assert not bool(admm_qp._convexity_ok(jnp.asarray(nan), jnp.float64))
+    # a batch the Gershgorin test passes whole (its factorisation skipped under vmap)
+    np.testing.assert_array_equal(np.asarray(check(jnp.asarray(np.stack([tri, slack])))), [True, True])
