@@ -26,7 +26,10 @@ Problems:
   as that path; each on one device and, with ``--host-devices N``, with the
   batch split over N XLA:CPU devices, or over each k of ``--split-devices``
   (``solve_qp_batch(devices=...)``; OSQP stays sequential on one core). All
-  settings and splits are timed in the same interleaved rounds.
+  settings and splits are timed in the same interleaved rounds. Our QPs are
+  solved as the planner solves them (its slacks eliminated, ``num_tail``;
+  since session 36), with ``lax.map`` and, for some settings (``…,vmap_minor``),
+  as one batched loop in the batch-minor layout (``ADMMSettings.vmap_layout``).
 
 * ``--qp-cost``: where one real CROA QP's solve time goes: the time at
   fixed iteration counts (tolerance 1e-12, so every count runs in full), the
@@ -44,7 +47,6 @@ import dataclasses
 import functools
 import json
 import os
-import platform
 import sys
 import time
 
@@ -59,8 +61,7 @@ from croa_jax.admm_qp import ADMMSettings, QPInit, SOLVED, solve_qp, solve_qp_ba
 
 
 def machine() -> str:
-    dev = jax.devices()[0]
-    return f"{platform.node()} {os.cpu_count()}cpu {dev.platform}:{getattr(dev, 'device_kind', '')}"
+    return common.machine_label()
 
 
 def emit(name, value, unit, reference=None, reference_value=None, goal=None, met=None, **extra):
@@ -405,9 +406,12 @@ def bench_croa_qps(B, steps=6, split_counts=None):
     ``admm_qp`` with the planner's settings and occlusion-row steps (``lax.map``, the CPU strategy; and
     with equal row steps for comparison) against OSQP sequential warm solve-only at the same eps
     (polishing off, float64); accuracy of both: max |U − U*| over the controls against Clarabel."""
+    from croa_jax import mpc
+
     qp, init, ws_planner, cfg, K = croa_qps(B, steps)
     settings = croa_settings(cfg, K)
     H = cfg.horizon
+    tail = mpc.num_tail_variables("croa", H, cfg.num_samples, 0, len(cfg.occlusion_steps))  # as the planner solves
     scale = np.asarray(ws_planner[0])
     qps = [tuple(np.asarray(a[i], np.float64) for a in qp) for i in range(B)]
     u_ref = np.stack([clarabel_x(*p)[3 * H : 5 * H] for p in qps])
@@ -423,7 +427,8 @@ def bench_croa_qps(B, steps=6, split_counts=None):
     os_its = float(np.mean([it for _, _, it in os_sol]))
     for name, w in (("planner_croa", scale), ("planner_croa_equal_row_rho", np.ones_like(scale))):
         ws = jnp.asarray(np.broadcast_to(w, (B, w.shape[0])), qp.q.dtype)
-        f = jax.jit(lambda ini, *a: solve_qp_batch(*a, settings=settings, init=ini, strategy="map", rho_row_scale=ws))
+        f = jax.jit(lambda ini, *a: solve_qp_batch(*a, settings=settings, init=ini, strategy="map", rho_row_scale=ws,
+                                                   num_tail=tail))
         t, sol = timeit(f, init, *qp)
         err = u_err(sol.x)
         emit(f"admm_qp/{name}/batched_warm_lax_map", B / t, "QP/s",
@@ -432,7 +437,7 @@ def bench_croa_qps(B, steps=6, split_counts=None):
              iterations_mean=float(np.mean(np.asarray(sol.iterations))), osqp_iterations_mean=os_its,
              u_err_median=err[0], u_err_p90=err[1], osqp_u_err_median=os_err[0], osqp_u_err_p90=os_err[1])
     accuracy_matched(qp, init, jnp.asarray(np.broadcast_to(scale, (B, scale.shape[0])), qp.q.dtype), qps, settings,
-                     u_err, split_counts)
+                     u_err, split_counts, tail)
 
 
 # our settings swept for the accuracy-matched comparison (overrides of the planner's ADMMSettings)
@@ -447,6 +452,12 @@ OUR_SWEEP = (
     ("max_iter=1600,eps/3,refined", {"max_iter": 1600, "eps_scale": 1 / 3, "inverse_refinement": True}),
     ("max_iter=1600,eps/4", {"max_iter": 1600, "eps_scale": 0.25}),
 )
+# the batched loop with the batch-minor layout (ADMMSettings.vmap_layout), timed beside lax.map for the settings
+# of OUR_SWEEP named here (each compiles in 20-30 s on the 2-core CPU)
+VMAP_MINOR = {"batching": "vmap", "vmap_layout": "batch_minor", "pattern_row_runs": 16, "pattern_dense_block": False,
+              "refactor_fraction": 0.125, "compaction": (0.5, 0.25)}
+VMAP_MINOR_SWEEP = ("planner", "max_iter=1600,eps/1.5", "max_iter=1600,eps/2", "max_iter=1600,eps/2.5",
+                    "max_iter=1600,eps/3")
 OSQP_EPS_SCALES = (8.0, 4.0, 2.0, 1.0, 0.5, 0.25)  # × the planner's (eps_abs, eps_rel)
 TIMING_ROUNDS = 5  # every setting timed once a round, the settings interleaved; the fastest round counts
 
@@ -456,7 +467,7 @@ def _cheapest_at_least_as_accurate(points, u_err_median):
     return max(good, key=lambda p: p["qps_per_s"]) if good else None
 
 
-def accuracy_matched(qp, init, ws, qps, admm, u_err, split_counts=None):
+def accuracy_matched(qp, init, ws, qps, admm, u_err, split_counts=None, tail=0):
     """Throughput at matching accuracy on the real CROA QPs: both solvers swept, the accuracy of each
     setting measured the same way (median over the QPs of max |U − U*| against Clarabel).
 
@@ -469,7 +480,10 @@ def accuracy_matched(qp, init, ws, qps, admm, u_err, split_counts=None):
     (the OSQP-matched setting against that path) and ``.../vs_cvxpy_osqp_matched_to_cvxpy`` (our cheapest
     setting at least as accurate as the cvxpy path's own solutions, against it); each for one device and,
     when this process has more than one CPU device (``--host-devices``), for the batch split over the first
-    k of them for each k in ``split_counts`` (default: all of them).
+    k of them for each k in ``split_counts`` (default: all of them). Our settings run as the planner solves
+    its QPs (``num_tail`` = ``tail`` slacks eliminated) with ``lax.map`` and, for the settings of
+    ``VMAP_MINOR_SWEEP`` (labels ``…,vmap_minor``), as one batched loop in the batch-minor layout
+    (``VMAP_MINOR``); the matched entries pick the cheapest of either.
     """
     B = len(qps)
     warm = (np.asarray(init.x), np.asarray(init.y))
@@ -507,12 +521,15 @@ def accuracy_matched(qp, init, ws, qps, admm, u_err, split_counts=None):
     fns, points = {}, {}  # every (split, setting) compiled first, then all timed in the same rounds
     for split_name, devices in splits:
         points[split_name] = []
-        for label, over in OUR_SWEEP:
+        sweep = [(label, over, "map") for label, over in OUR_SWEEP]
+        sweep += [(label + ",vmap_minor", {**over, **VMAP_MINOR}, "vmap") for label, over in OUR_SWEEP
+                  if label in VMAP_MINOR_SWEEP]
+        for label, over, strategy in sweep:
             over = dict(over)
             k = over.pop("eps_scale", 1.0)
             st = dataclasses.replace(admm, eps_abs=admm.eps_abs * k, eps_rel=admm.eps_rel * k, **over)
-            f = jax.jit(lambda ini, *a, st=st, devices=devices: solve_qp_batch(
-                *a, settings=st, init=ini, strategy="map", rho_row_scale=ws, devices=devices))
+            f = jax.jit(lambda ini, *a, st=st, devices=devices, strategy=strategy: solve_qp_batch(
+                *a, settings=st, init=ini, strategy=strategy, rho_row_scale=ws, devices=devices, num_tail=tail))
             sol = jax.block_until_ready(f(init, *qp))  # compiled before any timing
             fns[split_name, label] = f
             e = u_err(sol.x)

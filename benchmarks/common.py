@@ -41,16 +41,24 @@ TIME_UNITS = {"ns": 1e-9, "us": 1e-6, "µs": 1e-6, "ms": 1e-3, "s": 1.0, "min": 
 
 
 # --------------------------------------------------------------------------- machine label
-def cpu_model() -> str:
-    """The CPU's model name from ``/proc/cpuinfo`` (falls back to ``platform``)."""
+def cpu_model(cpuinfo: str = "/proc/cpuinfo") -> str:
+    """The CPU's model name from ``/proc/cpuinfo`` (falls back to ``platform``), with its family where a
+    virtual machine shows a bare vendor name (``"AMD EPYC (family 26)"``: family 25 is Zen 3 / 4, 26 Zen 5,
+    hosts whose speeds differ by about 2×)."""
+    fields = {}
     try:
-        with open("/proc/cpuinfo") as f:
+        with open(cpuinfo) as f:
             for line in f:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
+                key, _, value = line.partition(":")
+                fields.setdefault(key.strip().lower(), value.strip())
     except OSError:
         pass
-    return platform.processor() or platform.machine()
+    name = fields.get("model name")
+    if not name:
+        return platform.processor() or platform.machine()
+    if not any(ch.isdigit() for ch in name) and fields.get("cpu family"):
+        name += f" (family {fields['cpu family']})"
+    return name
 
 
 def cpu_cores() -> int:

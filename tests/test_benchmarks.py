@@ -164,10 +164,16 @@ def test_split_devices_is_checked_before_any_work(module, argv, capsys):
     assert err.value.code == 2 and "--split-devices" in capsys.readouterr().err
 
 
-def test_machine_label_names_cpu_model_and_cores():
+def test_machine_label_names_cpu_model_and_cores(tmp_path):
     label = common.machine_label()
     assert label.startswith("CPU: ") and f"{common.cpu_cores()} cores" in label
     assert common.machine_kind(label) == "cpu" and common.machine_kind(MACHINE_GPU) == "gpu"
+    # a virtual machine's bare vendor name gets its family (two such hosts differed 2× in speed)
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\ncpu family\t: 26\nmodel\t\t: 2\nmodel name\t: AMD EPYC\n\nprocessor\t: 1\n")
+    assert common.cpu_model(str(info)) == "AMD EPYC (family 26)"
+    info.write_text("cpu family\t: 6\nmodel name\t: Intel(R) Xeon(R) Platinum 8375C CPU @ 2.90GHz\n")
+    assert common.cpu_model(str(info)) == "Intel(R) Xeon(R) Platinum 8375C CPU @ 2.90GHz"
 
 
 # ------------------------------------------------------------------ issue-9 checklist
