@@ -551,8 +551,9 @@ class ADMMSettings:
             ``S⁻¹``) stays batch-major for its batched product; the forms are
             transposed once a segment. A solve needs a ``sparsity_pattern``
             with ``sparse_row_nnz`` and ``sparse_col_nnz`` > 0 (static indices
-            shared by the batch; ``ValueError`` otherwise, so the planners'
-            settings, which get their pattern per method, may set it). Each problem's iterates are those of the
+            shared by the batch; ``ValueError`` otherwise; checked at the
+            solve, so the planners' settings, which get their pattern per
+            method, may set it). Each problem's iterates are those of the
             batch-major loop to float rounding (the sums run in another
             order). On the 2-core CPU (Zen 5), 128 real CROA QPs with
             ``compaction=(0.5, 0.25)``, ``refactor_fraction=0.125``, the row
@@ -1535,7 +1536,7 @@ def _bm_AT_mul(ix: _BMIndices, col_vals, heavy_block, y):
 
 def _bm_factor_solve(ix: _BMIndices, F, b):
     """:func:`_factor_solve` batch-minor: b (n, B); ``F`` with its matrices (K⁻¹ or S⁻¹, K) batch-major and a
-    :class:`_TailFactor`'s diagonal, couplings and fan-in batch-minor (:func:`_bm_factor`)."""
+    :class:`_TailFactor`'s diagonal, couplings and fan-in batch-minor (as :func:`_iterations`'s rule lays them out)."""
     if not isinstance(F, _TailFactor):
         return _bm_matvec(F[0], b)
     h = F.S_inv.shape[-1]
@@ -1558,7 +1559,8 @@ _BM_NAMES = ("q", "l", "u", "ell_vals", "col_vals", "heavy_block")  # the arrays
 
 def _bm_with(sc: _Scaled, arrays) -> _Scaled:
     """``sc`` with its :data:`_BM_NAMES` arrays replaced by ``arrays`` and the arrays no product reads
-    dropped, so that a ``custom_vmap`` function closed over ``sc`` sees no traced value but its arguments."""
+    dropped, so that no batched value but its arguments enters a ``custom_vmap`` function closed over ``sc``
+    (what stays are index arrays shared by the batch)."""
     return sc._replace(P=None, A=None, D=None, E=None, c=None, M=None, AT=None, rho_w=None,
                        **dict(zip(_BM_NAMES, arrays)))
 
