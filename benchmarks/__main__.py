@@ -82,10 +82,11 @@ PLANS: dict[str, Plan] = {
     "admm_qp": Plan("bench_admm_qp", ["--quick"], ["--croa-qps", "128", "--host-devices", HOST_DEVICES_OVERSUBSCRIBED,
                                                    "--split-devices", SPLITS],
                     [["--batch", "256"], ["--batch", "4096"], ["--croa-rate", "4096"]],
-                    timeout_quick=150, timeout_device=300,
+                    timeout_quick=150, timeout_full=2400, timeout_device=300,
                     doc="ADMM QP vs OSQP / Clarabel / cvxpy+OSQP (issue 3); full: the accuracy-matched sweep on real "
-                        "CROA QPs on one device and split over one and four XLA:CPU devices per core; device: also "
-                        "the real-QP rate at B = 4,096"),
+                        "CROA QPs on one device and split over one and four XLA:CPU devices per core, with lax.map "
+                        "and the batch-minor vmapped loop (15 min on a Zen 5 host, most of it compiling); "
+                        "device: also the real-QP rate at B = 4,096"),
     "collision": Plan("bench_collision", ["--pairs", "2000"], [], None,
                       timeout_quick=90, timeout_device=45,
                       doc="box-distance duals vs shapely (issue 3/4); not on the GPU machine (no shapely there)"),
