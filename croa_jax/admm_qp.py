@@ -1503,9 +1503,10 @@ def _bm_indices(settings: ADMMSettings, n: int, m: int, tail: int) -> _BMIndices
 def _bm_ell_mul(vals, idx, v):
     """:func:`_ell_mul` batch-minor: vals (k, r, B) (or runs of them), static idx (r, k), v (c, B) → (r, B).
 
-    Up to ``_BM_UNROLL`` slots the sum runs slot by slot (one elementwise fusion on XLA:CPU, where a
-    reduction over the small slot axis was measured at a tenth of the speed), beyond as a reduction over
-    the leading slot axis."""
+    Up to ``_BM_UNROLL`` slots the sum runs slot by slot (one elementwise fusion on XLA:CPU; as a reduction
+    over the small slot axis, a YNNPACK fusion there ran at under 1 GFLOP/s, and the batch-minor loop at
+    0.71× ``lax.map``'s rate against 1.6× slot by slot, in one run of session 36), beyond as a reduction
+    over the leading slot axis."""
     if isinstance(vals, tuple):
         return jnp.concatenate([_bm_ell_mul(a, c, v) for a, c in zip(vals, idx)])
     idx = np.asarray(idx)
