@@ -36,6 +36,10 @@ for quadratic programs", Math. Prog. Comp. 2020, Algorithm 1, with
   the loop stays a plain ``lax.while_loop`` that is cheap under ``vmap``
   (refactorising inside ``lax.cond`` per iteration would run both branches
   every iteration once batched);
+* optionally (``active_rho_scale`` > 1; ours, not the paper's) per-row steps by
+  activity: large on the rows the iterate holds at a bound, small on the
+  others, so that each segment's x-update nears the equality-constrained QP on
+  the guessed active set;
 * solution polishing (paper §4): a regularised KKT solve on the active set
   guessed from ``y`` with iterative refinement, accepted only if it does not
   worsen the residuals and has multipliers of the right sign.
@@ -564,6 +568,29 @@ class ADMMSettings:
             (``benchmarks/REPORT.md``, session 36). The planners keep
             ``batching="auto"`` (``lax.map`` on the CPU). Without ``vmap``
             nothing changes.
+        active_rho_scale: per-row steps by activity (default ``1.0``: off,
+            OSQP's steps). With s > 1, at each check every inequality row
+            whose ``z`` lies on one of its bounds gets s times its step ρ·w,
+            every other inequality row 1/s times it (equality and free rows
+            keep theirs), and the next segment refactorises with those
+            steps. A large step on the active rows and a small one on the
+            inactive rows is the limit in which the x-update is the
+            equality-constrained QP on the guessed active set, so a segment
+            moves towards the KKT point of the current guess while the ADMM
+            corrects the guess. Two safeguards keep it from cycling: a row's
+            factor changes only when its guess is that of the check before
+            too (after the first check), and ρ itself adapts only in
+            segments whose rows keep their factors. Each problem then
+            refactorises in most segments until its guess settles. Measured
+            (session 37, the 2-core Zen 5 CPU, ``lax.map``): 64 real CROA QPs
+            with the planners' settings and s = 30 stopped after 110
+            iterations mean instead of 230, all of them solved instead of
+            92 %, with a control error (max |U − U*| against Clarabel)
+            median 0.0016 instead of 0.041, at 1,823 instead of 1,104 QPs/s;
+            520 random QPs (as the tests draw them) 79 / 111 iterations mean
+            instead of 144 / 230 at the default tolerance, 90 / 128 instead
+            of 217 / 409 at 1e-8, every one solved. The planners leave it
+            off (a closed-loop change; see benchmarks/REPORT.md).
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the
@@ -613,6 +640,7 @@ class ADMMSettings:
     refactor_fraction: float = 1.0
     compaction: tuple = ()
     vmap_layout: str = "batch_major"
+    active_rho_scale: float = 1.0
     accelerator_overrides: tuple = ()
 
     def __post_init__(self):
@@ -700,6 +728,9 @@ class ADMMSettings:
                              f"{type(self.sparsity_pattern).__name__}")
         if self.vmap_layout not in ("batch_major", "batch_minor"):
             raise ValueError(f"vmap_layout must be 'batch_major' or 'batch_minor', got {self.vmap_layout!r}")
+        v = self.active_rho_scale
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 1):
+            raise ValueError(f"active_rho_scale must be a finite number ≥ 1, got {v!r}")
 
     @property
     def num_segments(self) -> int:
@@ -839,6 +870,9 @@ class _State(NamedTuple):
     dual_res: jax.Array  # () unscaled dual residual
     F: "jax.Array | _TailFactor"  # factor of K made with ρ = F_rho: (2, n, n) [Cholesky L or K⁻¹, K], or a _TailFactor
     F_rho: jax.Array  # () ρ of the current factor (−1: none yet; ρ > 0)
+    rw: Optional[jax.Array] = None  # (m,) the rows' activity factors (settings.active_rho_scale > 1), else None
+    F_rw: Optional[jax.Array] = None  # (m,) those of the current factor
+    act: Optional[jax.Array] = None  # (m,) bool, the rows on a bound at the last check
 
 
 # ----------------------------------------------------------------------------
@@ -983,6 +1017,14 @@ def _validate_rho_row_scale(rho_row_scale, shape) -> None:
 # ----------------------------------------------------------------------------
 # Scaling
 # ----------------------------------------------------------------------------
+def _row_kinds(l, u):
+    """``(free, eq)`` (m,) bool for the unscaled bounds ``l``, ``u`` (m,): rows without a finite bound, and
+    equality rows (both bounds finite and equal to a relative tolerance), as the per-row ρ weights read them."""
+    free = (l <= -_INF_BOUND) & (u >= _INF_BOUND)
+    eq = jnp.isfinite(l) & jnp.isfinite(u) & ((u - l) <= _RHO_TOL_EQ * jnp.maximum(1.0, jnp.abs(l)))
+    return free, eq
+
+
 def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None, tail=0) -> _Scaled:
     """Ruiz equilibration of [[P, Aᵀ], [A, 0]] and cost scaling (OSQP §5.1).
 
@@ -1056,8 +1098,7 @@ def _scale(P, q, A, l, u, settings: ADMMSettings, rho_row_scale=None, tail=0) ->
     l_inf, u_inf = l <= -_INF_BOUND, u >= _INF_BOUND
     ls = jnp.where(l_inf, -jnp.inf, E * jnp.where(l_inf, 0.0, l))
     us = jnp.where(u_inf, jnp.inf, E * jnp.where(u_inf, 0.0, u))
-    free = l_inf & u_inf
-    eq = jnp.isfinite(l) & jnp.isfinite(u) & ((u - l) <= _RHO_TOL_EQ * jnp.maximum(1.0, jnp.abs(l)))
+    free, eq = _row_kinds(l, u)
     eq_scale = settings.rho_eq_scale_for(dtype)
     rho_w = jnp.where(free, settings.rho_min / settings.rho, jnp.where(eq, eq_scale, 1.0)).astype(dtype)
     if rho_row_scale is not None:
@@ -1258,13 +1299,21 @@ def _spd_inverse(K, backend=None):
     return L_inv.T @ L_inv
 
 
-def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse", tail=0, tail_nnz=0, keep_K=True):
+def _factor(sc: _Scaled, rho, sigma, linear_solver="inverse", tail=0, tail_nnz=0, keep_K=True, pattern=None):
     """Factor of ``K = P̂ + σI + ρ M``: (2, n, n) [Cholesky L or K⁻¹, K], or with ``tail`` > 0 (static;
     the inverse only) a :class:`_TailFactor` (``tail_nnz``: see ``ADMMSettings.tail_coupling_nnz``; the
     coupling's indices are ``sc.tail_cols`` where a sparsity pattern gave them, else its largest entries;
-    ``keep_K`` False: no ``K`` in it, for solves without the refinement step, the only reader of ``K``)."""
+    ``keep_K`` False: no ``K`` in it, for solves without the refinement step, the only reader of ``K``).
+    ``rho`` may be a pair ``(ρ, rw)`` with the rows' activity factors rw (m,) (``ADMMSettings.active_rho_scale``):
+    then ``M = ÂᵀWÂ`` is formed anew with the weights ``W = diag(w · rw)`` (by the gathers of the
+    ``pattern`` holding Â's non-zeros, or densely without one)."""
     n = sc.q.shape[0]
-    K = sc.P + sigma * jnp.eye(n, dtype=sc.q.dtype) + rho * sc.M
+    if isinstance(rho, tuple):
+        rho, rw = rho
+        M = _gram(sc.A, sc.rho_w * rw, pattern)
+    else:
+        M = sc.M
+    K = sc.P + sigma * jnp.eye(n, dtype=sc.q.dtype) + rho * M
     if tail > 0:
         h = n - tail
         d = jnp.diagonal(K)[h:]
@@ -1356,7 +1405,8 @@ def _is_running(state: "_State", settings: ADMMSettings):
     return (state.status == RUNNING) & (state.it < int(settings.num_segments) * int(settings.check_every))
 
 
-def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_nnz=0, keep_K=True, fraction=1.0):
+def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_nnz=0, keep_K=True, fraction=1.0,
+                 pattern=None):
     """``F`` refactorised with ``rho`` if ``pred`` (one problem: a ``lax.cond``).
 
     Under ``jax.vmap`` a ``lax.cond`` with a batched predicate becomes a
@@ -1371,15 +1421,16 @@ def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_n
     back (padding slots dropped); more than that, the whole batch as before.
 
     Args:
-        pred: () bool. sc: scaled problem. rho: () step. F: the current
-        factor (:func:`_factor`). sigma, linear_solver, tail, tail_nnz, keep_K, fraction: static.
+        pred: () bool. sc: scaled problem. rho: () step, or the pair (ρ, rw (m,)) of :func:`_factor`.
+        F: the current factor (:func:`_factor`). sigma, linear_solver, tail, tail_nnz, keep_K, fraction,
+        pattern: static.
 
     Returns:
         the factor, with F's structure.
     """
 
     def factor(s, r):
-        return _factor(s, r, sigma, linear_solver, tail, tail_nnz, keep_K)
+        return _factor(s, r, sigma, linear_solver, tail, tail_nnz, keep_K, pattern)
 
     # both functions set the products' precision themselves: the rule is traced when an outer vmap
     # batches the solve, which can be after solve_qp (and its precision scope) has returned
@@ -1394,7 +1445,7 @@ def _refactor_if(pred, sc: _Scaled, rho, F, sigma, linear_solver, tail=0, tail_n
         pred = pred if pred_b else jnp.broadcast_to(pred, (axis_size,))
         F = _broadcast_unbatched(F, F_b, axis_size)
         # the problems' unbatched data (shared by the batch) stays unbatched: in_axes None, not a broadcast
-        axes = (jax.tree_util.tree_map(lambda b: 0 if b else None, sc_b), 0 if rho_b else None)
+        axes = jax.tree_util.tree_map(lambda b: 0 if b else None, (sc_b, rho_b))
         batched_factor = jax.vmap(factor, in_axes=axes)
 
         def whole_batch():
@@ -1761,17 +1812,25 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
     # refactorise only when ρ changed since the last factorisation (one QP /
     # lax.map: a lax.cond; under vmap: only in segments where some running
     # problem of the batch changed ρ, see _refactor_if)
+    by_activity = state.rw is not None  # settings.active_rho_scale > 1: the rows' steps follow their activity
+    changed = state.rho != state.F_rho
+    key = state.rho
+    pattern = None
+    if by_activity:
+        changed = changed | jnp.any(state.rw != state.F_rw)
+        key = (state.rho, state.rw)
+        pattern = settings.sparsity_pattern if sc.q.shape[0] and sc.l.shape[0] else None
     if early_exit:
         # only a running problem needs its factor: under vmap the batched while_loop runs the segment for
         # the finished ones too and drops their results (a finished problem whose last segment changed ρ
         # made every later segment refactorise the whole batch); alone, a running problem is the only one
-        stale = (state.rho != state.F_rho) & _is_running(state, settings)
-        L = _refactor_if(stale, sc, state.rho, state.F, sigma, ls, tail, tnnz, keep_K, settings.refactor_fraction)
+        stale = changed & _is_running(state, settings)
+        L = _refactor_if(stale, sc, key, state.F, sigma, ls, tail, tnnz, keep_K, settings.refactor_fraction, pattern)
     else:  # unrolled (differentiated) solves keep the plain lax.cond
-        L = lax.cond(
-            state.rho != state.F_rho, lambda: _factor(sc, state.rho, sigma, ls, tail, tnnz, keep_K), lambda: state.F
-        )
+        L = lax.cond(changed, lambda: _factor(sc, key, sigma, ls, tail, tnnz, keep_K, pattern), lambda: state.F)
     rho_vec = state.rho * sc.rho_w
+    if by_activity:
+        rho_vec = rho_vec * state.rw
     FK = L if isinstance(L, _TailFactor) else (L[0], L[1])  # (factor, K), split outside the iteration loop
 
     # the loop carries the iterates alone and the segment's last iteration runs after it: carrying the
@@ -1793,14 +1852,31 @@ def _segment(sc: _Scaled, settings: ADMMSettings, sigma, l, u, state: _State, ea
     ).astype(jnp.int32)
     if not early_exit:
         status = jnp.where(status == NON_CONVEX, NON_CONVEX, RUNNING).astype(jnp.int32)
-    # adaptive ρ between segments
+    rw = act = None
+    if by_activity:
+        # the next segment's activity factors: s on the inequality rows whose z lies on a bound (z is the
+        # projection onto [l, u], so exactly on it), 1/s on the other inequality rows; a row's factor
+        # changes only where its activity is that of the last check too (rows whose guess flips from check
+        # to check keep their step, so that a guess cannot cycle), except at the first check
+        free, eq = _row_kinds(l, u)
+        s = jnp.asarray(settings.active_rho_scale, z1.dtype)
+        act = (z1 == sc.l) | (z1 == sc.u)
+        new = jnp.where(act, s, 1.0 / s)
+        rw = jnp.where(free | eq, 1.0, jnp.where((state.rw == 1.0) | (act == state.act), new, state.rw))
+        rw = rw.astype(z1.dtype)
+    # adaptive ρ between segments (by activity: only in a segment whose rows keep their factors, as the
+    # residuals' balance that sets ρ shifts when they change)
     rho = state.rho
     if settings.adaptive_rho:
         rho_new = jnp.clip(rho * ratio, settings.rho_min, settings.rho_max)
         change = (rho_new > settings.adaptive_rho_tolerance * rho) | (rho_new < rho / settings.adaptive_rho_tolerance)
-        rho = jnp.where(change & jnp.isfinite(rho_new), rho_new, rho)
+        change = change & jnp.isfinite(rho_new)
+        if by_activity:
+            change = change & jnp.all(rw == state.rw)
+        rho = jnp.where(change, rho_new, rho)
     return _State(
-        x=x1, z=z1, y=y1, rho=rho, it=it, status=status, dy=dy, prim_res=prim, dual_res=dual, F=L, F_rho=state.rho
+        x=x1, z=z1, y=y1, rho=rho, it=it, status=status, dy=dy, prim_res=prim, dual_res=dual, F=L, F_rho=state.rho,
+        rw=rw, F_rw=state.rw, act=act,
     )
 
 
@@ -1909,6 +1985,10 @@ def _init_state(sc: _Scaled, settings: ADMMSettings, init: Optional[QPInit], dty
         dy=jnp.zeros((m,), dtype), prim_res=jnp.asarray(jnp.inf, dtype), dual_res=jnp.asarray(jnp.inf, dtype),
         F=_zero_factor(n, dtype, tail, int(settings.tail_coupling_nnz), _keeps_K(settings), sc.tail_fanin),
         F_rho=jnp.asarray(-1.0, dtype),
+        # the first segment with OSQP's steps (every factor 1), the later ones by activity
+        rw=jnp.ones((m,), dtype) if settings.active_rho_scale != 1 else None,
+        F_rw=jnp.ones((m,), dtype) if settings.active_rho_scale != 1 else None,
+        act=jnp.zeros((m,), bool) if settings.active_rho_scale != 1 else None,
     )
 
 

@@ -919,6 +919,96 @@ def test_batch_minor_layout_matches_batch_major_and_reference(x64, monkeypatch):
             solve_qp(P, q, A, l, u, settings=ADMMSettings(vmap_layout="batch_minor", **bad))
 
 
+@pytest.mark.timeout(400)
+def test_active_rho_scale_keeps_the_solution(x64, random_batches, monkeypatch):
+    """active_rho_scale (steps ×s on the rows at a bound, ×1/s on the other inequality rows, refactorised
+    when the guess changes) changes the iterates, not the solution: 32 random QPs (padded with free rows)
+    match Clarabel to 1e-4 and satisfy the KKT conditions at the default tolerance, batched by lax.map and
+    by vmap alike; on tail-structured QPs with a sparsity pattern, the steps' M = ÂᵀWÂ from the pattern's
+    gathers gives the iterations of the dense product, the batch-minor layout (with compaction and
+    refactor_fraction) those of the batch-major loop, the eliminated tail those of the full inverse, and
+    Clarabel's solution to 1e-6; the implicit gradient is the one without it; the unrolled solve
+    refactorises too; bad values are refused."""
+    batch, refs, sizes = random_batches[0]
+    B = 32
+    batch, refs, sizes = tuple(a[:B] for a in batch), refs[:B], sizes[:B]
+    N, m = batch[1].shape[1], batch[2].shape[1]
+    on = ADMMSettings(active_rho_scale=30.0)
+    base = _batched_solver(ADMMSettings())(*batch)
+    for strategy in ("map", "vmap"):
+        sol = jax.jit(lambda *a, st=strategy: admm_qp.solve_qp_batch(*a, settings=on, strategy=st))(*batch)
+        chex.assert_shape(sol.x, (B, N))
+        chex.assert_shape(sol.y, (B, m))
+        chex.assert_shape(sol.iterations, (B,))
+        assert np.all(np.asarray(sol.status) == admm_qp.SOLVED), strategy
+        _check_against_reference(sol, refs, sizes, 1e-4)
+        _check_kkt(batch, sol)
+        # the activity factors reach the iteration
+        assert np.any(np.asarray(sol.iterations) != np.asarray(base.iterations)), strategy
+    # every factorisation of the solve builds M from the activity factors (a spy on the gram)
+    grams = []
+    real_gram = admm_qp._gram
+    monkeypatch.setattr(admm_qp, "_gram", lambda A, w, p: grams.append(1) or real_gram(A, w, p))
+    rng = np.random.default_rng(53)
+    h, t, k = 10, 5, 3
+    mt = 24
+    probs = []
+    for _ in range(6):
+        P, q, A, l, u = tail_qp(rng, h, t, mt, k)
+        probs.append((P, q, A, l, u))
+    tb = [np.stack(a) for a in zip(*probs)]
+    union = np.any(tb[2] != 0, axis=0)
+    col_counts = np.sort(union.sum(axis=0))[::-1]
+    coupling = int(((union[:, h:].T.astype(int) @ union[:, :h]) > 0).sum(axis=1).max())
+    tight = ADMMSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=20000, polish=False, batching="vmap",
+                         active_rho_scale=30.0)
+    pattern = dataclasses.replace(tight, sparsity_pattern=admm_qp.SparsityPattern.from_mask(union),
+                                  sparse_row_nnz=int(union.sum(axis=1).max()), sparse_col_nnz=int(col_counts[2]),
+                                  dense_columns=2)
+    cases = {
+        "dense": (tight, 0),
+        "pattern": (pattern, 0),
+        "pattern, tail": (dataclasses.replace(pattern, tail_elimination=True, tail_coupling_nnz=coupling), t),
+        "pattern, tail, batch-minor": (dataclasses.replace(
+            pattern, tail_elimination=True, tail_coupling_nnz=coupling, vmap_layout="batch_minor",
+            compaction=(0.5, 0.25), refactor_fraction=0.34), t),
+    }
+    out = {}
+    for name, (st, nt) in cases.items():
+        grams.clear()
+        out[name] = jax.jit(jax.vmap(lambda *a, st=st, nt=nt: solve_qp(*a, settings=st, num_tail=nt)))(*tb)
+        chex.assert_shape(out[name].x, (6, h + t))
+        assert len(grams) >= 2, name  # _scale's M and the factorisations' own
+        assert np.all(np.asarray(out[name].status) == admm_qp.SOLVED), name
+    for name in cases:
+        np.testing.assert_array_equal(np.asarray(out[name].iterations), np.asarray(out["dense"].iterations),
+                                      err_msg=name)
+        np.testing.assert_allclose(np.asarray(out[name].x), np.asarray(out["dense"].x), rtol=1e-7, atol=1e-7,
+                                   err_msg=name)
+    for i, p in enumerate(probs):
+        xr, _, st = clarabel_solve(*p)
+        assert st == "Solved"
+        assert np.abs(np.asarray(out["pattern, tail, batch-minor"].x[i]) - xr).max() <= 1e-6 * max(1.0, np.abs(xr).max())
+    # the solution's implicit gradient does not depend on the path to it
+    P, q, A, l, u = probs[0]
+    loose = dict(eps_abs=1e-8, eps_rel=1e-8, batching="sequential")
+    g = jax.grad(lambda q, s: jnp.sum(solve_qp(P, q, A, l, u, settings=s).x ** 2))
+    g_on = g(q, dataclasses.replace(tight, **loose))
+    g_off = g(q, dataclasses.replace(tight, active_rho_scale=1.0, **loose))
+    chex.assert_shape(g_on, (h + t,))
+    np.testing.assert_allclose(np.asarray(g_on), np.asarray(g_off), rtol=1e-5, atol=1e-7)
+    # unrolled: the segments refactorise with the activity factors too (gradient finite, solution right)
+    unrolled = dataclasses.replace(tight, differentiation="unroll", max_iter=400)
+    grams.clear()
+    x_u = solve_qp(P, q, A, l, u, settings=unrolled).x
+    assert len(grams) >= 2
+    assert np.abs(np.asarray(x_u) - np.asarray(out["dense"].x[0])).max() <= 1e-5
+    assert np.all(np.isfinite(np.asarray(g(q, unrolled))))
+    for bad in (0.5, 0.0, float("nan"), float("inf"), True, "30"):
+        with pytest.raises(ValueError, match="active_rho_scale"):
+            ADMMSettings(active_rho_scale=bad)
+
+
 def test_accelerator_overrides_apply_off_the_cpu_only(monkeypatch):
     """ADMMSettings.accelerator_overrides replace fields when the default backend is not the CPU
     (resolved at trace time): on the CPU a solve is unchanged; with the backend reported as "gpu" the
