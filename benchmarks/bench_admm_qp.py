@@ -23,13 +23,15 @@ Problems:
   ``cvxpy_path`` the cvxpy + OSQP path the paper used (setup included) with
   its own accuracy, ``vs_cvxpy_osqp`` the OSQP-matched setting against it and
   ``vs_cvxpy_osqp_matched_to_cvxpy`` our cheapest setting at least as accurate
-  as that path; each on one device and, with ``--host-devices N``, with the
+  as that path (``…_median_and_p90``: in the median and the 90th percentile of
+  the errors); each on one device and, with ``--host-devices N``, with the
   batch split over N XLA:CPU devices, or over each k of ``--split-devices``
   (``solve_qp_batch(devices=...)``; OSQP stays sequential on one core). All
   settings and splits are timed in the same interleaved rounds. Our QPs are
   solved as the planner solves them (its slacks eliminated, ``num_tail``;
   since session 36), with ``lax.map`` and, for some settings (``…,vmap_minor``),
-  as one batched loop in the batch-minor layout (``ADMMSettings.vmap_layout``).
+  as one batched loop in the batch-minor layout (``ADMMSettings.vmap_layout``);
+  the sweep includes per-row steps by activity (``active_rho_scale``, session 37).
 
 * ``--qp-cost``: where one real CROA QP's solve time goes: the time at
   fixed iteration counts (tolerance 1e-12, so every count runs in full), the
@@ -451,19 +453,25 @@ OUR_SWEEP = (
     ("max_iter=1600,eps/3", {"max_iter": 1600, "eps_scale": 1 / 3}),
     ("max_iter=1600,eps/3,refined", {"max_iter": 1600, "eps_scale": 1 / 3, "inverse_refinement": True}),
     ("max_iter=1600,eps/4", {"max_iter": 1600, "eps_scale": 0.25}),
+    # per-row steps by activity (ADMMSettings.active_rho_scale, session 37), at the planner's eps and looser
+    ("active_rho_scale=30", {"active_rho_scale": 30.0}),
+    ("active_rho_scale=30,eps*4", {"active_rho_scale": 30.0, "eps_scale": 4.0}),
+    ("active_rho_scale=30,eps*8", {"active_rho_scale": 30.0, "eps_scale": 8.0}),
 )
 # the batched loop with the batch-minor layout (ADMMSettings.vmap_layout), timed beside lax.map for the settings
 # of OUR_SWEEP named here (each compiles in 20-30 s on the 2-core CPU)
 VMAP_MINOR = {"batching": "vmap", "vmap_layout": "batch_minor", "pattern_row_runs": 16, "pattern_dense_block": False,
               "refactor_fraction": 0.125, "compaction": (0.5, 0.25)}
 VMAP_MINOR_SWEEP = ("planner", "max_iter=1600,eps/1.5", "max_iter=1600,eps/2", "max_iter=1600,eps/2.5",
-                    "max_iter=1600,eps/3")
+                    "max_iter=1600,eps/3", "active_rho_scale=30,eps*4")
 OSQP_EPS_SCALES = (8.0, 4.0, 2.0, 1.0, 0.5, 0.25)  # × the planner's (eps_abs, eps_rel)
 TIMING_ROUNDS = 5  # every setting timed once a round, the settings interleaved; the fastest round counts
 
 
-def _cheapest_at_least_as_accurate(points, u_err_median):
-    good = [p for p in points if p["u_err_median"] <= u_err_median]
+def _cheapest_at_least_as_accurate(points, u_err_median, u_err_p90=None):
+    """The fastest of ``points`` whose median control error is at most ``u_err_median`` (and, if given, whose
+    90th percentile is at most ``u_err_p90``), or None."""
+    good = [p for p in points if p["u_err_median"] <= u_err_median and (u_err_p90 is None or p["u_err_p90"] <= u_err_p90)]
     return max(good, key=lambda p: p["qps_per_s"]) if good else None
 
 
@@ -478,7 +486,9 @@ def accuracy_matched(qp, init, ws, qps, admm, u_err, split_counts=None, tail=0):
     against OSQP's cheapest eps at least as accurate), ``.../cvxpy_path`` (the cvxpy + OSQP path the paper
     used, cold, setup included, at the planner's eps: its rate and its own accuracy), ``.../vs_cvxpy_osqp``
     (the OSQP-matched setting against that path) and ``.../vs_cvxpy_osqp_matched_to_cvxpy`` (our cheapest
-    setting at least as accurate as the cvxpy path's own solutions, against it); each for one device and,
+    setting at least as accurate as the cvxpy path's own solutions, against it), and, stricter,
+    ``..._median_and_p90`` entries of the two matched comparisons (our cheapest setting at least as
+    accurate in the median and in the 90th percentile of the QPs' errors); each for one device and,
     when this process has more than one CPU device (``--host-devices``), for the batch split over the first
     k of them for each k in ``split_counts`` (default: all of them). Our settings run as the planner solves
     its QPs (``num_tail`` = ``tail`` slacks eliminated) with ``lax.map`` and, for the settings of
@@ -546,6 +556,16 @@ def accuracy_matched(qp, init, ws, qps, admm, u_err, split_counts=None, tail=0):
                  None, batch=B, **{k: v for k, v in p.items() if k != "setting"})
         tag = "" if devices is None else f" [{split_name}]"
         best = _cheapest_at_least_as_accurate(ours, o_ref["u_err_median"])
+        best_p90 = _cheapest_at_least_as_accurate(ours, o_ref["u_err_median"], o_ref["u_err_p90"])
+        emit(f"admm_qp/planner_croa/batched_warm_matched_to_osqp_median_and_p90{tag}",
+             best_p90 and best_p90["qps_per_s"], "QP/s",
+             f"osqp sequential warm solve-only at the planner's eps (u error median {o_ref['u_err_median']:.3g}, "
+             f"p90 {o_ref['u_err_p90']:.3g})", o_ref["qps_per_s"], goal=">= osqp at matching accuracy",
+             met=bool(best_p90 is not None and best_p90["qps_per_s"] >= o_ref["qps_per_s"]), batch=B,
+             **({"error": "no swept setting of ours reached OSQP's accuracy"} if best_p90 is None else
+                {"setting": best_p90["setting"], "u_err_median": best_p90["u_err_median"],
+                 "u_err_p90": best_p90["u_err_p90"], "osqp_u_err_median": o_ref["u_err_median"],
+                 "osqp_u_err_p90": o_ref["u_err_p90"]}))
         emit(f"admm_qp/planner_croa/batched_warm_matched_to_osqp{tag}", best and best["qps_per_s"], "QP/s",
              f"osqp sequential warm solve-only at the planner's eps (u error median {o_ref['u_err_median']:.3g})",
              o_ref["qps_per_s"], goal=">= osqp at matching accuracy",
@@ -556,13 +576,16 @@ def accuracy_matched(qp, init, ws, qps, admm, u_err, split_counts=None, tail=0):
         if cvx is not None:  # against the cvxpy + OSQP path the paper used (setup included)
             for name, pick in (("vs_cvxpy_osqp", best),
                                ("vs_cvxpy_osqp_matched_to_cvxpy",
-                                _cheapest_at_least_as_accurate(ours, cvx["u_err_median"]))):
+                                _cheapest_at_least_as_accurate(ours, cvx["u_err_median"])),
+                               ("vs_cvxpy_osqp_matched_to_cvxpy_median_and_p90",
+                                _cheapest_at_least_as_accurate(ours, cvx["u_err_median"], cvx["u_err_p90"]))):
                 emit(f"admm_qp/planner_croa/{name}{tag}", pick and pick["qps_per_s"], "QP/s", cvx_ref,
                      cvx["qps_per_s"], goal=">= 20x", met=bool(pick is not None and
                                                                pick["qps_per_s"] >= 20 * cvx["qps_per_s"]),
                      batch=B, **({"error": "no swept setting of ours reached the accuracy"} if pick is None else
                                  {"setting": pick["setting"], "u_err_median": pick["u_err_median"],
-                                  "cvxpy_u_err_median": cvx["u_err_median"]}))
+                                  "u_err_p90": pick["u_err_p90"], "solved_fraction": pick["solved_fraction"],
+                                  "cvxpy_u_err_median": cvx["u_err_median"], "cvxpy_u_err_p90": cvx["u_err_p90"]}))
         mine = ours[0]
         o_best = _cheapest_at_least_as_accurate(osqp_pts, mine["u_err_median"])
         emit(f"admm_qp/planner_croa/batched_warm_osqp_matched_to_ours{tag}", mine["qps_per_s"], "QP/s",
