@@ -26,8 +26,10 @@ Problems:
   as that path (``…_median_and_p90``: in the median and the 90th percentile of
   the errors); each on one device and, with ``--host-devices N``, with the
   batch split over N XLA:CPU devices, or over each k of ``--split-devices``
-  (``solve_qp_batch(devices=...)``; OSQP stays sequential on one core). All
-  settings and splits are timed in the same interleaved rounds. Our QPs are
+  (``solve_qp_batch(devices=...)``; OSQP stays sequential on one core). The
+  settings of a split are timed in the same interleaved rounds (since session
+  37 split by split: all of them compiled at once held more memory mappings
+  than Linux's default ``vm.max_map_count`` allows). Our QPs are
   solved as the planner solves them (its slacks eliminated, ``num_tail``;
   since session 36), with ``lax.map`` and, for some settings (``…,vmap_minor``),
   as one batched loop in the batch-minor layout (``ADMMSettings.vmap_layout``);
@@ -47,6 +49,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import gc
 import json
 import os
 import sys
@@ -479,8 +482,9 @@ def accuracy_matched(qp, init, ws, qps, admm, u_err, split_counts=None, tail=0):
     """Throughput at matching accuracy on the real CROA QPs: both solvers swept, the accuracy of each
     setting measured the same way (median over the QPs of max |U − U*| against Clarabel).
 
-    Our settings, on every device split, are timed in interleaved rounds (each once a round, the fastest
-    round counts), and so are OSQP's, so that a drift of this shared host's speed moves them alike. Emits
+    Our settings are timed in interleaved rounds (each once a round, the fastest round counts), those of one
+    device split in the same rounds, the splits one after the other (their compiled loops dropped in
+    between); OSQP's too, so that a drift of this shared host's speed moves the settings alike. Emits
     ``.../batched_warm_matched_to_osqp`` (our cheapest setting at least as accurate as OSQP at the
     planner's eps, against that OSQP), ``.../batched_warm_osqp_matched_to_ours`` (the planner's own setting
     against OSQP's cheapest eps at least as accurate), ``.../cvxpy_path`` (the cvxpy + OSQP path the paper
@@ -528,8 +532,12 @@ def accuracy_matched(qp, init, ws, qps, admm, u_err, split_counts=None, tail=0):
     devs = jax.devices("cpu") if jax.default_backend() == "cpu" else []
     counts = [len(devs)] if split_counts is None else [k for k in split_counts if k <= len(devs)]
     splits = [("1 device", None)] + [(f"{k} CPU devices", devs[:k]) for k in counts if k > 1]
-    fns, points = {}, {}  # every (split, setting) compiled first, then all timed in the same rounds
+    # a split's settings are compiled first, then timed in the same rounds, then dropped: XLA:CPU's
+    # executables of all splits at once (54 since session 37) held more memory mappings than Linux's default
+    # vm.max_map_count (65,530) allows, and LLVM's next compilation failed ("Cannot allocate memory")
+    points, best_t = {}, {}
     for split_name, devices in splits:
+        fns = {}
         points[split_name] = []
         sweep = [(label, over, "map") for label, over in OUR_SWEEP]
         sweep += [(label + ",vmap_minor", {**over, **VMAP_MINOR}, "vmap") for label, over in OUR_SWEEP
@@ -546,8 +554,11 @@ def accuracy_matched(qp, init, ws, qps, admm, u_err, split_counts=None, tail=0):
             points[split_name].append({"setting": label, "u_err_median": e[0], "u_err_p90": e[1],
                                        "iterations_mean": float(np.mean(np.asarray(sol.iterations))),
                                        "solved_fraction": float(np.mean(np.asarray(sol.status) == SOLVED))})
-    best_t = {key: t.min_s for key, t in common.time_calls_interleaved(
-        fns, init, *qp, repeats=TIMING_ROUNDS, fresh_compile=False).items()}
+        best_t.update({key: t.min_s for key, t in common.time_calls_interleaved(
+            fns, init, *qp, repeats=TIMING_ROUNDS, fresh_compile=False).items()})
+        del fns, f, sol
+        jax.clear_caches()
+        gc.collect()
     for split_name, devices in splits:
         ours = points[split_name]
         for p in ours:

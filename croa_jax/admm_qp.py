@@ -589,8 +589,13 @@ class ADMMSettings:
             median 0.0016 instead of 0.041, at 1,823 instead of 1,104 QPs/s;
             520 random QPs (as the tests draw them) 79 / 111 iterations mean
             instead of 144 / 230 at the default tolerance, 90 / 128 instead
-            of 217 / 409 at 1e-8, every one solved. The planners leave it
-            off (a closed-loop change; see benchmarks/REPORT.md).
+            of 217 / 409 at 1e-8, every one solved. Under ``vmap`` on an
+            H100 the batch's refactorisations in most segments cost more than
+            the iterations saved: 4,096 real CROA QPs at the planners'
+            accelerator settings, 117 instead of 198 iterations mean and
+            99.5 % instead of 64 % solved, but 101,405 instead of 121,530
+            QPs/s. The planners leave it off (it would change their closed
+            loop; benchmarks/REPORT.md).
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the

@@ -164,6 +164,21 @@ def test_split_devices_is_checked_before_any_work(module, argv, capsys):
     assert err.value.code == 2 and "--split-devices" in capsys.readouterr().err
 
 
+def test_accuracy_matched_pick_holds_the_median_and_optionally_the_p90():
+    """bench_admm_qp's matched entries pick the fastest setting at least as accurate as the reference: in
+    the median alone, or in the median and the 90th percentile of the QPs' control errors."""
+    from benchmarks import bench_admm_qp as bench
+
+    pts = [{"setting": "fast, loose", "qps_per_s": 900.0, "u_err_median": 0.05, "u_err_p90": 0.10},
+           {"setting": "median only", "qps_per_s": 700.0, "u_err_median": 0.02, "u_err_p90": 0.12},
+           {"setting": "both", "qps_per_s": 400.0, "u_err_median": 0.025, "u_err_p90": 0.07},
+           {"setting": "slow, tight", "qps_per_s": 100.0, "u_err_median": 0.001, "u_err_p90": 0.01}]
+    assert bench._cheapest_at_least_as_accurate(pts, 0.027)["setting"] == "median only"
+    assert bench._cheapest_at_least_as_accurate(pts, 0.027, 0.079)["setting"] == "both"
+    assert bench._cheapest_at_least_as_accurate(pts, 0.0273, 0.005) is None
+    assert bench._cheapest_at_least_as_accurate(pts, 0.05)["setting"] == "fast, loose"  # ties count as matched
+
+
 def test_machine_label_names_cpu_model_and_cores(tmp_path):
     label = common.machine_label()
     assert label.startswith("CPU: ") and f"{common.cpu_cores()} cores" in label
