@@ -594,8 +594,11 @@ class ADMMSettings:
             the iterations saved: 4,096 real CROA QPs at the planners'
             accelerator settings, 117 instead of 198 iterations mean and
             99.5 % instead of 64 % solved, but 101,405 instead of 121,530
-            QPs/s. The planners leave it off (it would change their closed
-            loop; benchmarks/REPORT.md).
+            QPs/s. The planners leave it off: in 200 paired oracle runs
+            (``croa-jax evaluate --admm active_rho_scale=30``) CROA's
+            occlusion ratio rose by 1.6 pp [+0.3, +3.0] (RDA −0.1 pp), their
+            weights having been tuned against OSQP's steps
+            (benchmarks/REPORT.md).
         accelerator_overrides: ``(field, value)`` pairs or a dict (stored
             as pairs sorted by field) that replace these settings' own
             values when the default backend is not the CPU, resolved when the
