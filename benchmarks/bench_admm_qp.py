@@ -474,7 +474,8 @@ TIMING_ROUNDS = 5  # every setting timed once a round, the settings interleaved;
 def _cheapest_at_least_as_accurate(points, u_err_median, u_err_p90=None):
     """The fastest of ``points`` whose median control error is at most ``u_err_median`` (and, if given, whose
     90th percentile is at most ``u_err_p90``), or None."""
-    good = [p for p in points if p["u_err_median"] <= u_err_median and (u_err_p90 is None or p["u_err_p90"] <= u_err_p90)]
+    good = [p for p in points
+            if p["u_err_median"] <= u_err_median and (u_err_p90 is None or p["u_err_p90"] <= u_err_p90)]
     return max(good, key=lambda p: p["qps_per_s"]) if good else None
 
 
@@ -567,23 +568,18 @@ def accuracy_matched(qp, init, ws, qps, admm, u_err, split_counts=None, tail=0):
                  None, batch=B, **{k: v for k, v in p.items() if k != "setting"})
         tag = "" if devices is None else f" [{split_name}]"
         best = _cheapest_at_least_as_accurate(ours, o_ref["u_err_median"])
-        best_p90 = _cheapest_at_least_as_accurate(ours, o_ref["u_err_median"], o_ref["u_err_p90"])
-        emit(f"admm_qp/planner_croa/batched_warm_matched_to_osqp_median_and_p90{tag}",
-             best_p90 and best_p90["qps_per_s"], "QP/s",
-             f"osqp sequential warm solve-only at the planner's eps (u error median {o_ref['u_err_median']:.3g}, "
-             f"p90 {o_ref['u_err_p90']:.3g})", o_ref["qps_per_s"], goal=">= osqp at matching accuracy",
-             met=bool(best_p90 is not None and best_p90["qps_per_s"] >= o_ref["qps_per_s"]), batch=B,
-             **({"error": "no swept setting of ours reached OSQP's accuracy"} if best_p90 is None else
-                {"setting": best_p90["setting"], "u_err_median": best_p90["u_err_median"],
-                 "u_err_p90": best_p90["u_err_p90"], "osqp_u_err_median": o_ref["u_err_median"],
-                 "osqp_u_err_p90": o_ref["u_err_p90"]}))
-        emit(f"admm_qp/planner_croa/batched_warm_matched_to_osqp{tag}", best and best["qps_per_s"], "QP/s",
-             f"osqp sequential warm solve-only at the planner's eps (u error median {o_ref['u_err_median']:.3g})",
-             o_ref["qps_per_s"], goal=">= osqp at matching accuracy",
-             met=bool(best is not None and best["qps_per_s"] >= o_ref["qps_per_s"]), batch=B,
-             **({"error": "no swept setting of ours reached OSQP's accuracy"} if best is None else
-                {"setting": best["setting"], "u_err_median": best["u_err_median"],
-                 "osqp_u_err_median": o_ref["u_err_median"]}))
+        for name, pick, also_p90 in (
+                ("batched_warm_matched_to_osqp_median_and_p90",
+                 _cheapest_at_least_as_accurate(ours, o_ref["u_err_median"], o_ref["u_err_p90"]), True),
+                ("batched_warm_matched_to_osqp", best, False)):
+            emit(f"admm_qp/planner_croa/{name}{tag}", pick and pick["qps_per_s"], "QP/s",
+                 f"osqp sequential warm solve-only at the planner's eps (u error median {o_ref['u_err_median']:.3g}"
+                 + (f", p90 {o_ref['u_err_p90']:.3g})" if also_p90 else ")"),
+                 o_ref["qps_per_s"], goal=">= osqp at matching accuracy",
+                 met=bool(pick is not None and pick["qps_per_s"] >= o_ref["qps_per_s"]), batch=B,
+                 **({"error": "no swept setting of ours reached OSQP's accuracy"} if pick is None else
+                    {"setting": pick["setting"], "u_err_median": pick["u_err_median"], "u_err_p90": pick["u_err_p90"],
+                     "osqp_u_err_median": o_ref["u_err_median"], "osqp_u_err_p90": o_ref["u_err_p90"]}))
         if cvx is not None:  # against the cvxpy + OSQP path the paper used (setup included)
             for name, pick in (("vs_cvxpy_osqp", best),
                                ("vs_cvxpy_osqp_matched_to_cvxpy",
